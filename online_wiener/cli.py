@@ -1,0 +1,223 @@
+"""The ``online-wiener`` command line.
+
+Every :class:`~online_wiener.errors.OnlineWienerError` (and a bad argument) ends
+the program with exit code 2 and a one-line message on stderr, never a
+traceback.  Each sub-command is one ``_cmd_*`` function; its arguments are
+declared in :func:`build_parser`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from . import __version__
+from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, identify
+from .data import read_csv, write_csv
+from .errors import DataError, OnlineWienerError
+from .systems import SYSTEMS, generate
+
+__all__ = ["main", "build_parser", "dumps"]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports errors as one line and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise _UsageError(f"{self.prog}: {message}")
+
+
+class _UsageError(Exception):
+    pass
+
+
+def dumps(obj: Any, **kw: Any) -> str:
+    """``json.dumps`` that never writes NaN/Infinity: non-finite floats become ``null``."""
+    return json.dumps(_json_clean(obj), allow_nan=False, **kw)
+
+
+def _json_clean(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _json_clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_clean(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_clean(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
+
+
+def _orders(ns: argparse.Namespace) -> tuple[int, int, int]:
+    na, nb, r = ns.orders
+    for name, v in (("NA", na), ("NB", nb), ("R", r)):
+        if v < 1:
+            raise DataError(f"--orders: {name} must be >= 1, got {v}")
+    return na, nb, r
+
+
+# ----------------------------------------------------------------- simulate
+def _cmd_simulate(ns: argparse.Namespace) -> int:
+    model = SYSTEMS[ns.system]()
+    if ns.samples < 1:
+        raise DataError("--samples must be >= 1")
+    if not (ns.sigma >= 0 and np.isfinite(ns.sigma)):
+        raise DataError("--sigma must be a finite number >= 0")
+    d = generate(model, ns.samples, ns.sigma, seed=ns.seed)
+    if str(ns.output).endswith(".mcap"):
+        from .mcap_io import write_simulation
+
+        write_simulation(ns.output, d, with_estimates=ns.with_estimates, seed=ns.seed, system=ns.system)
+    else:
+        if ns.with_estimates:
+            raise DataError("--with-estimates needs an .mcap output")
+        write_csv(ns.output, d.u, d.y)
+    print(f"wrote {ns.samples} samples of system {ns.system!r} (sigma {ns.sigma}) to {ns.output}")
+    return 0
+
+
+# ----------------------------------------------------------------- identify
+def _cmd_identify(ns: argparse.Namespace) -> int:
+    na, nb, r = _orders(ns)
+    u, y = read_csv(ns.file)
+    if ns.online:
+        return _identify_online(ns, u, y, (na, nb, r))
+    opts: dict[str, Any] = {}
+    if ns.method in ("iv", "oviv", "2siv"):
+        opts["iterations"] = ns.iterations
+    if ns.method == "2siv":
+        opts["instruments"] = ns.instruments
+    res = identify(u, y, na, nb, r, method=ns.method, **opts)
+    if ns.json:
+        print(dumps({**res.model.to_dict(), "method": res.method, **res.diagnostics()}))
+    else:
+        m = res.model
+        print(f"method {res.method}  orders na={na} nb={nb} r={r}  samples {u.size}")
+        print("a     = " + " ".join(f"{v: .6f}" for v in m.a))
+        print("b     = " + " ".join(f"{v: .6f}" for v in m.b))
+        print("gamma = " + " ".join(f"{v: .6f}" for v in m.gamma))
+        print(f"sigma2 {res.sigma2:.4g}  cond {res.cond:.3g}  stable {res.stable}  "
+              f"auxiliary projections {res.stability_actions}  iterations {res.iterations}")
+    return 0
+
+
+def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, orders: tuple[int, int, int]) -> int:
+    from .recursive import OnlineIdentifier
+
+    ident = OnlineIdentifier(*orders, **_online_options(ns))
+    trace = open(ns.trace, "w", encoding="utf-8") if ns.trace else None
+    try:
+        est = None
+        if trace is not None:
+            trace.write(_trace_header(orders))
+        for ui, yi in zip(u.tolist(), y.tolist()):
+            est = ident.update(ui, yi)
+            if trace is not None:
+                trace.write(_trace_row(est))
+    finally:
+        if trace is not None:
+            trace.close()
+    assert est is not None
+    if ns.json:
+        print(dumps({**est.to_dict(), "online": True}))
+    else:
+        m = est.model
+        print(f"online  orders na={orders[0]} nb={orders[1]} r={orders[2]}  samples {est.n}  stage {est.stage}")
+        print("a     = " + " ".join(f"{v: .6f}" for v in m.a))
+        print("b     = " + " ".join(f"{v: .6f}" for v in m.b))
+        print("gamma = " + " ".join(f"{v: .6f}" for v in m.gamma))
+        print(f"sigma2 {est.sigma2:.4g}  rejected {est.rejected}")
+    return 0
+
+
+def _online_options(ns: argparse.Namespace) -> dict[str, Any]:
+    opts: dict[str, Any] = {}
+    if getattr(ns, "forgetting", None) is not None:
+        opts["forgetting"] = ns.forgetting
+    if getattr(ns, "refine", None):
+        opts["refine"] = ns.refine
+    return opts
+
+
+def _trace_header(orders: tuple[int, int, int]) -> str:
+    na, nb, r = orders
+    cols = ["n", "stage"] + [f"a{i}" for i in range(1, na + 1)] + [f"b{i}" for i in range(1, nb + 1)]
+    cols += [f"gamma{j}" for j in range(r + 1)] + ["error", "sigma2", "rejected"]
+    return ",".join(cols) + "\n"
+
+
+def _trace_row(est: Any) -> str:
+    m = est.model
+    vals = [str(est.n), est.stage] + [repr(float(v)) for v in (*m.a, *m.b, *m.gamma)]
+    vals += [repr(float(est.error)), repr(float(est.sigma2)), str(est.rejected)]
+    return ",".join(vals) + "\n"
+
+
+# ------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``online-wiener`` (one sub-parser per command)."""
+    p = _Parser(prog="online-wiener", description="Online identification of polynomial Wiener systems.")
+    p.add_argument("--version", action="version", version=f"online-wiener {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    s = sub.add_parser("simulate", help="simulate a reference system to CSV or MCAP",
+                       description="Simulate a reference system with uniform input on [-1, 1].")
+    s.add_argument("--system", choices=sorted(SYSTEMS), default="paper", help="reference system (default: paper)")
+    s.add_argument("--samples", type=int, default=20000, help="number of samples N (default 20000)")
+    s.add_argument("--sigma", type=float, default=0.025, help="std of the white noise before the nonlinearity (default 0.025)")
+    s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    s.add_argument("--output", required=True, help="output file: .csv (header u,y) or .mcap")
+    s.add_argument("--with-estimates", action="store_true", help="MCAP only: also record the online estimates")
+    s.set_defaults(func=_cmd_simulate)
+
+    i = sub.add_parser("identify", help="identify a model from a u,y CSV file",
+                       description="Identify a polynomial Wiener model from a CSV file with columns u,y.")
+    i.add_argument("file", help="CSV file with a header containing u and y")
+    i.add_argument("--orders", nargs=3, type=int, metavar=("NA", "NB", "R"), required=True,
+                   help="orders of A, B and of the inverse polynomial g")
+    i.add_argument("--method", choices=sorted(METHODS), default="2siv", help="batch method (default 2siv)")
+    i.add_argument("--iterations", type=int, default=3, help="IV iterations (default 3)")
+    i.add_argument("--instruments", choices=["simulated", "paper"], default=DEFAULT_STAGE2_INSTRUMENTS,
+                   help=f"Stage II instruments for 2siv (default {DEFAULT_STAGE2_INSTRUMENTS})")
+    i.add_argument("--online", action="store_true", help="run the recursive identifier sample by sample")
+    i.add_argument("--forgetting", type=float, default=None, help="online: forgetting factor lambda (default 1)")
+    i.add_argument("--trace", default=None, help="online: write per-sample estimates to this CSV")
+    i.add_argument("--json", action="store_true", help="print the model JSON with diagnostics")
+    i.set_defaults(func=_cmd_identify)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``online-wiener`` console script."""
+    parser = build_parser()
+    try:
+        ns = parser.parse_args(argv)
+        func: Callable[[argparse.Namespace], int] = ns.func
+        return int(func(ns) or 0)
+    except _UsageError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    except OnlineWienerError as exc:
+        print(f"online-wiener: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("online-wiener: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+    except OSError as exc:
+        print(f"online-wiener: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

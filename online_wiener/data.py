@@ -1,0 +1,82 @@
+"""Reading and writing ``u,y`` sample files (CSV)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from typing import Iterable
+
+import numpy as np
+
+from .errors import DataError
+
+__all__ = ["read_csv", "write_csv"]
+
+
+def read_csv(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Read a CSV file with a header containing the columns ``u`` and ``y``.
+
+    Other columns are ignored.  Every problem is reported as a :class:`DataError`
+    naming the row (1 is the header) and the reason: a missing column, an empty
+    file, a non-numeric, NaN or infinite value, a short row.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> p = os.path.join(tempfile.mkdtemp(), "run.csv")
+    >>> write_csv(p, [0.5, -0.5], [1.0, 2.0])
+    >>> read_csv(p)[1].tolist()
+    [1.0, 2.0]
+    """
+    try:
+        fh = open(path, newline="", encoding="utf-8")
+    except OSError as exc:
+        raise DataError(f"{path}: cannot open ({exc.strerror})") from exc
+    with fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise DataError(f"{path}: empty file (expected a header with columns u,y)") from None
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise DataError(f"{path}: row 1: not a CSV header ({exc})") from None
+        names = [h.strip() for h in header]
+        missing = [c for c in ("u", "y") if c not in names]
+        if missing:
+            raise DataError(f"{path}: row 1: missing column {missing[0]!r} (header is {','.join(names)})")
+        iu, iy = names.index("u"), names.index("y")
+        us: list[float] = []
+        ys: list[float] = []
+        row_no = 1
+        try:
+            for row_no, row in enumerate(reader, start=2):
+                if not row or all(not c.strip() for c in row):
+                    continue
+                if len(row) <= max(iu, iy):
+                    raise DataError(f"{path}: row {row_no}: expected {len(names)} fields, got {len(row)}")
+                vals = []
+                for col, idx in (("u", iu), ("y", iy)):
+                    text = row[idx].strip()
+                    try:
+                        val = float(text)
+                    except ValueError:
+                        raise DataError(f"{path}: row {row_no}: column {col} is not a number: {text!r}") from None
+                    if not math.isfinite(val):
+                        raise DataError(f"{path}: row {row_no}: column {col} is not finite: {text!r}")
+                    vals.append(val)
+                us.append(vals[0])
+                ys.append(vals[1])
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise DataError(f"{path}: row {row_no + 1}: unreadable ({exc})") from None
+    if not us:
+        raise DataError(f"{path}: no samples after the header")
+    return np.asarray(us), np.asarray(ys)
+
+
+def write_csv(path: str | os.PathLike[str], u: Iterable[float], y: Iterable[float]) -> None:
+    """Write ``u,y`` with a header; floats in ``repr`` form, so a round trip is exact."""
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        fh.write("u,y\n")
+        for a, b in zip(u, y):
+            fh.write(f"{float(a)!r},{float(b)!r}\n")

@@ -1,0 +1,425 @@
+"""The polynomial Wiener model with a polynomial inverse nonlinearity.
+
+The system (paper, Section 2, eqs. (1)-(5), with the noise model (25)/(52)) is
+
+.. math::
+
+    A(q^{-1})\\, g(y_i) = B(q^{-1})\\, u_i + \\epsilon_i, \\qquad
+    g(y) = f^{-1}(y) = \\gamma_0 + y + \\gamma_2 y^2 + \\dots + \\gamma_r y^r,
+
+with ``A(q^-1) = 1 + a_1 q^-1 + ... + a_na q^-na`` (3), ``B(q^-1) = b_1 q^-1 + ...
++ b_nb q^-nb`` (4) and white ``epsilon_i``: the linear block output
+``v_i = B/A u_i + epsilon_i / A`` drives the static element ``y_i = f(v_i)`` (2).
+``gamma_1 = 1`` by assumption (A4).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.polynomial import polynomial as P
+
+from .errors import ModelError, NotMonotoneError, OutOfRangeError
+
+__all__ = ["WienerModel", "mse_index", "is_stable", "stabilize"]
+
+ArrayLike = Sequence[float] | np.ndarray
+
+
+def _frozen(x: ArrayLike, name: str) -> np.ndarray:
+    try:
+        arr = np.array(x, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ModelError(f"{name} must be a sequence of numbers") from exc
+    if not np.all(np.isfinite(arr)):
+        raise ModelError(f"{name} contains a non-finite value: {arr.tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
+def is_stable(a: ArrayLike, rho: float = 1.0) -> bool:
+    """Whether ``A(q^-1) = 1 + a_1 q^-1 + ...`` has all its roots strictly inside radius ``rho``.
+
+    Examples
+    --------
+    >>> is_stable([-1.6253, 0.6592])
+    True
+    >>> is_stable([-2.1, 1.0])
+    False
+    """
+    a = np.asarray(a, dtype=float)
+    if a.size == 0:
+        return True
+    if not np.all(np.isfinite(a)):
+        return False
+    if a.size == 1:
+        return abs(a[0]) < rho
+    if a.size == 2 and rho == 1.0:
+        # Jury conditions for z^2 + a1 z + a2: cheap and exact.
+        return abs(a[1]) < 1.0 and abs(a[0]) < 1.0 + a[1]
+    roots = np.roots(np.concatenate(([1.0], a)))
+    return bool(np.all(np.abs(roots) < rho))
+
+
+def stabilize(a: ArrayLike, rho: float = 0.999) -> tuple[np.ndarray, bool]:
+    """Project ``A(q^-1)`` onto the polynomials with all roots inside radius ``rho``.
+
+    Roots outside the unit circle are reflected (``z -> 1/conj(z)``), which keeps
+    the shape of the amplitude response, and any root still at a radius of at
+    least ``rho`` is pulled in to ``rho``.  This is the projection used for every
+    auxiliary model that is simulated: an unstable ``A`` is never simulated.
+
+    Returns
+    -------
+    a_stable : ndarray
+        The projected coefficients (a copy; equal to ``a`` when nothing was done).
+    changed : bool
+        Whether a projection was needed.
+
+    Examples
+    --------
+    >>> a, changed = stabilize([-2.5, 1.0])
+    >>> changed, is_stable(a)
+    (True, True)
+    """
+    a = np.array(a, dtype=float)
+    if a.size == 0 or (np.all(np.isfinite(a)) and is_stable(a, rho)):
+        return a, False
+    if not np.all(np.isfinite(a)):
+        return np.zeros_like(a), True
+    roots = np.roots(np.concatenate(([1.0], a)))
+    mag = np.abs(roots)
+    out = np.where(mag > 1.0, 1.0 / np.conj(roots), roots)
+    mag = np.abs(out)
+    out = np.where(mag >= rho, out * (rho / np.maximum(mag, 1e-300)), out)
+    new = np.real(np.poly(out))[1:]
+    return new, True
+
+
+@dataclass(frozen=True, eq=False)
+class WienerModel:
+    """An immutable polynomial Wiener model ``B(q)/A(q)`` followed by ``f = g^{-1}``.
+
+    Parameters
+    ----------
+    a : array_like, shape (na,)
+        Denominator coefficients ``a_1 .. a_na`` of ``A(q^-1)`` (eq. (9)); ``na >= 1``.
+    b : array_like, shape (nb,)
+        Numerator coefficients ``b_1 .. b_nb`` of ``B(q^-1)`` (eq. (10)); no direct
+        feed-through, ``nb >= 1``.
+    gamma : array_like, shape (r + 1,)
+        Coefficients ``gamma_0 .. gamma_r`` of the inverse nonlinearity (12), lowest
+        power first, with ``gamma[1] == 1`` (assumption (A4)); ``r >= 1``.
+    y_range : (float, float), optional
+        The output interval on which ``g`` is to be inverted.  When omitted,
+        :meth:`f` searches a bracket (see there).
+
+    Raises
+    ------
+    ModelError
+        For orders below 1, non-finite values or ``gamma[1] != 1``.
+
+    Examples
+    --------
+    >>> m = WienerModel(a=[-1.6253, 0.6592], b=[0.3631, -0.3160],
+    ...                 gamma=[-0.2, 1.0, -2.0, 2.0, -1.0, 0.2])
+    >>> m.na, m.nb, m.r
+    (2, 2, 5)
+    >>> round(float(m.f(m.g(1.7))), 12)
+    1.7
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    gamma: np.ndarray
+    y_range: tuple[float, float] | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        a = _frozen(self.a, "a")
+        b = _frozen(self.b, "b")
+        gamma = _frozen(self.gamma, "gamma")
+        if a.size < 1:
+            raise ModelError("na must be >= 1")
+        if b.size < 1:
+            raise ModelError("nb must be >= 1")
+        if gamma.size < 2:
+            raise ModelError("r must be >= 1 (gamma needs r + 1 >= 2 coefficients)")
+        if gamma[1] != 1.0:
+            raise ModelError(f"gamma[1] must be 1 (normalisation (A4)), got {gamma[1]!r}")
+        object.__setattr__(self, "a", a)
+        object.__setattr__(self, "b", b)
+        object.__setattr__(self, "gamma", gamma)
+        if self.y_range is not None:
+            lo, hi = (float(v) for v in self.y_range)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ModelError(f"y_range must be a finite interval lo < hi, got {self.y_range!r}")
+            object.__setattr__(self, "y_range", (lo, hi))
+
+    # ------------------------------------------------------------------ orders
+    @property
+    def na(self) -> int:
+        """Order of ``A``."""
+        return int(self.a.size)
+
+    @property
+    def nb(self) -> int:
+        """Order of ``B``."""
+        return int(self.b.size)
+
+    @property
+    def r(self) -> int:
+        """Degree of the inverse polynomial ``g``."""
+        return int(self.gamma.size - 1)
+
+    @property
+    def orders(self) -> tuple[int, int, int]:
+        """``(na, nb, r)``."""
+        return self.na, self.nb, self.r
+
+    # ----------------------------------------------------------- nonlinearity
+    def g(self, y: ArrayLike | float) -> np.ndarray:
+        """Inverse nonlinearity ``g(y) = f^{-1}(y)``, eq. (12); vectorised."""
+        return P.polyval(np.asarray(y, dtype=float), self.gamma)
+
+    def g_prime(self, y: ArrayLike | float) -> np.ndarray:
+        """Derivative ``g'(y)``; vectorised."""
+        return P.polyval(np.asarray(y, dtype=float), P.polyder(self.gamma))
+
+    def _critical_points(self, lo: float, hi: float) -> np.ndarray:
+        d = P.polyder(self.gamma)
+        if d.size <= 1:
+            return np.empty(0)
+        roots = P.polyroots(d)
+        real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots.real))].real
+        return np.sort(real[(real > lo) & (real < hi)])
+
+    def is_monotone(self, lo: float, hi: float) -> bool:
+        """Whether ``g`` is strictly monotone on ``[lo, hi]``.
+
+        Exact: ``g`` is monotone between consecutive real roots of ``g'``, so it is
+        strictly monotone on the interval iff its values at the ends and at the
+        interior critical points form a strictly monotone sequence (a double root
+        of ``g'``, as in the paper's ``g' = (y - 1)^4``, is allowed).
+
+        Examples
+        --------
+        >>> m = WienerModel(a=[-0.5], b=[1.0], gamma=[0.0, 1.0, -1.0])
+        >>> m.is_monotone(-1.0, 0.4), m.is_monotone(-1.0, 1.0)
+        (True, False)
+        """
+        lo, hi = float(lo), float(hi)
+        if not lo < hi:
+            raise ModelError(f"interval must satisfy lo < hi, got [{lo}, {hi}]")
+        pts = np.concatenate(([lo], self._critical_points(lo, hi), [hi]))
+        vals = self.g(pts)
+        dv = np.diff(vals)
+        return bool(np.all(dv > 0) or np.all(dv < 0))
+
+    def _bracket(self, v: np.ndarray) -> tuple[float, float]:
+        if self.y_range is not None:
+            return self.y_range
+        vmin, vmax = float(np.min(v)), float(np.max(v))
+        width = 1.0
+        for _ in range(60):
+            lo, hi = -width, width
+            glo, ghi = float(self.g(lo)), float(self.g(hi))
+            if self.is_monotone(lo, hi):
+                if min(glo, ghi) <= vmin and vmax <= max(glo, ghi):
+                    return lo, hi
+            else:
+                break
+            width *= 2.0
+        raise NotMonotoneError(
+            "g is not monotone on a bracket containing the requested values "
+            f"[{vmin:.6g}, {vmax:.6g}]; give the model a y_range"
+        )
+
+    def f(self, v: ArrayLike | float, *, clip: bool = False) -> np.ndarray:
+        """Forward nonlinearity ``f = g^{-1}`` (eq. (2)), by vectorised bisection.
+
+        The inversion works on an output interval ``[lo, hi]``: ``y_range`` when the
+        model has one, else the smallest symmetric interval ``[-2^k, 2^k]`` on which
+        ``g`` is monotone and whose image contains every value asked for.  The
+        bisection runs to the last bit, so ``f(g(y)) == y`` to rounding.
+
+        Parameters
+        ----------
+        v : array_like
+            Values of the linear block output.  Must be finite.
+        clip : bool, default False
+            With a ``y_range``: map values beyond ``g(lo)``/``g(hi)`` to the end
+            of the interval instead of raising.
+
+        Raises
+        ------
+        NotMonotoneError
+            ``g`` is not strictly monotone on the interval.
+        OutOfRangeError
+            A value lies outside ``g([lo, hi])`` and ``clip`` is false.
+        """
+        v = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(v)):
+            raise OutOfRangeError("f: non-finite input")
+        lo, hi = self._bracket(v) if v.size else (0.0, 1.0)
+        if not self.is_monotone(lo, hi):
+            raise NotMonotoneError(f"g is not strictly monotone on [{lo:.6g}, {hi:.6g}]")
+        glo, ghi = float(self.g(lo)), float(self.g(hi))
+        increasing = ghi > glo
+        vmin, vmax = min(glo, ghi), max(glo, ghi)
+        outside = (v < vmin) | (v > vmax)
+        if np.any(outside):
+            if not clip:
+                bad = v[outside].reshape(-1)[0]
+                raise OutOfRangeError(
+                    f"f: value {bad:.6g} outside g([{lo:.6g}, {hi:.6g}]) = [{vmin:.6g}, {vmax:.6g}]"
+                )
+            v = np.clip(v, vmin, vmax)
+        sign = 1.0 if increasing else -1.0
+        target = sign * v
+        low = np.full(v.shape, lo)
+        high = np.full(v.shape, hi)
+        for _ in range(1100):  # ends long before: stops when no interval can shrink
+            mid = 0.5 * (low + high)
+            below = sign * self.g(mid) < target
+            new_low = np.where(below, mid, low)
+            new_high = np.where(below, high, mid)
+            if np.array_equal(new_low, low) and np.array_equal(new_high, high):
+                break
+            low, high = new_low, new_high
+        # pick the closer end point
+        out = np.where(np.abs(sign * self.g(low) - target) <= np.abs(sign * self.g(high) - target), low, high)
+        return out if out.ndim else out[()]
+
+    # ---------------------------------------------------------------- dynamics
+    def linear_output(self, u: ArrayLike, eps: ArrayLike | None = None) -> np.ndarray:
+        """``v_i = B/A u_i + eps_i/A`` from rest (eq. (1) with (25)).
+
+        Raises
+        ------
+        ModelError
+            If ``A`` is unstable: an unstable model is never simulated.
+        """
+        if not is_stable(self.a):
+            raise ModelError(f"A is unstable (a = {self.a.tolist()}); refusing to simulate")
+        u = np.asarray(u, dtype=float)
+        n = u.size
+        drive = np.zeros(n)
+        for m, bm in enumerate(self.b, start=1):
+            drive[m:] += bm * u[: n - m]
+        if eps is not None:
+            drive += np.asarray(eps, dtype=float)
+        return _ar_filter(self.a, drive)
+
+    def simulate(self, u: ArrayLike, eps: ArrayLike | None = None) -> np.ndarray:
+        """Output ``y_i = f(v_i)``; noise-free when ``eps`` is omitted."""
+        return self.f(self.linear_output(u, eps))
+
+    def predict(self, u: ArrayLike, y: ArrayLike) -> np.ndarray:
+        """One-step-ahead prediction ``y^_i = f(-sum a_m g(y_{i-m}) + B u_i)``.
+
+        Uses measured outputs up to ``i-1`` and inputs up to ``i-1`` (eq. (16) in the
+        ``v`` domain); samples before the start are taken as zero input and
+        ``g(y) = 0``.  The value is the conditional median of ``y_i``.
+        """
+        u = np.asarray(u, dtype=float)
+        y = np.asarray(y, dtype=float)
+        if u.shape != y.shape:
+            raise ModelError("u and y must have the same length")
+        gy = self.g(y)
+        n = u.size
+        vhat = np.zeros(n)
+        for m, am in enumerate(self.a, start=1):
+            vhat[m:] -= am * gy[: n - m]
+        for m, bm in enumerate(self.b, start=1):
+            vhat[m:] += bm * u[: n - m]
+        return self.f(vhat, clip=self.y_range is not None)
+
+    # -------------------------------------------------------------- transport
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict ``{"na", "nb", "r", "a", "b", "gamma"}`` (+ ``y_range``)."""
+        d: dict[str, Any] = {
+            "na": self.na,
+            "nb": self.nb,
+            "r": self.r,
+            "a": self.a.tolist(),
+            "b": self.b.tolist(),
+            "gamma": self.gamma.tolist(),
+        }
+        if self.y_range is not None:
+            d["y_range"] = list(self.y_range)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "WienerModel":
+        """Inverse of :meth:`to_dict`; extra keys are ignored, orders are checked.
+
+        Examples
+        --------
+        >>> m = WienerModel(a=[-0.5], b=[1.0], gamma=[0.1, 1.0])
+        >>> WienerModel.from_dict(m.to_dict()) == m
+        True
+        """
+        try:
+            model = cls(a=d["a"], b=d["b"], gamma=d["gamma"], y_range=d.get("y_range"))
+        except KeyError as exc:
+            raise ModelError(f"model JSON lacks the key {exc.args[0]!r}") from exc
+        for key, val in (("na", model.na), ("nb", model.nb), ("r", model.r)):
+            if key in d and int(d[key]) != val:
+                raise ModelError(f"model JSON says {key}={d[key]} but has {val} coefficients")
+        return model
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, WienerModel):
+            return NotImplemented
+        return (
+            np.array_equal(self.a, other.a)
+            and np.array_equal(self.b, other.b)
+            and np.array_equal(self.gamma, other.gamma)
+            and self.y_range == other.y_range
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.a.tobytes(), self.b.tobytes(), self.gamma.tobytes(), self.y_range))
+
+    def __repr__(self) -> str:
+        def fmt(x: np.ndarray) -> str:
+            return "[" + ", ".join(f"{v:.6g}" for v in x) + "]"
+
+        return f"WienerModel(a={fmt(self.a)}, b={fmt(self.b)}, gamma={fmt(self.gamma)})"
+
+
+def _ar_filter(a: np.ndarray, drive: np.ndarray) -> np.ndarray:
+    """Solve ``A(q^-1) v = drive`` from rest (plain Python loop over floats: fast for small na)."""
+    coef = [float(x) for x in a]
+    na = len(coef)
+    out = [0.0] * drive.size
+    hist = [0.0] * na  # hist[m-1] = v_{i-m}
+    for i, d in enumerate(drive.tolist()):
+        acc = d
+        for m in range(na):
+            acc -= coef[m] * hist[m]
+        out[i] = acc
+        hist = [acc] + hist[:-1]
+    return np.asarray(out)
+
+
+def mse_index(estimate: WienerModel, truth: WienerModel) -> float:
+    """MSE index (53): mean squared error of ``gamma_0, gamma_2 .. gamma_r``.
+
+    Generic in ``r``: the mean over the ``r`` free coefficients (``gamma_1 = 1`` is
+    fixed).  With ``r = 5`` this is exactly the paper's ``1/5 [...]``.
+
+    Examples
+    --------
+    >>> t = WienerModel(a=[-0.5], b=[1.0], gamma=[0.0, 1.0, 0.5])
+    >>> e = WienerModel(a=[-0.5], b=[1.0], gamma=[0.1, 1.0, 0.4])
+    >>> round(mse_index(e, t), 12)
+    0.01
+    """
+    if estimate.r != truth.r:
+        raise ModelError(f"mse_index needs equal degrees, got r={estimate.r} and r={truth.r}")
+    d = np.delete(estimate.gamma - truth.gamma, 1)
+    return float(np.mean(d**2))

@@ -1,0 +1,79 @@
+"""Reference systems and data generation (paper, Section 5, eqs. (49)-(52))."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ModelError
+from .model import WienerModel
+
+__all__ = ["paper_system", "Dataset", "generate", "SYSTEMS"]
+
+
+def paper_system() -> WienerModel:
+    """The paper's example: (49) with ``f0(v) = (5 v)^(1/5) + 1`` (50), i.e. the inverse (51).
+
+    ``B0/A0 = (0.3631 q^-1 - 0.3160 q^-2) / (1 - 1.6253 q^-1 + 0.6592 q^-2)`` and
+    ``g0(y) = -0.2 + y - 2 y^2 + 2 y^3 - y^4 + 0.2 y^5 = 0.2 (y - 1)^5``, strictly
+    increasing on the whole real line.  (ERRATA: Table 1's ``b_2 = 0.3168`` is a
+    misprint of (49).)
+
+    Examples
+    --------
+    >>> paper_system().orders
+    (2, 2, 5)
+    """
+    return WienerModel(
+        a=[-1.6253, 0.6592],
+        b=[0.3631, -0.3160],
+        gamma=[-0.2, 1.0, -2.0, 2.0, -1.0, 0.2],
+    )
+
+
+SYSTEMS = {"paper": paper_system}
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A simulated experiment: input ``u``, output ``y``, linear output ``v``, noise ``eps``."""
+
+    u: np.ndarray
+    y: np.ndarray
+    v: np.ndarray
+    eps: np.ndarray
+    sigma: float
+    model: WienerModel
+
+
+def generate(
+    model: WienerModel,
+    n_samples: int,
+    sigma: float,
+    seed: int | np.random.Generator | None = None,
+) -> Dataset:
+    """Simulate ``model`` with uniform input on [-1, 1] and noise of std ``sigma``.
+
+    The disturbance follows (25)/(52): white Gaussian ``eps_i`` with standard
+    deviation ``sigma`` enters *before* the nonlinearity, filtered by ``1/A0``, so
+    ``A0(q) g0(y_i) = B0(q) u_i + eps_i``.  ``sigma`` is the standard deviation
+    (ERRATA: the paper's "N(0,0025)" is ambiguous).  The input is drawn first,
+    then the noise, from one seeded :class:`numpy.random.Generator`.
+
+    Examples
+    --------
+    >>> d = generate(paper_system(), 1000, 0.025, seed=1)
+    >>> d.u.shape, bool(abs(d.u).max() <= 1)
+    ((1000,), True)
+    """
+    if n_samples < 1:
+        raise ModelError("n_samples must be >= 1")
+    if not (sigma >= 0 and np.isfinite(sigma)):
+        raise ModelError("sigma must be a finite number >= 0")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    u = rng.uniform(-1.0, 1.0, n_samples)
+    eps = rng.standard_normal(n_samples) * sigma
+    v = model.linear_output(u, eps)
+    y = model.f(v)
+    return Dataset(u=u, y=np.asarray(y), v=v, eps=eps, sigma=float(sigma), model=model)
