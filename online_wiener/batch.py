@@ -15,6 +15,7 @@ True
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Literal
 
@@ -32,6 +33,7 @@ __all__ = [
     "two_stage_iv",
     "identify",
     "equation_error",
+    "min_samples",
     "METHODS",
     "DEFAULT_STAGE2_INSTRUMENTS",
 ]
@@ -118,6 +120,21 @@ class BatchResult:
         )
 
 
+def min_samples(na: int, nb: int, r: int) -> int:
+    """Fewest samples the batch estimators accept: ``max(na, nb)`` + the Stage I parameter count.
+
+    Examples
+    --------
+    >>> min_samples(2, 2, 5)
+    19
+    """
+    return R.start_index(na, nb) + R.n_params(na, nb, r)
+
+
+#: Largest magnitude (log10) allowed for the entries of the solved systems.
+_MAX_LOG10 = 300.0
+
+
 def _check_data(u: Any, y: Any, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
     for name, val in (("na", na), ("nb", nb), ("r", r)):
         if int(val) != val or val < 1:
@@ -128,14 +145,26 @@ def _check_data(u: Any, y: Any, na: int, nb: int, r: int) -> tuple[np.ndarray, n
         raise DataError(f"u and y differ in length ({u.size} vs {y.size})")
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
         raise DataError("u and y must be finite")
-    need = R.start_index(na, nb) + R.n_params(na, nb, r)
+    need = min_samples(na, nb, r)
     if u.size < need:
         raise DataError(f"orders ({na}, {nb}, {r}) need at least {need} samples, got {u.size}")
+    # The products summed in (24), (36) and (48) grow like N * max(|y|^r, |u|)^2:
+    # refuse data that would overflow them instead of returning inf/NaN.
+    ly = r * math.log10(max(float(np.max(np.abs(y))), 1.0))
+    lu = math.log10(max(float(np.max(np.abs(u))), 1.0))
+    if math.log10(u.size) + 2.0 * max(ly, lu) > _MAX_LOG10:
+        raise DataError(
+            f"data too large for the orders (max|y| = {float(np.max(np.abs(y))):.3g}, "
+            f"max|u| = {float(np.max(np.abs(u))):.3g}, r = {r}): the regression sums would overflow; "
+            "rescale the data"
+        )
     return u, y
 
 
 def _solve(M: np.ndarray, rhs: np.ndarray, what: str) -> tuple[np.ndarray, float]:
     """Solve a square system with column equilibration; report the condition number."""
+    if not (np.all(np.isfinite(M)) and np.all(np.isfinite(rhs))):
+        raise EstimationError(f"{what}: the system has non-finite entries (overflow)")
     scale = np.sqrt(np.sum(M * M, axis=0))
     scale[scale == 0] = 1.0
     Ms = M / scale
@@ -189,6 +218,8 @@ def _result(method: str, a, b, gamma, theta, u, y, cond, **kw: Any) -> BatchResu
 
 def _ls_theta(u: np.ndarray, y: np.ndarray, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     X, t = R.stage1_regressors(u, y, na, nb, r)
+    if not np.all(np.isfinite(X)):
+        raise EstimationError("LS (24): the regressors overflow; rescale the data")
     # (24) solved by an orthogonal factorisation of the equilibrated X, not by
     # forming X^T X, whose condition number is the square of X's.
     scale = np.sqrt(np.sum(X * X, axis=0))
@@ -219,6 +250,8 @@ def _simulate_aux(a: np.ndarray, b: np.ndarray, u: np.ndarray, rho: float) -> tu
 
 
 def _iv_theta(u, y, na, nb, r, iterations: int, rho: float):
+    if int(iterations) != iterations or iterations < 1:
+        raise DataError(f"iterations must be an integer >= 1, got {iterations!r}")
     theta, X, t, cond = _ls_theta(u, y, na, nb, r)
     actions = 0
     it = 0
@@ -240,8 +273,6 @@ def iv(u: Any, y: Any, na: int, nb: int, r: int, *, iterations: int = 3, rho: fl
     counted in ``stability_actions``.  ``gamma`` is read directly as for LS.
     """
     u, y = _check_data(u, y, na, nb, r)
-    if iterations < 1:
-        raise DataError("iterations must be >= 1")
     theta, cond, actions, it = _iv_theta(u, y, na, nb, r, iterations, rho)
     a, b = _split(theta, na, nb)
     return _result("iv", a, b, _gamma_direct(theta, na, nb, r), theta, u, y, cond,
@@ -332,6 +363,16 @@ METHODS: dict[str, Callable[..., BatchResult]] = {
     "oviv": oviv,
     "2siv": two_stage_iv,
 }
+
+
+def _ml(u: Any, y: Any, na: int, nb: int, r: int, **options: Any) -> BatchResult:
+    """Exact maximum likelihood, :func:`online_wiener.likelihood.ml` (imported on use: no import cycle)."""
+    from .likelihood import ml
+
+    return ml(u, y, na, nb, r, **options)
+
+
+METHODS["ml"] = _ml
 
 
 def identify(u: Any, y: Any, na: int, nb: int, r: int, method: str = "2siv", **options: Any) -> BatchResult:

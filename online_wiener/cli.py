@@ -16,7 +16,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from . import __version__
-from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, identify
+from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, identify, min_samples
 from .data import read_csv, write_csv
 from .errors import DataError, OnlineWienerError
 from .systems import SYSTEMS, generate
@@ -73,9 +73,10 @@ def _cmd_simulate(ns: argparse.Namespace) -> int:
         raise DataError("--sigma must be a finite number >= 0")
     d = generate(model, ns.samples, ns.sigma, seed=ns.seed)
     if str(ns.output).endswith(".mcap"):
-        from .mcap_io import write_simulation
+        from .mcap_io import closing_on_signals, write_simulation
 
-        write_simulation(ns.output, d, with_estimates=ns.with_estimates, seed=ns.seed, system=ns.system)
+        with closing_on_signals():  # SIGTERM/SIGINT close the writer: a complete file with a summary
+            write_simulation(ns.output, d, with_estimates=ns.with_estimates, seed=ns.seed, system=ns.system)
     else:
         if ns.with_estimates:
             raise DataError("--with-estimates needs an .mcap output")
@@ -87,13 +88,16 @@ def _cmd_simulate(ns: argparse.Namespace) -> int:
 # ----------------------------------------------------------------- identify
 def _cmd_identify(ns: argparse.Namespace) -> int:
     na, nb, r = _orders(ns)
-    u, y = read_csv(ns.file)
+    u, y = read_csv(ns.file, min_samples=1 if ns.online else min_samples(na, nb, r))
     if ns.online:
         return _identify_online(ns, u, y, (na, nb, r))
     opts: dict[str, Any] = {}
     if ns.method in ("iv", "oviv", "2siv"):
         opts["iterations"] = ns.iterations
     if ns.method == "2siv":
+        opts["instruments"] = ns.instruments
+    if ns.method == "ml":  # the 2SIV start of the likelihood maximisation
+        opts["iv_iterations"] = ns.iterations
         opts["instruments"] = ns.instruments
     res = identify(u, y, na, nb, r, method=ns.method, **opts)
     if ns.json:
@@ -106,6 +110,12 @@ def _cmd_identify(ns: argparse.Namespace) -> int:
         print("gamma = " + " ".join(f"{v: .6f}" for v in m.gamma))
         print(f"sigma2 {res.sigma2:.4g}  cond {res.cond:.3g}  stable {res.stable}  "
               f"auxiliary projections {res.stability_actions}  iterations {res.iterations}")
+        if res.method == "ml":
+            x = res.extra
+            print(f"loglik {x['loglik']:.6f}  converged {x['converged']} ({x['stop']})  start {x['start']}")
+            print("se a     = " + " ".join(f"{v: .2e}" for v in x["se"]["a"]))
+            print("se b     = " + " ".join(f"{v: .2e}" for v in x["se"]["b"]))
+            print("se gamma = " + " ".join(f"{v: .2e}" for v in x["se"]["gamma"]))
     return 0
 
 
@@ -161,6 +171,126 @@ def _trace_row(est: Any) -> str:
     return ",".join(vals) + "\n"
 
 
+# ------------------------------------------------------------ replay/report
+def _option_pairs(pairs: Sequence[str] | None) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in pairs or ():
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise DataError(f"--option expects KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(text)
+        except ValueError:
+            out[key] = text
+    return out
+
+
+def _cmd_replay(ns: argparse.Namespace) -> int:
+    import os
+
+    from .errors import ConfigError
+
+    if ns.rate is not None or ns.connect is not None:
+        if ns.rate is None or ns.connect is None:
+            raise ConfigError("--rate and --connect go together (re-publish the recording live)")
+        if not (ns.rate > 0 and np.isfinite(ns.rate)):
+            raise ConfigError("--rate must be a finite number > 0")
+        try:
+            from .transport import republish  # type: ignore[attr-defined]
+        except ImportError:
+            raise ConfigError("live re-publishing (--rate/--connect) is not available in this build") from None
+        return int(republish(ns.recording, rate=ns.rate, connect=ns.connect, plant=ns.plant, prefix=ns.prefix) or 0)
+
+    from .mcap_io import closing_on_signals, read_recording
+    from .replay import default_progress_stream, replay
+
+    orders = _orders(ns) if ns.orders is not None else None
+    options = _option_pairs(ns.option)
+    if ns.forgetting is not None:
+        options["forgetting"] = ns.forgetting
+    if ns.every is not None and ns.every < 1:
+        raise DataError("--every must be >= 1")
+    if ns.output is not None and os.path.abspath(ns.output) == os.path.abspath(ns.recording):
+        raise DataError("--output must differ from the recording")
+    rec = read_recording(ns.recording, plant=ns.plant, start=ns.start, end=ns.end)
+    if rec.truncated:
+        print(f"online-wiener: warning: {ns.recording} is incomplete, read up to {rec.stopped_at}", file=sys.stderr)
+    pdata = rec.plant(ns.plant)
+    for line in pdata.problems():
+        print(f"online-wiener: warning: {line} (see the read policy in online_wiener.mcap_io)", file=sys.stderr)
+    if ns.compare and not pdata.estimates:
+        raise DataError(f"--compare: {ns.recording} holds no estimates of plant {pdata.plant!r}")
+    with closing_on_signals():
+        res = replay(rec, plant=pdata.plant, orders=orders, options=options, every=ns.every, output=ns.output,
+                     compare=ns.compare, progress=default_progress_stream())
+    if ns.json:
+        print(dumps({**res.final.to_dict(), "online": True}))
+    else:
+        na, nb, r = res.orders
+        m = res.final.model
+        print(f"replayed {res.samples} samples of plant {res.plant!r} (orders na={na} nb={nb} r={r}) "
+              f"in {res.seconds:.2f} s ({res.rate:,.0f} samples/s); {res.emitted} estimates")
+        print(f"final   n {res.final.n}  stage {res.final.stage}")
+        print("a     = " + " ".join(f"{v: .6f}" for v in m.a))
+        print("b     = " + " ".join(f"{v: .6f}" for v in m.b))
+        print("gamma = " + " ".join(f"{v: .6f}" for v in m.gamma))
+        if res.output:
+            print(f"wrote {res.emitted} estimates to {res.output}")
+    if ns.compare:
+        if res.mismatch is not None:
+            print(f"online-wiener: replay differs from the recording: {res.mismatch}", file=sys.stderr)
+            return 1
+        print(f"compared {res.compared} recorded estimates: all equal", file=sys.stderr if ns.json else sys.stdout)
+    return 0
+
+
+def _cmd_report(ns: argparse.Namespace) -> int:
+    from .report import make_report
+
+    orders = _orders(ns) if ns.orders is not None else None
+    for path in make_report(ns.recording, ns.output, plant=ns.plant, orders=orders):
+        print(path)
+    return 0
+
+
+def _add_recording_commands(sub: Any) -> None:
+    """The ``replay`` and ``report`` sub-commands."""
+    rp = sub.add_parser("replay", help="run the online identifier over an MCAP recording",
+                        description="Replay the u/y samples of an MCAP recording through the online identifier "
+                                    "(as fast as possible), with the recorded orders and options unless overridden.")
+    rp.add_argument("recording", help="MCAP file")
+    rp.add_argument("--plant", default=None, help="plant to replay (needed when the recording holds several)")
+    rp.add_argument("--orders", nargs=3, type=int, metavar=("NA", "NB", "R"), default=None,
+                    help="override the recorded orders (required for a recording made by another tool)")
+    rp.add_argument("--option", action="append", metavar="KEY=VALUE",
+                    help="override an identifier option (VALUE is JSON, e.g. --option iv_start=300); repeatable")
+    rp.add_argument("--forgetting", type=float, default=None, help="override the forgetting factor lambda")
+    rp.add_argument("--output", default=None, help="write the estimates and the samples to this MCAP file")
+    rp.add_argument("--every", type=int, default=None,
+                    help="emit an estimate every K samples (default: as recorded, else 10)")
+    rp.add_argument("--json", action="store_true", help="print the final estimate as JSON")
+    rp.add_argument("--compare", action="store_true",
+                    help="compare every replayed estimate with the recorded one; exit 1 at the first difference")
+    rp.add_argument("--start", type=float, default=None, help="start time, seconds from the first sample")
+    rp.add_argument("--end", type=float, default=None, help="end time (exclusive), seconds from the first sample")
+    rp.add_argument("--rate", type=float, default=None,
+                    help="re-publish the u/y samples live at R times real time (with --connect)")
+    rp.add_argument("--connect", default=None, metavar="EP",
+                    help="Zenoh endpoint to re-publish to, e.g. tcp/127.0.0.1:7447 (with --rate)")
+    rp.add_argument("--prefix", default=None, help="key prefix for --rate re-publishing (default: as recorded)")
+    rp.set_defaults(func=_cmd_replay)
+
+    rr = sub.add_parser("report", help="PNG plots of a recording's estimates and residuals",
+                        description="Plot the parameter trajectories with +-2 standard-error bands, the estimated "
+                                    "inverse nonlinearity against the data and the residuals of the final model.")
+    rr.add_argument("recording", help="MCAP file")
+    rr.add_argument("--output", required=True, help="output directory for the PNG files")
+    rr.add_argument("--plant", default=None, help="plant to report on")
+    rr.add_argument("--orders", nargs=3, type=int, metavar=("NA", "NB", "R"), default=None,
+                    help="orders, for a recording with neither estimates nor recorded orders")
+    rr.set_defaults(func=_cmd_report)
+
+
 # ------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``online-wiener`` (one sub-parser per command)."""
@@ -193,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--trace", default=None, help="online: write per-sample estimates to this CSV")
     i.add_argument("--json", action="store_true", help="print the model JSON with diagnostics")
     i.set_defaults(func=_cmd_identify)
+    _add_recording_commands(sub)
     return p
 
 

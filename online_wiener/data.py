@@ -14,12 +14,14 @@ from .errors import DataError
 __all__ = ["read_csv", "write_csv"]
 
 
-def read_csv(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+def read_csv(path: str | os.PathLike[str], *, min_samples: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Read a CSV file with a header containing the columns ``u`` and ``y``.
 
-    Other columns are ignored.  Every problem is reported as a :class:`DataError`
-    naming the row (1 is the header) and the reason: a missing column, an empty
-    file, a non-numeric, NaN or infinite value, a short row.
+    Other columns are ignored; blank lines are skipped.  Every problem is
+    reported as a :class:`DataError` naming the row (1 is the header) and the
+    reason: a missing column, an empty file, a header without samples, a
+    non-numeric, NaN or infinite value, a short row, or fewer than
+    ``min_samples`` samples.
 
     Examples
     --------
@@ -30,7 +32,7 @@ def read_csv(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
     [1.0, 2.0]
     """
     try:
-        fh = open(path, newline="", encoding="utf-8")
+        fh = open(path, newline="", encoding="utf-8-sig")
     except OSError as exc:
         raise DataError(f"{path}: cannot open ({exc.strerror})") from exc
     with fh:
@@ -38,7 +40,7 @@ def read_csv(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
         try:
             header = next(reader)
         except StopIteration:
-            raise DataError(f"{path}: empty file (expected a header with columns u,y)") from None
+            raise DataError(f"{path}: row 1: empty file (expected a header with columns u,y)") from None
         except (csv.Error, UnicodeDecodeError) as exc:
             raise DataError(f"{path}: row 1: not a CSV header ({exc})") from None
         names = [h.strip() for h in header]
@@ -70,7 +72,11 @@ def read_csv(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
         except (csv.Error, UnicodeDecodeError) as exc:
             raise DataError(f"{path}: row {row_no + 1}: unreadable ({exc})") from None
     if not us:
-        raise DataError(f"{path}: no samples after the header")
+        raise DataError(f"{path}: row {row_no + 1}: no samples after the header")
+    if len(us) < min_samples:
+        raise DataError(
+            f"{path}: row {row_no + 1}: end of data after {len(us)} samples, at least {min_samples} needed"
+        )
     return np.asarray(us), np.asarray(ys)
 
 

@@ -1,0 +1,640 @@
+"""Exact likelihood of the polynomial Wiener model and the batch ML estimator.
+
+The disturbance enters *before* the invertible nonlinearity (25)/(52),
+
+.. math::
+
+    A(q^{-1})\\, g(y_i) = B(q^{-1})\\, u_i + \\epsilon_i, \\qquad
+    \\epsilon_i \\sim N(0, \\sigma^2) \\text{ white},
+
+so the density of ``y_i`` given the past follows from the change of variables
+``epsilon_i -> y_i`` (ERRATA, last note)::
+
+    log p(y_i | past) = -e_i^2 / (2 sigma^2) - log sigma - log(2 pi) / 2 + log g'(y_i),
+    e_i = A(q) g(y_i) - B(q) u_i                  (the equation error, i >= n0 = max(na, nb)).
+
+Least squares (24) maximises the first term only; dropping ``log g'(y_i)`` is
+exactly what makes it biased.
+
+Parameters
+----------
+The free parameters, in this order, are::
+
+    p = (a_1..a_na, b_1..b_nb, gamma_0, gamma_2..gamma_r)          (gamma_1 = 1, (A4))
+
+(:func:`parameter_names`).  ``e`` is affine in ``(b, gamma)`` for fixed ``a`` and
+bilinear overall, with
+
+* ``de_i/da_m = g(y_{i-m})``, ``de_i/db_m = -u_{i-m}``,
+* ``de_i/dgamma_j = y_i^j + sum_m a_m y_{i-m}^j`` (``j = 0``: ``1 + sum a``),
+* ``d log g'(y_i)/dgamma_j = j y_i^{j-1} / g'(y_i)`` (``j >= 2``; 0 for ``gamma_0``).
+
+The noise variance is profiled out: ``sigma^2 = mean(e^2)`` and the profile
+log-likelihood is ``-n/2 (log(2 pi sigma^2) + 1) + sum_i log g'(y_i)`` over the
+``n = N - n0`` samples with a complete past.
+
+Information
+-----------
+Everything here (the scoring steps of :func:`ml`, its standard errors and the
+Cramér-Rao bound of :func:`online_wiener.bounds.crb`) uses one matrix,
+:func:`information`: the observed information with its term of zero
+conditional mean dropped,
+
+.. math::
+
+    I_{pp} = \\frac{1}{\\sigma^2} \\sum_i \\psi_i \\psi_i^T + \\sum_i h_i h_i^T,
+    \\qquad \\psi_i = \\partial e_i / \\partial p,\\; h_i = \\partial \\log g'(y_i) / \\partial p.
+
+The exact negative Hessian of ``sum log p(y_i | past)`` is this plus
+``sum_i e_i C_i / sigma^2`` with ``C_i = d^2 e_i / dp^2``; ``C_i`` (the ``a``-``gamma``
+cross terms ``y_{i-m}^j``) depends on the past only, so at the true parameters
+that sum has zero conditional mean and adds nothing but noise.  ``I_pp`` is
+positive semi-definite everywhere (a valid Gauss-Newton/scoring metric far from
+the optimum) and, at the truth, its mean is the expected information.  It was
+preferred to the outer product of the scores, which involves ``e_i^2`` and so
+fourth moments (noisier), and to the plain expected information, which does not
+exist for the paper's system: its ``g'(y) = (y - 1)^4`` vanishes at ``y = 1``,
+``h_i ~ |v_i|^{-4/5}`` there, and ``E[h h^T]`` diverges.  The model is not
+regular in the direction that moves ``g'(1)``; the information, and so the
+bound, is then the one the observed sample carries and depends on how close the
+samples came to ``y = 1`` (dominated by a few samples).  On the paper's data
+(N = 1e5, seed 0, sigma 0.01 / 0.025 / 0.05) the outer-product, full observed
+and this information give CRBs of the MSE index (53) equal within 1 %
+(3.7e-7, 1.64e-6, 7.6e-6).
+
+The noise level is a nuisance parameter: with ``E[e_i psi_i] = sigma^2 E[h_i]``
+(the score has zero mean) the ``(p, sigma)`` information has
+``I_{p sigma} = -2/sigma sum h_i`` and ``I_{sigma sigma} = 2 n / sigma^2``, and the
+information on ``p`` with ``sigma`` unknown is the Schur complement
+``I_pp - (2/n) (sum h_i)(sum h_i)^T``, the curvature of the profile likelihood.
+
+Examples
+--------
+>>> from online_wiener.systems import paper_system, generate
+>>> d = generate(paper_system(), 3000, 0.02, seed=1)
+>>> res = ml(d.u, d.y, 2, 2, 5)
+>>> res.method, res.extra["converged"]
+('ml', True)
+>>> bool(abs(res.model.gamma - paper_system().gamma).max() < 0.1)
+True
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import regressors as R
+from .batch import (
+    DEFAULT_STAGE2_INSTRUMENTS,
+    MAX_CONDITION,
+    BatchResult,
+    _check_data,
+    ls,
+    two_stage_iv,
+)
+from .errors import DataError, EstimationError, ModelError, OnlineWienerError
+from .model import WienerModel, is_stable
+
+__all__ = [
+    "parameter_names",
+    "pack",
+    "unpack",
+    "loglik",
+    "gradient",
+    "scores",
+    "information",
+    "ml",
+]
+
+_EPS = float(np.finfo(float).eps)
+#: Relative size of an equation error treated as rounding (noise-free data).
+ROUNDING = 1e3 * _EPS
+#: Fraction-to-the-boundary rule: a step never goes more than this fraction of the
+#: way to the nearest sample where ``g'`` would vanish (so ``g'`` on any sample
+#: shrinks by at most a factor ``1 / (1 - _TO_BOUNDARY)`` per iteration).
+_TO_BOUNDARY = 0.9
+
+
+# ----------------------------------------------------------------- layout
+def parameter_names(na: int, nb: int, r: int) -> list[str]:
+    """Names of the free parameters ``p``, in order.
+
+    Examples
+    --------
+    >>> parameter_names(2, 1, 3)
+    ['a1', 'a2', 'b1', 'gamma0', 'gamma2', 'gamma3']
+    """
+    return ([f"a{m}" for m in range(1, na + 1)] + [f"b{m}" for m in range(1, nb + 1)]
+            + ["gamma0"] + [f"gamma{j}" for j in range(2, r + 1)])
+
+
+def pack(model: WienerModel) -> np.ndarray:
+    """The free parameter vector ``p = (a, b, gamma_0, gamma_2..gamma_r)`` of ``model``.
+
+    Examples
+    --------
+    >>> pack(WienerModel(a=[-0.5], b=[1.0], gamma=[0.1, 1.0, 0.3])).tolist()
+    [-0.5, 1.0, 0.1, 0.3]
+    """
+    return np.concatenate((model.a, model.b, model.gamma[:1], model.gamma[2:]))
+
+
+def unpack(p: np.ndarray, na: int, nb: int, r: int) -> WienerModel:
+    """Inverse of :func:`pack` (``gamma_1 = 1`` is put back).
+
+    Raises
+    ------
+    ModelError
+        If ``p`` has the wrong length or a non-finite entry.
+    """
+    p = np.asarray(p, dtype=float).reshape(-1)
+    if p.size != na + nb + r:
+        raise ModelError(f"parameter vector must have na + nb + r = {na + nb + r} entries, got {p.size}")
+    gamma = np.concatenate((p[na + nb : na + nb + 1], [1.0], p[na + nb + 1 :]))
+    return WienerModel(a=p[:na], b=p[na : na + nb], gamma=gamma)
+
+
+class _Problem:
+    """Data-dependent constants of the likelihood for fixed orders (built once per fit).
+
+    Signals are stored one per row (``T`` suffix: parameter x sample), so every
+    product below runs over contiguous memory.
+    """
+
+    def __init__(self, u: np.ndarray, y: np.ndarray, na: int, nb: int, r: int) -> None:
+        self.na, self.nb, self.r = na, nb, r
+        self.N = y.size
+        self.n0 = n0 = R.start_index(na, nb)
+        self.n = n = self.N - n0
+        self.P = na + nb + r
+        YpT = np.empty((r + 1, self.N))
+        YpT[0] = 1.0
+        YpT[1:] = R.powers(y, r).T
+        self.YpT = YpT
+        # rows of the free gammas (j = 0, 2..r)
+        self.YpfT = np.ascontiguousarray(np.delete(YpT, 1, axis=0))
+        self.jpow = np.arange(1, r + 1, dtype=float)
+        # y^(j-1), j = 1..r, on the samples whose density enters the likelihood
+        self.YdT = np.ascontiguousarray(YpT[:r, n0:])
+        # j y^(j-1), j = 2..r: numerators of h
+        self.DhT = np.ascontiguousarray(YpT[1:r, n0:] * np.arange(2, r + 1, dtype=float)[:, None])
+        self.UlagT = np.stack([u[n0 - m : n0 - m + n] for m in range(1, nb + 1)])
+        self.u_rms = float(np.sqrt(np.mean(u * u)))
+
+    def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        na, nb = self.na, self.nb
+        gamma = np.concatenate((p[na + nb : na + nb + 1], [1.0], p[na + nb + 1 :]))
+        return p[:na], p[na : na + nb], gamma
+
+    def evaluate(self, p: np.ndarray, sigma: float | None = None) -> "_Eval":
+        """Equation error, ``g'(y_i)`` (``i >= n0``) and the (profile) log-likelihood."""
+        a, b, gamma = self.split(p)
+        n0, n = self.n0, self.n
+        with np.errstate(over="ignore", invalid="ignore"):
+            G = gamma @ self.YpT
+            gp = (self.jpow * gamma[1:]) @ self.YdT
+            e = G[n0:] - b @ self.UlagT
+            for m in range(1, self.na + 1):
+                e += a[m - 1] * G[n0 - m : n0 - m + n]
+            gp_min = float(np.min(gp))
+            S = float(e @ e)
+            scale = math.sqrt(float(G @ G) / G.size) * (1.0 + float(np.sum(np.abs(a)))) \
+                + self.u_rms * float(np.sum(np.abs(b)))
+        floor = (ROUNDING * scale) ** 2
+        feasible = bool(math.isfinite(S) and math.isfinite(gp_min) and gp_min > 0.0)
+        s2 = max(S / n, floor) if sigma is None else float(sigma) ** 2
+        if feasible and s2 > 0:
+            logdet = float(np.sum(np.log(gp)))
+            if sigma is None:
+                L = -0.5 * n * (math.log(2.0 * math.pi * s2) + 1.0) + logdet
+            else:
+                L = -0.5 * S / s2 - n * (math.log(float(sigma)) + 0.5 * math.log(2.0 * math.pi)) + logdet
+        else:
+            L = -math.inf
+        return _Eval(p=p, G=G, e=e, gp=gp, S=S, s2=s2, L=L, gp_min=gp_min, feasible=feasible,
+                     at_floor=bool(S / n <= floor))
+
+    def max_feasible_step(self, ev: "_Eval", delta: np.ndarray) -> float:
+        """Largest ``t`` keeping ``g'(y_i) > 0`` (``i >= n0``) along ``p + t delta``; ``g'`` is linear in ``gamma``."""
+        k = self.na + self.nb
+        dg = np.concatenate(([0.0], delta[k + 1 :]))  # d gamma_1 = 0
+        rate = float(np.min(((self.jpow * dg) @ self.YdT) / ev.gp))  # min_i (d g'_i / dt) / g'_i
+        return -1.0 / rate if rate < 0 else math.inf
+
+    def derivatives(self, ev: "_Eval") -> tuple[np.ndarray, np.ndarray]:
+        """``J^T`` (``de/dp``, P x n) and ``H^T`` (``d log g'/dp`` for gamma_2..r, (r-1) x n)."""
+        a = ev.p[: self.na]
+        na, nb, n0, n = self.na, self.nb, self.n0, self.n
+        JT = np.empty((self.P, n))
+        for m in range(1, na + 1):
+            JT[m - 1] = ev.G[n0 - m : n0 - m + n]
+        np.negative(self.UlagT, out=JT[na : na + nb])
+        Jg = JT[na + nb :]
+        Jg[...] = self.YpfT[:, n0:]
+        for m in range(1, na + 1):
+            Jg += a[m - 1] * self.YpfT[:, n0 - m : n0 - m + n]
+        HT = self.DhT / ev.gp
+        return JT, HT
+
+    def gradient(self, ev: "_Eval", JT: np.ndarray, HT: np.ndarray) -> np.ndarray:
+        """Gradient of the log-likelihood (profile one when ``sigma`` was not given)."""
+        g = -(JT @ ev.e) / ev.s2
+        g[self.na + self.nb + 1 :] += HT.sum(axis=1)
+        return g
+
+    def info(self, ev: "_Eval", JT: np.ndarray, HT: np.ndarray, nuisance: bool) -> np.ndarray:
+        """:func:`information` from precomputed derivatives."""
+        M = (JT @ JT.T) / ev.s2
+        k = self.na + self.nb + 1
+        M[k:, k:] += HT @ HT.T
+        if nuisance:
+            hs = HT.sum(axis=1)
+            M[k:, k:] -= (2.0 / self.n) * np.outer(hs, hs)
+        return M
+
+
+@dataclass
+class _Eval:
+    p: np.ndarray
+    G: np.ndarray
+    e: np.ndarray
+    gp: np.ndarray
+    S: float
+    s2: float
+    L: float
+    gp_min: float
+    feasible: bool
+    at_floor: bool
+
+
+def _problem(model: WienerModel, u: Any, y: Any) -> tuple[_Problem, np.ndarray]:
+    na, nb, r = model.orders
+    u = np.asarray(u, dtype=float).reshape(-1)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    if u.size != y.size:
+        raise DataError(f"u and y differ in length ({u.size} vs {y.size})")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+        raise DataError("u and y must be finite")
+    if u.size < R.start_index(na, nb) + na + nb + r + 1:
+        raise DataError(f"orders ({na}, {nb}, {r}) need at least {R.start_index(na, nb) + na + nb + r + 1} "
+                        f"samples, got {u.size}")
+    return _Problem(u, y, na, nb, r), pack(model)
+
+
+def _check_sigma(sigma: float | None) -> float | None:
+    if sigma is None:
+        return None
+    sigma = float(sigma)
+    if not (math.isfinite(sigma) and sigma > 0):
+        raise DataError(f"sigma must be a finite number > 0, got {sigma!r}")
+    return sigma
+
+
+def _require_monotone(ev: _Eval) -> None:
+    if not ev.feasible:
+        raise ModelError(f"g is not increasing on the data (min g'(y_i) = {ev.gp_min:.3g}); "
+                         "the likelihood is not defined")
+
+
+# ------------------------------------------------------------- public API
+def loglik(model: WienerModel, u: Any, y: Any, sigma: float | None = None) -> float:
+    """Exact conditional log-likelihood ``sum_{i >= n0} log p(y_i | past)``.
+
+    Parameters
+    ----------
+    model : WienerModel
+        Model whose ``g`` must be increasing on every sample (``g'(y_i) > 0``).
+    u, y : array_like
+        Input and output samples.
+    sigma : float, optional
+        Noise standard deviation.  When omitted it is profiled out
+        (``sigma^2 = mean(e^2)``), which is the function :func:`ml` maximises.
+
+    Raises
+    ------
+    ModelError
+        ``g'(y_i) <= 0`` on some sample: the change of variables is not valid.
+
+    Examples
+    --------
+    >>> from online_wiener.systems import paper_system, generate
+    >>> d = generate(paper_system(), 2000, 0.02, seed=0)
+    >>> bool(loglik(paper_system(), d.u, d.y) > loglik(paper_system(), d.u, d.y + 0.01))
+    True
+    """
+    sigma = _check_sigma(sigma)
+    prob, p = _problem(model, u, y)
+    ev = prob.evaluate(p, sigma)
+    _require_monotone(ev)
+    return ev.L
+
+
+def gradient(model: WienerModel, u: Any, y: Any, sigma: float | None = None) -> np.ndarray:
+    """Analytic gradient of :func:`loglik` with respect to ``p`` (:func:`parameter_names`).
+
+    Examples
+    --------
+    >>> from online_wiener.systems import paper_system, generate
+    >>> d = generate(paper_system(), 2000, 0.02, seed=0)
+    >>> gradient(paper_system(), d.u, d.y).shape
+    (9,)
+    """
+    sigma = _check_sigma(sigma)
+    prob, p = _problem(model, u, y)
+    ev = prob.evaluate(p, sigma)
+    _require_monotone(ev)
+    JT, HT = prob.derivatives(ev)
+    return prob.gradient(ev, JT, HT)
+
+
+def scores(model: WienerModel, u: Any, y: Any, sigma: float, *, with_sigma: bool = False) -> np.ndarray:
+    """Per-sample scores ``d log p(y_i | past) / dp`` for ``i >= n0``.
+
+    Row ``k`` belongs to sample ``i = n0 + k``:
+    ``s_i = -e_i psi_i / sigma^2 + h_i``.  With ``with_sigma`` a last column
+    ``d/dsigma = e_i^2 / sigma^3 - 1 / sigma`` is appended.  The rows sum to
+    :func:`gradient` with the same ``sigma``.
+
+    Examples
+    --------
+    >>> from online_wiener.systems import paper_system, generate
+    >>> d = generate(paper_system(), 2000, 0.02, seed=0)
+    >>> s = scores(paper_system(), d.u, d.y, 0.02)
+    >>> s.shape, bool(np.allclose(s.sum(axis=0), gradient(paper_system(), d.u, d.y, 0.02)))
+    ((1998, 9), True)
+    """
+    sig = _check_sigma(sigma)
+    assert sig is not None
+    prob, p = _problem(model, u, y)
+    ev = prob.evaluate(p, sig)
+    _require_monotone(ev)
+    JT, HT = prob.derivatives(ev)
+    s = -(JT * ev.e).T / ev.s2
+    s[:, prob.na + prob.nb + 1 :] += HT.T
+    if with_sigma:
+        s = np.column_stack((s, ev.e**2 / sig**3 - 1.0 / sig))
+    return s
+
+
+def information(model: WienerModel, u: Any, y: Any, sigma: float, *, sigma_known: bool = False) -> np.ndarray:
+    """Fisher information on ``p`` carried by the data (see the module notes).
+
+    ``I = sum psi_i psi_i^T / sigma^2 + sum h_i h_i^T``, minus
+    ``(2/n) (sum h_i)(sum h_i)^T`` unless ``sigma_known`` (``sigma`` is then a
+    nuisance parameter, as in :func:`ml`).
+
+    Examples
+    --------
+    >>> from online_wiener.systems import paper_system, generate
+    >>> d = generate(paper_system(), 2000, 0.02, seed=0)
+    >>> I = information(paper_system(), d.u, d.y, 0.02)
+    >>> I.shape, bool(np.all(np.linalg.eigvalsh(I) > 0))
+    ((9, 9), True)
+    """
+    sig = _check_sigma(sigma)
+    prob, p = _problem(model, u, y)
+    ev = prob.evaluate(p, sig)
+    _require_monotone(ev)
+    JT, HT = prob.derivatives(ev)
+    return prob.info(ev, JT, HT, nuisance=not sigma_known)
+
+
+def _solve_spd(M: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, float]:
+    d = np.sqrt(np.abs(np.diag(M)))
+    if not np.all(np.isfinite(d)) or np.any(d == 0):
+        raise EstimationError("ml: singular information matrix (a parameter has no influence on the "
+                              "likelihood); is the input exciting and are the orders not too high?")
+    Ms = M / np.outer(d, d)
+    cond = float(np.linalg.cond(Ms))
+    if not math.isfinite(cond) or cond > MAX_CONDITION:
+        raise EstimationError(f"ml: singular information matrix (condition number {cond:.3g}); "
+                              "is the input exciting and are the orders not too high?")
+    return np.linalg.solve(Ms, rhs / d) / d, cond
+
+
+def _covariance(M: np.ndarray) -> np.ndarray:
+    d = np.sqrt(np.abs(np.diag(M)))
+    d[d == 0] = 1.0
+    return np.linalg.inv(M / np.outer(d, d)) / np.outer(d, d)
+
+
+# ------------------------------------------------------------------ start
+def _start(u: np.ndarray, y: np.ndarray, na: int, nb: int, r: int, start: Any, iv_iterations: int,
+           rho: float, instruments: str) -> tuple[np.ndarray, str, str, BatchResult | None]:
+    """Initial ``p``, its origin, the reason for a fallback and the 2SIV result (if 2SIV ran)."""
+    n0 = R.start_index(na, nb)
+    if isinstance(start, WienerModel):
+        if start.orders != (na, nb, r):
+            raise DataError(f"start model has orders {start.orders}, expected {(na, nb, r)}")
+        gmin = float(np.min(start.g_prime(y[n0:])))
+        if not gmin > 0:
+            raise DataError(f"start model: g is not increasing on the data (min g'(y_i) = {gmin:.3g})")
+        return pack(start), "model", "", None
+    if start not in ("auto", "2siv", "ls"):
+        raise DataError(f"ml: unknown start {start!r}; use 'auto', '2siv', 'ls' or a WienerModel")
+    reason = "start='ls' requested"
+    if start in ("auto", "2siv"):
+        res2: BatchResult | None = None
+        try:
+            res2 = two_stage_iv(u, y, na, nb, r, iterations=iv_iterations, rho=rho,
+                                instruments=instruments)  # type: ignore[arg-type]
+        except OnlineWienerError as exc:
+            reason = f"2siv failed: {exc}"
+        if res2 is not None:
+            gmin = float(np.min(res2.model.g_prime(y[n0:])))
+            if not is_stable(res2.model.a):
+                reason = "2siv returned an unstable A"
+            elif not gmin > 0:
+                reason = f"2siv g is not monotone on the data (min g'(y_i) = {gmin:.3g})"
+            else:
+                return pack(res2.model), "2siv", "", res2
+        if start == "2siv":
+            raise EstimationError(f"ml: cannot start from 2SIV: {reason}")
+    else:
+        res2 = None
+    res_ls = ls(u, y, na, nb, r)
+    gamma0 = np.zeros(r + 1)
+    gamma0[1] = 1.0
+    p0 = pack(WienerModel(a=res_ls.model.a, b=res_ls.model.b, gamma=gamma0))
+    return p0, "ls", reason, res2
+
+
+# -------------------------------------------------------------------- ML
+def ml(
+    u: Any, y: Any, na: int, nb: int, r: int, *,
+    start: Any = "auto",
+    max_iter: int = 200,
+    tol: float = 1e-10,
+    max_halvings: int = 40,
+    iv_iterations: int = 3,
+    rho: float = 0.999,
+    instruments: str = DEFAULT_STAGE2_INSTRUMENTS,
+) -> BatchResult:
+    """Maximum-likelihood estimate of ``(a, b, gamma)`` by Fisher scoring.
+
+    Maximises the exact profile log-likelihood (module notes) over
+    ``p = (a, b, gamma_0, gamma_2..gamma_r)``.  Each iteration solves
+    ``I delta = grad`` with the scoring metric ``I = J^T J / sigma^2 + sum h h^T``
+    (:func:`information` without the nuisance term: positive definite away from
+    the optimum) and tries ``p + t delta`` with ``t = 1, 1/2, 1/4, ...``: a trial
+    point is accepted only if ``g'(y_i) > 0`` on *every* sample and the
+    likelihood strictly increases.  Since ``g'(y_i)`` is linear in ``gamma``, the
+    set of such points is convex and contains the segment back to the current
+    iterate, so the search always finds one unless ``delta`` is at rounding level.
+
+    Iterations stop (``converged``) when the scoring decrement
+    ``grad^T I^{-1} grad`` -- the squared step in units of standard errors --
+    falls below ``tol``; when the equation error is at rounding level (noise-free
+    data: ``sigma^2 -> 0``); or when no step increases the likelihood although
+    the predicted gain is below the rounding of the log-likelihood.  Otherwise
+    the best iterate is returned with ``converged = False``.
+
+    Parameters
+    ----------
+    u, y : array_like
+        Input and output samples.
+    na, nb, r : int
+        Orders of ``A``, ``B`` and ``g``.
+    start : {"auto", "2siv", "ls"} or WienerModel, default "auto"
+        ``"auto"``: the 2SIV estimate (:func:`~online_wiener.batch.two_stage_iv`)
+        unless 2SIV raises, returns an unstable ``A`` or a ``g`` with
+        ``g'(y_i) <= 0`` on some sample; then the LS (24) linear part with
+        ``g(y) = y``.  ``"2siv"`` insists on 2SIV (raises instead of falling
+        back), ``"ls"`` forces the LS start, a model is used as given.
+    max_iter : int, default 200
+        Largest number of accepted scoring steps.
+    tol : float, default 1e-10
+        Threshold of the scoring decrement.
+    max_halvings : int, default 40
+        Step halvings tried per iteration.
+    iv_iterations, rho, instruments
+        Passed to 2SIV for the start (``iterations``, ``rho``, ``instruments``).
+
+    Returns
+    -------
+    BatchResult
+        ``method="ml"``, ``iterations`` the accepted steps, ``theta`` the
+        transformed parameters (22) of the estimate, ``cond`` the condition
+        number of the last (equilibrated) scoring system, ``aux_stable`` /
+        ``stability_actions`` those of the 2SIV run for the start (also when
+        its estimate was then rejected).  ``extra`` holds
+        ``loglik`` (profile log-likelihood), ``converged``, ``stop`` (why the
+        iterations stopped), ``se`` (standard errors ``{"a", "b", "gamma"}``
+        from the inverse information with ``sigma`` a nuisance; 0 for the fixed
+        ``gamma_1``), ``start`` (``"2siv"``, ``"ls"`` or ``"model"``),
+        ``start_reason`` (why 2SIV was not used), ``decrement``, ``halvings``
+        (total step halvings) and ``min_gprime`` (``min_i g'(y_i)`` of the start
+        and of every accepted iterate, all > 0).
+
+    Raises
+    ------
+    DataError
+        Non-finite or too few samples, bad orders or options.
+    EstimationError
+        Singular information (input not exciting, orders too high), or neither
+        start possible.
+
+    Examples
+    --------
+    >>> from online_wiener.systems import paper_system, generate
+    >>> d = generate(paper_system(), 3000, 0.0, seed=2)
+    >>> res = ml(d.u, d.y, 2, 2, 5, start="ls")
+    >>> res.extra["start"], bool(abs(res.model.gamma - paper_system().gamma).max() < 1e-8)
+    ('ls', True)
+    """
+    u, y = _check_data(u, y, na, nb, r)
+    na, nb, r = int(na), int(nb), int(r)
+    if int(max_iter) != max_iter or max_iter < 1:
+        raise DataError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+        raise DataError(f"tol must be a finite number > 0, got {tol!r}")
+    if int(max_halvings) != max_halvings or max_halvings < 0:
+        raise DataError(f"max_halvings must be an integer >= 0, got {max_halvings!r}")
+
+    p, origin, reason, res2 = _start(u, y, na, nb, r, start, iv_iterations, rho, instruments)
+    prob = _Problem(u, y, na, nb, r)
+    ev = prob.evaluate(p)
+    if not ev.feasible:  # only possible for a degenerate LS start: g(y) = y has g' = 1
+        raise EstimationError(f"ml: start is not valid (min g'(y_i) = {ev.gp_min:.3g})")
+    min_gprime = [ev.gp_min]
+    iterations = halvings = 0
+    converged = False
+    stop = "max_iter reached"
+    cond = float("nan")
+    dec = float("nan")
+    JT = HT = None
+    while True:
+        JT, HT = prob.derivatives(ev)
+        if ev.at_floor:
+            converged, stop = True, "equation error at rounding level"
+            break
+        grad = prob.gradient(ev, JT, HT)
+        M = prob.info(ev, JT, HT, nuisance=False)
+        delta, cond = _solve_spd(M, grad)
+        dec = float(grad @ delta)
+        if not math.isfinite(dec):
+            raise EstimationError("ml: non-finite scoring step")
+        if dec <= tol:
+            converged, stop = True, "scoring decrement below tol"
+            break
+        if iterations >= max_iter:
+            break
+        t = min(1.0, _TO_BOUNDARY * prob.max_feasible_step(ev, delta))
+        accepted = None
+        for k in range(max_halvings + 1):
+            cand = prob.evaluate(p + t * delta)
+            if cand.feasible and cand.L > ev.L:
+                accepted = cand
+                halvings += k
+                break
+            t *= 0.5
+        if accepted is None:
+            halvings += max_halvings
+            # the likelihood is flat to rounding along delta
+            l_round = 1e3 * _EPS * (0.5 * prob.n * (abs(math.log(ev.s2)) + 3.0)
+                                    + float(np.sum(np.abs(np.log(ev.gp)))))
+            if 0.5 * dec <= max(l_round, 1e-6):
+                converged, stop = True, "no increase beyond rounding"
+            else:
+                stop = "line search failed"
+            break
+        p, ev = accepted.p, accepted
+        iterations += 1
+        min_gprime.append(ev.gp_min)
+
+    # standard errors: sigma is a nuisance parameter (Schur complement)
+    Ip = prob.info(ev, JT, HT, nuisance=True)
+    try:
+        cov = _covariance(Ip)
+        var = np.diag(cov)
+        if not np.all(var >= 0):
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:
+        cov = _covariance(prob.info(ev, JT, HT, nuisance=False))
+        var = np.diag(cov)
+    se = np.sqrt(np.maximum(var, 0.0))
+    se_gamma = np.concatenate((se[na + nb : na + nb + 1], [0.0], se[na + nb + 1 :]))
+
+    model = unpack(p, na, nb, r)
+    extra = {
+        "loglik": ev.L,
+        "converged": converged,
+        "stop": stop,
+        "se": {"a": se[:na], "b": se[na : na + nb], "gamma": se_gamma},
+        "start": origin,
+        "start_reason": reason,
+        "decrement": dec,
+        "halvings": halvings,
+        "min_gprime": min_gprime,
+    }
+    return BatchResult(
+        model=model, method="ml", theta=R.theta_from_model(model.a, model.b, model.gamma),
+        sigma2=float(ev.S / prob.n), cond=cond,
+        aux_stable=res2.aux_stable if res2 is not None else True,
+        stability_actions=res2.stability_actions if res2 is not None else 0,
+        iterations=iterations, stable=is_stable(model.a), extra=extra,
+    )

@@ -1,0 +1,346 @@
+"""Replay of a recording through the online identifier, with exact comparison.
+
+:func:`replay` reads the aligned ``u``/``y`` samples of one plant from an MCAP
+recording (:func:`~online_wiener.mcap_io.read_recording`), runs an
+:class:`~online_wiener.recursive.OnlineIdentifier` over them as fast as
+possible with the configuration stored in the recording (orders and every
+option; both can be overridden), and optionally
+
+* writes the estimates (and the samples) to a new MCAP file,
+* compares every replayed estimate with the recorded one at the same ``seq``:
+  the encoded messages must be equal byte for byte; the first difference is
+  reported with its ``seq`` and field.
+
+Samples are fed in ``seq`` order.  Where the recording has a gap in ``seq``
+(a lost or rejected sample), the identifier's lag buffers are restarted
+(:meth:`~online_wiener.recursive.OnlineIdentifier.restart_lags`) and its
+estimates are kept, the policy of the live service.  The estimate at ``seq =
+i`` includes every sample up to and including ``i``; by default an estimate is
+emitted after every ``every``-th sample and after the last one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import IO, Any, Mapping, Sequence
+
+import numpy as np
+
+from .errors import ConfigError, RecordingError
+from .mcap_io import (
+    DEFAULT_PREFIX,
+    Recorder,
+    Recording,
+    encode,
+    estimate_message,
+    make_metadata,
+    read_recording,
+)
+
+__all__ = ["replay", "ReplayResult", "Mismatch", "first_difference", "DEFAULT_EVERY"]
+
+DEFAULT_EVERY = 10
+_MISSING = object()
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """The first replayed estimate that differs from the recorded one."""
+
+    seq: int
+    field: str
+    recorded: Any
+    replayed: Any
+
+    def __str__(self) -> str:
+        def show(v: Any) -> str:
+            return "(absent)" if v is _MISSING else json.dumps(v)
+
+        if self.field == "":
+            return f"seq {self.seq}: recorded estimate has no replayed counterpart ({self.replayed})"
+        return (f"seq {self.seq}: field {self.field!r} differs: recorded {show(self.recorded)}, "
+                f"replayed {show(self.replayed)}")
+
+
+def first_difference(recorded: Mapping[str, Any], replayed: Mapping[str, Any]) -> tuple[str, Any, Any] | None:
+    """The first field (sorted key order, then array index) whose encoding differs, or ``None``.
+
+    Values are compared by their JSON encoding, so ``-0.0`` differs from
+    ``0.0`` and ``1`` from ``1.0``, as in a byte comparison of the messages.
+
+    Examples
+    --------
+    >>> first_difference({"a": [1.0, 2.0], "n": 3}, {"a": [1.0, 2.5], "n": 3})
+    ('a[1]', 2.0, 2.5)
+    >>> first_difference({"n": 3}, {"n": 3}) is None
+    True
+    """
+    def enc(v: Any) -> bytes:
+        return encode({"v": v})
+
+    for key in sorted(set(recorded) | set(replayed)):
+        rv = recorded.get(key, _MISSING)
+        pv = replayed.get(key, _MISSING)
+        if rv is _MISSING or pv is _MISSING:
+            return key, rv, pv
+        if isinstance(rv, list) and isinstance(pv, list):
+            for i in range(max(len(rv), len(pv))):
+                a = rv[i] if i < len(rv) else _MISSING
+                b = pv[i] if i < len(pv) else _MISSING
+                if a is _MISSING or b is _MISSING or enc(a) != enc(b):
+                    return f"{key}[{i}]", a, b
+        elif enc(rv) != enc(pv):
+            return key, rv, pv
+    return None
+
+
+@dataclass
+class ReplayResult:
+    """Outcome of :func:`replay`."""
+
+    plant: str
+    orders: tuple[int, int, int]
+    options: dict[str, Any]
+    samples: int
+    final: Any  # Estimate
+    final_message: dict[str, Any]
+    emitted: int
+    compared: int
+    mismatch: Mismatch | None
+    recording: Recording
+    seconds: float
+    output: str | None = None
+    messages: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """Whether the comparison (if any) found no difference."""
+        return self.mismatch is None
+
+    @property
+    def rate(self) -> float:
+        """Samples per second of the replay loop (read time excluded)."""
+        return self.samples / self.seconds if self.seconds > 0 else float("inf")
+
+
+class _Progress:
+    def __init__(self, total: int, stream: IO[str] | None) -> None:
+        self.total = max(total, 1)
+        self.stream = stream
+        self.t0 = self.last = time.monotonic()
+
+    def __call__(self, done: int) -> None:
+        if self.stream is None:
+            return
+        now = time.monotonic()
+        if now - self.last < 0.2 and done < self.total:
+            return
+        self.last = now
+        frac = done / self.total
+        width = 30
+        bar = "#" * int(frac * width)
+        rate = done / max(now - self.t0, 1e-9)
+        self.stream.write(f"\rreplay [{bar:<{width}}] {frac:6.1%} {done}/{self.total} samples {rate:,.0f}/s")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.stream is not None:
+            self(self.total)
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _resolve_config(rec: Recording, orders: Sequence[int] | None,
+                    options: Mapping[str, Any] | None) -> tuple[tuple[int, int, int], dict[str, Any]]:
+    if orders is None:
+        if rec.orders is None:
+            why = "has no online-wiener metadata" if rec.foreign else "records no orders"
+            raise ConfigError(f"{rec.path} {why}: give the orders (--orders NA NB R)")
+        orders = rec.orders
+    o = tuple(int(v) for v in orders)
+    if len(o) != 3 or min(o) < 1:
+        raise ConfigError(f"orders must be three integers >= 1, got {list(orders)}")
+    opts = {**(rec.options or {}), **dict(options or {})}
+    return (o[0], o[1], o[2]), opts
+
+
+def replay(
+    source: str | os.PathLike[str] | Recording,
+    *,
+    plant: str | None = None,
+    orders: Sequence[int] | None = None,
+    options: Mapping[str, Any] | None = None,
+    every: int | None = None,
+    output: str | os.PathLike[str] | None = None,
+    output_samples: bool = True,
+    compare: bool = False,
+    start: float | None = None,
+    end: float | None = None,
+    progress: IO[str] | None = None,
+    collect: bool = False,
+) -> ReplayResult:
+    """Run the online identifier over a recording.
+
+    Parameters
+    ----------
+    source : path or Recording
+        The recording (read with :func:`~online_wiener.mcap_io.read_recording`).
+    plant : str, optional
+        Plant to replay; required when the recording holds several.
+    orders : (na, nb, r), optional
+        Override the recorded orders (required for a recording without them).
+    options : dict, optional
+        Identifier options overriding the recorded ones (the defaults for a
+        foreign recording).
+    every : int, optional
+        Emit an estimate after every ``every``-th sample (default: the
+        recording's ``every`` metadata, else 10) and after the last sample.
+    output : path, optional
+        Write the emitted estimates (and, with ``output_samples``, the u/y
+        samples) to this MCAP file, with the configuration in its metadata.
+    compare : bool
+        Also emit at every ``seq`` with a recorded estimate and compare the
+        encoded messages; stop at the first difference (``result.mismatch``).
+    start, end : float, optional
+        Time range in seconds from the first sample (see ``read_recording``).
+    progress : text stream, optional
+        Where to draw a progress bar (e.g. ``sys.stderr`` on a terminal).
+    collect : bool
+        Keep every emitted message in ``result.messages``.
+
+    Raises
+    ------
+    RecordingError
+        Unusable recording, or no samples in the selection.
+    ConfigError
+        No orders known, or invalid options.
+
+    Examples
+    --------
+    >>> import os, tempfile
+    >>> from online_wiener.systems import generate, paper_system
+    >>> from online_wiener.mcap_io import write_simulation
+    >>> path = os.path.join(tempfile.mkdtemp(), "run.mcap")
+    >>> write_simulation(path, generate(paper_system(), 300, 0.025, seed=0),
+    ...                  with_estimates=True, seed=0, system="paper")
+    30
+    >>> res = replay(path, compare=True)
+    >>> res.ok, res.compared, res.final.n
+    (True, 30, 300)
+    >>> str(replay(path, compare=True, options={"forgetting": 0.99}).mismatch)[:19]
+    "seq 9: field 'a[0]'"
+    """
+    from .recursive import OnlineIdentifier
+
+    rec = source if isinstance(source, Recording) else read_recording(source, plant=plant, start=start, end=end)
+    pdata = rec.plant(plant)
+    if pdata.n == 0:
+        raise RecordingError(f"{rec.path}: plant {pdata.plant!r} has no complete u/y sample pair in the selection")
+    (na, nb, r), opts = _resolve_config(rec, orders, options)
+    ident = OnlineIdentifier(na, nb, r, **opts)
+    opts = ident.options
+    if every is None:
+        md_every = rec.meta_json("every")
+        every = md_every if isinstance(md_every, int) and md_every >= 1 else DEFAULT_EVERY
+    if every < 1:
+        raise ConfigError(f"every must be >= 1, got {every}")
+
+    n = pdata.n
+    seqs = pdata.seq
+    ts = pdata.t.tolist()
+    seq_list = seqs.tolist()
+    emit = set(range(every - 1, n, every))
+    emit.add(n - 1)
+
+    recorded: dict[int, dict[str, Any]] = {}
+    missing_seq: int | None = None
+    if compare:
+        for m in pdata.estimates:
+            recorded.setdefault(m["seq"], m)
+        if recorded:
+            rseqs = np.fromiter(recorded, dtype=np.int64, count=len(recorded))
+            idx = np.searchsorted(seqs, rseqs)
+            found = (idx < n) & (seqs[np.minimum(idx, n - 1)] == rseqs)
+            emit.update(idx[found].tolist())
+            if not found.all():
+                missing_seq = int(rseqs[~found].min())
+
+    seg_starts = set(pdata.segment_starts)
+    bounds = sorted(emit | {s - 1 for s in seg_starts if s > 0})
+
+    writer: Recorder | None = None
+    if output is not None:
+        md = rec.metadata or {}
+        carry = {k: md[k] for k in ("system", "seed", "sigma", "dt_ns", "truth") if k in md}
+        writer = Recorder(output, metadata=make_metadata(
+            (na, nb, r), opts, source="replay", replayed_from=os.path.basename(rec.path),
+            plant=pdata.plant, every=every, **carry), prefix=rec.prefix or DEFAULT_PREFIX)
+
+    u, y = pdata.u, pdata.y
+    name = pdata.plant
+    bar = _Progress(n, progress)
+    messages: list[dict[str, Any]] = []
+    mismatch: Mismatch | None = None
+    compared = emitted = 0
+    est = None
+    pos = 0
+    t_start = time.perf_counter()
+    try:
+        for b in bounds:
+            if pos in seg_starts:
+                ident.restart_lags()
+            est = ident.update_many(u[pos:b + 1], y[pos:b + 1])
+            if writer is not None and output_samples:
+                for k in range(pos, b + 1):
+                    writer.write_sample(name, "u", seq_list[k], ts[k], u[k])
+                    writer.write_sample(name, "y", seq_list[k], ts[k], y[k])
+            pos = b + 1
+            if b in emit:
+                s = seq_list[b]
+                msg = estimate_message(est, s, ts[b])
+                emitted += 1
+                if writer is not None:
+                    writer.write_estimate(name, msg, s, ts[b])
+                if collect:
+                    messages.append(msg)
+                if compare and s in recorded:
+                    compared += 1
+                    want = recorded[s]
+                    if encode(want) != encode(msg):
+                        diff = first_difference(want, msg) or ("(encoding)", None, None)
+                        mismatch = Mismatch(s, diff[0], diff[1], diff[2])
+                        break
+            bar(pos)
+    finally:
+        seconds = time.perf_counter() - t_start
+        if writer is not None:
+            writer.close()
+        if mismatch is None:
+            bar.close()
+        elif progress is not None:
+            progress.write("\n")
+    if missing_seq is not None and (mismatch is None or missing_seq < mismatch.seq):
+        last = seq_list[min(pos, n) - 1]
+        mismatch = Mismatch(missing_seq, "", None, f"the replayed samples end at seq {last} or skip it")
+    assert est is not None
+    if pos < n:  # stopped at a mismatch: the final estimate is the one compared
+        final = est
+    else:
+        final = ident.estimate()
+    final_msg = estimate_message(final, seq_list[pos - 1], ts[pos - 1])
+    return ReplayResult(plant=name, orders=(na, nb, r), options=opts, samples=pos, final=final,
+                        final_message=final_msg, emitted=emitted, compared=compared, mismatch=mismatch,
+                        recording=rec, seconds=seconds, output=None if output is None else os.fspath(output),
+                        messages=messages)
+
+
+def default_progress_stream() -> IO[str] | None:
+    """``sys.stderr`` when it is a terminal, else ``None`` (no progress bar in logs and pipes)."""
+    try:
+        return sys.stderr if sys.stderr.isatty() else None
+    except (AttributeError, ValueError):
+        return None
