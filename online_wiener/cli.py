@@ -291,6 +291,128 @@ def _add_recording_commands(sub: Any) -> None:
     rr.set_defaults(func=_cmd_report)
 
 
+# ------------------------------------------------------ serve, plant, demo
+def _cmd_serve(ns: argparse.Namespace) -> int:
+    from services.identifier import config_from_file, serve
+
+    opts = _option_pairs(ns.option)
+    if ns.forgetting is not None:
+        opts["forgetting"] = ns.forgetting
+    cfg = config_from_file(
+        ns.config, prefix=ns.prefix, plants=ns.plant, orders=_orders(ns) if ns.orders is not None else None,
+        every=ns.every, record=ns.record, rotate_mb=ns.rotate_mb, rotate_s=ns.rotate_s, queue=ns.queue,
+        window=ns.window, max_wait=ns.max_wait, mode=ns.mode, connect=ns.connect, listen=ns.listen,
+        options=opts or None)
+    return serve(cfg)
+
+
+def _cmd_plant(ns: argparse.Namespace) -> int:
+    from services.plant import PlantPublisher
+
+    pl = PlantPublisher(system=ns.system, rate=ns.rate, batch=ns.batch, samples=ns.samples, duration=ns.duration,
+                        sigma=ns.sigma, seed=ns.seed, name=ns.name, prefix=ns.prefix, mode=ns.mode,
+                        connect=ns.connect, listen=ns.listen, wait=ns.wait, start_seq=ns.start_seq)
+    print(f"plant {ns.name!r}: simulating {pl.samples} samples of system {ns.system!r}...", file=sys.stderr)
+    import signal
+    import threading
+
+    stop = threading.Event()
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        stats = pl.run(stop)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    print(stats.line())
+    return 0
+
+
+def _cmd_demo(ns: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    res = run_demo(duration=ns.duration, output=ns.output, rate=ns.rate, sigma=ns.sigma, seed=ns.seed,
+                   every=ns.every)
+    if res.final is not None:
+        m = res.final
+        print(f"final estimate after {m['n']} samples (stage {m['stage']}), MSE index {res.mse:.3e}:")
+        print("a     = " + " ".join(f"{v: .6f}" for v in m["a"]))
+        print("b     = " + " ".join(f"{v: .6f}" for v in m["b"]))
+        print("gamma = " + " ".join(f"{v: .6f}" for v in m["gamma"]))
+    for note in res.notes:
+        print(f"online-wiener demo: {note}", file=sys.stderr)
+    print(f"output in {res.output}:")
+    for path in res.recordings + res.report:
+        print(f"  {path}")
+    if res.recordings:
+        print(f"replay it with: online-wiener replay {res.recordings[-1]} --compare")
+    return 130 if res.interrupted else 0
+
+
+def _add_service_commands(sub: Any) -> None:
+    """The ``serve``, ``plant`` and ``demo`` sub-commands (Zenoh)."""
+    sv = sub.add_parser("serve", help="run the online identifier as a Zenoh service",
+                        description="Identify plants live from <prefix>/<plant>/u and /y; publish "
+                                    "<prefix>/<plant>/estimate, answer <prefix>/<plant>/model and /status. "
+                                    "Default: client of a router on tcp/127.0.0.1:7447, multicast scouting off.")
+    sv.add_argument("--config", default=None, metavar="FILE.json5",
+                    help="JSON5 file with sections zenoh (passed to Zenoh), service and identifier")
+    sv.add_argument("--connect", action="append", default=None, metavar="EP",
+                    help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
+    sv.add_argument("--listen", action="append", default=None, metavar="EP",
+                    help="Zenoh endpoint to listen on (repeatable; makes the service a peer)")
+    sv.add_argument("--mode", choices=["client", "peer", "router"], default=None, help="Zenoh mode")
+    sv.add_argument("--plant", action="append", default=None, metavar="NAME",
+                    help="plant name or key pattern such as '*' or 'line1-$*' (repeatable; default '*')")
+    sv.add_argument("--orders", nargs=3, type=int, metavar=("NA", "NB", "R"), default=None,
+                    help="identifier orders (default 2 2 5)")
+    sv.add_argument("--prefix", default=None, help="key prefix (default wiener)")
+    sv.add_argument("--every", type=int, default=None, help="publish an estimate every K samples (default 10)")
+    sv.add_argument("--record", default=None, metavar="DIR", help="record u, y and estimates to MCAP files in DIR")
+    sv.add_argument("--rotate-mb", type=float, default=None, help="new recording file after this many MB (default 256)")
+    sv.add_argument("--rotate-s", type=float, default=None, help="new recording file after this many seconds (default 3600)")
+    sv.add_argument("--queue", type=int, default=None, help="capacity of the sample queue in messages (default 65536)")
+    sv.add_argument("--window", type=int, default=None, help="reorder window in samples (default 4096)")
+    sv.add_argument("--max-wait", type=float, default=None,
+                    help="seconds a missing sample may hold back later ones before it is a gap (default 0.5)")
+    sv.add_argument("--forgetting", type=float, default=None, help="identifier forgetting factor lambda")
+    sv.add_argument("--option", action="append", metavar="KEY=VALUE",
+                    help="identifier option (VALUE is JSON, e.g. --option iv_start=300); repeatable")
+    sv.set_defaults(func=_cmd_serve)
+
+    pp = sub.add_parser("plant", help="publish a simulated plant's u/y samples on Zenoh",
+                        description="Publish the samples of a simulated reference system on <prefix>/<name>/u and "
+                                    "/y at a steady rate; stops after --samples or --duration.")
+    pp.add_argument("--system", choices=sorted(SYSTEMS), default="paper", help="reference system (default paper)")
+    pp.add_argument("--rate", type=float, required=True, metavar="HZ", help="samples per second")
+    pp.add_argument("--batch", type=int, default=1, help="samples per message (default 1)")
+    pp.add_argument("--samples", type=int, default=None, help="number of samples")
+    pp.add_argument("--duration", type=float, default=None, help="seconds of samples (default 10 unless --samples)")
+    pp.add_argument("--sigma", type=float, default=0.025, help="noise std (default 0.025)")
+    pp.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    pp.add_argument("--name", default="paper", help="plant name, the key chunk after the prefix (default paper)")
+    pp.add_argument("--prefix", default="wiener", help="key prefix (default wiener)")
+    pp.add_argument("--connect", action="append", default=None, metavar="EP",
+                    help="Zenoh endpoint to connect to (default tcp/127.0.0.1:7447)")
+    pp.add_argument("--listen", action="append", default=None, metavar="EP", help="Zenoh endpoint to listen on")
+    pp.add_argument("--mode", choices=["client", "peer"], default=None, help="Zenoh mode")
+    pp.add_argument("--wait", type=float, default=5.0,
+                    help="seconds to wait for a subscriber before publishing (default 5)")
+    pp.add_argument("--start-seq", type=int, default=0, help="seq of the first sample (default 0)")
+    pp.set_defaults(func=_cmd_plant)
+
+    dm = sub.add_parser("demo", help="router + simulated plant + identifier, live in the terminal",
+                        description="Start an embedded Zenoh router on loopback, the simulated paper plant and the "
+                                    "identifier service; show the live convergence; leave an MCAP recording and "
+                                    "the report PNGs in --output.")
+    dm.add_argument("--duration", type=float, default=20.0, help="seconds to run (default 20)")
+    dm.add_argument("--output", default="demo-output", help="output directory (default ./demo-output)")
+    dm.add_argument("--rate", type=float, default=1000.0, help="plant samples per second (default 1000)")
+    dm.add_argument("--sigma", type=float, default=0.025, help="noise std (default 0.025)")
+    dm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    dm.add_argument("--every", type=int, default=10, help="estimate every K samples (default 10)")
+    dm.set_defaults(func=_cmd_demo)
+
+
 # ------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``online-wiener`` (one sub-parser per command)."""
@@ -324,6 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--json", action="store_true", help="print the model JSON with diagnostics")
     i.set_defaults(func=_cmd_identify)
     _add_recording_commands(sub)
+    _add_service_commands(sub)
     return p
 
 

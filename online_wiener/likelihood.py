@@ -86,6 +86,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.polynomial import polynomial as P
 
 from . import regressors as R
 from .batch import (
@@ -117,6 +118,10 @@ ROUNDING = 1e3 * _EPS
 #: way to the nearest sample where ``g'`` would vanish (so ``g'`` on any sample
 #: shrinks by at most a factor ``1 / (1 - _TO_BOUNDARY)`` per iteration).
 _TO_BOUNDARY = 0.9
+#: Points of the monotonicity barrier on the data interval ``[min y, max y]``.
+_GRID = 2049
+#: Most barrier points added where ``g'`` dipped between the others.
+_MAX_INSERTED = 200
 
 
 # ----------------------------------------------------------------- layout
@@ -162,15 +167,17 @@ class _Problem:
     """Data-dependent constants of the likelihood for fixed orders (built once per fit).
 
     Signals are stored one per row (``T`` suffix: parameter x sample), so every
-    product below runs over contiguous memory.
+    product below runs over contiguous memory.  ``mu`` is the weight of each of
+    the barrier points on the data interval (0: the plain likelihood).
     """
 
-    def __init__(self, u: np.ndarray, y: np.ndarray, na: int, nb: int, r: int) -> None:
+    def __init__(self, u: np.ndarray, y: np.ndarray, na: int, nb: int, r: int, mu: float = 0.0) -> None:
         self.na, self.nb, self.r = na, nb, r
         self.N = y.size
         self.n0 = n0 = R.start_index(na, nb)
         self.n = n = self.N - n0
         self.P = na + nb + r
+        self.kg = na + nb + 1  # index of gamma_2 in p
         YpT = np.empty((r + 1, self.N))
         YpT[0] = 1.0
         YpT[1:] = R.powers(y, r).T
@@ -178,55 +185,103 @@ class _Problem:
         # rows of the free gammas (j = 0, 2..r)
         self.YpfT = np.ascontiguousarray(np.delete(YpT, 1, axis=0))
         self.jpow = np.arange(1, r + 1, dtype=float)
+        jj = np.arange(2, r + 1, dtype=float)[:, None]
         # y^(j-1), j = 1..r, on the samples whose density enters the likelihood
         self.YdT = np.ascontiguousarray(YpT[:r, n0:])
         # j y^(j-1), j = 2..r: numerators of h
-        self.DhT = np.ascontiguousarray(YpT[1:r, n0:] * np.arange(2, r + 1, dtype=float)[:, None])
+        self.DhT = np.ascontiguousarray(YpT[1:r, n0:] * jj)
         self.UlagT = np.stack([u[n0 - m : n0 - m + n] for m in range(1, nb + 1)])
         self.u_rms = float(np.sqrt(np.mean(u * u)))
+        # the data interval on which g must be increasing, and the barrier points on it
+        self.lo, self.hi = float(np.min(y)), float(np.max(y))
+        grid = np.linspace(self.lo, self.hi, _GRID)
+        Yg = np.ones((r, grid.size))
+        if r >= 2:
+            Yg[1:] = R.powers(grid, r - 1).T
+        self.YgT = Yg
+        self.DgT = np.ascontiguousarray(Yg[1:r] * jj)
+        self.mu = float(mu)
 
     def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         na, nb = self.na, self.nb
         gamma = np.concatenate((p[na + nb : na + nb + 1], [1.0], p[na + nb + 1 :]))
         return p[:na], p[na : na + nb], gamma
 
+    def gprime_coef(self, p: np.ndarray) -> np.ndarray:
+        """Coefficients of ``g'`` (lowest power first)."""
+        return self.jpow * self.split(p)[2][1:]
+
+    def interval_min(self, p: np.ndarray) -> tuple[float, float]:
+        """Exact ``min g'`` on ``[lo, hi]`` (at an end point or a root of ``g''``) and where."""
+        d1 = self.gprime_coef(p)
+        cand = [self.lo, self.hi]
+        if d1.size >= 3:
+            d2 = P.polyder(d1)
+            if np.all(np.isfinite(d2)) and np.any(d2[1:] != 0):
+                z = P.polyroots(d2).real  # real parts: a superset of the critical points
+                cand.extend(z[(z > self.lo) & (z < self.hi)].tolist())
+        c = np.asarray(cand)
+        with np.errstate(over="ignore", invalid="ignore"):
+            vals = P.polyval(c, d1)
+        if not np.all(np.isfinite(vals)):
+            return -math.inf, self.lo
+        k = int(np.argmin(vals))
+        return float(vals[k]), float(c[k])
+
+    def add_barrier_point(self, y: float) -> None:
+        """Add a barrier point (where the exact minimum of ``g'`` fell between the others)."""
+        col = np.ones((self.r, 1))
+        if self.r >= 2:
+            col[1:, 0] = R.powers(np.array([y]), self.r - 1)[0]
+        self.YgT = np.concatenate((self.YgT, col), axis=1)
+        self.DgT = np.concatenate((self.DgT, col[1 : self.r] * np.arange(2, self.r + 1, dtype=float)[:, None]),
+                                  axis=1)
+
     def evaluate(self, p: np.ndarray, sigma: float | None = None) -> "_Eval":
-        """Equation error, ``g'(y_i)`` (``i >= n0``) and the (profile) log-likelihood."""
+        """Equation error, ``g'`` on the samples ``i >= n0`` and the barrier points, log-likelihood."""
         a, b, gamma = self.split(p)
         n0, n = self.n0, self.n
+        dcoef = self.jpow * gamma[1:]
         with np.errstate(over="ignore", invalid="ignore"):
             G = gamma @ self.YpT
-            gp = (self.jpow * gamma[1:]) @ self.YdT
+            gp = dcoef @ self.YdT
+            gpg = dcoef @ self.YgT
             e = G[n0:] - b @ self.UlagT
             for m in range(1, self.na + 1):
                 e += a[m - 1] * G[n0 - m : n0 - m + n]
             gp_min = float(np.min(gp))
+            if self.mu:
+                gp_min = min(gp_min, float(np.min(gpg)))
             S = float(e @ e)
             scale = math.sqrt(float(G @ G) / G.size) * (1.0 + float(np.sum(np.abs(a)))) \
                 + self.u_rms * float(np.sum(np.abs(b)))
         floor = (ROUNDING * scale) ** 2
         feasible = bool(math.isfinite(S) and math.isfinite(gp_min) and gp_min > 0.0)
         s2 = max(S / n, floor) if sigma is None else float(sigma) ** 2
+        L = obj = -math.inf
         if feasible and s2 > 0:
             logdet = float(np.sum(np.log(gp)))
             if sigma is None:
                 L = -0.5 * n * (math.log(2.0 * math.pi * s2) + 1.0) + logdet
             else:
                 L = -0.5 * S / s2 - n * (math.log(float(sigma)) + 0.5 * math.log(2.0 * math.pi)) + logdet
-        else:
-            L = -math.inf
-        return _Eval(p=p, G=G, e=e, gp=gp, S=S, s2=s2, L=L, gp_min=gp_min, feasible=feasible,
-                     at_floor=bool(S / n <= floor))
+            obj = L + self.mu * float(np.sum(np.log(gpg))) if self.mu else L
+        return _Eval(p=p, G=G, e=e, gp=gp, gpg=gpg, S=S, s2=s2, L=L, obj=obj, gp_min=gp_min,
+                     feasible=feasible, at_floor=bool(S / n <= floor))
 
     def max_feasible_step(self, ev: "_Eval", delta: np.ndarray) -> float:
-        """Largest ``t`` keeping ``g'(y_i) > 0`` (``i >= n0``) along ``p + t delta``; ``g'`` is linear in ``gamma``."""
-        k = self.na + self.nb
-        dg = np.concatenate(([0.0], delta[k + 1 :]))  # d gamma_1 = 0
-        rate = float(np.min(((self.jpow * dg) @ self.YdT) / ev.gp))  # min_i (d g'_i / dt) / g'_i
+        """Largest ``t`` keeping ``g' > 0`` on the samples and barrier points along ``p + t delta``.
+
+        ``g'`` is linear in ``gamma``, so this is a ratio test.
+        """
+        dcoef = self.jpow * np.concatenate(([0.0], delta[self.kg :]))  # d gamma_1 = 0
+        rate = float(np.min((dcoef @ self.YdT) / ev.gp))
+        if self.mu:
+            rate = min(rate, float(np.min((dcoef @ self.YgT) / ev.gpg)))
         return -1.0 / rate if rate < 0 else math.inf
 
-    def derivatives(self, ev: "_Eval") -> tuple[np.ndarray, np.ndarray]:
-        """``J^T`` (``de/dp``, P x n) and ``H^T`` (``d log g'/dp`` for gamma_2..r, (r-1) x n)."""
+    def derivatives(self, ev: "_Eval") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``J^T`` (``de/dp``, P x n), ``H^T`` (``d log g'(y_i)/dp`` for gamma_2..r) and the same on the barrier points."""
         a = ev.p[: self.na]
         na, nb, n0, n = self.na, self.nb, self.n0, self.n
         JT = np.empty((self.P, n))
@@ -237,23 +292,29 @@ class _Problem:
         Jg[...] = self.YpfT[:, n0:]
         for m in range(1, na + 1):
             Jg += a[m - 1] * self.YpfT[:, n0 - m : n0 - m + n]
-        HT = self.DhT / ev.gp
-        return JT, HT
+        return JT, self.DhT / ev.gp, self.DgT / ev.gpg
 
-    def gradient(self, ev: "_Eval", JT: np.ndarray, HT: np.ndarray) -> np.ndarray:
+    def gradient(self, ev: "_Eval", d: tuple[np.ndarray, np.ndarray, np.ndarray], barrier: bool = False) -> np.ndarray:
         """Gradient of the log-likelihood (profile one when ``sigma`` was not given)."""
+        JT, HT, HgT = d
         g = -(JT @ ev.e) / ev.s2
-        g[self.na + self.nb + 1 :] += HT.sum(axis=1)
+        g[self.kg :] += HT.sum(axis=1)
+        if barrier and self.mu:
+            g[self.kg :] += self.mu * HgT.sum(axis=1)
         return g
 
-    def info(self, ev: "_Eval", JT: np.ndarray, HT: np.ndarray, nuisance: bool) -> np.ndarray:
-        """:func:`information` from precomputed derivatives."""
+    def info(self, ev: "_Eval", d: tuple[np.ndarray, np.ndarray, np.ndarray], nuisance: bool,
+             barrier: bool = False) -> np.ndarray:
+        """:func:`information` from precomputed derivatives (plus the barrier's curvature)."""
+        JT, HT, HgT = d
         M = (JT @ JT.T) / ev.s2
-        k = self.na + self.nb + 1
+        k = self.kg
         M[k:, k:] += HT @ HT.T
         if nuisance:
             hs = HT.sum(axis=1)
             M[k:, k:] -= (2.0 / self.n) * np.outer(hs, hs)
+        if barrier and self.mu:
+            M[k:, k:] += self.mu * (HgT @ HgT.T)
         return M
 
 
@@ -263,9 +324,11 @@ class _Eval:
     G: np.ndarray
     e: np.ndarray
     gp: np.ndarray
+    gpg: np.ndarray
     S: float
     s2: float
     L: float
+    obj: float
     gp_min: float
     feasible: bool
     at_floor: bool
@@ -347,8 +410,7 @@ def gradient(model: WienerModel, u: Any, y: Any, sigma: float | None = None) -> 
     prob, p = _problem(model, u, y)
     ev = prob.evaluate(p, sigma)
     _require_monotone(ev)
-    JT, HT = prob.derivatives(ev)
-    return prob.gradient(ev, JT, HT)
+    return prob.gradient(ev, prob.derivatives(ev))
 
 
 def scores(model: WienerModel, u: Any, y: Any, sigma: float, *, with_sigma: bool = False) -> np.ndarray:
@@ -372,9 +434,9 @@ def scores(model: WienerModel, u: Any, y: Any, sigma: float, *, with_sigma: bool
     prob, p = _problem(model, u, y)
     ev = prob.evaluate(p, sig)
     _require_monotone(ev)
-    JT, HT = prob.derivatives(ev)
+    JT, HT, _ = prob.derivatives(ev)
     s = -(JT * ev.e).T / ev.s2
-    s[:, prob.na + prob.nb + 1 :] += HT.T
+    s[:, prob.kg :] += HT.T
     if with_sigma:
         s = np.column_stack((s, ev.e**2 / sig**3 - 1.0 / sig))
     return s
@@ -399,21 +461,33 @@ def information(model: WienerModel, u: Any, y: Any, sigma: float, *, sigma_known
     prob, p = _problem(model, u, y)
     ev = prob.evaluate(p, sig)
     _require_monotone(ev)
-    JT, HT = prob.derivatives(ev)
-    return prob.info(ev, JT, HT, nuisance=not sigma_known)
+    return prob.info(ev, prob.derivatives(ev), nuisance=not sigma_known)
 
 
-def _solve_spd(M: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, float]:
+def _equilibrate(M: np.ndarray) -> tuple[np.ndarray, float]:
+    """Diagonal scaling ``D`` of ``M`` and the condition number of ``M / (D D^T)``."""
     d = np.sqrt(np.abs(np.diag(M)))
     if not np.all(np.isfinite(d)) or np.any(d == 0):
         raise EstimationError("ml: singular information matrix (a parameter has no influence on the "
                               "likelihood); is the input exciting and are the orders not too high?")
-    Ms = M / np.outer(d, d)
-    cond = float(np.linalg.cond(Ms))
+    cond = float(np.linalg.cond(M / np.outer(d, d)))
     if not math.isfinite(cond) or cond > MAX_CONDITION:
         raise EstimationError(f"ml: singular information matrix (condition number {cond:.3g}); "
                               "is the input exciting and are the orders not too high?")
-    return np.linalg.solve(Ms, rhs / d) / d, cond
+    return d, cond
+
+
+def _solve_pd(M: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve ``M x = rhs`` for a positive (semi-)definite ``M`` after diagonal equilibration."""
+    d = np.sqrt(np.abs(np.diag(M)))
+    d[d == 0] = 1.0
+    Ms = M / np.outer(d, d)
+    try:
+        c = np.linalg.cholesky(Ms)
+        x = np.linalg.solve(c.T, np.linalg.solve(c, rhs / d))
+    except np.linalg.LinAlgError:
+        x = np.linalg.lstsq(Ms, rhs / d, rcond=None)[0]
+    return x / d
 
 
 def _covariance(M: np.ndarray) -> np.ndarray:
@@ -423,39 +497,37 @@ def _covariance(M: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ start
-def _start(u: np.ndarray, y: np.ndarray, na: int, nb: int, r: int, start: Any, iv_iterations: int,
+def _start(u: np.ndarray, y: np.ndarray, prob: _Problem, start: Any, iv_iterations: int,
            rho: float, instruments: str) -> tuple[np.ndarray, str, str, BatchResult | None]:
     """Initial ``p``, its origin, the reason for a fallback and the 2SIV result (if 2SIV ran)."""
-    n0 = R.start_index(na, nb)
+    na, nb, r = prob.na, prob.nb, prob.r
     if isinstance(start, WienerModel):
         if start.orders != (na, nb, r):
             raise DataError(f"start model has orders {start.orders}, expected {(na, nb, r)}")
-        gmin = float(np.min(start.g_prime(y[n0:])))
+        gmin = prob.interval_min(pack(start))[0]
         if not gmin > 0:
-            raise DataError(f"start model: g is not increasing on the data (min g'(y_i) = {gmin:.3g})")
+            raise DataError(f"start model: g is not increasing on the data interval (min g' = {gmin:.3g})")
         return pack(start), "model", "", None
     if start not in ("auto", "2siv", "ls"):
         raise DataError(f"ml: unknown start {start!r}; use 'auto', '2siv', 'ls' or a WienerModel")
     reason = "start='ls' requested"
+    res2: BatchResult | None = None
     if start in ("auto", "2siv"):
-        res2: BatchResult | None = None
         try:
             res2 = two_stage_iv(u, y, na, nb, r, iterations=iv_iterations, rho=rho,
                                 instruments=instruments)  # type: ignore[arg-type]
         except OnlineWienerError as exc:
             reason = f"2siv failed: {exc}"
         if res2 is not None:
-            gmin = float(np.min(res2.model.g_prime(y[n0:])))
+            gmin = prob.interval_min(pack(res2.model))[0]
             if not is_stable(res2.model.a):
                 reason = "2siv returned an unstable A"
             elif not gmin > 0:
-                reason = f"2siv g is not monotone on the data (min g'(y_i) = {gmin:.3g})"
+                reason = f"2siv g is not monotone on the data (min g' = {gmin:.3g} on [min y, max y])"
             else:
                 return pack(res2.model), "2siv", "", res2
         if start == "2siv":
             raise EstimationError(f"ml: cannot start from 2SIV: {reason}")
-    else:
-        res2 = None
     res_ls = ls(u, y, na, nb, r)
     gamma0 = np.zeros(r + 1)
     gamma0[1] = 1.0
@@ -473,6 +545,7 @@ def ml(
     iv_iterations: int = 3,
     rho: float = 0.999,
     instruments: str = DEFAULT_STAGE2_INSTRUMENTS,
+    barrier: float = 10.0,
 ) -> BatchResult:
     """Maximum-likelihood estimate of ``(a, b, gamma)`` by Fisher scoring.
 
@@ -555,26 +628,28 @@ def ml(
     if int(max_halvings) != max_halvings or max_halvings < 0:
         raise DataError(f"max_halvings must be an integer >= 0, got {max_halvings!r}")
 
-    p, origin, reason, res2 = _start(u, y, na, nb, r, start, iv_iterations, rho, instruments)
-    prob = _Problem(u, y, na, nb, r)
+    if not (isinstance(barrier, (int, float)) and math.isfinite(barrier) and barrier > 0):
+        raise DataError(f"barrier must be a finite number > 0, got {barrier!r}")
+    prob = _Problem(u, y, na, nb, r, mu=barrier / _GRID)
+    p, origin, reason, res2 = _start(u, y, prob, start, iv_iterations, rho, instruments)
     ev = prob.evaluate(p)
-    if not ev.feasible:  # only possible for a degenerate LS start: g(y) = y has g' = 1
-        raise EstimationError(f"ml: start is not valid (min g'(y_i) = {ev.gp_min:.3g})")
-    min_gprime = [ev.gp_min]
-    iterations = halvings = 0
+    if not ev.feasible:  # cannot happen: every start is increasing on the data interval
+        raise EstimationError(f"ml: start is not valid (min g' = {ev.gp_min:.3g})")
+    min_gprime = [prob.interval_min(p)[0]]
+    iterations = halvings = inserted = 0
     converged = False
     stop = "max_iter reached"
     cond = float("nan")
     dec = float("nan")
-    JT = HT = None
     while True:
-        JT, HT = prob.derivatives(ev)
+        der = prob.derivatives(ev)
         if ev.at_floor:
             converged, stop = True, "equation error at rounding level"
             break
-        grad = prob.gradient(ev, JT, HT)
-        M = prob.info(ev, JT, HT, nuisance=False)
-        delta, cond = _solve_spd(M, grad)
+        grad = prob.gradient(ev, der, barrier=True)
+        # singularity is judged on the data information; the barrier only adds curvature
+        cond = _equilibrate(prob.info(ev, der, nuisance=False))[1]
+        delta = _solve_pd(prob.info(ev, der, nuisance=False, barrier=True), grad)
         dec = float(grad @ delta)
         if not math.isfinite(dec):
             raise EstimationError("ml: non-finite scoring step")
@@ -585,16 +660,30 @@ def ml(
             break
         t = min(1.0, _TO_BOUNDARY * prob.max_feasible_step(ev, delta))
         accepted = None
+        gmin = math.nan
+        retry = False
         for k in range(max_halvings + 1):
-            cand = prob.evaluate(p + t * delta)
-            if cand.feasible and cand.L > ev.L:
-                accepted = cand
-                halvings += k
-                break
+            trial = p + t * delta
+            cand = prob.evaluate(trial)
+            if cand.feasible and cand.obj > ev.obj:
+                gmin, ymin = prob.interval_min(trial)
+                if gmin > 0:
+                    accepted = cand
+                    halvings += k
+                    break
+                if inserted < _MAX_INSERTED and float(P.polyval(ymin, prob.gprime_coef(p))) > 0:
+                    # g' <= 0 between the barrier points: put one there and redo the step
+                    prob.add_barrier_point(ymin)
+                    inserted += 1
+                    ev = prob.evaluate(p)
+                    retry = True
+                    break
             t *= 0.5
+        if retry:
+            continue
         if accepted is None:
             halvings += max_halvings
-            # the likelihood is flat to rounding along delta
+            # the objective is flat to rounding along delta
             l_round = 1e3 * _EPS * (0.5 * prob.n * (abs(math.log(ev.s2)) + 3.0)
                                     + float(np.sum(np.abs(np.log(ev.gp)))))
             if 0.5 * dec <= max(l_round, 1e-6):
@@ -604,17 +693,17 @@ def ml(
             break
         p, ev = accepted.p, accepted
         iterations += 1
-        min_gprime.append(ev.gp_min)
+        min_gprime.append(gmin)
 
     # standard errors: sigma is a nuisance parameter (Schur complement)
-    Ip = prob.info(ev, JT, HT, nuisance=True)
+    Ip = prob.info(ev, der, nuisance=True)
     try:
         cov = _covariance(Ip)
         var = np.diag(cov)
         if not np.all(var >= 0):
             raise np.linalg.LinAlgError
     except np.linalg.LinAlgError:
-        cov = _covariance(prob.info(ev, JT, HT, nuisance=False))
+        cov = _covariance(prob.info(ev, der, nuisance=False))
         var = np.diag(cov)
     se = np.sqrt(np.maximum(var, 0.0))
     se_gamma = np.concatenate((se[na + nb : na + nb + 1], [0.0], se[na + nb + 1 :]))
@@ -630,6 +719,7 @@ def ml(
         "decrement": dec,
         "halvings": halvings,
         "min_gprime": min_gprime,
+        "barrier_points": int(prob.YgT.shape[1]),
     }
     return BatchResult(
         model=model, method="ml", theta=R.theta_from_model(model.a, model.b, model.gamma),

@@ -200,7 +200,7 @@ def encode(msg: Mapping[str, Any]) -> bytes:
 
 
 def sample_payload(seq: int, t: int, value: float) -> bytes:
-    """The encoded sample message; equal to ``encode({"seq": seq, "t": t, "value": value})``.
+    """The encoded sample message: ``encode({"seq": seq, "t": t, "value": float(value)})``, faster.
 
     Examples
     --------
@@ -282,6 +282,39 @@ def _metadata_strings(metadata: Mapping[str, Any], prefix: str) -> dict[str, str
 
 
 # ------------------------------------------------------------------ writing
+class _SignalGuard(threading.local):
+    """Defers the exception of a :func:`closing_on_signals` handler while a writer is mid-record.
+
+    An exception raised inside the ``mcap`` writer would leave a half-written
+    record (or statistics that count a message never written); the handler
+    only notes the signal then, and :meth:`Recorder` raises it when the record
+    is complete.  Per thread: the handlers run in the main thread and look at
+    the main thread's writes only.
+    """
+
+    def __init__(self) -> None:
+        self.depth = 0
+        self.pending: int | None = None
+
+    def __enter__(self) -> None:
+        self.depth += 1
+
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        self.depth -= 1
+        if self.depth == 0 and self.pending is not None and exc_type is None:
+            signum, self.pending = self.pending, None
+            _raise_for_signal(signum)
+
+
+_GUARD = _SignalGuard()
+
+
+def _raise_for_signal(signum: int) -> None:
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise SystemExit(128 + signum)
+
+
 class Recorder:
     """Write samples and estimates of one or more plants to an MCAP file.
 
@@ -334,27 +367,8 @@ class Recorder:
         self.flush_interval = float(flush_interval)
         self._file: IO[bytes] | None = open(self.path, "wb")
         try:
-            self._writer = Writer(
-                self._file,
-                chunk_size=int(chunk_size),
-                compression=CompressionType.ZSTD,
-                # All indexes, message indexes included (16 bytes per message, ~40 % of a
-                # sample recording): the indexed TypeScript reader (Foxglove) refuses chunk
-                # indexes without them.
-                index_types=IndexType.ALL,
-                enable_crcs=True,
-                enable_data_crcs=True,
-            )
-            self._writer.start(profile="", library=f"online-wiener {__version__}")
-            self.metadata = _metadata_strings(metadata, prefix)
-            self._writer.add_metadata(METADATA_NAME, self.metadata)
-            self._schema_ids = {
-                SAMPLE_SCHEMA_NAME: self._writer.register_schema(
-                    SAMPLE_SCHEMA_NAME, SCHEMA_ENCODING, json.dumps(SAMPLE_SCHEMA, sort_keys=True).encode()),
-                ESTIMATE_SCHEMA_NAME: self._writer.register_schema(
-                    ESTIMATE_SCHEMA_NAME, SCHEMA_ENCODING, json.dumps(ESTIMATE_SCHEMA, sort_keys=True).encode()),
-            }
-            self._writer.flush()
+            with _GUARD:
+                self._start(Writer, CompressionType, IndexType, metadata, chunk_size)
         except BaseException:
             self._file.close()
             self._file = None
@@ -362,6 +376,31 @@ class Recorder:
         self._channels: dict[tuple[str, str], int] = {}
         self._last_flush = time.monotonic()
         self.message_count = 0
+
+    def _start(self, Writer: Any, CompressionType: Any, IndexType: Any, metadata: Mapping[str, Any],
+           chunk_size: int) -> None:
+        prefix = self.prefix
+        self._writer = Writer(
+            self._file,
+            chunk_size=int(chunk_size),
+            compression=CompressionType.ZSTD,
+            # All indexes, message indexes included (16 bytes per message, ~40 % of a
+            # sample recording): the indexed TypeScript reader (Foxglove) refuses chunk
+            # indexes without them.
+            index_types=IndexType.ALL,
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self._writer.start(profile="", library=f"online-wiener {__version__}")
+        self.metadata = _metadata_strings(metadata, prefix)
+        self._writer.add_metadata(METADATA_NAME, self.metadata)
+        self._schema_ids = {
+            SAMPLE_SCHEMA_NAME: self._writer.register_schema(
+                SAMPLE_SCHEMA_NAME, SCHEMA_ENCODING, json.dumps(SAMPLE_SCHEMA, sort_keys=True).encode()),
+            ESTIMATE_SCHEMA_NAME: self._writer.register_schema(
+                ESTIMATE_SCHEMA_NAME, SCHEMA_ENCODING, json.dumps(ESTIMATE_SCHEMA, sort_keys=True).encode()),
+        }
+        self._writer.flush()
 
     # -------------------------------------------------------------- channels
     def _channel(self, plant: str, kind: str) -> int:
@@ -390,15 +429,13 @@ class Recorder:
         t = int(t)
         if seq < 0 or t < 0:
             raise DataError(f"seq and t must be >= 0, got seq={seq} t={t}")
-        self._writer.add_message(
-            self._channel(plant, kind),
-            log_time=time.time_ns() if log_time is None else int(log_time),
-            data=sample_payload(seq, t, value),
-            publish_time=t,
-            sequence=seq & 0xFFFFFFFF,
-        )
-        self.message_count += 1
-        self.maybe_flush()
+        data = sample_payload(seq, t, value)
+        lt = time.time_ns() if log_time is None else int(log_time)
+        with _GUARD:
+            self._writer.add_message(self._channel(plant, kind), log_time=lt, data=data, publish_time=t,
+                                     sequence=seq & 0xFFFFFFFF)
+            self.message_count += 1
+            self.maybe_flush()
 
     def write_estimate(self, plant: str, estimate: Any, seq: int, t: int,
                        log_time: int | None = None) -> bytes:
@@ -414,16 +451,32 @@ class Recorder:
         if seq < 0 or t < 0:
             raise DataError(f"seq and t must be >= 0, got seq={seq} t={t}")
         data = encode(estimate_message(estimate, seq, t))
-        self._writer.add_message(
-            self._channel(plant, "estimate"),
-            log_time=time.time_ns() if log_time is None else int(log_time),
-            data=data,
-            publish_time=t,
-            sequence=seq & 0xFFFFFFFF,
-        )
-        self.message_count += 1
-        self.maybe_flush()
+        lt = time.time_ns() if log_time is None else int(log_time)
+        with _GUARD:
+            self._writer.add_message(self._channel(plant, "estimate"), log_time=lt, data=data, publish_time=t,
+                                     sequence=seq & 0xFFFFFFFF)
+            self.message_count += 1
+            self.maybe_flush()
         return data
+
+    def write_encoded(self, plant: str, kind: str, data: bytes, seq: int, t: int,
+                      log_time: int | None = None) -> None:
+        """Record an already encoded message (e.g. from :func:`encode`) on ``kind``'s channel.
+
+        The caller vouches that ``data`` follows the channel's schema.
+        """
+        if self._file is None:
+            raise RecordingError(f"recorder for {self.path} is closed")
+        seq = int(seq)
+        t = int(t)
+        if seq < 0 or t < 0:
+            raise DataError(f"seq and t must be >= 0, got seq={seq} t={t}")
+        lt = time.time_ns() if log_time is None else int(log_time)
+        with _GUARD:
+            self._writer.add_message(self._channel(plant, kind), log_time=lt, data=bytes(data), publish_time=t,
+                                     sequence=seq & 0xFFFFFFFF)
+            self.message_count += 1
+            self.maybe_flush()
 
     # ---------------------------------------------------------------- flush
     def maybe_flush(self) -> bool:
@@ -437,18 +490,20 @@ class Recorder:
         """Close the chunk in progress and flush the file (complete chunks survive a kill)."""
         if self._file is None:
             return
-        self._writer.flush()
+        with _GUARD:
+            self._writer.flush()
         self._last_flush = time.monotonic()
 
     def close(self) -> None:
         """Write the last chunk, the summary section and the footer; idempotent."""
-        f, self._file = self._file, None
-        if f is None:
+        if self._file is None:
             return
-        try:
-            self._writer.finish()
-        finally:
-            f.close()
+        with _GUARD:
+            f, self._file = self._file, None
+            try:
+                self._writer.finish()
+            finally:
+                f.close()
 
     @property
     def closed(self) -> bool:
@@ -475,7 +530,10 @@ def closing_on_signals() -> Iterator[None]:
 
     Both exceptions unwind the ``with Recorder(...)`` blocks of the caller, so
     the writers are closed (summary and footer written) before the process
-    exits.  Only acts in the main thread; restores the previous handlers.
+    exits.  A signal that arrives while a :class:`Recorder` is inside the
+    ``mcap`` writer is raised as soon as the record is complete, so no
+    record is ever half written.  Only acts in the main thread; restores the
+    previous handlers.
 
     Examples
     --------
@@ -486,14 +544,14 @@ def closing_on_signals() -> Iterator[None]:
         yield
         return
 
-    def _term(signum: int, frame: Any) -> None:
-        raise SystemExit(128 + signum)
+    def _handler(signum: int, frame: Any) -> None:
+        if _GUARD.depth:
+            _GUARD.pending = signum  # a record is half written: raise when it is complete
+            return
+        _raise_for_signal(signum)
 
-    def _int(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    old_term = signal.signal(signal.SIGTERM, _term)
-    old_int = signal.signal(signal.SIGINT, _int)
+    old_term = signal.signal(signal.SIGTERM, _handler)
+    old_int = signal.signal(signal.SIGINT, _handler)
     try:
         yield
     finally:
@@ -771,8 +829,8 @@ def read_recording(
             while True:
                 head = f.read(9)
                 if len(head) < 9:
-                    raise _Stop("the file ends " + ("after" if not head else "inside") + " a record header"
-                                " (the summary section is missing)")
+                    raise _Stop(("the file ends after a complete record" if not head else
+                                 "the file ends inside a record header") + " (the summary section is missing)")
                 op, ln = _REC_HEAD.unpack(head)
                 if pos + 9 + ln > size:
                     raise _Stop(f"the file ends inside a {_OP_NAMES.get(op, 'record')} of {ln} bytes"
@@ -807,6 +865,8 @@ def read_recording(
                     crc = zlib.crc32(body, zlib.crc32(head, crc))
                 pos += 9 + ln
         except _Stop as stop:
+            if not library:
+                raise RecordingError(f"{path}: not a complete MCAP file (it ends inside its header record)") from None
             stopped_at = f"byte {pos} of {size}: {stop}"
         except RecordingError:
             raise
@@ -841,31 +901,34 @@ def read_recording(
             raise RecordingError(f"{path}: no plant {plant!r} (plants: {', '.join(plant_names) or 'none'})")
         plant_names = [plant]
     if not plant_names:
-        raise RecordingError(f"{path}: no <prefix>/<plant>/u and /y channels")
+        why = f" (the file is incomplete: it stops at {stopped_at})" if truncated else ""
+        raise RecordingError(f"{path}: no <prefix>/<plant>/u and /y channels{why}")
 
-    t0 = None
-    if start is not None or end is not None:
-        ts = [pt for (p, k), lst in msgs.items() if k != "estimate" and p in plant_names for _d, pt in lst]
-        t0 = min(ts) if ts else 0
-    lo = None if start is None else t0 + int(round(start * 1e9))  # type: ignore[operator]
-    hi = None if end is None else t0 + int(round(end * 1e9))  # type: ignore[operator]
-
-    plants: dict[str, PlantData] = {}
+    decoded: dict[str, tuple[dict[str, int], dict[int, tuple[int, float]], dict[int, tuple[int, float]]]] = {}
     for name in plant_names:
         kinds = {info[2] for info in chan_info.values() if info[1] == name}
         for k in ("u", "y"):
             if k not in kinds:
                 raise RecordingError(
                     f"{path}: plant {name!r} has no {k} channel ({prefix or '<prefix>'}/{name}/{k})")
-        plants[name] = _align(name, msgs.get((name, "u"), []), msgs.get((name, "y"), []),
-                              msgs.get((name, "estimate"), []), lo, hi)
+        counts = dict.fromkeys(("invalid", "nonfinite", "duplicates", "out_of_order", "unpaired", "gaps",
+                                "invalid_estimates"), 0)
+        decoded[name] = (counts, _decode_samples(msgs.get((name, "u"), []), counts),
+                         _decode_samples(msgs.get((name, "y"), []), counts))
+    lo = hi = None
+    if start is not None or end is not None:
+        # seconds from the first sample time t of the selected plants
+        t0 = min((tv[0] for c, us, ys in decoded.values() for d in (us, ys) for tv in d.values()), default=0)
+        lo = None if start is None else t0 + int(round(start * 1e9))
+        hi = None if end is None else t0 + int(round(end * 1e9))
+    plants = {name: _align(name, *decoded[name], msgs.get((name, "estimate"), []), lo, hi)
+              for name in plant_names}
     return Recording(path=path, plants=plants, metadata=metadata, orders=orders, options=options,
                      prefix=prefix, truncated=truncated, stopped_at=stopped_at if truncated else None,
                      library=library, message_count=message_count)
 
 
-def _decode_samples(lst: list[tuple[bytes, int]], counts: dict[str, int], lo: int | None,
-                    hi: int | None) -> dict[int, tuple[int, float]]:
+def _decode_samples(lst: list[tuple[bytes, int]], counts: dict[str, int]) -> dict[int, tuple[int, float]]:
     out: dict[int, tuple[int, float]] = {}
     last = -1
     scan = _SCAN
@@ -888,8 +951,6 @@ def _decode_samples(lst: list[tuple[bytes, int]], counts: dict[str, int], lo: in
                 or not (v is None or type(v) is float or type(v) is int)):
             counts["invalid"] += 1
             continue
-        if (lo is not None and t < lo) or (hi is not None and t >= hi):
-            continue
         if v is None or not math.isfinite(v):
             counts["nonfinite"] += 1
             continue
@@ -904,12 +965,13 @@ def _decode_samples(lst: list[tuple[bytes, int]], counts: dict[str, int], lo: in
     return out
 
 
-def _align(name: str, ulist: list[tuple[bytes, int]], ylist: list[tuple[bytes, int]],
+def _align(name: str, counts: dict[str, int], us: dict[int, tuple[int, float]], ys: dict[int, tuple[int, float]],
            elist: list[tuple[bytes, int]], lo: int | None, hi: int | None) -> PlantData:
-    counts = {"invalid": 0, "nonfinite": 0, "duplicates": 0, "out_of_order": 0, "unpaired": 0, "gaps": 0,
-              "invalid_estimates": 0}
-    us = _decode_samples(ulist, counts, lo, hi)
-    ys = _decode_samples(ylist, counts, lo, hi)
+    if lo is not None or hi is not None:
+        a = -(2 ** 63) if lo is None else lo
+        b = 2 ** 63 if hi is None else hi
+        us = {s: tv for s, tv in us.items() if a <= tv[0] < b}
+        ys = {s: tv for s, tv in ys.items() if a <= tv[0] < b}
     common = us.keys() & ys.keys()
     counts["unpaired"] = len(us) + len(ys) - 2 * len(common)
     seq = np.fromiter(sorted(common), dtype=np.int64, count=len(common))

@@ -43,6 +43,9 @@ def _frozen(x: ArrayLike, name: str) -> np.ndarray:
 def is_stable(a: ArrayLike, rho: float = 1.0) -> bool:
     """Whether ``A(q^-1) = 1 + a_1 q^-1 + ...`` has all its roots strictly inside radius ``rho``.
 
+    Schur-Cohn step-down test on ``a_m / rho^m`` (pure Python, O(na^2), cheap
+    enough to run on every refresh of a recursive estimator).
+
     Examples
     --------
     >>> is_stable([-1.6253, 0.6592])
@@ -50,18 +53,17 @@ def is_stable(a: ArrayLike, rho: float = 1.0) -> bool:
     >>> is_stable([-2.1, 1.0])
     False
     """
-    a = np.asarray(a, dtype=float)
-    if a.size == 0:
-        return True
-    if not np.all(np.isfinite(a)):
+    coef = [float(v) for v in np.asarray(a, dtype=float).reshape(-1)]
+    if not all(math.isfinite(v) for v in coef):
         return False
-    if a.size == 1:
-        return abs(a[0]) < rho
-    if a.size == 2 and rho == 1.0:
-        # Jury conditions for z^2 + a1 z + a2: cheap and exact.
-        return abs(a[1]) < 1.0 and abs(a[0]) < 1.0 + a[1]
-    roots = np.roots(np.concatenate(([1.0], a)))
-    return bool(np.all(np.abs(roots) < rho))
+    k = [1.0] + [v / rho ** (m + 1) for m, v in enumerate(coef)]
+    for n in range(len(k) - 1, 0, -1):
+        kn = k[n]
+        if not abs(kn) < 1.0:
+            return False
+        d = 1.0 - kn * kn
+        k = [(k[j] - kn * k[n - j]) / d for j in range(n)]
+    return True
 
 
 def stabilize(a: ArrayLike, rho: float = 0.999) -> tuple[np.ndarray, bool]:

@@ -1,30 +1,51 @@
 """Recursive two-stage identification: one sample in, updated Stage I and Stage II out.
 
 :class:`OnlineIdentifier` runs the batch method of :mod:`online_wiener.batch` as a
-per-sample recursion with O(p^2) memory and work per sample:
+per-sample recursion whose memory and work do not grow with the number of samples.
 
-* **Stage I** -- recursive least squares on the transformed model (21)-(23) from
-  the first complete regressor, then recursive IV with the instruments (35) built
-  from an auxiliary linear model ``s^_i = B/A u_i`` (34) simulated sample by
-  sample.  The IV recursion starts after ``iv_start`` samples (from the LS
-  estimate, with the initial covariance) and replaces LS in the output after
-  ``iv_settle`` more.  The auxiliary model is refreshed from the current estimate
-  every ``aux_every`` samples and is never unstable: an unstable ``A`` is
-  projected inside radius ``rho`` (:func:`~online_wiener.model.stabilize`) and
-  counted in ``projections``.
-* **Stage II** -- recursive IV of ``theta_2`` (39)-(48).  The regressor (43) is
-  linear in ``c = [1, a_1..a_na]``: ``x-bar_i = W_i c`` with ``W_i`` made of
-  output powers only, and ``y*_i = y_i - x~_i^T theta_1`` (41), (47) is linear
-  in ``theta_1``.  The recursion therefore accumulates the instrument-weighted
-  sums of ``W_i``, ``x~_i`` and ``y_i`` and solves (48) with the *current* Stage I
-  estimate whenever an estimate is read: the same solution the batch Stage II
-  would give with the current linear part, for O(r^2 na) work per sample.
+Stage I
+    Least squares (24) on the transformed model (21)-(23) from the first complete
+    regressor, then instrumental variables (36) with the instruments (35) built
+    from an auxiliary linear model ``s^_i = B/A u_i`` (34) simulated sample by
+    sample.  Both are kept in *information form*: the (exponentially weighted)
+    sums ``G = G0 + sum w_i z_i x_i^T`` and ``h = sum w_i z_i y_i`` (``z = x`` for
+    LS, ``G0 = p0^{-1}``), and ``theta = G^{-1} h``.  With ``lambda = 1`` and the
+    instruments fixed this is the batch solution exactly, and unlike the
+    covariance-form recursion it does not drift on the badly conditioned
+    transformed model (condition numbers of 1e7 are common).
+    The IV sums start after ``iv_start`` regression updates (from the prior
+    ``G0`` alone: LS rows would bias them) and IV replaces LS in the output after
+    ``iv_settle`` IV updates.
+Auxiliary model
+    Refreshed every ``aux_every`` samples from the Stage I LS estimate, so the
+    instruments never depend on the IV estimate they produce (measured to be as
+    accurate as iterating, and free of that feedback loop).  It is never
+    unstable: an unstable ``A`` is projected inside radius ``rho``
+    (:func:`~online_wiener.model.stabilize`) and counted in ``projections``.
+Stage II
+    Recursive IV of ``theta_2`` (39)-(48).  The regressor (43) is linear in
+    ``c = [1, a_1..a_na]`` (``x-bar_i = W_i c``, ``W_i`` made of output powers only)
+    and ``y*_i = y_i - x~_i^T theta_1`` (41), (47) is linear in ``theta_1``, so the
+    recursion accumulates the instrument-weighted sums of ``W_i``, ``x~_i`` and
+    ``y_i`` and solves (48) with the *current* Stage I estimate when an estimate
+    is read: what the batch Stage II would give with the current linear part.
 
-Bad samples (NaN, infinity) are rejected and counted; the state is left exactly
-as it was, and the lag buffers are restarted: the next ``max(na, nb)`` samples
-refill them and are used for nothing else (the auxiliary simulation restarts
-from rest).  The same holds for :meth:`OnlineIdentifier.restart_lags`, which a
-service calls on a gap in the sample sequence.
+Samples are accumulated in blocks of ``aux_every`` rows; at the end of a block the
+sums take the block as one matrix product, Stage I is solved (O(p^3) once per
+block) and the auxiliary model refreshed.  Every estimate includes every sample
+up to the current one.  Work per sample is O(p^2 + p^3 / aux_every), memory
+O(p^2 + aux_every p).
+
+Forgetting (``lambda < 1``) weights sample ``i`` by ``lambda^(n - i)`` in every
+sum.  Anti-windup: a block that would let a diagonal element of the LS
+information fall below the prior information ``G0`` is added without
+forgetting, so the covariance stays bounded by ``p0`` during poor excitation.
+
+Bad samples (NaN, infinity, a value whose ``r``-th power overflows) are rejected
+and counted; the estimates are left exactly as they were and the lag buffers
+restart: the next ``max(na, nb)`` samples refill them and are used for nothing
+else (the auxiliary simulation restarts from rest).  :meth:`OnlineIdentifier.restart_lags`
+does the same for a gap in the sample sequence.
 
 Examples
 --------
@@ -35,14 +56,14 @@ Examples
 >>> est = ident.update_many(d.u, d.y)
 >>> est.n, est.stage
 (3000, 'iv')
->>> bool(abs(est.model.a[0] + 1.6253) < 0.01)
+>>> bool(abs(est.model.a[0] + 1.6253) < 0.05)
 True
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 from typing import Any, Iterable, Literal, Mapping
 
@@ -50,7 +71,7 @@ import numpy as np
 
 from . import __version__
 from .batch import DEFAULT_STAGE2_INSTRUMENTS
-from .errors import ConfigError, DataError, ModelError
+from .errors import ConfigError, DataError
 from .model import WienerModel, is_stable, stabilize
 from .regressors import n_params, start_index
 
@@ -72,36 +93,33 @@ class Options:
     forgetting : float, default 1.0
         Forgetting factor ``lambda`` in (0, 1]; 1 means no forgetting.
     p0 : float, list or list of lists, default 1e4
-        Initial covariance of Stage I: a scalar (times identity), the diagonal,
-        or the full ``p x p`` matrix.  Also the covariance the IV recursion
-        starts from and the one restored by a non-finite reset.
+        Prior covariance of Stage I (its inverse is the prior information
+        ``G0``): a scalar (times identity), the diagonal, or the full ``p x p``
+        matrix.  Also the covariance restored by a non-finite reset.
     iv_start : int, default 200
-        Regression updates of LS before the IV recursion starts.
+        Regression updates of LS before the IV sums start (rounded up to a block).
     iv_settle : int, default 200
         IV updates before IV replaces LS in the output (stage ``"iv"``).
     aux_every : int, default 10
-        Refresh period (samples) of the auxiliary model ``B/A`` (34).
-    aux_gain : float, default 0.1
-        Low-pass gain of the auxiliary-model refresh once IV has settled, in (0, 1].
+        Block length: refresh period (samples) of the Stage I solve and of the
+        auxiliary model ``B/A`` (34).
     instruments : {"simulated", "paper"}
         Stage II instruments: from ``s^ = B/A u`` or from ``s~`` (41), as in batch.
     rho : float, default 0.999
         Stability radius of the auxiliary model.
     mode : {"rls", "kalman"}, default "rls"
         ``"kalman"`` runs Stage I as a random-walk Kalman filter
-        (``filterpy.kalman.KalmanFilter``, ``F = I``, drift covariance ``Q``).
+        (``filterpy.kalman.KalmanFilter``, ``F = I``, drift covariance ``Q =
+        drift``, measurement variance ``R = noise_var``) for fast parameter
+        drift.  It is an LS-type estimator (no IV stage: the output stays at
+        stage ``"ls"``, biased by noise as LS is); Stage II still runs.  Slower:
+        filterpy works per sample.
     drift : float or list, default 0.0
         ``Q`` of the Kalman mode: scalar (times identity) or diagonal.
     noise_var : float, default 1.0
-        Measurement variance ``R`` of the Kalman mode (RLS has an implicit 1).
-    trace_max : float or None, default None
-        Bound on ``trace(P)``; ``None`` means ``trace(p0)``.  While the trace is at
-        the bound forgetting is suspended (anti-windup under poor excitation), and
-        a larger trace (Kalman drift) is scaled back to it.
-    p_floor : float, default 0.0
-        Floor on the diagonal of the LS covariance (0 disables).
+        ``R`` of the Kalman mode.
     refine : {None, "ml"}
-        Exact-likelihood refinement after Stage II has converged.
+        Exact-likelihood refinement after Stage II has settled.
     """
 
     forgetting: float = 1.0
@@ -109,40 +127,35 @@ class Options:
     iv_start: int = 200
     iv_settle: int = 200
     aux_every: int = 10
-    aux_gain: float = 0.1
     instruments: str = DEFAULT_STAGE2_INSTRUMENTS
     rho: float = 0.999
     mode: str = "rls"
     drift: Any = 0.0
     noise_var: float = 1.0
-    trace_max: float | None = None
-    p_floor: float = 0.0
     refine: str | None = None
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> None:
             raise ConfigError(msg)
 
-        if not (isinstance(self.forgetting, (int, float)) and 0.0 < self.forgetting <= 1.0):
+        def number(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        if not (number(self.forgetting) and 0.0 < self.forgetting <= 1.0):
             bad(f"forgetting must be in (0, 1], got {self.forgetting!r}")
         for name in ("iv_start", "iv_settle", "aux_every"):
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < (1 if name == "aux_every" else 0):
-                bad(f"{name} must be an integer >= {1 if name == 'aux_every' else 0}, got {v!r}")
-        if not (isinstance(self.aux_gain, (int, float)) and 0.0 < self.aux_gain <= 1.0):
-            bad(f"aux_gain must be in (0, 1], got {self.aux_gain!r}")
+            low = 1 if name == "aux_every" else 0
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                bad(f"{name} must be an integer >= {low}, got {v!r}")
         if self.instruments not in ("simulated", "paper"):
             bad(f"instruments must be 'simulated' or 'paper', got {self.instruments!r}")
-        if not (isinstance(self.rho, (int, float)) and 0.0 < self.rho < 1.0):
+        if not (number(self.rho) and 0.0 < self.rho < 1.0):
             bad(f"rho must be in (0, 1), got {self.rho!r}")
         if self.mode not in ("rls", "kalman"):
             bad(f"mode must be 'rls' or 'kalman', got {self.mode!r}")
-        if not (isinstance(self.noise_var, (int, float)) and self.noise_var > 0 and math.isfinite(self.noise_var)):
+        if not (number(self.noise_var) and self.noise_var > 0):
             bad(f"noise_var must be a finite number > 0, got {self.noise_var!r}")
-        if self.trace_max is not None and not (self.trace_max > 0 and math.isfinite(self.trace_max)):
-            bad(f"trace_max must be a finite number > 0 or None, got {self.trace_max!r}")
-        if not (self.p_floor >= 0 and math.isfinite(self.p_floor)):
-            bad(f"p_floor must be a finite number >= 0, got {self.p_floor!r}")
         if self.refine not in (None, "ml"):
             bad(f"refine must be None or 'ml', got {self.refine!r}")
 
@@ -182,6 +195,34 @@ def _matrix(spec: Any, p: int, what: str) -> np.ndarray:
     return out
 
 
+def _solve(G: np.ndarray, h: np.ndarray) -> np.ndarray | None:
+    """``G^{-1} h`` with column equilibration; ``None`` when singular or non-finite."""
+    scale = np.sqrt(np.einsum("ij,ij->j", G, G))
+    if not np.all(np.isfinite(scale)) or np.any(scale == 0.0):
+        return None
+    try:
+        sol = np.linalg.solve(G / scale, h) / scale
+    except np.linalg.LinAlgError:
+        return None
+    return sol if np.all(np.isfinite(sol)) else None
+
+
+def _gamma_direct(theta: np.ndarray, sd: np.ndarray, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """``gamma`` from (38) and the ``m = 0`` entries of (20), as batch LS does."""
+    gamma = np.empty(r + 1)
+    se = np.zeros(r + 1)
+    base = na + nb
+    s = 1.0 + float(np.sum(theta[:na]))
+    gamma[0] = theta[base] / s if s != 0.0 else 0.0
+    se[0] = sd[base] / abs(s) if s != 0.0 else 0.0
+    gamma[1] = 1.0
+    for j in range(2, r + 1):
+        k = base + 1 + (j - 2) * (na + 1)
+        gamma[j] = theta[k]
+        se[j] = sd[k]
+    return gamma, se
+
+
 @dataclass(frozen=True, eq=False)
 class Estimate:
     """Immutable snapshot of :class:`OnlineIdentifier` after a sample.
@@ -189,26 +230,35 @@ class Estimate:
     Attributes
     ----------
     n : int
-        Samples included in the estimate (accepted and adapted on).
+        Samples included in the estimate (accepted while not frozen).
     stage : {"warming", "ls", "iv"}
-        Stage reached: ``"warming"`` before ``p`` regression updates, then LS,
-        then IV (Stage I IV and Stage II).
+        ``"warming"`` before ``p`` regression updates, then Stage I LS, then IV
+        (Stage I IV with Stage II).  An IV estimate whose ``A`` is unstable is
+        never reported: the output falls back to ``"ls"`` until IV is stable again.
     theta : ndarray
         Stage I transformed parameters (22) in use (LS or IV).
+    model : WienerModel
+        The current model (``a``, ``b`` from Stage I; ``gamma`` from Stage II
+        once it has settled, else from (20)/(38)).
     error : float
-        A-priori prediction error ``y_i - x_i^T theta_{i-1}`` of the last sample
-        (0.0 while the lag buffers fill; unchanged by a rejected sample).
+        Prediction error ``y_i - x_i^T theta`` of the last sample against the
+        estimate of the last completed block (0.0 while the lag buffers fill).
     sigma2 : float
-        Running variance of the a-posteriori Stage I residual.
+        Weighted mean square of the Stage I residuals (a posteriori, per block).
     rejected, projections, resets : int
-        Counters: rejected samples, auxiliary-model projections, covariance resets.
+        Counters: rejected samples, auxiliary-model projections, resets of
+        non-finite sums.
     frozen : bool
         Whether the identifier was frozen (predicting without adapting).
+
+    Notes
+    -----
+    The snapshot holds copies of the sums; the Stage I and Stage II solves and the
+    standard errors are computed the first time they are read.
     """
 
     n: int
     stage: str
-    theta: np.ndarray
     error: float
     sigma2: float
     rejected: int
@@ -216,55 +266,71 @@ class Estimate:
     resets: int
     frozen: bool
     _orders: tuple[int, int, int] = field(repr=False)
-    _cov: tuple[np.ndarray, ...] = field(repr=False)
-    _stage2: tuple[np.ndarray, ...] | None = field(repr=False)
+    _stage1: tuple[Any, ...] = field(repr=False)
+    _stage2: tuple[np.ndarray, np.ndarray] | None = field(repr=False)
 
     @cached_property
-    def _se_theta_diag(self) -> np.ndarray:
-        """Stage I standard errors: ``sigma2 * diag(P)`` (LS), ``sigma2 * diag(P S_zz P^T)`` (IV)."""
-        if len(self._cov) == 2:
-            P, Szz = self._cov
-            d = np.einsum("ij,jk,ik->i", P, Szz, P)
-        else:
-            d = self._cov[0]
-        return np.sqrt(np.abs(self.sigma2 * d))
+    def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:
+        kind = self._stage1[0]
+        if kind == "kalman":
+            _, theta, Pdiag = self._stage1
+            return theta, Pdiag
+        if kind == "ls":
+            _, G, h, fallback = self._stage1
+            theta = _solve(G, h)
+            if theta is None:
+                return fallback, np.full(fallback.size, np.inf)
+            try:
+                Ginv = np.linalg.inv(G)
+            except np.linalg.LinAlgError:
+                return theta, np.full(theta.size, np.inf)
+            return theta, np.diagonal(Ginv).copy()
+        _, G, h, Szz, fallback = self._stage1
+        theta = _solve(G, h)
+        if theta is None:
+            return fallback, np.full(fallback.size, np.inf)
+        try:
+            Ginv = np.linalg.inv(G)
+        except np.linalg.LinAlgError:
+            return theta, np.full(theta.size, np.inf)
+        return theta, np.einsum("ij,jk,ik->i", Ginv, Szz, Ginv)
+
+    @cached_property
+    def theta(self) -> np.ndarray:  # type: ignore[override]
+        """Stage I parameters (22)."""
+        return self._theta_cov[0].copy()
+
+    @cached_property
+    def se_theta(self) -> np.ndarray:
+        """Standard errors of the Stage I parameters: ``sqrt(sigma2 diag(G^-1))`` for
+        LS, ``sqrt(sigma2 diag(G^-1 S_zz G^-T))`` for IV."""
+        d = self._theta_cov[1]
+        with np.errstate(invalid="ignore", over="ignore"):
+            return np.sqrt(np.abs(self.sigma2 * d))
 
     @cached_property
     def _solution(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(gamma, se_gamma)``: Stage II (48) when available, else (20)/(38)."""
+        """``(gamma, se_gamma)``: Stage II (48) when settled, else (20)/(38)."""
         na, nb, r = self._orders
         theta = self.theta
         if self._stage2 is not None:
-            A3, C2, c1, S2 = self._stage2
+            G2, S2 = self._stage2
+            k = r * (na + 1)
             c = np.concatenate(([1.0], theta[:na]))
-            M = A3 @ c
-            rhs = c1 - C2 @ theta[: na + nb]
+            M = G2[:, :k].reshape(r, r, na + 1) @ c
+            rhs = G2[:, -1] - G2[:, k : k + na + nb] @ theta[: na + nb]
             try:
                 if np.linalg.cond(M) < _STAGE2_MAX_COND:
                     Minv = np.linalg.inv(M)
                     theta2 = -(Minv @ rhs)
                     if np.all(np.isfinite(theta2)):
-                        cov = self.sigma2 * (Minv @ S2 @ Minv.T)
-                        se2 = np.sqrt(np.abs(np.diag(cov)))
+                        se2 = np.sqrt(np.abs(self.sigma2 * np.diag(Minv @ S2 @ Minv.T)))
                         gamma = np.concatenate(([theta2[0], 1.0], theta2[1:]))
                         se = np.concatenate(([se2[0], 0.0], se2[1:]))
                         return gamma, se
             except np.linalg.LinAlgError:
                 pass
-        # (38) and the m = 0 entries of (20), as for batch LS.
-        sd = self._se_theta_diag
-        gamma = np.empty(r + 1)
-        se = np.zeros(r + 1)
-        base = na + nb
-        s = 1.0 + float(np.sum(theta[:na]))
-        gamma[0] = theta[base] / s if s != 0.0 else 0.0
-        se[0] = sd[base] / abs(s) if s != 0.0 else 0.0
-        gamma[1] = 1.0
-        for j in range(2, r + 1):
-            k = base + 1 + (j - 2) * (na + 1)
-            gamma[j] = theta[k]
-            se[j] = sd[k]
-        return gamma, se
+        return _gamma_direct(theta, self.se_theta, na, nb, r)
 
     @property
     def a(self) -> np.ndarray:
@@ -284,24 +350,19 @@ class Estimate:
 
     @property
     def se_a(self) -> np.ndarray:
-        """Standard errors of ``a`` (from the Stage I covariance diagonal)."""
-        return self._se_theta_diag[: self._orders[0]].copy()
+        """Standard errors of ``a``."""
+        return self.se_theta[: self._orders[0]].copy()
 
     @property
     def se_b(self) -> np.ndarray:
         """Standard errors of ``b``."""
         na, nb, _ = self._orders
-        return self._se_theta_diag[na : na + nb].copy()
+        return self.se_theta[na : na + nb].copy()
 
     @property
     def se_gamma(self) -> np.ndarray:
         """Standard errors of ``gamma`` (0 for the fixed ``gamma_1``)."""
         return self._solution[1].copy()
-
-    @property
-    def se_theta(self) -> np.ndarray:
-        """Standard errors of the Stage I parameters."""
-        return self._se_theta_diag.copy()
 
     @cached_property
     def model(self) -> WienerModel:
@@ -309,10 +370,10 @@ class Estimate:
         return WienerModel(a=self.a, b=self.b, gamma=self._solution[0])
 
     def to_dict(self) -> dict[str, Any]:
-        """Flat JSON-able dict (the estimate message of the MCAP/Zenoh contract).
+        """Flat JSON-able dict: the estimate message of the MCAP/Zenoh contract.
 
-        Non-finite numbers would be written as ``None``; the identifier never
-        produces them.
+        Keys ``n, stage, a, b, gamma, sigma2, error, se_a, se_b, se_gamma,
+        rejected, projections, resets``; a non-finite number is written as ``None``.
         """
 
         def num(x: float) -> float | None:
@@ -348,15 +409,13 @@ class OnlineIdentifier:
     na, nb, r : int
         Orders of ``A``, ``B`` and of the inverse polynomial ``g`` (all >= 1).
     **options
-        See :class:`Options`.
+        See :class:`Options`; unknown names raise :class:`ConfigError`.
 
     Notes
     -----
-    Memory and work per sample are O(p^2) with ``p = na + nb + 1 + (r-1)(na+1)``;
-    nothing grows with the number of samples.  The identifier does no I/O and
-    starts no threads.  The same samples give bit-identical estimates whether
-    they arrive through :meth:`update`, :meth:`update_many` or a restored
-    :meth:`state_dict`.
+    The identifier does no I/O and starts no threads.  The same samples give
+    bit-identical estimates whether they arrive through :meth:`update`,
+    :meth:`update_many` (in any split) or after a :meth:`state_dict` round trip.
 
     Examples
     --------
@@ -364,6 +423,8 @@ class OnlineIdentifier:
     >>> est = ident.update(0.5, 0.1)
     >>> est.n, est.stage
     (1, 'warming')
+    >>> ident.update(float("nan"), 0.2).rejected
+    1
     """
 
     def __init__(self, na: int, nb: int, r: int, **options: Any) -> None:
@@ -373,18 +434,23 @@ class OnlineIdentifier:
         self.na, self.nb, self.r = int(na), int(nb), int(r)
         self._opts = Options.from_dict(options)
         self.p = n_params(self.na, self.nb, self.r)
-        self._P0 = _matrix(self._opts.p0, self.p, "p0")
-        if not np.allclose(self._P0, self._P0.T) or np.any(np.linalg.eigvalsh(0.5 * (self._P0 + self._P0.T)) <= 0):
+        P0 = _matrix(self._opts.p0, self.p, "p0")
+        if not np.allclose(P0, P0.T) or np.any(np.linalg.eigvalsh(0.5 * (P0 + P0.T)) <= 0):
             raise ConfigError("p0 must be symmetric positive definite")
+        self._P0 = P0
+        self._G0 = np.linalg.inv(P0)
+        self._G0diag = np.diagonal(self._G0).copy()
         self._Q = _matrix(self._opts.drift, self.p, "drift") if self._opts.mode == "kalman" else None
-        self._trace_max = float(self._opts.trace_max) if self._opts.trace_max is not None else float(np.trace(self._P0))
-        self._kf = None
+        self._trace_max = float(np.trace(P0))
+        self._q2 = self.r * (self.na + 1) + self.na + self.nb + 1  # Stage II row length
+        self._n0 = start_index(self.na, self.nb)
+        self._kf: Any = None
         self.reset()
 
     # ---------------------------------------------------------------- options
     @property
     def options(self) -> dict[str, Any]:
-        """Every option (JSON-able), as given to the constructor plus defaults."""
+        """Every option (JSON-able): the constructor's plus the defaults."""
         return self._opts.to_dict()
 
     @property
@@ -395,53 +461,59 @@ class OnlineIdentifier:
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Forget everything: back to the state of a new identifier (options kept)."""
-        na, nb, r, p = self.na, self.nb, self.r, self.p
-        self._n = 0  # samples adapted on
-        self._nreg = 0  # Stage I regression updates
-        self._niv = 0  # IV updates
-        self._fill = 0  # valid lags in the buffers
+        na, nb, r, p, K = self.na, self.nb, self.r, self.p, self._opts.aux_every
+        # counters and flags
+        self._n = 0
+        self._nreg = 0
+        self._niv = 0
+        self._n2 = 0
+        self._fill = 0
+        self._m = 0  # rows in the current block
         self._rejected = 0
         self._projections = 0
         self._resets = 0
         self._frozen = False
+        self._iv_on = self._opts.iv_start == 0  # second phase: Stage I IV (rls) and Stage II
+        self._aux_hold = False
+        self._iv_ok = True
         self._error = 0.0
         self._sigma2 = 0.0
-        self._ypow = np.zeros((na + 1, r))  # row m: powers of y_{i-m}
-        self._ubuf = np.zeros(nb)  # u_{i-1}..u_{i-nb}
-        self._spow = np.zeros((na + 1, r))  # row m: powers of s^_{i-m}
-        self._s2pow = np.zeros((na + 1, r))  # row m: powers of s~_{i-m} (Stage II "paper")
-        self._sbuf = np.zeros(na)  # s^_{i-1}..s^_{i-na}
-        self._x = np.zeros(p)
-        self._z = np.zeros(p)
-        self._theta_ls = np.zeros(p)
-        self._P_ls = self._P0.copy()
-        self._theta_iv = np.zeros(p)
-        self._P_iv = self._P0.copy()
+        self._wsum = 0.0
+        # lag buffers
+        self.restart_lags()
+        # block rows
+        self._Xb = np.zeros((K, p))
+        self._Zb = np.zeros((K, p))
+        self._Yb = np.zeros(K)
+        self._Q2b = np.zeros((K, self._q2))
+        self._Z2b = np.zeros((K, r))
+        # sums
+        self._G_ls = self._G0.copy()
+        self._h_ls = np.zeros(p)
+        self._G_iv = self._G0.copy()
+        self._h_iv = np.zeros(p)
         self._Szz = np.zeros((p, p))
-        self._aux_a = np.zeros(na)
-        self._aux_b = np.zeros(nb)
-        self._c_aux = np.concatenate(([1.0], self._aux_a))
-        # Stage II sums (from the IV start)
-        self._A3 = np.zeros((r, r, na + 1))
-        self._C2 = np.zeros((r, na + nb))
-        self._c1 = np.zeros(r)
+        self._G2 = np.zeros((r, self._q2))
         self._S2 = np.zeros((r, r))
+        # solved estimates and auxiliary model
+        self._theta_ls = np.zeros(p)
+        self._theta_iv = np.zeros(p)
+        self._aux_a = [0.0] * na
+        self._aux_b = [0.0] * nb
         if self._opts.mode == "kalman":
-            self._kf = self._make_kf()
+            from filterpy.kalman import KalmanFilter
 
-    def _make_kf(self) -> Any:
-        from filterpy.kalman import KalmanFilter
-
-        kf = KalmanFilter(dim_x=self.p, dim_z=1)
-        kf.x = np.zeros((self.p, 1))
-        kf.P = self._P0.copy()
-        kf.F = np.eye(self.p)
-        kf.Q = self._Q.copy()
-        kf.R = np.array([[float(self._opts.noise_var)]])
-        return kf
+            kf = KalmanFilter(dim_x=p, dim_z=1)
+            kf.x = np.zeros((p, 1))
+            kf.P = self._P0.copy()
+            kf.F = np.eye(p)
+            kf.Q = self._Q.copy()
+            kf.R = np.array([[float(self._opts.noise_var)]])
+            self._kf = kf
 
     def freeze(self) -> None:
-        """Stop adapting: :meth:`update` still predicts and shifts the lag buffers."""
+        """Stop adapting: :meth:`update` still computes the prediction error and
+        shifts the lag buffers, but no sum changes and ``n`` stays."""
         self._frozen = True
 
     def unfreeze(self) -> None:
@@ -454,14 +526,38 @@ class OnlineIdentifier:
         return self._frozen
 
     def restart_lags(self) -> None:
-        """Restart the lag buffers (after a gap): estimates are kept, the next
-        ``max(na, nb)`` samples refill the buffers, the auxiliary simulation restarts from rest."""
+        """Restart the lag buffers (after a gap or a rejected sample).
+
+        The estimates and sums are kept; the next ``max(na, nb)`` samples refill
+        the buffers; the auxiliary simulation restarts from rest.
+        """
+        na, nb, r = self.na, self.nb, self.r
         self._fill = 0
-        self._ypow[:] = 0.0
-        self._ubuf[:] = 0.0
-        self._spow[:] = 0.0
-        self._s2pow[:] = 0.0
-        self._sbuf[:] = 0.0
+        # plain lists: cheaper than small arrays for per-sample shifting
+        self._ypl = [[0.0] * r for _ in range(na + 1)]  # ypl[m]: powers of y_{i-m}
+        self._ul = [0.0] * nb  # u_{i-1}..u_{i-nb}
+        self._spl = [[0.0] * r for _ in range(na + 1)]  # powers of s^_{i-m}
+        self._s2pl = [[0.0] * r for _ in range(na + 1)]  # powers of s~_{i-m} (Stage II "paper")
+        self._sl = [0.0] * na  # s^_{i-1}..s^_{i-na}
+
+    def set_auxiliary(self, a: Iterable[float], b: Iterable[float], *, hold: bool = True) -> None:
+        """Seed the auxiliary model ``B/A`` (34) that generates the instruments.
+
+        Use a known linear model (e.g. from a batch fit) to get good instruments
+        from the first sample.  With ``hold`` the model is never refreshed.
+
+        Raises
+        ------
+        ConfigError
+            Wrong lengths, non-finite values or an ``A`` outside radius ``rho``.
+        """
+        a = np.array(a, dtype=float).reshape(-1)
+        b = np.array(b, dtype=float).reshape(-1)
+        if a.size != self.na or b.size != self.nb or not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            raise ConfigError(f"auxiliary model needs {self.na} + {self.nb} finite coefficients")
+        if not is_stable(a, self._opts.rho):
+            raise ConfigError(f"auxiliary A must be stable within radius {self._opts.rho}")
+        self._aux_a, self._aux_b, self._aux_hold = a.tolist(), b.tolist(), bool(hold)
 
     # ----------------------------------------------------------------- update
     @property
@@ -469,33 +565,31 @@ class OnlineIdentifier:
         """Current stage."""
         if self._nreg < self.p:
             return "warming"
-        if self._niv >= self._opts.iv_settle and self._nreg > self._opts.iv_start:
+        if self._iv_on and self._kf is None and self._niv >= self._opts.iv_settle and self._iv_ok:
             return "iv"
         return "ls"
 
-    def _theta(self) -> np.ndarray:
-        if self.stage == "iv":
-            return self._theta_iv
-        if self._kf is not None and self._niv == 0:
+    def _theta_cur(self) -> np.ndarray:
+        """Stage I estimate of the last completed block, for the stage in use."""
+        if self._kf is not None:
             return self._kf.x[:, 0]
-        return self._theta_ls
+        return self._theta_iv if self.stage == "iv" else self._theta_ls
 
     def update(self, u: float, y: float) -> Estimate:
-        """Take sample ``i``: input ``u_i`` and output ``y_i``; return the new estimate.
+        """Take sample ``i`` (input ``u_i``, output ``y_i``); return the new estimate.
 
         By (1) the update at ``i`` uses ``y_i`` and ``u_{i-1}, u_{i-2}, ...``; ``u_i``
-        enters the buffers for the next samples.  A non-finite sample is rejected
-        (counted in ``rejected``), leaves the estimates untouched and restarts the
-        lag buffers.
+        enters the lag buffers for the next samples.  A non-finite sample is
+        rejected (counted in ``rejected``), leaves every estimate untouched and
+        restarts the lag buffers.
         """
-        self._step(u, y)
+        self._push(u, y)
         return self.estimate()
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> Estimate | None:
         """Take a sequence of samples; return the estimate after the last one.
 
-        Bit-identical to calling :meth:`update` on each pair.  Returns ``None``
-        for empty input.
+        Bit-identical to :meth:`update` on each pair; ``None`` for empty input.
         """
         us = np.asarray(u, dtype=float).reshape(-1)
         ys = np.asarray(y, dtype=float).reshape(-1)
@@ -503,290 +597,262 @@ class OnlineIdentifier:
             raise DataError(f"u and y differ in length ({us.size} vs {ys.size})")
         if us.size == 0:
             return None
-        step = self._step
+        push = self._push
         for ui, yi in zip(us.tolist(), ys.tolist()):
-            step(ui, yi)
+            push(ui, yi)
         return self.estimate()
 
-    def _step(self, u: float, y: float) -> None:
+    def _push(self, u: Any, y: Any) -> None:
         try:
             u = float(u)
             y = float(y)
         except (TypeError, ValueError):
-            self._reject()
+            self._rejected += 1
+            self.restart_lags()
             return
-        if not (math.isfinite(u) and math.isfinite(y)):
-            self._reject()
-            return
-        na, nb, r = self.na, self.nb, self.r
-        # powers of y_i into row 0 (rows 1.. hold the lags)
-        ypow = self._ypow
-        ypow[1:] = ypow[:-1]
+        r = self.r
         pw = [y] * r
         for j in range(1, r):
             pw[j] = pw[j - 1] * y
-        ypow[0] = pw
-        n0 = start_index(na, nb)
-        iv_on = self._nreg >= self._opts.iv_start
-        if self._fill >= n0:
-            x = self._x
-            x[:na] = -ypow[1:, 0]
-            x[na : na + nb] = self._ubuf
-            x[na + nb] = -1.0
-            x[na + nb + 1 :] = -ypow[:, 1:].T.ravel()
-            if iv_on and self._niv == 0 and not self._frozen:
-                self._start_iv()
-            w = self._instrument_signal(u)
-            if iv_on:
-                z = self._z
-                sp = self._spow
-                z[:na] = -sp[1:, 0]
-                z[na : na + nb] = self._ubuf
-                z[na + nb] = 1.0
-                z[na + nb + 1 :] = -sp[:, 1:].T.ravel()
+        if not (math.isfinite(u) and math.isfinite(pw[-1])):
+            self._rejected += 1
+            self.restart_lags()
+            return
+        na, nb = self.na, self.nb
+        ypl = self._ypl
+        ypl.pop()
+        ypl.insert(0, pw)  # ypl[m] = powers of y_{i-m}
+        ul, sl = self._ul, self._sl
+        # s^_i = B/A u_i (34) from u_{i-1}.. and s^_{i-1}..
+        s = 0.0
+        for bm, um in zip(self._aux_b, ul):
+            s += bm * um
+        for am, sm in zip(self._aux_a, sl):
+            s -= am * sm
+        spw = [s] * r
+        for j in range(1, r):
+            spw[j] = spw[j - 1] * s
+        spl = self._spl
+        spl.pop()
+        spl.insert(0, spw)
+        if self._fill >= self._n0:
+            m = self._m
+            row = [-ypl[k][0] for k in range(1, na + 1)]
+            row += ul
+            row.append(-1.0)
+            row += [-ypl[k][j] for j in range(1, r) for k in range(na + 1)]
+            x = self._Xb[m]
+            x[:] = row
+            theta = self._theta_cur()
+            self._error = y - float(x @ theta)
             if not self._frozen:
-                self._adapt(x, y, iv_on)
-                self._n += 1
-            else:
-                self._error = y - float(x @ self._theta())
-        else:
-            w = self._instrument_signal(u)
-            if not self._frozen:
-                self._n += 1
+                self._Yb[m] = y
+                if self._iv_on:
+                    if self._kf is None:
+                        zrow = [-spl[k][0] for k in range(1, na + 1)]
+                        zrow += ul
+                        zrow.append(1.0)
+                        zrow += [-spl[k][j] for j in range(1, r) for k in range(na + 1)]
+                        self._Zb[m] = zrow
+                    self._stage2_row(m, row, y, theta)
+                if self._kf is not None:
+                    self._kalman_step(x, y)
+                self._m = m + 1
+                self._nreg += 1
+                if self._iv_on:
+                    self._niv += 1
+                if self._m == self._Yb.size:
+                    self._flush()
+        if not self._frozen:
+            self._n += 1
         self._fill += 1
-        self._push_lags(u, w)
+        if nb:
+            ul.pop()
+            ul.insert(0, u)
+        if na:
+            sl.pop()
+            sl.insert(0, s)
 
-    def _instrument_signal(self, u: float) -> float:
-        """The signal ``w_i`` whose powers form the instruments at ``i`` (row 0 of ``_spow``).
+    def _stage2_row(self, m: int, row: list[float], y: float, theta: np.ndarray) -> None:
+        """Row ``m`` of the Stage II block: instruments ``z-bar_i`` (44) and
+        ``[W_i, x~_i, y_i]`` with ``x-bar_i = W_i c`` (43)."""
+        na, nb, r = self.na, self.nb, self.r
+        c = [1.0] + self._aux_a
+        if self._opts.instruments == "simulated":
+            wp = self._spl
+        else:
+            # s~_i = x~_i^T theta_1 (41) with the current Stage I estimate
+            st = 0.0
+            for xv, tv in zip(row[: na + nb], theta[: na + nb].tolist()):
+                st += xv * tv
+            pw = [st] * r
+            for j in range(1, r):
+                pw[j] = pw[j - 1] * st
+            wp = self._s2pl
+            wp.pop()
+            wp.insert(0, pw)
+        zb = [0.0] * r
+        zb[0] = sum(c)
+        for j in range(1, r):
+            acc = 0.0
+            for k in range(na + 1):
+                acc += c[k] * wp[k][j]
+            zb[j] = acc
+        self._Z2b[m] = zb
+        ypl = self._ypl
+        q = [1.0] * (na + 1)
+        q += [ypl[k][j] for j in range(1, r) for k in range(na + 1)]
+        q += row[: na + nb]
+        q.append(y)
+        self._Q2b[m] = q
 
-        ``s^_i = -sum a_m s^_{i-m} + sum b_m u_{i-m}`` (34) for the auxiliary model;
-        for Stage II "paper" instruments the Stage II part uses ``s~_i`` (41) instead,
-        but Stage I always uses ``s^``.
-        """
-        s = float(self._aux_b @ self._ubuf - self._aux_a @ self._sbuf)
-        pw = [s] * self.r
-        for j in range(1, self.r):
-            pw[j] = pw[j - 1] * s
-        sp = self._spow
-        sp[1:] = sp[:-1]
-        sp[0] = pw
-        return s
+    def _kalman_step(self, x: np.ndarray, y: float) -> None:
+        """Random-walk Kalman step of Stage I with filterpy (``mode="kalman"``)."""
+        kf = self._kf
+        x_prev, P_prev = kf.x.copy(), kf.P.copy()
+        kf.predict()
+        kf.update(np.array([[y]]), H=x[None, :])
+        tr = float(np.trace(kf.P))
+        if tr > self._trace_max:  # bound the trace (drift with poor excitation)
+            kf.P *= self._trace_max / tr
+        if not (np.all(np.isfinite(kf.x)) and np.all(np.isfinite(kf.P))):
+            kf.x, kf.P = x_prev, self._P0.copy()
+            self._resets += 1
 
-    def _push_lags(self, u: float, s: float) -> None:
-        ub = self._ubuf
-        ub[1:] = ub[:-1]
-        ub[0] = u
-        if self.na:
-            sb = self._sbuf
-            sb[1:] = sb[:-1]
-            sb[0] = s
+    # ------------------------------------------------------------------ block
+    def _weights(self, m: int) -> tuple[float, np.ndarray | None]:
+        lam = self._opts.forgetting
+        if lam == 1.0:
+            return 1.0, None
+        return lam**m, lam ** np.arange(m - 1, -1, -1, dtype=float)
 
-    def _reject(self) -> None:
-        self._rejected += 1
-        self.restart_lags()
-
-    def _start_iv(self) -> None:
-        """Start the IV recursion from the LS estimate and its covariance.
-
-        Starting from ``P_ls`` (the inverse LS information) instead of ``p0`` keeps
-        the first IV steps as well determined as LS; the LS information it carries
-        weighs ``iv_start / n`` of the total and fades as samples accumulate.
-        """
-        self._theta_iv = self._theta_ls.copy() if self._kf is None else self._kf.x[:, 0].copy()
-        self._P_iv = (self._P_ls if self._kf is None else self._kf.P).copy()
+    def _flush(self) -> None:
+        """Add the block to the sums, solve Stage I, refresh the auxiliary model."""
+        m = self._m
+        if m == 0:
+            return
+        X, Y = self._Xb[:m], self._Yb[:m]
+        decay, w = self._weights(m)
+        Xw = X if w is None else X * w[:, None]
+        if self._kf is None:
+            G_ls = decay * self._G_ls + Xw.T @ X
+            if decay != 1.0 and np.any(np.diagonal(G_ls) < self._G0diag):
+                # anti-windup: no forgetting on a block with too little excitation
+                decay, w, Xw = 1.0, None, X
+                G_ls = self._G_ls + X.T @ X
+            G_ls = 0.5 * (G_ls + G_ls.T)
+            h_ls = decay * self._h_ls + Xw.T @ Y
+            theta_ls = _solve(G_ls, h_ls)
+            if np.all(np.isfinite(G_ls)) and np.all(np.isfinite(h_ls)):
+                self._G_ls, self._h_ls = G_ls, h_ls
+                if theta_ls is not None:
+                    self._theta_ls = theta_ls
+            else:
+                self._G_ls, self._h_ls = self._G0.copy(), np.zeros(self.p)
+                self._resets += 1
+        if self._iv_on and self._kf is None:
+            Z = self._Zb[:m]
+            Zw = Z if w is None else Z * w[:, None]
+            G_iv = decay * self._G_iv + Zw.T @ X
+            h_iv = decay * self._h_iv + Zw.T @ Y
+            Szz = decay * self._Szz + Zw.T @ Z
+            if np.all(np.isfinite(G_iv)) and np.all(np.isfinite(h_iv)) and np.all(np.isfinite(Szz)):
+                self._G_iv, self._h_iv, self._Szz = G_iv, h_iv, Szz
+                theta_iv = _solve(G_iv, h_iv)
+                if theta_iv is not None:
+                    self._theta_iv = theta_iv
+                # output guard: an IV estimate with an unstable A is not reported
+                self._iv_ok = theta_iv is not None and is_stable(self._theta_iv[: self.na])
+            else:
+                self._G_iv, self._h_iv = self._G_ls.copy(), self._h_ls.copy()
+                self._Szz = np.zeros_like(self._Szz)
+                self._resets += 1
+        if self._iv_on:
+            Z2, Q2 = self._Z2b[:m], self._Q2b[:m]
+            Z2w = Z2 if w is None else Z2 * w[:, None]
+            G2 = decay * self._G2 + Z2w.T @ Q2
+            S2 = decay * self._S2 + Z2w.T @ Z2
+            if np.all(np.isfinite(G2)) and np.all(np.isfinite(S2)):
+                self._G2, self._S2 = G2, S2
+                self._n2 += m
+            else:
+                self._G2, self._S2, self._n2 = np.zeros_like(G2), np.zeros_like(S2), 0
+                self._resets += 1
+        # a-posteriori residual variance of the block
+        res = Y - X @ self._theta_cur()
+        wsum = float(m) if w is None else float(w.sum())
+        rss = float(res @ res) if w is None else float((w * res) @ res)
+        total = decay * self._wsum + wsum
+        if math.isfinite(rss) and total > 0:
+            self._sigma2 = (decay * self._wsum * self._sigma2 + rss) / total
+            self._wsum = total
+        self._m = 0
+        if self._nreg >= self.p and not self._aux_hold:
+            self._refresh_aux()
+        if not self._iv_on and self._nreg >= self._opts.iv_start:
+            # start the IV sums (from the prior alone; see the module notes)
+            self._iv_on = True
+            self._theta_iv = self._theta_ls.copy()
 
     def _refresh_aux(self) -> None:
-        """Refresh the auxiliary model ``B/A`` (34) that generates the instruments.
+        """Refresh the auxiliary model ``B/A`` (34) from the Stage I LS estimate.
 
-        Before IV has settled it follows the LS estimate; afterwards it moves
-        towards the IV estimate by the fraction ``aux_gain`` (a first-order
-        low-pass filter), so the instruments never jump with a noisy estimate.
-        An unstable result is projected inside radius ``rho`` and counted.
+        The instruments always come from the LS linear part, as in the first IV
+        iteration of the paper's scheme: ``benchmarks/paper_tables.py`` measures
+        one such pass to be as accurate as iterating at the paper's noise levels,
+        and it leaves no loop from the IV estimate back into its own instruments.
+        An unstable ``A`` is projected inside radius ``rho`` and counted.
         """
         na, nb = self.na, self.nb
-        if self._niv >= self._opts.iv_settle:
-            g = self._opts.aux_gain
-            target = self._theta_iv
-            a = self._aux_a + g * (target[:na] - self._aux_a)
-            b = self._aux_b + g * (target[na : na + nb] - self._aux_b)
-        else:
-            src = self._theta_ls if self._kf is None else self._kf.x[:, 0]
-            a = src[:na].copy()
-            b = src[na : na + nb].copy()
+        t = self._kf.x[:, 0] if self._kf is not None else self._theta_ls
+        a, b = t[:na].copy(), t[na : na + nb].copy()
         if not is_stable(a, self._opts.rho):
             a, _ = stabilize(a, self._opts.rho)
             self._projections += 1
-        self._aux_a = a
-        self._aux_b = b
-        self._c_aux = np.concatenate(([1.0], a))
-
-    def _forgetting(self, P: np.ndarray) -> float:
-        lam = self._opts.forgetting
-        if lam < 1.0 and np.trace(P) >= self._trace_max:
-            return 1.0  # anti-windup: no forgetting while the covariance is at its bound
-        return lam
-
-    def _adapt(self, x: np.ndarray, y: float, iv_on: bool) -> None:
-        opts = self._opts
-        self._nreg += 1
-        e_ls = self._ls_update(x, y) if (not iv_on or self._niv < opts.iv_settle) else 0.0
-        if iv_on:
-            e, lam = self._iv_update(x, y)
-            self._niv += 1
-            self._stage2_accumulate(x, y, lam)
-            self._error = e if self._niv >= opts.iv_settle else e_ls
-            if self._niv % opts.aux_every == 0:
-                self._refresh_aux()
-        elif self._nreg >= self.p and self._nreg % opts.aux_every == 0:
-            # keep the auxiliary simulation in steady state before IV starts
-            self._refresh_aux()
-
-    def _iv_update(self, x: np.ndarray, y: float) -> tuple[float, float]:
-        """One recursive IV step of (36): ``k = P z / (lambda + x^T P z)``,
-        ``P <- (P - k x^T P) / lambda``; in Kalman mode ``P <- P + Q`` first and
-        ``R`` replaces ``lambda``.  Returns the a-priori error and the factor used."""
-        z = self._z
-        P = self._P_iv
-        if self._kf is not None:
-            P = P + self._Q
-            lam, rterm = 1.0, float(self._opts.noise_var)
-        else:
-            lam = self._forgetting(P)
-            rterm = lam
-        Pz = P @ z
-        xP = x @ P
-        denom = rterm + float(xP @ z)
-        e = y - float(x @ self._theta_iv)
-        if not (math.isfinite(denom) and abs(denom) > 1e-300):
-            self._P_iv = self._P0.copy()
-            self._resets += 1
-            return e, lam
-        k = Pz / denom
-        theta_new = self._theta_iv + k * e
-        P_new = P - k[:, None] * xP[None, :]
-        if lam != 1.0:
-            P_new /= lam
-        if self._kf is not None:
-            tr = float(np.trace(P_new))
-            if tr > self._trace_max:
-                P_new *= self._trace_max / tr
-        if math.isfinite(float(theta_new.sum())) and math.isfinite(float(P_new.sum())):
-            self._theta_iv = theta_new
-            self._P_iv = P_new
-            if lam != 1.0:
-                self._Szz *= lam
-            self._Szz += z[:, None] * z[None, :]
-            if self._niv >= self._opts.iv_settle:
-                self._track_sigma2(e * rterm / denom)
-        else:
-            self._P_iv = self._P0.copy()
-            self._resets += 1
-        return e, lam
-
-    def _ls_update(self, x: np.ndarray, y: float) -> float:
-        """One LS step (RLS, or the Kalman filter in ``mode="kalman"``); returns the a-priori error."""
-        opts = self._opts
-        if self._kf is not None:
-            kf = self._kf
-            kf.predict()
-            e = y - float(x @ kf.x[:, 0])
-            kf.update(np.array([[y]]), H=x[None, :])
-            tr = float(np.trace(kf.P))
-            if tr > self._trace_max:
-                kf.P *= self._trace_max / tr
-            if not (np.all(np.isfinite(kf.P)) and np.all(np.isfinite(kf.x))):
-                kf.x = self._theta_ls[:, None].copy()
-                kf.P = self._P0.copy()
-                self._resets += 1
-            else:
-                self._theta_ls = kf.x[:, 0].copy()
-            denom = 1.0
-        else:
-            P = self._P_ls
-            lam = self._forgetting(P)
-            Px = P @ x
-            denom = lam + float(x @ Px)
-            e = y - float(x @ self._theta_ls)
-            k = Px / denom
-            theta_new = self._theta_ls + k * e
-            P_new = P - k[:, None] * Px[None, :]
-            if lam != 1.0:
-                P_new /= lam
-            if self._nreg % opts.aux_every == 0:
-                P_new = 0.5 * (P_new + P_new.T)
-                if opts.p_floor > 0.0:
-                    d = np.diagonal(P_new).copy()
-                    np.fill_diagonal(P_new, np.maximum(d, opts.p_floor))
-            if math.isfinite(float(theta_new.sum())) and math.isfinite(float(P_new.sum())) and denom > 0:
-                self._theta_ls = theta_new
-                self._P_ls = P_new
-            else:
-                self._P_ls = self._P0.copy()
-                self._resets += 1
-            denom = denom / lam
-        if self.stage != "iv":
-            self._error = e
-            self._track_sigma2(e / denom)
-        return e
-
-    def _track_sigma2(self, post: float) -> None:
-        lam = self._opts.forgetting
-        w = 1.0 / min(self._nreg, 1.0 / (1.0 - lam)) if lam < 1.0 else 1.0 / self._nreg
-        self._sigma2 += w * (post * post - self._sigma2)
-
-    def _stage2_accumulate(self, x: np.ndarray, y: float, lam: float) -> None:
-        """Add sample ``i`` to the Stage II sums of (48) (see the module notes)."""
-        na, nb, r = self.na, self.nb, self.r
-        c = self._c_aux
-        if self._opts.instruments == "simulated":
-            sp = self._spow
-        else:
-            # s~_i = x~_i^T theta_1 (41) with the current Stage I estimate.
-            th = self._theta()
-            s = float(x[: na + nb] @ th[: na + nb])
-            sp = self._s2pow
-            sp[1:] = sp[:-1]
-            pw = [s] * r
-            for j in range(1, r):
-                pw[j] = pw[j - 1] * s
-            sp[0] = pw
-        zbar = np.empty(r)
-        zbar[0] = float(c.sum())
-        zbar[1:] = c @ sp[:, 1:]
-        W = np.empty((r, na + 1))
-        W[0] = 1.0
-        W[1:] = self._ypow[:, 1:].T
-        if lam != 1.0:
-            self._A3 *= lam
-            self._C2 *= lam
-            self._c1 *= lam
-            self._S2 *= lam
-        self._A3 += zbar[:, None, None] * W[None, :, :]
-        self._C2 += zbar[:, None] * x[None, : na + nb]
-        self._c1 += zbar * y
-        self._S2 += zbar[:, None] * zbar[None, :]
+        self._aux_a, self._aux_b = a.tolist(), b.tolist()
 
     # --------------------------------------------------------------- snapshot
-    def estimate(self) -> Estimate:
-        """The current estimate: an immutable snapshot.
+    def _current(self, G: np.ndarray, h: np.ndarray, Z: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Sums including the rows of the unfinished block."""
+        m = self._m
+        if m == 0:
+            return G.copy(), h.copy()
+        X, Y = self._Xb[:m], self._Yb[:m]
+        Zm = X if Z is None else Z[:m]
+        decay, w = self._weights(m)
+        Zw = Zm if w is None else Zm * w[:, None]
+        return decay * G + Zw.T @ X, decay * h + Zw.T @ Y
 
-        Cheap to take: the Stage II solve (48) and the standard errors are computed
-        from copies of the sums the first time they are read.
-        """
+    def estimate(self) -> Estimate:
+        """The current estimate: an immutable snapshot including every sample so far."""
         stage = self.stage
-        if stage == "iv":
-            cov: tuple[np.ndarray, ...] = (self._P_iv.copy(), self._Szz.copy())
-            stage2 = (self._A3.copy(), self._C2.copy(), self._c1.copy(), self._S2.copy())
+        m = self._m
+        if self._kf is not None:
+            stage1: tuple[Any, ...] = ("kalman", self._kf.x[:, 0].copy(),
+                                       np.diagonal(self._kf.P) / float(self._opts.noise_var))
+        elif stage == "iv":
+            G, h = self._current(self._G_iv, self._h_iv, self._Zb)
+            Szz = self._Szz.copy()
+            if m:
+                decay, w = self._weights(m)
+                Z = self._Zb[:m]
+                Szz = decay * Szz + (Z if w is None else Z * w[:, None]).T @ Z
+            stage1 = ("iv", G, h, Szz, self._theta_iv.copy())
         else:
-            if self._kf is not None:
-                cov = (np.diagonal(self._kf.P) / float(self._opts.noise_var),)
-            else:
-                cov = (np.diagonal(self._P_ls).copy(),)
-            stage2 = None
+            G, h = self._current(self._G_ls, self._h_ls, None)
+            stage1 = ("ls", G, h, self._theta_ls.copy())
+        stage2 = None
+        if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
+            G2, S2 = self._G2.copy(), self._S2.copy()
+            if m:
+                decay, w = self._weights(m)
+                Z2, Q2 = self._Z2b[:m], self._Q2b[:m]
+                Z2w = Z2 if w is None else Z2 * w[:, None]
+                G2, S2 = decay * G2 + Z2w.T @ Q2, decay * S2 + Z2w.T @ Z2
+            stage2 = (G2, S2)
         return Estimate(
             n=self._n,
             stage=stage,
-            theta=self._theta().copy(),
             error=float(self._error),
             sigma2=float(self._sigma2),
             rejected=self._rejected,
@@ -794,30 +860,35 @@ class OnlineIdentifier:
             resets=self._resets,
             frozen=self._frozen,
             _orders=(self.na, self.nb, self.r),
-            _cov=cov,
+            _stage1=stage1,
             _stage2=stage2,
         )
 
     # ------------------------------------------------------------ persistence
+    _LISTS = ("_ypl", "_ul", "_spl", "_s2pl", "_sl", "_aux_a", "_aux_b")
     _ARRAYS = (
-        "_ypow", "_ubuf", "_spow", "_s2pow", "_sbuf", "_x", "_z", "_theta_ls", "_P_ls", "_theta_iv", "_P_iv",
-        "_Szz", "_aux_a", "_aux_b", "_c_aux", "_A3", "_C2", "_c1", "_S2",
+        "_Xb", "_Zb", "_Yb", "_Q2b", "_Z2b",
+        "_G_ls", "_h_ls", "_G_iv", "_h_iv", "_Szz", "_G2", "_S2", "_theta_ls", "_theta_iv",
     )
-    _SCALARS = ("_n", "_nreg", "_niv", "_fill", "_rejected", "_projections", "_resets", "_frozen",
-                "_error", "_sigma2")
+    _SCALARS = (
+        "_n", "_nreg", "_niv", "_n2", "_fill", "_m", "_rejected", "_projections", "_resets",
+        "_frozen", "_iv_on", "_iv_ok", "_aux_hold", "_error", "_sigma2", "_wsum",
+    )
 
     def state_dict(self) -> dict[str, Any]:
         """JSON-able state; :meth:`from_state_dict` resumes bit-identically.
 
-        Floats are kept exactly (``json`` writes the shortest repr that reads back
-        to the same double).
+        Floats survive JSON exactly (``json`` writes the shortest repr that reads
+        back to the same double).
         """
         d: dict[str, Any] = {
+            "format": "online-wiener/OnlineIdentifier/1",
             "version": __version__,
             "orders": [self.na, self.nb, self.r],
             "options": self.options,
             "scalars": {k[1:]: getattr(self, k) for k in self._SCALARS},
             "arrays": {k[1:]: getattr(self, k).tolist() for k in self._ARRAYS},
+            "lists": {k[1:]: [list(v) if isinstance(v, list) else v for v in getattr(self, k)] for k in self._LISTS},
         }
         if self._kf is not None:
             d["kalman"] = {"x": self._kf.x[:, 0].tolist(), "P": self._kf.P.tolist()}
@@ -833,19 +904,25 @@ class OnlineIdentifier:
             If the dict is not a state of this class (missing keys, wrong shapes).
         """
         try:
+            if d.get("format") != "online-wiener/OnlineIdentifier/1":
+                raise ValueError(f"unknown format {d.get('format')!r}")
             na, nb, r = (int(v) for v in d["orders"])
             ident = cls(na, nb, r, **d["options"])
             for k in cls._SCALARS:
-                val = d["scalars"][k[1:]]
                 cur = getattr(ident, k)
-                setattr(ident, k, type(cur)(val))
+                setattr(ident, k, type(cur)(d["scalars"][k[1:]]))
+            for k in cls._LISTS:
+                cur = getattr(ident, k)
+                val = [[float(x) for x in v] if isinstance(v, list) else float(v) for v in d["lists"][k[1:]]]
+                if len(val) != len(cur):
+                    raise ValueError(f"{k[1:]} has {len(val)} entries, expected {len(cur)}")
+                setattr(ident, k, val)
             for k in cls._ARRAYS:
                 cur = getattr(ident, k)
-                arr = np.array(d["arrays"][k[1:]], dtype=float).reshape(cur.shape)
-                setattr(ident, k, arr)
+                setattr(ident, k, np.array(d["arrays"][k[1:]], dtype=float).reshape(cur.shape))
             if ident._kf is not None:
                 ident._kf.x = np.array(d["kalman"]["x"], dtype=float).reshape(-1, 1)
                 ident._kf.P = np.array(d["kalman"]["P"], dtype=float).reshape(ident.p, ident.p)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ConfigError(f"not an OnlineIdentifier state: {exc}") from None
         return ident

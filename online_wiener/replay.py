@@ -11,7 +11,9 @@ option; both can be overridden), and optionally
   the encoded messages must be equal byte for byte; the first difference is
   reported with its ``seq`` and field.
 
-Samples are fed in ``seq`` order.  Where the recording has a gap in ``seq``
+A recording rotated by the service (metadata ``resume``) starts from the
+identifier state stored in it, unless orders, options or a start time are
+overridden.  Samples are fed in ``seq`` order.  Where the recording has a gap in ``seq``
 (a lost or rejected sample), the identifier's lag buffers are restarted
 (:meth:`~online_wiener.recursive.OnlineIdentifier.restart_lags`) and its
 estimates are kept, the policy of the live service.  The estimate at ``seq =
@@ -168,6 +170,17 @@ def _resolve_config(rec: Recording, orders: Sequence[int] | None,
     return (o[0], o[1], o[2]), opts
 
 
+def _resume_entry(rec: Recording, plant: str) -> dict[str, Any] | None:
+    """The ``resume`` metadata of ``plant`` (service rotation): ``{"state", "since", "next_seq"}``."""
+    resume = rec.meta_json("resume")
+    if not isinstance(resume, dict):
+        return None
+    entry = resume.get(plant)
+    if not isinstance(entry, dict) or not isinstance(entry.get("state"), dict):
+        return None
+    return entry
+
+
 def replay(
     source: str | os.PathLike[str] | Recording,
     *,
@@ -241,19 +254,31 @@ def replay(
     if pdata.n == 0:
         raise RecordingError(f"{rec.path}: plant {pdata.plant!r} has no complete u/y sample pair in the selection")
     (na, nb, r), opts = _resolve_config(rec, orders, options)
-    ident = OnlineIdentifier(na, nb, r, **opts)
-    opts = ident.options
     if every is None:
         md_every = rec.meta_json("every")
         every = md_every if isinstance(md_every, int) and md_every >= 1 else DEFAULT_EVERY
     if every < 1:
         raise ConfigError(f"every must be >= 1, got {every}")
+    resume = _resume_entry(rec, pdata.plant)
+    if resume is not None and orders is None and not options and start is None:
+        # A rotated recording of the service starts from the identifier state it holds.
+        ident = OnlineIdentifier.from_state_dict(resume["state"])
+        if ident.orders != (na, nb, r):
+            raise RecordingError(f"{rec.path}: the resume state has orders {ident.orders}, "
+                                 f"the metadata {(na, nb, r)}")
+        since = int(resume.get("since", 0)) % every
+        next_seq = resume.get("next_seq")
+    else:
+        ident = OnlineIdentifier(na, nb, r, **opts)
+        since, next_seq = 0, None
+    opts = ident.options
 
     n = pdata.n
     seqs = pdata.seq
     ts = pdata.t.tolist()
     seq_list = seqs.tolist()
-    emit = set(range(every - 1, n, every))
+    emit = set(range(every - 1 - since, n, every))
+    emit.discard(-1)
     emit.add(n - 1)
 
     recorded: dict[int, dict[str, Any]] = {}
@@ -270,6 +295,8 @@ def replay(
                 missing_seq = int(rseqs[~found].min())
 
     seg_starts = set(pdata.segment_starts)
+    if isinstance(next_seq, int) and seq_list[0] != next_seq:
+        seg_starts.add(0)  # a gap at the start of a rotated file
     bounds = sorted(emit | {s - 1 for s in seg_starts if s > 0})
 
     writer: Recorder | None = None
@@ -302,15 +329,16 @@ def replay(
             if b in emit:
                 s = seq_list[b]
                 msg = estimate_message(est, s, ts[b])
+                data = encode(msg)
                 emitted += 1
                 if writer is not None:
-                    writer.write_estimate(name, msg, s, ts[b])
+                    writer.write_encoded(name, "estimate", data, s, ts[b])
                 if collect:
                     messages.append(msg)
                 if compare and s in recorded:
                     compared += 1
                     want = recorded[s]
-                    if encode(want) != encode(msg):
+                    if encode(want) != data:
                         diff = first_difference(want, msg) or ("(encoding)", None, None)
                         mismatch = Mismatch(s, diff[0], diff[1], diff[2])
                         break

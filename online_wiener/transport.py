@@ -19,8 +19,10 @@ pairs in ``seq`` order; its policy:
 
 * **duplicates** -- a ``seq`` already received on the same stream (pending or
   already used) is dropped and counted.
+* **start** -- alignment starts at the lowest ``seq`` received before the
+  first pair is complete.
 * **late** -- a ``seq`` below the next expected one that was skipped by a gap
-  (or precedes the first sample seen) is dropped and counted.
+  (or precedes the start) is dropped and counted.
 * **gaps** -- when the next pair stays incomplete while a later complete pair
   waits for ``max_wait`` seconds, or when a sample arrives ``window`` or more
   ahead of the next expected ``seq``, the missing ``seq`` values are skipped: a
@@ -116,6 +118,9 @@ def _bad_constant(name: str) -> float:
     raise PayloadError("non-finite", f"non-finite number {name} (JSON has no NaN/Infinity)")
 
 
+_decode = json.JSONDecoder(parse_constant=_bad_constant).decode
+
+
 def _int_field(d: Mapping[str, Any], name: str, lo: int) -> int:
     if name not in d:
         raise PayloadError("missing", f"missing field {name!r}")
@@ -169,7 +174,8 @@ def parse_payload(data: bytes | bytearray | memoryview | str, *, max_bytes: int 
     if len(data) > max_bytes:
         raise PayloadError("oversized", f"payload of {len(data)} bytes exceeds {max_bytes}")
     try:
-        d = json.loads(bytes(data) if isinstance(data, memoryview) else data, parse_constant=_bad_constant)
+        text = data if isinstance(data, str) else bytes(data).decode("utf-8")
+        d = _decode(text)
     except PayloadError:
         raise
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
@@ -248,7 +254,7 @@ class Aligner:
     --------
     >>> al = Aligner(window=8, max_wait=0.1)
     >>> for kind, seq in [("u", 0), ("y", 1), ("y", 0), ("u", 1), ("u", 1)]:
-    ...     al.push(kind, seq, 0, float(seq), now=0.0)
+    ...     _ = al.push(kind, seq, 0, float(seq), now=0.0)
     >>> [e[0] for e in al.pop(now=0.0)], al.duplicates
     ([0, 1], 1)
     >>> for seq in (3, 4):
@@ -272,6 +278,7 @@ class Aligner:
         self._start: int | None = None
         self._skipped: deque[tuple[int, int]] = deque(maxlen=1024)
         self._stall: float | None = None
+        self._fixed = False  # whether a pair or a gap has been decided (the start is then fixed)
         self._out: list[Any] = []
         self.duplicates = 0
         self.late = 0
@@ -312,6 +319,7 @@ class Aligner:
             self._skipped.append((nxt, resume))
             self.gap_samples += resume - nxt
         self.gaps += 1
+        self._fixed = True
         self._out.append(Gap(nxt, resume, restart))
         self._next = resume
         self._stall = None
@@ -327,6 +335,8 @@ class Aligner:
         nxt = self._next
         if nxt is None:
             self._next = self._start = nxt = seq
+        elif seq < nxt and not self._fixed and nxt - seq < self.window:
+            self._next = self._start = nxt = seq  # nothing decided yet: start at the lowest seq
         elif seq < nxt:
             if nxt - seq > self.window:
                 self._emit_ready()
@@ -370,8 +380,11 @@ class Aligner:
             out.append((nxt, tu, uv, ty, yv))
             nxt += 1
         self._next = nxt
-        self.pairs += nxt - start
-        return nxt != start
+        if nxt != start:
+            self.pairs += nxt - start
+            self._fixed = True
+            return True
+        return False
 
     def pop(self, now: float, force: bool = False) -> list[Any]:
         """The events that are decided at monotonic time ``now`` (seconds), in ``seq`` order.
@@ -670,7 +683,7 @@ def wait_matching(publishers: Iterable[Any], timeout: float) -> bool:
 
 # ------------------------------------------------------------------ republish
 def republish(path: str, *, rate: float, connect: str | Sequence[str] | None,
-              plant: str | None = None, prefix: str = DEFAULT_PREFIX) -> int:
+              plant: str | None = None, prefix: str | None = DEFAULT_PREFIX) -> int:
     """Re-publish the u/y samples of a recording in real time, scaled by ``rate``.
 
     Samples keep their ``seq`` and value; they are paced by their recorded
@@ -678,7 +691,8 @@ def republish(path: str, *, rate: float, connect: str | Sequence[str] | None,
     times is paced at 1 ms per sample) and published with ``t`` set to the
     time of re-publication, so that a live service measures meaningful rates
     and latencies.  All plants of the recording are published unless
-    ``plant`` is given.  Returns 0 (the exit code of ``replay --rate``).
+    ``plant`` is given.  ``prefix=None`` uses the recording's prefix.  Returns
+    0 (the exit code of ``replay --rate``).
 
     Raises
     ------
@@ -694,6 +708,8 @@ def republish(path: str, *, rate: float, connect: str | Sequence[str] | None,
     if not (isinstance(rate, (int, float)) and rate > 0 and math.isfinite(rate)):
         raise ConfigError(f"--rate must be a positive number, got {rate!r}")
     rec = read_recording(path, plant=plant)
+    if prefix is None:
+        prefix = rec.prefix or DEFAULT_PREFIX
     names = [plant] if plant is not None else sorted(rec.plants)
     events: list[tuple[float, str, int, float, float]] = []
     for name in names:

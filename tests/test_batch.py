@@ -186,6 +186,23 @@ def test_one_stage_iv_beats_ls_clearly_at_n_1e5():
     assert np.median(oviv_idx) < np.median(ls_idx) / 10.0
 
 
+def test_iv_and_oviv_read_gamma_from_the_same_stage1():
+    """IV takes gamma_j = alpha_j0 (20); OVIV solves (37) over m = 0..na by least squares."""
+    d = generate(paper_system(), 5000, 0.025, seed=4)
+    iv = B.iv(d.u, d.y, 2, 2, 5)
+    ov = B.oviv(d.u, d.y, 2, 2, 5)
+    np.testing.assert_array_equal(iv.theta, ov.theta)
+    theta = ov.theta
+    a = theta[:2]
+    c = np.r_[1.0, a]
+    alpha = theta[5:].reshape(4, 3)  # rows j = 2..5, columns m = 0..2
+    g0 = theta[4] / (1.0 + a.sum())  # (38)
+    np.testing.assert_allclose(iv.model.gamma, np.r_[g0, 1.0, alpha[:, 0]], rtol=0, atol=1e-12)
+    lsq = np.array([np.linalg.lstsq(c[:, None], row, rcond=None)[0][0] for row in alpha])
+    np.testing.assert_allclose(ov.model.gamma, np.r_[g0, 1.0, lsq], rtol=0, atol=1e-12)
+    assert np.max(np.abs(iv.model.gamma - ov.model.gamma)) > 1e-4
+
+
 def test_equation_error_at_the_truth_is_the_noise():
     truth = paper_system()
     d = generate(truth, 3000, 0.05, seed=2)

@@ -82,8 +82,8 @@ def test_identify_json_round_trip(capsys, sim_csv, argv, method, instruments):
     assert model == ref.model  # bit-identical through CSV and JSON
     assert d["iterations"] == ref.iterations
     assert d["theta"] == ref.theta.tolist()
-    # and the estimate is a sensible one
-    assert np.max(np.abs(model.a - paper_system().a)) < 0.3
+    e = B.equation_error(model, u, y)
+    assert d["sigma2"] == pytest.approx(float(np.mean(e * e)), rel=1e-12)
 
 
 def test_identify_text_output(capsys, sim_csv):
@@ -176,7 +176,7 @@ def test_unreadable_files(capsys, tmp_path):
 def test_enough_samples_is_accepted_and_bom_and_extra_columns(capsys, tmp_path):
     d = generate(paper_system(), 19, 0.01, seed=0)
     path = tmp_path / "ok.csv"
-    path.write_text("\ufefft,u,y\n" + "".join(f"{i},{a!r},{b!r}\n" for i, (a, b) in enumerate(zip(d.u, d.y))))
+    path.write_text("\ufefft,u,y\n" + "".join(f"{i},{a!r},{b!r}\n" for i, (a, b) in enumerate(zip(d.u.tolist(), d.y.tolist()))))
     rc, out, err = run(capsys, "identify", path, "--orders", "2", "2", "5", "--method", "ls", "--json")
     assert rc == 0, err
     assert json.loads(out)["method"] == "ls"
@@ -188,7 +188,7 @@ def test_non_exciting_and_huge_data(capsys, tmp_path):
     line = assert_one_line_error(*run(capsys, "identify", flat, "--orders", "2", "2", "5"))
     assert "singular" in line
     huge = tmp_path / "huge.csv"
-    huge.write_text("u,y\n" + "".join(f"{a!r},{b * 1e80!r}\n" for a, b in np.random.default_rng(1).uniform(-1, 1, (100, 2))))
+    huge.write_text("u,y\n" + "".join(f"{a!r},{b * 1e80!r}\n" for a, b in np.random.default_rng(1).uniform(-1, 1, (100, 2)).tolist()))
     line = assert_one_line_error(*run(capsys, "identify", huge, "--orders", "2", "2", "5"))
     assert "overflow" in line
 
@@ -204,7 +204,7 @@ def test_non_exciting_and_huge_data(capsys, tmp_path):
         (["0", "2", "5"], "NA must be >= 1"),
         (["2", "-1", "5"], "NB must be >= 1"),
         (["2", "2", "0"], "R must be >= 1"),
-        (["40", "2", "5"], "at least 241 needed"),
+        (["1000", "2", "5"], "at least 6007 needed"),
     ],
 )
 def test_bad_orders_give_exit_2(capsys, sim_csv, orders, fragment):

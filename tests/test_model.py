@@ -264,8 +264,10 @@ def test_stabilize_makes_unstable_stable(a):
     new, changed = stabilize(a, rho=0.999)
     assert changed
     assert new.shape == np.shape(a)
-    assert is_stable(new, rho=0.999 + 1e-9)
     assert np.all(np.isfinite(new))
+    assert is_stable(new)
+    # all roots at radius <= rho, up to the conditioning of a double root (~sqrt(eps))
+    assert np.max(np.abs(np.roots(np.r_[1.0, new]))) <= 0.999 + 1e-6
 
 
 def test_stabilize_leaves_stable_alone_and_handles_nan():

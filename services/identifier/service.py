@@ -361,6 +361,7 @@ class IdentifierService:
         self._rec_opened = 0.0
         self._rec_checked = 0.0
         self._rec_files: list[str] = []
+        self._rec_error: str | None = None
         self._last_tick = 0.0
         self.final_estimates: dict[str, bytes] = {}
 
@@ -377,13 +378,23 @@ class IdentifierService:
         if cfg.record is not None:
             try:
                 os.makedirs(cfg.record, exist_ok=True)
+                self._open_recording(resume=None)
             except OSError as exc:
                 raise ConfigError(f"--record {cfg.record}: {exc.strerror or exc}") from None
-        self._session = open_session(zcfg)
+        try:
+            self._session = open_session(zcfg)
+        except OnlineWienerError:
+            rec_files = list(self._rec_files)
+            self._close_all()
+            for path in rec_files:  # nothing was recorded: do not leave empty files behind
+                try:
+                    os.remove(path)
+                except OSError:
+                    pass
+            self._rec_files = []
+            raise
         self._started = time.monotonic()
         try:
-            if cfg.record is not None:
-                self._open_recording(resume=None)
             for p in cfg.plants:
                 if not any(c in p for c in _WILDCARDS):
                     self._plant(p)  # declare its token and publisher now
@@ -486,10 +497,10 @@ class IdentifierService:
     # ----------------------------------------------------------------- worker
     def _work(self) -> None:
         q = self._queue
-        limit = 4096
+        limit = 512
         while True:
             stopping = self._stop_worker.is_set()
-            items = q.get_many(limit, timeout=0.0 if stopping else 0.05)
+            items = q.get_many(16 if stopping else limit, timeout=0.0 if stopping else 0.05)
             now = time.monotonic()
             try:
                 touched = self._ingest(items, now) if items else set()
@@ -503,7 +514,7 @@ class IdentifierService:
                 self._error(exc)
             if stopping and (not items or now >= self._drain_deadline):
                 break
-        self._shutdown_dropped = len(q)
+        self._shutdown_dropped += len(q)
         self._finish()
 
     def _error(self, exc: BaseException) -> None:
@@ -517,7 +528,11 @@ class IdentifierService:
         touched: set[str] = set()
         maxb, plants = self.cfg.max_payload, self._plants
         for plant, kind, data, _recv in items:
-            ps = plants.get(plant) or self._plant(plant)
+            try:
+                ps = plants.get(plant) or self._plant(plant)
+            except Exception as exc:  # e.g. the session is closing: counted, the other items go on
+                self._error(exc)
+                continue
             if ps is None:
                 continue
             touched.add(plant)
@@ -544,7 +559,10 @@ class IdentifierService:
             return
         every = self.cfg.every
         cs, ctu, cu, cty, cy = ps.chunk_seq, ps.chunk_tu, ps.chunk_u, ps.chunk_ty, ps.chunk_y
-        for ev in events:
+        for k, ev in enumerate(events):
+            if k & 255 == 255 and self._past_hard_deadline():
+                self._shutdown_dropped += sum(1 for e in events[k:] if type(e) is not Gap)
+                break
             if type(ev) is Gap:
                 self._feed(ps, publish=False)
                 ps.ident.restart_lags()
@@ -564,30 +582,70 @@ class IdentifierService:
     def _feed(self, ps: _Plant, publish: bool) -> None:
         """Feed the pending pairs to the identifier (recording them); publish an estimate if asked."""
         n = len(ps.chunk_seq)
-        if n:
-            rec = self._rec
-            if rec is not None:
-                now_ns = time.time_ns()
-                name, ws = ps.name, rec.write_sample
-                for s, tu, uv, ty, yv in zip(ps.chunk_seq, ps.chunk_tu, ps.chunk_u, ps.chunk_ty, ps.chunk_y):
-                    ws(name, "u", s, tu, uv, log_time=now_ns)
-                    ws(name, "y", s, ty, yv, log_time=now_ns)
-            ps.last_est = ps.ident.update_many(ps.chunk_u, ps.chunk_y)
-            ps.fed += n
-            ps.last_seq = ps.chunk_seq[-1]
-            ps.last_t = ps.chunk_ty[-1]
-            ps.lat_pending.extend(ps.chunk_ty)
-            ps.chunk_seq, ps.chunk_tu, ps.chunk_u, ps.chunk_ty, ps.chunk_y = [], [], [], [], []
-        if publish and n:
+        if not n:
+            return
+        step = 8192  # bounds the time of one call (shutdown deadline)
+        done = 0
+        for a in range(0, n, step):
+            if a and self._past_hard_deadline():
+                self._shutdown_dropped += n - a
+                break
+            b = min(n, a + step)
+            us, ys = (ps.chunk_u, ps.chunk_y) if n <= step else (ps.chunk_u[a:b], ps.chunk_y[a:b])
+            self._record_samples(ps, a, b)
+            try:
+                ps.last_est = ps.ident.update_many(us, ys)
+            except Exception as exc:  # the identifier keeps its state on errors; count and go on
+                self._error(exc)
+            done = b
+        ps.fed += done
+        ps.last_seq = ps.chunk_seq[done - 1]
+        ps.last_t = ps.chunk_ty[done - 1]
+        ps.lat_pending.extend(ps.chunk_ty[:done])
+        for lst in (ps.chunk_seq, ps.chunk_tu, ps.chunk_u, ps.chunk_ty, ps.chunk_y):
+            lst.clear()  # in place: _process holds references to these lists
+        if publish:
             self._publish(ps)
+
+    def _record_samples(self, ps: _Plant, a: int, b: int) -> None:
+        rec = self._rec
+        if rec is None:
+            return
+        try:
+            now_ns = time.time_ns()
+            name, ws = ps.name, rec.write_sample
+            for k in range(a, b):
+                ws(name, "u", ps.chunk_seq[k], ps.chunk_tu[k], ps.chunk_u[k], log_time=now_ns)
+                ws(name, "y", ps.chunk_seq[k], ps.chunk_ty[k], ps.chunk_y[k], log_time=now_ns)
+        except Exception as exc:
+            self._recording_failed(exc)
+
+    def _recording_failed(self, exc: BaseException) -> None:
+        """Close the recording after a write error; the identification goes on without it."""
+        self._error(exc)
+        rec, self._rec = self._rec, None
+        self._rec_error = f"{exc.__class__.__name__}: {exc}"[:200]
+        self.log(f"recording stopped after an error ({self._rec_error}); the service goes on without it")
+        if rec is not None:
+            try:
+                rec.close()
+            except Exception:
+                pass
+
+    def _past_hard_deadline(self) -> bool:
+        return self._stop_worker.is_set() and time.monotonic() > self._drain_deadline + 0.4
 
     def _publish(self, ps: _Plant) -> None:
         from online_wiener.mcap_io import encode, estimate_message
 
         est, seq, t = ps.last_est, ps.last_seq, ps.last_t
+        data = None
         if self._rec is not None:
-            data = self._rec.write_estimate(ps.name, est, seq, t, log_time=time.time_ns())
-        else:
+            try:
+                data = self._rec.write_estimate(ps.name, est, seq, t, log_time=time.time_ns())
+            except Exception as exc:
+                self._recording_failed(exc)
+        if data is None:
             data = encode(estimate_message(est, seq, t))
         ps.pub.put(data)
         done = time.time_ns()
@@ -761,6 +819,8 @@ class IdentifierService:
             "plants_over_limit": self._over_limit,
             "errors": self._errors,
             "recording": self._rec.path if self._rec is not None else None,
+            "recording_error": self._rec_error,
+            "shutdown_dropped": self._shutdown_dropped,
         })
 
 
@@ -805,6 +865,8 @@ def serve(config: ServiceConfig, *, stop: threading.Event | None = None,
         svc.stop()
         total = sum(p.fed for p in svc._plants.values())
         svc.log(f"stopped in {time.monotonic() - t0:.2f} s: {len(svc._plants)} plant(s), {total} samples"
+                + (f", {svc._shutdown_dropped} samples left unprocessed at the shutdown deadline"
+                   if svc._shutdown_dropped else "")
                 + (f", recordings: {', '.join(svc.recordings)}" if svc.recordings else ""))
     finally:
         for sig, h in old.items():

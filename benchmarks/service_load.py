@@ -1,0 +1,265 @@
+"""Load benchmark of the Zenoh identifier service (``online-wiener serve``).
+
+Phases (each ``--seconds`` long, default 30): single-sample messages at 1, 5
+and 10 kHz, and batch messages (``--batch`` samples each, default 100) at
+100 000 samples/s.  Topology: a Zenoh router (subprocess), the service
+(subprocess, client of the router, a fresh process per phase) and this
+process (client) publishing u/y with congestion control BLOCK and
+subscribing to the estimates.  All on loopback, multicast scouting off.
+
+Measured per phase:
+
+* **lost**: samples published minus samples the service aligned and fed to
+  the identifier (``pairs`` in its status) once its backlog has drained (at
+  most ``--drain`` seconds); ``queue_drops`` is the part refused by its full
+  queue, counted by the service;
+* **latency**: from the publication of ``y_i`` (this process's clock, just
+  before ``put``) to the reception here of the estimate that includes sample
+  ``i``.  The service publishes an estimate every K samples: K = 1 for the
+  single-sample phases (every sample's latency is measured), K = batch for
+  the batch phase (an estimate per batch; the latency is that of the batch's
+  last sample, published with the batch).  Estimates that arrive after the
+  phase (backlog drain) are included, so a service that falls behind shows
+  its queueing delay;
+* **CPU** of the service process (utime + stime from ``/proc/<pid>/stat``)
+  during the phase, in % of one core.
+
+Run: ``.venv/bin/python benchmarks/service_load.py [--seconds 30]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import zenoh  # noqa: E402
+
+from online_wiener.mcap_io import sample_payload  # noqa: E402
+from online_wiener.systems import generate, paper_system  # noqa: E402
+from online_wiener.transport import (  # noqa: E402
+    batch_payload,
+    close_session,
+    free_port,
+    loopback_endpoint,
+    open_session,
+    wait_matching,
+    zenoh_config,
+)
+
+ROUTER = """
+import signal, sys, threading
+from online_wiener.transport import open_router
+r = open_router(sys.argv[1])
+print("up", flush=True)
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *a: stop.set())
+stop.wait()
+r.close()
+"""
+
+CLK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        parts = f.read().rsplit(")", 1)[1].split()
+    return (int(parts[11]) + int(parts[12])) / CLK  # utime, stime
+
+
+def start_router(ep: str) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-c", ROUTER, ep], stdout=subprocess.PIPE, text=True)
+    if p.stdout.readline().strip() != "up":
+        raise RuntimeError("router did not start")
+    return p
+
+
+def stop_proc(p: subprocess.Popen, timeout: float = 10.0) -> int | None:
+    if p.poll() is None:
+        p.terminate()
+        try:
+            return p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=timeout)
+    return p.returncode
+
+
+def status(session, plant: str) -> dict | None:
+    for rep in session.get(f"wiener/{plant}/status", timeout=3.0):
+        if rep.ok is not None:
+            return json.loads(rep.ok.payload.to_bytes())
+    return None
+
+
+def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds: float, data, queue: int,
+              drain: float) -> dict:
+    plant = f"bench-{label}"
+    log = open(os.path.join(os.environ.get("TMPDIR", "/tmp"), f"service_load_{label}.log"), "wb")
+    svc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", "--connect", ep, "--plant", plant,
+                            "--every", str(every), "--queue", str(queue)], stdout=log, stderr=subprocess.STDOUT)
+    sess = open_session(zenoh_config(connect=[ep]))
+    ents = []
+    recv: list[tuple[int, int]] = []
+
+    def on_est(sample):
+        recv.append((time.time_ns(), sample.payload.to_bytes()))
+
+    try:
+        ents.append(sess.declare_subscriber(f"wiener/{plant}/estimate", on_est))
+        block = zenoh.CongestionControl.BLOCK
+        pu = sess.declare_publisher(f"wiener/{plant}/u", congestion_control=block)
+        py = sess.declare_publisher(f"wiener/{plant}/y", congestion_control=block)
+        ents += [pu, py]
+        if not wait_matching([pu, py], 30.0):
+            raise RuntimeError("the service did not subscribe within 30 s")
+        deadline = time.monotonic() + 30.0
+        while status(sess, plant) is None:  # the service is up once it answers its status
+            if time.monotonic() > deadline:
+                raise RuntimeError("the service did not answer its status within 30 s")
+        n_total = int(round(rate * seconds))
+        pub_ns = np.zeros(n_total, dtype=np.int64)
+        u, y = data.u.tolist(), data.y.tolist()
+        nd = len(u)
+        period = 1.0 / rate
+        dt_ns = int(round(1e9 / rate))
+        cpu0 = cpu_seconds(svc.pid)
+        t0 = time.monotonic()
+        t0_ns = time.time_ns()
+        i = 0
+        behind = 0.0
+        while i < n_total:
+            j = min(i + batch, n_total)
+            due = t0 + (j - 1) * period
+            while True:
+                ahead = due - time.monotonic()
+                if ahead <= 2e-4:
+                    break
+                time.sleep(ahead if ahead < 0.02 else 0.01)
+            behind = max(behind, time.monotonic() - due)
+            t = t0_ns + i * dt_ns
+            if batch == 1:
+                k = i % nd
+                pu.put(sample_payload(i, t, u[k]))
+                pub_ns[i] = time.time_ns()
+                py.put(sample_payload(i, t, y[k]))
+            else:
+                ks = [(s % nd) for s in range(i, j)]
+                pu.put(batch_payload(i, t, dt_ns, [u[k] for k in ks]))
+                pub_ns[i:j] = time.time_ns()
+                py.put(batch_payload(i, t, dt_ns, [y[k] for k in ks]))
+            i = j
+        wall = time.monotonic() - t0
+        cpu = cpu_seconds(svc.pid) - cpu0
+        st_end = status(sess, plant) or {}
+        # drain: wait until every published pair is processed, or no progress for 5 s, or --drain
+        end = time.monotonic() + drain
+        last, last_change = -1, time.monotonic()
+        st = st_end
+        while time.monotonic() < end:
+            st = status(sess, plant) or st
+            done = st.get("pairs", 0) + st.get("queue_drops", 0) // 2
+            if st.get("pairs", 0) >= n_total and st.get("pending", 0) == 0:
+                break
+            if done != last:
+                last, last_change = done, time.monotonic()
+            elif time.monotonic() - last_change > 5.0:
+                break
+            time.sleep(0.2)
+        last_seq = st.get("seq")
+        deadline = time.monotonic() + 3.0  # the last estimate in flight
+        while last_seq is not None and time.monotonic() < deadline:
+            if recv and json.loads(recv[-1][1])["seq"] >= last_seq:
+                break
+            time.sleep(0.02)
+        got = list(recv)
+    finally:
+        close_session(sess, ents)
+        stop_proc(svc)
+        log.close()
+    lat = []
+    for rns, payload in got:
+        s = json.loads(payload)["seq"]
+        if 0 <= s < n_total and pub_ns[s]:
+            lat.append(rns - pub_ns[s])
+    lat = np.array(lat, dtype=float) / 1e6
+    return {
+        "phase": label, "rate": rate, "batch": batch, "every": every, "published": n_total,
+        "achieved_rate": n_total / wall, "behind_ms": behind * 1e3,
+        "processed_in_phase": st_end.get("pairs", 0), "processed": st.get("pairs", 0),
+        "lost": n_total - st.get("pairs", 0), "queue_drops_msgs": st.get("queue_drops", 0),
+        "rejected": st.get("rejected", 0), "estimates": len(got),
+        "queue_left": (st.get("queue") or {}).get("size", 0),
+        "lat_p50": float(np.percentile(lat, 50)) if lat.size else float("nan"),
+        "lat_p99": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        "lat_max": float(lat.max()) if lat.size else float("nan"),
+        "cpu_pct": 100.0 * cpu / wall, "service_rate": st_end.get("rate_hz", 0.0),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=30.0, help="seconds per phase (default 30)")
+    ap.add_argument("--batch", type=int, default=100, help="samples per batch message (default 100)")
+    ap.add_argument("--queue", type=int, default=65536, help="service queue capacity in messages")
+    ap.add_argument("--drain", type=float, default=60.0, help="max seconds to wait for the backlog (default 60)")
+    ap.add_argument("--phases", default="1k,5k,10k,batch", help="comma list of 1k,5k,10k,batch")
+    ap.add_argument("--every", type=int, default=1,
+                    help="K of the single-sample phases (default 1: every sample's latency is measured)")
+    ns = ap.parse_args(argv)
+    k1 = ns.every
+    phases = {"1k": (1000.0, 1, k1), "5k": (5000.0, 1, k1), "10k": (10000.0, 1, k1),
+              "batch": (100000.0, ns.batch, ns.batch)}
+    todo = [p.strip() for p in ns.phases.split(",") if p.strip()]
+    for p in todo:
+        if p not in phases:
+            ap.error(f"unknown phase {p!r}")
+    data = generate(paper_system(), 200_000, 0.025, seed=0)  # cycled for longer phases
+    ep = loopback_endpoint(free_port())
+    router = start_router(ep)
+    rows = []
+    try:
+        for p in todo:
+            rate, batch, every = phases[p]
+            print(f"phase {p}: {rate:.0f} samples/s, {batch} sample(s)/message, estimate every {every}, "
+                  f"{ns.seconds:g} s ...", flush=True)
+            rows.append(run_phase(ep, p, rate, batch, every, ns.seconds, data, ns.queue, ns.drain))
+    finally:
+        stop_proc(router)
+    print()
+    print(f"service load, {ns.seconds:g} s per phase, router + service + publisher on one host "
+          f"({os.cpu_count()} cores), loopback")
+    hdr = (f"{'phase':<6} {'rate/s':>8} {'batch':>5} {'K':>4} {'published':>10} {'processed':>10} {'lost':>8} "
+           f"{'qdrops':>7} {'qleft':>6} {'estimates':>9} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9} {'cpu %':>6} "
+           f"{'svc/s':>8}")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        print(f"{r['phase']:<6} {r['achieved_rate']:8.0f} {r['batch']:5d} {r['every']:4d} {r['published']:10d} "
+              f"{r['processed']:10d} {r['lost']:8d} {r['queue_drops_msgs']:7d} {r['queue_left']:6d} {r['estimates']:9d} "
+              f"{r['lat_p50']:9.2f} {r['lat_p99']:9.2f} {r['lat_max']:9.1f} {r['cpu_pct']:6.0f} "
+              f"{r['service_rate']:8.0f}")
+    print()
+    print("lost = published - processed after the drain; qdrops = messages refused by the service's full queue;")
+    print("qleft = messages still queued in the service when the drain wait ended (--drain)")
+    print("latency = y publication -> reception of the estimate including that sample (K=1: every sample; "
+          "batch: last sample of each batch)")
+    print("svc/s = samples/s the service fed to the identifier (status rate_hz, last 5 s of the phase)")
+    ok10 = [r for r in rows if r["phase"] == "10k"]
+    if ok10:
+        r = ok10[0]
+        print(f"target 10 kHz: lost {r['lost']} (target 0), p99 {r['lat_p99']:.2f} ms (target <= 5 ms): "
+              f"{'met' if r['lost'] == 0 and r['lat_p99'] <= 5.0 else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""Make the committed recordings with the tool itself (see recordings/README.md).
+
+    .venv/bin/python recordings/make_recordings.py [--check]
+
+``paper_sigma0025.mcap``
+    the paper system (49)-(51), sigma 0.025, 20 000 samples, seed 0, with the
+    online estimates (default options) after every 20th sample.
+``parameter_change.mcap``
+    the paper system whose ``a_1, a_2`` change at sample 10 000 from
+    ``(-1.6253, 0.6592)`` to ``(-1.5, 0.5339)`` (same static gain ``B(1)/A(1)``,
+    poles 0.919 and 0.581 instead of 0.847 and 0.778), b and g unchanged, sigma 0.025,
+    20 000 samples, seed 1; estimates with forgetting factor lambda = 0.999 after
+    every 20th sample.  The linear block keeps its state across the change.
+
+With ``--check`` the files are written to a temporary directory and compared
+byte for byte with the committed ones (the files depend only on their inputs:
+``log_time`` is the sample time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import filecmp
+import os
+import sys
+import tempfile
+
+import numpy as np
+
+from online_wiener.mcap_io import write_simulation
+from online_wiener.model import WienerModel
+from online_wiener.systems import Dataset, generate, paper_system
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+N = 20_000
+SIGMA = 0.025
+EVERY = 20
+CHANGE_AT = N // 2
+A_AFTER = (-1.5, 0.5339)
+
+
+def changed_system() -> WienerModel:
+    """The paper system with ``a = A_AFTER``."""
+    p = paper_system()
+    return WienerModel(a=A_AFTER, b=p.b, gamma=p.gamma)
+
+
+def parameter_change_dataset(seed: int = 1) -> Dataset:
+    """``A_i(q) v_i = B(q) u_i + eps_i`` with ``A_i`` switching at ``CHANGE_AT``; ``y_i = f(v_i)``.
+
+    The input and the noise are drawn as in :func:`~online_wiener.systems.generate`
+    (u first, then eps, from one seeded generator); the recursion runs through
+    the change with its state (eq. (1) with (25), time-varying ``A``).
+    """
+    m1, m2 = paper_system(), changed_system()
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-1.0, 1.0, N)
+    eps = rng.standard_normal(N) * SIGMA
+    v = np.zeros(N)
+    b = m1.b
+    for i in range(N):
+        a = m1.a if i < CHANGE_AT else m2.a
+        acc = eps[i]
+        for k, bk in enumerate(b, start=1):
+            if i - k >= 0:
+                acc += bk * u[i - k]
+        for k, ak in enumerate(a, start=1):
+            if i - k >= 0:
+                acc -= ak * v[i - k]
+        v[i] = acc
+    y = np.asarray(m2.f(v))  # f is the same for both (g unchanged)
+    return Dataset(u=u, y=y, v=v, eps=eps, sigma=SIGMA, model=m2)
+
+
+def make(outdir: str) -> list[str]:
+    """Write both recordings into ``outdir``; return their paths."""
+    os.makedirs(outdir, exist_ok=True)
+    paper = os.path.join(outdir, "paper_sigma0025.mcap")
+    write_simulation(paper, generate(paper_system(), N, SIGMA, seed=0), with_estimates=True, seed=0,
+                     system="paper", every=EVERY)
+    change = os.path.join(outdir, "parameter_change.mcap")
+    write_simulation(change, parameter_change_dataset(seed=1), with_estimates=True, seed=1,
+                     system="paper-parameter-change", every=EVERY, options={"forgetting": 0.999},
+                     truth=[(0, paper_system()), (CHANGE_AT, changed_system())],
+                     extra_metadata={"change_at": CHANGE_AT,
+                                     "generator": "recordings/make_recordings.py"})
+    return [paper, change]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="regenerate in a temporary directory and compare")
+    ns = ap.parse_args(argv)
+    if ns.check:
+        with tempfile.TemporaryDirectory() as tmp:
+            ok = True
+            for path in make(tmp):
+                name = os.path.basename(path)
+                same = filecmp.cmp(path, os.path.join(HERE, name), shallow=False)
+                print(f"{name}: {'identical' if same else 'DIFFERENT'}")
+                ok &= same
+            return 0 if ok else 1
+    for path in make(HERE):
+        print(f"wrote {path} ({os.path.getsize(path) / 1e6:.2f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
