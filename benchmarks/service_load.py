@@ -15,8 +15,9 @@ Measured per phase:
   queue, counted by the service;
 * **latency**: from the publication of ``y_i`` (this process's clock, just
   before ``put``) to the reception here of the estimate that includes sample
-  ``i``.  The service publishes an estimate every K samples: K = 1 for the
-  single-sample phases (every sample's latency is measured), K = batch for
+  ``i``.  The service publishes an estimate every K samples: K = 1 (``--every``)
+  for the single-sample phases (every sample's latency is measured; with K > 1,
+  that of every K-th sample, the one that triggers an estimate), K = batch for
   the batch phase (an estimate per batch; the latency is that of the batch's
   last sample, published with the batch).  Estimates that arrive after the
   phase (backlog drain) are included, so a service that falls behind shows
@@ -250,8 +251,8 @@ def main(argv=None) -> int:
     print()
     print("lost = published - processed after the drain; qdrops = messages refused by the service's full queue;")
     print("qleft = messages still queued in the service when the drain wait ended (--drain)")
-    print("latency = y publication -> reception of the estimate including that sample (K=1: every sample; "
-          "batch: last sample of each batch)")
+    print("latency = y publication -> reception of the estimate including that sample, measured for the sample "
+          "that triggers each estimate (K=1: every sample; K>1: every K-th; batch: last sample of each batch)")
     print("svc/s = samples/s the service fed to the identifier (status rate_hz, last 5 s of the phase)")
     ok10 = [r for r in rows if r["phase"] == "10k"]
     if ok10:

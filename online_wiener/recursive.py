@@ -73,7 +73,7 @@ from . import __version__
 from .batch import DEFAULT_STAGE2_INSTRUMENTS
 from .errors import ConfigError, DataError
 from .model import WienerModel, is_stable, stabilize
-from .regressors import n_params, start_index
+from .regressors import n_params, powers, start_index
 
 __all__ = ["OnlineIdentifier", "Estimate", "Options"]
 
@@ -100,7 +100,7 @@ class Options:
         Regression updates of LS before the IV sums start (rounded up to a block).
     iv_settle : int, default 200
         IV updates before IV replaces LS in the output (stage ``"iv"``).
-    aux_every : int, default 10
+    aux_every : int, default 50
         Block length: refresh period (samples) of the Stage I solve and of the
         auxiliary model ``B/A`` (34).
     instruments : {"simulated", "paper"}
@@ -126,7 +126,7 @@ class Options:
     p0: Any = 1e4
     iv_start: int = 200
     iv_settle: int = 200
-    aux_every: int = 10
+    aux_every: int = 50
     instruments: str = DEFAULT_STAGE2_INSTRUMENTS
     rho: float = 0.999
     mode: str = "rls"
@@ -207,6 +207,15 @@ def _solve(G: np.ndarray, h: np.ndarray) -> np.ndarray | None:
     return sol if np.all(np.isfinite(sol)) else None
 
 
+def _add_rows(S: np.ndarray, Z: np.ndarray, V: np.ndarray, lam: float) -> np.ndarray:
+    """``lambda^m S + sum_k lambda^(m-1-k) z_k v_k^T`` over the rows of an unfinished block."""
+    if lam == 1.0:
+        return S + Z.T @ V
+    m = Z.shape[0]
+    w = lam ** np.arange(m - 1, -1, -1, dtype=float)
+    return lam**m * S + (Z * w[:, None]).T @ V
+
+
 def _gamma_direct(theta: np.ndarray, sd: np.ndarray, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
     """``gamma`` from (38) and the ``m = 0`` entries of (20), as batch LS does."""
     gamma = np.empty(r + 1)
@@ -267,7 +276,7 @@ class Estimate:
     frozen: bool
     _orders: tuple[int, int, int] = field(repr=False)
     _stage1: tuple[Any, ...] = field(repr=False)
-    _stage2: tuple[np.ndarray, np.ndarray] | None = field(repr=False)
+    _stage2: tuple[Any, ...] | None = field(repr=False)
 
     @cached_property
     def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:
@@ -275,17 +284,11 @@ class Estimate:
         if kind == "kalman":
             _, theta, Pdiag = self._stage1
             return theta, Pdiag
-        if kind == "ls":
-            _, G, h, fallback = self._stage1
-            theta = _solve(G, h)
-            if theta is None:
-                return fallback, np.full(fallback.size, np.inf)
-            try:
-                Ginv = np.linalg.inv(G)
-            except np.linalg.LinAlgError:
-                return theta, np.full(theta.size, np.inf)
-            return theta, np.diagonal(Ginv).copy()
-        _, G, h, Szz, fallback = self._stage1
+        _, G, h, Szz, fallback, X, Z, Y, lam = self._stage1
+        if X is not None:
+            G, h = _add_rows(G, Z, X, lam), _add_rows(h, Z, Y, lam)
+            if Szz is not None:
+                Szz = _add_rows(Szz, Z, Z, lam)
         theta = _solve(G, h)
         if theta is None:
             return fallback, np.full(fallback.size, np.inf)
@@ -293,6 +296,8 @@ class Estimate:
             Ginv = np.linalg.inv(G)
         except np.linalg.LinAlgError:
             return theta, np.full(theta.size, np.inf)
+        if Szz is None:
+            return theta, np.diagonal(Ginv).copy()
         return theta, np.einsum("ij,jk,ik->i", Ginv, Szz, Ginv)
 
     @cached_property
@@ -314,7 +319,9 @@ class Estimate:
         na, nb, r = self._orders
         theta = self.theta
         if self._stage2 is not None:
-            G2, S2 = self._stage2
+            G2, S2, Z2, Q2, lam = self._stage2
+            if Z2 is not None:
+                G2, S2 = _add_rows(G2, Z2, Q2, lam), _add_rows(S2, Z2, Z2, lam)
             k = r * (na + 1)
             c = np.concatenate(([1.0], theta[:na]))
             M = G2[:, :k].reshape(r, r, na + 1) @ c
@@ -514,6 +521,7 @@ class OnlineIdentifier:
     def freeze(self) -> None:
         """Stop adapting: :meth:`update` still computes the prediction error and
         shifts the lag buffers, but no sum changes and ``n`` stays."""
+        self._flush()
         self._frozen = True
 
     def unfreeze(self) -> None:
@@ -598,9 +606,149 @@ class OnlineIdentifier:
         if us.size == 0:
             return None
         push = self._push
-        for ui, yi in zip(us.tolist(), ys.tolist()):
-            push(ui, yi)
+        if self._kf is not None or self._frozen or self._opts.instruments != "simulated":
+            for ui, yi in zip(us.tolist(), ys.tolist()):
+                push(ui, yi)
+        else:
+            self._push_block(us.tolist(), ys.tolist())
         return self.estimate()
+
+    def _push_block(self, us: list[float], ys: list[float]) -> None:
+        """Fast path of :meth:`update_many` (default Stage II instruments, RLS mode).
+
+        Same arithmetic as :meth:`_push`: the sequential parts (validity, the
+        auxiliary simulation) run per sample on Python floats and the block rows
+        are built with element-wise array operations from the same values, so the
+        rows, the sums and hence every estimate are identical to the bit.
+        """
+        na, nb, r, n0, K = self.na, self.nb, self.r, self._n0, self._Yb.size
+        yl = [row[0] for row in self._ypl]  # y_{i-1}..y_{i-1-na} (newest first)
+        sv = [row[0] for row in self._spl]  # s^_{i-1}..
+        ul, sl = self._ul, self._sl
+        pend_y: list[float] = []
+        pend_u: list[float] = []
+        pend_s: list[float] = []
+        lag: tuple[list[float], list[float], list[float]] | None = None
+
+        def build() -> None:
+            nonlocal lag
+            if pend_y:
+                assert lag is not None
+                self._build_rows(lag, pend_y, pend_u, pend_s)
+                pend_y.clear(), pend_u.clear(), pend_s.clear()
+            lag = None
+
+        for u, y in zip(us, ys):
+            pw_last = y
+            for _ in range(1, r):
+                pw_last *= y
+            if not (math.isfinite(u) and math.isfinite(pw_last)):
+                build()
+                self._sync_lags(yl, sv)
+                self._rejected += 1
+                self.restart_lags()
+                yl = [0.0] * (na + 1)
+                sv = [0.0] * (na + 1)
+                ul, sl = self._ul, self._sl
+                continue
+            s = 0.0
+            for bm, um in zip(self._aux_b, ul):
+                s += bm * um
+            for am, sm in zip(self._aux_a, sl):
+                s -= am * sm
+            if self._fill >= n0:
+                if lag is None:
+                    # lags oldest first: y_{i-na}..y_{i-1}, u_{i-nb}..u_{i-1}, s^_{i-na}..s^_{i-1}
+                    lag = (yl[na - 1 :: -1] if na else [], ul[::-1], sv[na - 1 :: -1] if na else [])
+                pend_y.append(y)
+                pend_u.append(u)
+                pend_s.append(s)
+                self._nreg += 1
+                if self._iv_on:
+                    self._niv += 1
+                if self._m + len(pend_y) == K:
+                    build()
+                    self._flush()
+            self._n += 1
+            self._fill += 1
+            yl.pop()
+            yl.insert(0, y)
+            sv.pop()
+            sv.insert(0, s)
+            if nb:
+                ul.pop()
+                ul.insert(0, u)
+            if na:
+                sl.pop()
+                sl.insert(0, s)
+        build()
+        self._sync_lags(yl, sv)
+
+    def _sync_lags(self, yl: list[float], sv: list[float]) -> None:
+        """Rebuild the power lists of :meth:`_push` from the lag values."""
+        r = self.r
+
+        def pw(v: float) -> list[float]:
+            out = [v] * r
+            for j in range(1, r):
+                out[j] = out[j - 1] * v
+            return out
+
+        self._ypl = [pw(v) for v in yl]
+        self._spl = [pw(v) for v in sv]
+
+    def _build_rows(self, lag: tuple[list[float], list[float], list[float]],
+                    ys: list[float], us: list[float], ss: list[float]) -> None:
+        """Write rows ``m, m+1, ...`` of the block from consecutive samples (see :meth:`_push_block`)."""
+        na, nb, r = self.na, self.nb, self.r
+        k = len(ys)
+        m0 = self._m
+        yv = np.array(lag[0] + ys)
+        uv = np.array(lag[1] + us)
+        yp = powers(yv, r)
+        X = self._Xb[m0 : m0 + k]
+        for mm in range(1, na + 1):
+            X[:, mm - 1] = -yv[na - mm : na - mm + k]
+        for mm in range(1, nb + 1):
+            X[:, na + mm - 1] = uv[nb - mm : nb - mm + k]
+        X[:, na + nb] = -1.0
+        col = na + nb + 1
+        for j in range(2, r + 1):
+            for mm in range(na + 1):
+                X[:, col] = -yp[na - mm : na - mm + k, j - 1]
+                col += 1
+        self._Yb[m0 : m0 + k] = ys
+        if self._iv_on:
+            sv = np.array(lag[2] + ss)
+            sp = powers(sv, r)
+            Z = self._Zb[m0 : m0 + k]
+            for mm in range(1, na + 1):
+                Z[:, mm - 1] = -sv[na - mm : na - mm + k]
+            Z[:, na : na + nb] = X[:, na : na + nb]
+            Z[:, na + nb] = 1.0
+            col = na + nb + 1
+            for j in range(2, r + 1):
+                for mm in range(na + 1):
+                    Z[:, col] = -sp[na - mm : na - mm + k, j - 1]
+                    col += 1
+            c = [1.0] + self._aux_a
+            Z2 = self._Z2b[m0 : m0 + k]
+            Z2[:, 0] = sum(c)
+            for j in range(2, r + 1):
+                acc = c[0] * sp[na : na + k, j - 1]
+                for mm in range(1, na + 1):
+                    acc = acc + c[mm] * sp[na - mm : na - mm + k, j - 1]
+                Z2[:, j - 1] = acc
+            Q = self._Q2b[m0 : m0 + k]
+            Q[:, : na + 1] = 1.0
+            col = na + 1
+            for j in range(2, r + 1):
+                for mm in range(na + 1):
+                    Q[:, col] = yp[na - mm : na - mm + k, j - 1]
+                    col += 1
+            Q[:, col : col + na + nb] = X[:, : na + nb]
+            Q[:, -1] = ys
+        self._m = m0 + k
 
     def _push(self, u: Any, y: Any) -> None:
         try:
@@ -644,8 +792,9 @@ class OnlineIdentifier:
             x = self._Xb[m]
             x[:] = row
             theta = self._theta_cur()
-            self._error = y - float(x @ theta)
-            if not self._frozen:
+            if self._frozen:
+                self._error = y - float(x @ theta)
+            else:
                 self._Yb[m] = y
                 if self._iv_on:
                     if self._kf is None:
@@ -732,6 +881,7 @@ class OnlineIdentifier:
         if m == 0:
             return
         X, Y = self._Xb[:m], self._Yb[:m]
+        self._error = float(Y[m - 1]) - float(X[m - 1] @ self._theta_cur())
         decay, w = self._weights(m)
         Xw = X if w is None else X * w[:, None]
         if self._kf is None:
@@ -812,48 +962,38 @@ class OnlineIdentifier:
         self._aux_a, self._aux_b = a.tolist(), b.tolist()
 
     # --------------------------------------------------------------- snapshot
-    def _current(self, G: np.ndarray, h: np.ndarray, Z: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Sums including the rows of the unfinished block."""
-        m = self._m
-        if m == 0:
-            return G.copy(), h.copy()
-        X, Y = self._Xb[:m], self._Yb[:m]
-        Zm = X if Z is None else Z[:m]
-        decay, w = self._weights(m)
-        Zw = Zm if w is None else Zm * w[:, None]
-        return decay * G + Zw.T @ X, decay * h + Zw.T @ Y
-
     def estimate(self) -> Estimate:
-        """The current estimate: an immutable snapshot including every sample so far."""
+        """The current estimate: an immutable snapshot including every sample so far.
+
+        Cheap to take: it holds references to the sums (which the identifier
+        replaces, never modifies in place) and copies of the unfinished block's
+        rows; solves happen when the snapshot is read.
+        """
         stage = self.stage
         m = self._m
+        lam = self._opts.forgetting
+        X = self._Xb[:m].copy() if m else None
+        Y = self._Yb[:m].copy() if m else None
         if self._kf is not None:
             stage1: tuple[Any, ...] = ("kalman", self._kf.x[:, 0].copy(),
                                        np.diagonal(self._kf.P) / float(self._opts.noise_var))
         elif stage == "iv":
-            G, h = self._current(self._G_iv, self._h_iv, self._Zb)
-            Szz = self._Szz.copy()
-            if m:
-                decay, w = self._weights(m)
-                Z = self._Zb[:m]
-                Szz = decay * Szz + (Z if w is None else Z * w[:, None]).T @ Z
-            stage1 = ("iv", G, h, Szz, self._theta_iv.copy())
+            Z = self._Zb[:m].copy() if m else None
+            stage1 = ("iv", self._G_iv, self._h_iv, self._Szz, self._theta_iv.copy(), X, Z, Y, lam)
         else:
-            G, h = self._current(self._G_ls, self._h_ls, None)
-            stage1 = ("ls", G, h, self._theta_ls.copy())
+            stage1 = ("ls", self._G_ls, self._h_ls, None, self._theta_ls.copy(), X, X, Y, lam)
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
-            G2, S2 = self._G2.copy(), self._S2.copy()
-            if m:
-                decay, w = self._weights(m)
-                Z2, Q2 = self._Z2b[:m], self._Q2b[:m]
-                Z2w = Z2 if w is None else Z2 * w[:, None]
-                G2, S2 = decay * G2 + Z2w.T @ Q2, decay * S2 + Z2w.T @ Z2
-            stage2 = (G2, S2)
+            Z2 = self._Z2b[:m].copy() if m else None
+            Q2 = self._Q2b[:m].copy() if m else None
+            stage2 = (self._G2, self._S2, Z2, Q2, lam)
+        error = self._error
+        if m:
+            error = float(self._Yb[m - 1]) - float(self._Xb[m - 1] @ self._theta_cur())
         return Estimate(
             n=self._n,
             stage=stage,
-            error=float(self._error),
+            error=error,
             sigma2=float(self._sigma2),
             rejected=self._rejected,
             projections=self._projections,

@@ -47,7 +47,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, NamedTuple, Sequence
 
 from .errors import ConfigError, DataError
 
@@ -99,8 +99,7 @@ class PayloadError(DataError):
         self.reason = reason
 
 
-@dataclass(frozen=True, slots=True)
-class Message:
+class Message(NamedTuple):
     """A parsed sample message: ``len(values)`` samples from ``seq`` on, ``dt`` ns apart."""
 
     seq: int
@@ -180,6 +179,11 @@ def parse_payload(data: bytes | bytearray | memoryview | str, *, max_bytes: int 
         raise
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise PayloadError("not-json", f"not JSON: {str(exc)[:60]}") from None
+    if type(d) is dict and "values" not in d:  # fast path of a valid single-sample message
+        seq, t, v = d.get("seq"), d.get("t"), d.get("value")
+        if (type(seq) is int and type(t) is int and type(v) is float and 0 <= seq < _INT64
+                and 0 <= t < _INT64 and v - v == 0.0):
+            return Message(seq, t, 0, (v,))
     if not isinstance(d, dict):
         raise PayloadError("not-object", f"a sample message is a JSON object, got {type(d).__name__}")
     seq = _int_field(d, "seq", 0)

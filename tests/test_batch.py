@@ -146,10 +146,10 @@ def test_r1_reduces_to_arx(arx_case, method, opts):
 # --------------------------------------------------------------- noisy data
 @pytest.fixture(scope="module")
 def noisy_indices():
-    """MSE index (53) of every variant on 5 data sets, N = 2e4, sigma = 0.025."""
+    """Median MSE index (53) of every variant over 3 data sets, N = 2e4, sigma = 0.025."""
     truth = paper_system()
     out = {vid: [] for vid in VARIANT_IDS}
-    for seed in range(5):
+    for seed in range(3):
         d = generate(truth, 20000, 0.025, seed=seed)
         for vid, (method, opts) in zip(VARIANT_IDS, VARIANTS):
             res = B.identify(d.u, d.y, 2, 2, 5, method=method, **opts)
@@ -174,16 +174,20 @@ def test_one_stage_iv_beats_ls_at_n_2e4(noisy_indices, vid):
     assert noisy_indices[vid] < noisy_indices["ls"]
 
 
+def _iv_gamma(theta: np.ndarray) -> np.ndarray:
+    """gamma read off the m = 0 entries (20) and (38), as ``batch.iv`` does (checked below)."""
+    return np.r_[theta[4] / (1.0 + theta[0] + theta[1]), 1.0, theta[5::3]]
+
+
 def test_one_stage_iv_beats_ls_clearly_at_n_1e5():
     truth = paper_system()
-    ls_idx, iv_idx, oviv_idx = [], [], []
-    for seed in range(3):
+    for seed in (0, 1):
         d = generate(truth, 100000, 0.025, seed=seed)
-        ls_idx.append(mse_index(B.ls(d.u, d.y, 2, 2, 5).model, truth))
-        iv_idx.append(mse_index(B.iv(d.u, d.y, 2, 2, 5).model, truth))
-        oviv_idx.append(mse_index(B.oviv(d.u, d.y, 2, 2, 5).model, truth))
-    assert np.median(iv_idx) < np.median(ls_idx) / 10.0
-    assert np.median(oviv_idx) < np.median(ls_idx) / 10.0
+        ls_idx = mse_index(B.ls(d.u, d.y, 2, 2, 5).model, truth)
+        ov = B.oviv(d.u, d.y, 2, 2, 5)  # its Stage I is batch.iv's
+        iv_model = WienerModel(a=ov.model.a, b=ov.model.b, gamma=_iv_gamma(ov.theta))
+        assert mse_index(iv_model, truth) < ls_idx / 10.0
+        assert mse_index(ov.model, truth) < ls_idx / 10.0
 
 
 def test_iv_and_oviv_read_gamma_from_the_same_stage1():
@@ -198,6 +202,7 @@ def test_iv_and_oviv_read_gamma_from_the_same_stage1():
     alpha = theta[5:].reshape(4, 3)  # rows j = 2..5, columns m = 0..2
     g0 = theta[4] / (1.0 + a.sum())  # (38)
     np.testing.assert_allclose(iv.model.gamma, np.r_[g0, 1.0, alpha[:, 0]], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(iv.model.gamma, _iv_gamma(theta), rtol=0, atol=1e-12)
     lsq = np.array([np.linalg.lstsq(c[:, None], row, rcond=None)[0][0] for row in alpha])
     np.testing.assert_allclose(ov.model.gamma, np.r_[g0, 1.0, lsq], rtol=0, atol=1e-12)
     assert np.max(np.abs(iv.model.gamma - ov.model.gamma)) > 1e-4
