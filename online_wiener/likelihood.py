@@ -118,10 +118,8 @@ ROUNDING = 1e3 * _EPS
 #: way to the nearest sample where ``g'`` would vanish (so ``g'`` on any sample
 #: shrinks by at most a factor ``1 / (1 - _TO_BOUNDARY)`` per iteration).
 _TO_BOUNDARY = 0.9
-#: Points of the monotonicity barrier on the data interval ``[min y, max y]``.
-_GRID = 2049
-#: Most barrier points added where ``g'`` dipped between the others.
-_MAX_INSERTED = 200
+#: Most changes of the active face of the monotonicity constraint in one fit.
+_MAX_FACE_CHANGES = 50
 
 
 # ----------------------------------------------------------------- layout
@@ -163,15 +161,139 @@ def unpack(p: np.ndarray, na: int, nb: int, r: int) -> WienerModel:
     return WienerModel(a=p[:na], b=p[na : na + nb], gamma=gamma)
 
 
+def _poly_min(c: np.ndarray, lo: float, hi: float) -> tuple[float, float]:
+    """Exact minimum on ``[lo, hi]`` of the polynomial ``c`` (lowest power first) and where.
+
+    The minimum is at an end point or at a real root of ``c'``; the real parts of
+    all roots are tried (a superset), so a root found slightly complex by
+    rounding is not missed.
+    """
+    cand = [lo, hi]
+    if c.size >= 3:
+        d = P.polyder(c)
+        if np.all(np.isfinite(d)) and np.any(d[1:] != 0):
+            z = P.polyroots(d).real
+            cand.extend(z[(z > lo) & (z < hi)].tolist())
+    x = np.asarray(cand)
+    with np.errstate(over="ignore", invalid="ignore"):
+        v = P.polyval(x, c)
+    if not np.all(np.isfinite(v)):
+        return -math.inf, lo
+    k = int(np.argmin(v))
+    return float(v[k]), float(x[k])
+
+
+class _Manifold:
+    """Coordinates on the face of the monotonicity constraint with touching points ``s_1..s_k``.
+
+    With ``k`` touching points ``g'(y) = prod_i (y - s_i)^2 q(y) + margin`` and
+    the feasible set is ``q > 0`` on the data interval: ``g'`` reaches its
+    minimum ``margin`` exactly at the ``s_i``.  The normalisation
+    ``g'(0) = gamma_1 = 1`` fixes ``q(0) = (1 - margin) / prod s_i^2``, so the
+    coordinates are ``phi = (a, b, gamma_0, s_1..s_k, q_1..q_m)``,
+    ``m = r - 1 - 2k``: ``k`` fewer than ``p`` (needs ``r - 1 >= 2k``).  ``k = 0``
+    is the interior, with ``phi = p`` and ``q = g' - margin``.
+    """
+
+    def __init__(self, r: int, kg: int, margin: float, k: int) -> None:
+        self.r, self.kg, self.margin, self.k = r, kg, margin, k
+        self.jj = np.arange(2, r + 1, dtype=float)
+
+    @staticmethod
+    def _square_roots(ss: np.ndarray) -> np.ndarray:
+        base = np.array([1.0])
+        for si in ss:
+            base = np.convolve(base, [si * si, -2.0 * si, 1.0])
+        return base
+
+    def split(self, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        kg, k = self.kg, self.k
+        return phi[kg : kg + k], phi[kg + k :]
+
+    def q(self, phi: np.ndarray) -> np.ndarray:
+        """Coefficients of ``q`` (lowest power first)."""
+        if self.k == 0:
+            c = self.jpow_gamma(phi)
+            c[0] -= self.margin
+            return c
+        ss, qf = self.split(phi)
+        return np.concatenate(([(1.0 - self.margin) / float(np.prod(ss * ss))], qf))
+
+    def jpow_gamma(self, p: np.ndarray) -> np.ndarray:
+        return np.concatenate(([1.0], p[self.kg :] * self.jj))
+
+    def feasible(self, phi: np.ndarray, lo: float, hi: float) -> tuple[bool, float, float]:
+        """``q > 0`` on ``[lo, hi]`` and every ``s_i`` inside; also ``min q`` and where."""
+        ss, _ = self.split(phi)
+        if self.k and not np.all((ss > lo) & (ss < hi)):
+            return False, -math.inf, lo
+        qmin, where = _poly_min(self.q(phi), lo, hi)
+        return qmin > 0, qmin, where
+
+    def to_p(self, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``p`` and the Jacobian ``dp / dphi``."""
+        kg, k = self.kg, self.k
+        if k == 0:
+            return phi.copy(), np.eye(phi.size)
+        ss, _ = self.split(phi)
+        q = self.q(phi)
+        base = self._square_roots(ss)
+        c = np.convolve(base, q)  # g' - margin, length r
+        p = np.concatenate((phi[:kg], c[1:] / self.jj))
+        T = np.zeros((kg + self.r - 1, phi.size))
+        T[:kg, :kg] = np.eye(kg)
+        for i in range(k):
+            others = self._square_roots(np.delete(ss, i))
+            dbase = np.convolve(others, [2.0 * ss[i], -2.0])
+            dq = np.zeros(q.size)
+            dq[0] = -2.0 * q[0] / ss[i]
+            dc = np.convolve(base, dq)
+            dc[: dbase.size + q.size - 1] += np.convolve(dbase, q)
+            T[kg:, kg + i] = dc[1:] / self.jj
+        for j in range(1, q.size):
+            e = np.zeros(q.size)
+            e[j] = 1.0
+            T[kg:, kg + k + j - 1] = np.convolve(base, e)[1:] / self.jj
+        return p, T
+
+    def curvature(self, phi: np.ndarray, grad: np.ndarray) -> np.ndarray:
+        """``sum_k grad_k d^2 p_k / dphi^2``: the bending of the face (central differences of the Jacobian).
+
+        At a constrained optimum ``grad`` does not vanish (it is balanced by the
+        constraint), so this term belongs to the Newton matrix on the face.
+        """
+        C = np.zeros((phi.size, phi.size))
+        if self.k == 0:
+            return C
+        for j in range(self.kg, phi.size):  # p is linear in a, b, gamma_0
+            h = 1e-5 * max(1.0, abs(float(phi[j])))
+            e = np.zeros(phi.size)
+            e[j] = h
+            Tp = self.to_p(phi + e)[1]
+            Tm = self.to_p(phi - e)[1]
+            C[:, j] = (grad @ (Tp - Tm)) / (2.0 * h)
+        return 0.5 * (C + C.T)
+
+    def from_p(self, p: np.ndarray, ss: np.ndarray) -> np.ndarray:
+        """``phi`` of a ``p`` whose ``g'`` touches ``margin`` at ``ss`` (division, remainder dropped)."""
+        if self.k == 0:
+            return p.copy()
+        c = self.jpow_gamma(p)
+        c[0] -= self.margin
+        quo, _ = P.polydiv(c, self._square_roots(ss))
+        qf = np.zeros(self.r - 1 - 2 * self.k)
+        qf[: max(quo.size - 1, 0)] = quo[1 : 1 + qf.size]
+        return np.concatenate((p[: self.kg], ss, qf))
+
+
 class _Problem:
     """Data-dependent constants of the likelihood for fixed orders (built once per fit).
 
     Signals are stored one per row (``T`` suffix: parameter x sample), so every
-    product below runs over contiguous memory.  ``mu`` is the weight of each of
-    the barrier points on the data interval (0: the plain likelihood).
+    product below runs over contiguous memory.
     """
 
-    def __init__(self, u: np.ndarray, y: np.ndarray, na: int, nb: int, r: int, mu: float = 0.0) -> None:
+    def __init__(self, u: np.ndarray, y: np.ndarray, na: int, nb: int, r: int) -> None:
         self.na, self.nb, self.r = na, nb, r
         self.N = y.size
         self.n0 = n0 = R.start_index(na, nb)
@@ -192,15 +314,8 @@ class _Problem:
         self.DhT = np.ascontiguousarray(YpT[1:r, n0:] * jj)
         self.UlagT = np.stack([u[n0 - m : n0 - m + n] for m in range(1, nb + 1)])
         self.u_rms = float(np.sqrt(np.mean(u * u)))
-        # the data interval on which g must be increasing, and the barrier points on it
+        # the data interval on which g must be increasing
         self.lo, self.hi = float(np.min(y)), float(np.max(y))
-        grid = np.linspace(self.lo, self.hi, _GRID)
-        Yg = np.ones((r, grid.size))
-        if r >= 2:
-            Yg[1:] = R.powers(grid, r - 1).T
-        self.YgT = Yg
-        self.DgT = np.ascontiguousarray(Yg[1:r] * jj)
-        self.mu = float(mu)
 
     def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         na, nb = self.na, self.nb
@@ -212,76 +327,45 @@ class _Problem:
         return self.jpow * self.split(p)[2][1:]
 
     def interval_min(self, p: np.ndarray) -> tuple[float, float]:
-        """Exact ``min g'`` on ``[lo, hi]`` (at an end point or a root of ``g''``) and where."""
-        d1 = self.gprime_coef(p)
-        cand = [self.lo, self.hi]
-        if d1.size >= 3:
-            d2 = P.polyder(d1)
-            if np.all(np.isfinite(d2)) and np.any(d2[1:] != 0):
-                z = P.polyroots(d2).real  # real parts: a superset of the critical points
-                cand.extend(z[(z > self.lo) & (z < self.hi)].tolist())
-        c = np.asarray(cand)
-        with np.errstate(over="ignore", invalid="ignore"):
-            vals = P.polyval(c, d1)
-        if not np.all(np.isfinite(vals)):
-            return -math.inf, self.lo
-        k = int(np.argmin(vals))
-        return float(vals[k]), float(c[k])
-
-    def add_barrier_point(self, y: float) -> None:
-        """Add a barrier point (where the exact minimum of ``g'`` fell between the others)."""
-        col = np.ones((self.r, 1))
-        if self.r >= 2:
-            col[1:, 0] = R.powers(np.array([y]), self.r - 1)[0]
-        self.YgT = np.concatenate((self.YgT, col), axis=1)
-        self.DgT = np.concatenate((self.DgT, col[1 : self.r] * np.arange(2, self.r + 1, dtype=float)[:, None]),
-                                  axis=1)
+        """Exact ``min g'`` on ``[lo, hi]`` and where it is attained."""
+        return _poly_min(self.gprime_coef(p), self.lo, self.hi)
 
     def evaluate(self, p: np.ndarray, sigma: float | None = None) -> "_Eval":
-        """Equation error, ``g'`` on the samples ``i >= n0`` and the barrier points, log-likelihood."""
+        """Equation error, ``g'(y_i)`` (``i >= n0``) and the (profile) log-likelihood."""
         a, b, gamma = self.split(p)
         n0, n = self.n0, self.n
         dcoef = self.jpow * gamma[1:]
         with np.errstate(over="ignore", invalid="ignore"):
             G = gamma @ self.YpT
             gp = dcoef @ self.YdT
-            gpg = dcoef @ self.YgT
             e = G[n0:] - b @ self.UlagT
             for m in range(1, self.na + 1):
                 e += a[m - 1] * G[n0 - m : n0 - m + n]
             gp_min = float(np.min(gp))
-            if self.mu:
-                gp_min = min(gp_min, float(np.min(gpg)))
             S = float(e @ e)
             scale = math.sqrt(float(G @ G) / G.size) * (1.0 + float(np.sum(np.abs(a)))) \
                 + self.u_rms * float(np.sum(np.abs(b)))
         floor = (ROUNDING * scale) ** 2
         feasible = bool(math.isfinite(S) and math.isfinite(gp_min) and gp_min > 0.0)
         s2 = max(S / n, floor) if sigma is None else float(sigma) ** 2
-        L = obj = -math.inf
+        L = -math.inf
         if feasible and s2 > 0:
             logdet = float(np.sum(np.log(gp)))
             if sigma is None:
                 L = -0.5 * n * (math.log(2.0 * math.pi * s2) + 1.0) + logdet
             else:
                 L = -0.5 * S / s2 - n * (math.log(float(sigma)) + 0.5 * math.log(2.0 * math.pi)) + logdet
-            obj = L + self.mu * float(np.sum(np.log(gpg))) if self.mu else L
-        return _Eval(p=p, G=G, e=e, gp=gp, gpg=gpg, S=S, s2=s2, L=L, obj=obj, gp_min=gp_min,
-                     feasible=feasible, at_floor=bool(S / n <= floor))
+        return _Eval(p=p, G=G, e=e, gp=gp, S=S, s2=s2, L=L, gp_min=gp_min, feasible=feasible,
+                     at_floor=bool(S / n <= floor), scale=scale)
 
     def max_feasible_step(self, ev: "_Eval", delta: np.ndarray) -> float:
-        """Largest ``t`` keeping ``g' > 0`` on the samples and barrier points along ``p + t delta``.
-
-        ``g'`` is linear in ``gamma``, so this is a ratio test.
-        """
+        """Largest ``t`` keeping ``g'(y_i) > 0`` (``i >= n0``) along ``p + t delta`` (a ratio test: ``g'`` is linear in ``gamma``)."""
         dcoef = self.jpow * np.concatenate(([0.0], delta[self.kg :]))  # d gamma_1 = 0
         rate = float(np.min((dcoef @ self.YdT) / ev.gp))
-        if self.mu:
-            rate = min(rate, float(np.min((dcoef @ self.YgT) / ev.gpg)))
         return -1.0 / rate if rate < 0 else math.inf
 
-    def derivatives(self, ev: "_Eval") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``J^T`` (``de/dp``, P x n), ``H^T`` (``d log g'(y_i)/dp`` for gamma_2..r) and the same on the barrier points."""
+    def derivatives(self, ev: "_Eval") -> tuple[np.ndarray, np.ndarray]:
+        """``J^T`` (``de/dp``, P x n) and ``H^T`` (``d log g'(y_i)/dp`` for gamma_2..r, (r-1) x n)."""
         a = ev.p[: self.na]
         na, nb, n0, n = self.na, self.nb, self.n0, self.n
         JT = np.empty((self.P, n))
@@ -292,29 +376,24 @@ class _Problem:
         Jg[...] = self.YpfT[:, n0:]
         for m in range(1, na + 1):
             Jg += a[m - 1] * self.YpfT[:, n0 - m : n0 - m + n]
-        return JT, self.DhT / ev.gp, self.DgT / ev.gpg
+        return JT, self.DhT / ev.gp
 
-    def gradient(self, ev: "_Eval", d: tuple[np.ndarray, np.ndarray, np.ndarray], barrier: bool = False) -> np.ndarray:
+    def gradient(self, ev: "_Eval", d: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """Gradient of the log-likelihood (profile one when ``sigma`` was not given)."""
-        JT, HT, HgT = d
+        JT, HT = d
         g = -(JT @ ev.e) / ev.s2
         g[self.kg :] += HT.sum(axis=1)
-        if barrier and self.mu:
-            g[self.kg :] += self.mu * HgT.sum(axis=1)
         return g
 
-    def info(self, ev: "_Eval", d: tuple[np.ndarray, np.ndarray, np.ndarray], nuisance: bool,
-             barrier: bool = False) -> np.ndarray:
-        """:func:`information` from precomputed derivatives (plus the barrier's curvature)."""
-        JT, HT, HgT = d
+    def info(self, ev: "_Eval", d: tuple[np.ndarray, np.ndarray], nuisance: bool) -> np.ndarray:
+        """:func:`information` from precomputed derivatives."""
+        JT, HT = d
         M = (JT @ JT.T) / ev.s2
         k = self.kg
         M[k:, k:] += HT @ HT.T
         if nuisance:
             hs = HT.sum(axis=1)
             M[k:, k:] -= (2.0 / self.n) * np.outer(hs, hs)
-        if barrier and self.mu:
-            M[k:, k:] += self.mu * (HgT @ HgT.T)
         return M
 
 
@@ -324,14 +403,13 @@ class _Eval:
     G: np.ndarray
     e: np.ndarray
     gp: np.ndarray
-    gpg: np.ndarray
     S: float
     s2: float
     L: float
-    obj: float
     gp_min: float
     feasible: bool
     at_floor: bool
+    scale: float  # size of the terms of e (for rounding estimates)
 
 
 def _problem(model: WienerModel, u: Any, y: Any) -> tuple[_Problem, np.ndarray]:
@@ -434,7 +512,7 @@ def scores(model: WienerModel, u: Any, y: Any, sigma: float, *, with_sigma: bool
     prob, p = _problem(model, u, y)
     ev = prob.evaluate(p, sig)
     _require_monotone(ev)
-    JT, HT, _ = prob.derivatives(ev)
+    JT, HT = prob.derivatives(ev)
     s = -(JT * ev.e).T / ev.s2
     s[:, prob.kg :] += HT.T
     if with_sigma:
@@ -477,16 +555,17 @@ def _equilibrate(M: np.ndarray) -> tuple[np.ndarray, float]:
     return d, cond
 
 
-def _solve_pd(M: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve ``M x = rhs`` for a positive (semi-)definite ``M`` after diagonal equilibration."""
+def _solve_psd(M: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Minimum-norm solution of ``M x = rhs`` for a positive semi-definite ``M`` (equilibrated eigen-solve).
+
+    Used on the monotonicity boundary, whose coordinates degenerate where the
+    touching point is a root of ``g'`` of order higher than two.
+    """
     d = np.sqrt(np.abs(np.diag(M)))
     d[d == 0] = 1.0
-    Ms = M / np.outer(d, d)
-    try:
-        c = np.linalg.cholesky(Ms)
-        x = np.linalg.solve(c.T, np.linalg.solve(c, rhs / d))
-    except np.linalg.LinAlgError:
-        x = np.linalg.lstsq(Ms, rhs / d, rcond=None)[0]
+    w, V = np.linalg.eigh(M / np.outer(d, d))
+    keep = w > 1e-13 * float(w.max())
+    x = V[:, keep] @ ((V[:, keep].T @ (rhs / d)) / w[keep])
     return x / d
 
 
@@ -498,14 +577,14 @@ def _covariance(M: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ start
 def _start(u: np.ndarray, y: np.ndarray, prob: _Problem, start: Any, iv_iterations: int,
-           rho: float, instruments: str) -> tuple[np.ndarray, str, str, BatchResult | None]:
+           rho: float, instruments: str, margin: float) -> tuple[np.ndarray, str, str, BatchResult | None]:
     """Initial ``p``, its origin, the reason for a fallback and the 2SIV result (if 2SIV ran)."""
     na, nb, r = prob.na, prob.nb, prob.r
     if isinstance(start, WienerModel):
         if start.orders != (na, nb, r):
             raise DataError(f"start model has orders {start.orders}, expected {(na, nb, r)}")
         gmin = prob.interval_min(pack(start))[0]
-        if not gmin > 0:
+        if not gmin > margin:
             raise DataError(f"start model: g is not increasing on the data interval (min g' = {gmin:.3g})")
         return pack(start), "model", "", None
     if start not in ("auto", "2siv", "ls"):
@@ -522,7 +601,7 @@ def _start(u: np.ndarray, y: np.ndarray, prob: _Problem, start: Any, iv_iteratio
             gmin = prob.interval_min(pack(res2.model))[0]
             if not is_stable(res2.model.a):
                 reason = "2siv returned an unstable A"
-            elif not gmin > 0:
+            elif not gmin > margin:
                 reason = f"2siv g is not monotone on the data (min g' = {gmin:.3g} on [min y, max y])"
             else:
                 return pack(res2.model), "2siv", "", res2
@@ -545,7 +624,7 @@ def ml(
     iv_iterations: int = 3,
     rho: float = 0.999,
     instruments: str = DEFAULT_STAGE2_INSTRUMENTS,
-    barrier: float = 10.0,
+    monotone_margin: float = 1e-12,
 ) -> BatchResult:
     """Maximum-likelihood estimate of ``(a, b, gamma)`` by Fisher scoring.
 
@@ -628,74 +707,137 @@ def ml(
     if int(max_halvings) != max_halvings or max_halvings < 0:
         raise DataError(f"max_halvings must be an integer >= 0, got {max_halvings!r}")
 
-    if not (isinstance(barrier, (int, float)) and math.isfinite(barrier) and barrier > 0):
-        raise DataError(f"barrier must be a finite number > 0, got {barrier!r}")
-    prob = _Problem(u, y, na, nb, r, mu=barrier / _GRID)
-    p, origin, reason, res2 = _start(u, y, prob, start, iv_iterations, rho, instruments)
+    if not (isinstance(monotone_margin, (int, float)) and math.isfinite(monotone_margin)
+            and 0 < monotone_margin < 1e-3):
+        raise DataError(f"monotone_margin must be a number in (0, 1e-3), got {monotone_margin!r}")
+    eps_m = float(monotone_margin)
+    prob = _Problem(u, y, na, nb, r)
+    p, origin, reason, res2 = _start(u, y, prob, start, iv_iterations, rho, instruments, eps_m)
     ev = prob.evaluate(p)
     if not ev.feasible:  # cannot happen: every start is increasing on the data interval
         raise EstimationError(f"ml: start is not valid (min g' = {ev.gp_min:.3g})")
+    kg = prob.kg
+    touches = np.empty(0)  # touching points of the active face
+    man = _Manifold(r, kg, eps_m, 0)
+    phi = p.copy()
     min_gprime = [prob.interval_min(p)[0]]
-    iterations = halvings = inserted = 0
+    iterations = halvings = face_changes = 0
     converged = False
     stop = "max_iter reached"
     cond = float("nan")
     dec = float("nan")
+
+    def lagrange(grad: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """Multipliers of the active touching points (negative: the free step leaves that face)."""
+        W = np.zeros((touches.size, prob.P))
+        for i, si in enumerate(touches):
+            W[i, kg:] = np.arange(2, r + 1) * si ** np.arange(1, r)  # d g'(s_i) / d gamma_j
+        Mi_g = _solve_psd(M, grad)
+        Mi_W = np.column_stack([_solve_psd(M, w) for w in W])
+        return -np.linalg.lstsq(W @ Mi_W, W @ Mi_g, rcond=None)[0]
+
     while True:
         der = prob.derivatives(ev)
         if ev.at_floor:
             converged, stop = True, "equation error at rounding level"
             break
-        grad = prob.gradient(ev, der, barrier=True)
-        # singularity is judged on the data information; the barrier only adds curvature
-        cond = _equilibrate(prob.info(ev, der, nuisance=False))[1]
-        delta = _solve_pd(prob.info(ev, der, nuisance=False, barrier=True), grad)
-        dec = float(grad @ delta)
+        if iterations >= max_iter:
+            break
+        grad = prob.gradient(ev, der)
+        M = prob.info(ev, der, nuisance=False)
+        cond = _equilibrate(M)[1]  # raises on a singular information
+        if touches.size and face_changes < _MAX_FACE_CHANGES:
+            lam = lagrange(grad, M)
+            i = int(np.argmin(lam))
+            if lam[i] < 0:
+                # release the touching point whose constraint pulls the wrong way
+                touches = np.delete(touches, i)
+                man = _Manifold(r, kg, eps_m, touches.size)
+                phi = man.from_p(p, touches)
+                face_changes += 1
+        _, T = man.to_p(phi)
+        gphi = T.T @ grad
+        MB = T.T @ M @ T
+        if man.k:
+            # Newton matrix on the curved face; the plain metric if that is not definite
+            MC = MB - man.curvature(phi, grad)
+            d = np.sqrt(np.abs(np.diag(MB)))
+            d[d == 0] = 1.0
+            if float(np.linalg.eigvalsh(MC / np.outer(d, d)).min()) > 1e-10:
+                MB = MC
+        dphi = _solve_psd(MB, gphi)
+        dec = float(gphi @ dphi)
         if not math.isfinite(dec):
             raise EstimationError("ml: non-finite scoring step")
         if dec <= tol:
-            converged, stop = True, "scoring decrement below tol"
+            converged = True
+            stop = "scoring decrement below tol" + (" (on the monotonicity boundary)" if touches.size else "")
             break
-        if iterations >= max_iter:
-            break
-        t = min(1.0, _TO_BOUNDARY * prob.max_feasible_step(ev, delta))
-        accepted = None
-        gmin = math.nan
-        retry = False
+        t = 1.0
+        if man.k == 0:
+            t = min(1.0, _TO_BOUNDARY * prob.max_feasible_step(ev, dphi))
+        accepted: _Eval | None = None
+        new_face: tuple[np.ndarray, np.ndarray] | None = None
+        tried_face = False
         for k in range(max_halvings + 1):
-            trial = p + t * delta
-            cand = prob.evaluate(trial)
-            if cand.feasible and cand.obj > ev.obj:
-                gmin, ymin = prob.interval_min(trial)
-                if gmin > 0:
-                    accepted = cand
-                    halvings += k
+            phi_t = phi + t * dphi
+            ok, qmin, where = man.feasible(phi_t, prob.lo, prob.hi)
+            if ok:
+                trial = man.to_p(phi_t)[0]
+                cand = prob.evaluate(trial)
+                if cand.feasible and cand.L > ev.L:
+                    accepted, halvings = cand, halvings + k
                     break
-                if inserted < _MAX_INSERTED and float(P.polyval(ymin, prob.gprime_coef(p))) > 0:
-                    # g' <= 0 between the barrier points: put one there and redo the step
-                    prob.add_barrier_point(ymin)
-                    inserted += 1
-                    ev = prob.evaluate(p)
-                    retry = True
-                    break
+            elif (not tried_face and math.isfinite(qmin) and r - 1 >= 2 * (touches.size + 1)
+                  and face_changes < _MAX_FACE_CHANGES):
+                # the step crosses the monotonicity boundary: stop where g' touches the margin
+                tried_face = True
+                t_in, t_out = 0.0, t
+                for _ in range(60):
+                    tm = 0.5 * (t_in + t_out)
+                    if man.feasible(phi + tm * dphi, prob.lo, prob.hi)[0]:
+                        t_in = tm
+                    else:
+                        t_out = tm
+                phi_b = phi + t_in * dphi
+                qmin_b, s_new = _poly_min(man.q(phi_b), prob.lo, prob.hi)
+                if prob.lo < s_new < prob.hi:
+                    pb = man.to_p(phi_b)[0]
+                    ss = np.append(phi_b[kg : kg + touches.size], s_new)
+                    man_b = _Manifold(r, kg, eps_m, ss.size)
+                    phi_nb = man_b.from_p(pb, ss)
+                    if man_b.feasible(phi_nb, prob.lo, prob.hi)[0]:
+                        candb = prob.evaluate(man_b.to_p(phi_nb)[0])
+                        if candb.feasible and candb.L > ev.L:
+                            accepted, halvings = candb, halvings + k
+                            new_face = (ss, phi_nb)
+                            break
             t *= 0.5
-        if retry:
-            continue
         if accepted is None:
             halvings += max_halvings
-            # the objective is flat to rounding along delta
+            # the likelihood is flat to rounding along the step: the rounding of its
+            # terms, and of e relative to its size (nearly noise-free data)
             l_round = 1e3 * _EPS * (0.5 * prob.n * (abs(math.log(ev.s2)) + 3.0)
-                                    + float(np.sum(np.abs(np.log(ev.gp)))))
+                                    + float(np.sum(np.abs(np.log(ev.gp))))) \
+                + prob.n * 64.0 * _EPS * ev.scale / math.sqrt(ev.s2)
             if 0.5 * dec <= max(l_round, 1e-6):
                 converged, stop = True, "no increase beyond rounding"
             else:
                 stop = "line search failed"
             break
+        if new_face is not None:
+            touches, phi = new_face
+            man = _Manifold(r, kg, eps_m, touches.size)
+            face_changes += 1
+        else:
+            phi = phi + t * dphi
+            touches = phi[kg : kg + touches.size].copy()  # the touching points move with phi
         p, ev = accepted.p, accepted
         iterations += 1
-        min_gprime.append(gmin)
+        min_gprime.append(prob.interval_min(p)[0])
 
     # standard errors: sigma is a nuisance parameter (Schur complement)
+    der = prob.derivatives(ev)
     Ip = prob.info(ev, der, nuisance=True)
     try:
         cov = _covariance(Ip)
@@ -719,7 +861,8 @@ def ml(
         "decrement": dec,
         "halvings": halvings,
         "min_gprime": min_gprime,
-        "barrier_points": int(prob.YgT.shape[1]),
+        "touching_points": touches,
+        "face_changes": face_changes,
     }
     return BatchResult(
         model=model, method="ml", theta=R.theta_from_model(model.a, model.b, model.gamma),

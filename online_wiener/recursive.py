@@ -77,7 +77,7 @@ from .regressors import n_params, powers, start_index
 
 __all__ = ["OnlineIdentifier", "Estimate", "Options"]
 
-Stage = Literal["warming", "ls", "iv"]
+Stage = Literal["warming", "ls", "iv", "ml"]
 
 #: Largest condition number accepted for the Stage II solve (48).
 _STAGE2_MAX_COND = 1e12
@@ -240,9 +240,10 @@ class Estimate:
     ----------
     n : int
         Samples included in the estimate (accepted while not frozen).
-    stage : {"warming", "ls", "iv"}
+    stage : {"warming", "ls", "iv", "ml"}
         ``"warming"`` before ``p`` regression updates, then Stage I LS, then IV
-        (Stage I IV with Stage II).  An IV estimate whose ``A`` is unstable is
+        (Stage I IV with Stage II), then ``"ml"`` once the exact-likelihood
+        refinement (``refine="ml"``) has started.  An IV estimate whose ``A`` is unstable is
         never reported: the output falls back to ``"ls"`` until IV is stable again.
     theta : ndarray
         Stage I transformed parameters (22) in use (LS or IV).
@@ -277,6 +278,7 @@ class Estimate:
     _orders: tuple[int, int, int] = field(repr=False)
     _stage1: tuple[Any, ...] = field(repr=False)
     _stage2: tuple[Any, ...] | None = field(repr=False)
+    _refined: tuple[np.ndarray, np.ndarray] | None = field(repr=False, default=None)
 
     @cached_property
     def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:
@@ -315,8 +317,14 @@ class Estimate:
 
     @cached_property
     def _solution(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(gamma, se_gamma)``: Stage II (48) when settled, else (20)/(38)."""
+        """``(gamma, se_gamma)``: refined, Stage II (48) when settled, else (20)/(38)."""
         na, nb, r = self._orders
+        if self._refined is not None:
+            phi, R = self._refined
+            se = self._refined_se
+            k = na + nb
+            return (np.concatenate(([phi[k], 1.0], phi[k + 1 :])),
+                    np.concatenate(([se[k], 0.0], se[k + 1 :])))
         theta = self.theta
         if self._stage2 is not None:
             G2, S2, Z2, Q2, lam = self._stage2
@@ -339,15 +347,29 @@ class Estimate:
                 pass
         return _gamma_direct(theta, self.se_theta, na, nb, r)
 
+    @cached_property
+    def _refined_se(self) -> np.ndarray:
+        """Standard errors of the refinement: ``sqrt(diag(R^-1))`` (``R`` is the information)."""
+        _, R = self._refined  # type: ignore[misc]
+        try:
+            return np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
+        except np.linalg.LinAlgError:
+            return np.full(R.shape[0], np.inf)
+
     @property
     def a(self) -> np.ndarray:
-        """``a_1..a_na``."""
-        return self.theta[: self._orders[0]].copy()
+        """``a_1..a_na`` (of the refined model when stage is ``"ml"``)."""
+        na = self._orders[0]
+        if self._refined is not None:
+            return self._refined[0][:na].copy()
+        return self.theta[:na].copy()
 
     @property
     def b(self) -> np.ndarray:
         """``b_1..b_nb``."""
         na, nb, _ = self._orders
+        if self._refined is not None:
+            return self._refined[0][na : na + nb].copy()
         return self.theta[na : na + nb].copy()
 
     @property
@@ -358,12 +380,17 @@ class Estimate:
     @property
     def se_a(self) -> np.ndarray:
         """Standard errors of ``a``."""
-        return self.se_theta[: self._orders[0]].copy()
+        na = self._orders[0]
+        if self._refined is not None:
+            return self._refined_se[:na].copy()
+        return self.se_theta[:na].copy()
 
     @property
     def se_b(self) -> np.ndarray:
         """Standard errors of ``b``."""
         na, nb, _ = self._orders
+        if self._refined is not None:
+            return self._refined_se[na : na + nb].copy()
         return self.se_theta[na : na + nb].copy()
 
     @property
@@ -483,6 +510,20 @@ class OnlineIdentifier:
         self._iv_on = self._opts.iv_start == 0  # second phase: Stage I IV (rls) and Stage II
         self._aux_hold = False
         self._iv_ok = True
+        # exact-likelihood refinement (refine="ml")
+        self._ml_on = False
+        self._ml_skips = 0
+        self._ymin = math.inf
+        self._ymax = -math.inf
+        self._phi = np.zeros(na + nb + r)
+        D = (na + 1) * (r + 1) + nb
+        self._S = np.zeros((D, D))
+        self._Nw = 0.0
+        self._ml_ll = 0.0
+        self._hn = np.zeros(self._ML_BINS)
+        self._hs = np.zeros(self._ML_BINS)
+        self._hdelta = 0.0
+        self._horigin = 0.0
         self._error = 0.0
         self._sigma2 = 0.0
         self._wsum = 0.0
@@ -573,15 +614,18 @@ class OnlineIdentifier:
         """Current stage."""
         if self._nreg < self.p:
             return "warming"
-        if self._iv_on and self._kf is None and self._niv >= self._opts.iv_settle and self._iv_ok:
-            return "iv"
-        return "ls"
+        if self._ml_on:
+            return "ml"
+        return "iv" if self._reports_iv() else "ls"
 
     def _theta_cur(self) -> np.ndarray:
         """Stage I estimate of the last completed block, for the stage in use."""
         if self._kf is not None:
             return self._kf.x[:, 0]
-        return self._theta_iv if self.stage == "iv" else self._theta_ls
+        return self._theta_iv if self._reports_iv() else self._theta_ls
+
+    def _reports_iv(self) -> bool:
+        return self._iv_on and self._kf is None and self._niv >= self._opts.iv_settle and self._iv_ok
 
     def update(self, u: float, y: float) -> Estimate:
         """Take sample ``i`` (input ``u_i``, output ``y_i``); return the new estimate.
@@ -937,12 +981,221 @@ class OnlineIdentifier:
             self._sigma2 = (decay * self._wsum * self._sigma2 + rss) / total
             self._wsum = total
         self._m = 0
+        if self._opts.refine == "ml" and self._iv_on and self._niv >= self._opts.iv_settle:
+            self._refine_block(X, Y)
         if self._nreg >= self.p and not self._aux_hold:
             self._refresh_aux()
         if not self._iv_on and self._nreg >= self._opts.iv_start:
             # start the IV sums (from the prior alone; see the module notes)
             self._iv_on = True
             self._theta_iv = self._theta_ls.copy()
+
+    # ------------------------------------------------------------- refinement
+    #: histogram bins of the output for the log-Jacobian term of the likelihood
+    _ML_BINS = 4096
+
+    def _refine_block(self, X: np.ndarray, Y: np.ndarray) -> None:
+        """Exact-likelihood refinement on the rows of a completed block (``refine="ml"``).
+
+        The exact log-likelihood (ERRATA, last note), with ``sigma`` profiled out, is
+        ``-N/2 log(sum e_i^2 / N) + sum log g'(y_i)`` with ``e_i = A(q) g(y_i) - B(q) u_i``.
+        ``e_i = w(phi)^T v_i`` with ``v_i`` the lagged output powers ``y_{i-k}^j`` and
+        inputs ``u_{i-m}``, and ``w`` bilinear in ``phi = (a, b, gamma_0, gamma_2..r)``,
+        so ``sum e_i^2 = w^T S w`` with the fixed-size sufficient statistic
+        ``S = sum v_i v_i^T``: exact for every ``phi``.  ``sum log g'(y_i)`` is
+        evaluated on a histogram of the outputs (``_ML_BINS`` bins, their counts and
+        means; the bins widen by merging pairs when the data leave their range).
+        After every block a few damped Newton (scoring) steps maximise this
+        likelihood from the current estimate; a step that lowers it, makes
+        ``g' <= 0`` at a data point (bin mean), or ``A`` unstable, is halved,
+        never accepted.  When new data fall where the current ``g' <= 0``, the
+        coefficients ``gamma_2..r`` are scaled towards ``g(y) = y`` just enough to
+        be monotone on them again (counted in ``ml_restorations``).  The first steps start from the Stage II model or, if
+        that is not monotone on the data, has an unstable ``A`` or a lower
+        likelihood, from the LS linear part with ``g(y) = y``.  Work: O(m D^2)
+        per block (``D = (na+1)(r+1) + nb``), nothing per sample.
+        """
+        na, nb, r = self.na, self.nb, self.r
+        m = Y.size
+        k0 = na + nb + 1
+        V = np.empty((m, (na + 1) * (r + 1) + nb))
+        Pw = V[:, : (na + 1) * (r + 1)].reshape(m, na + 1, r + 1)  # y_{i-k}^j
+        Pw[:, :, 0] = 1.0
+        Pw[:, 0, 1] = Y
+        Pw[:, 1:, 1] = -X[:, :na]
+        for j in range(2, r + 1):
+            Pw[:, :, j] = -X[:, k0 + (j - 2) * (na + 1) : k0 + (j - 1) * (na + 1)]
+        V[:, (na + 1) * (r + 1) :] = X[:, na : na + nb]
+        lam = self._opts.forgetting
+        decay, w = self._weights(m)
+        Vw = V if w is None else V * w[:, None]
+        self._S = decay * self._S + Vw.T @ V
+        self._Nw = decay * self._Nw + (float(m) if w is None else float(w.sum()))
+        self._hist_add(Y, decay, w)
+        self._ymin = min(self._ymin, float(Y.min()))
+        self._ymax = max(self._ymax, float(Y.max()))
+        iters = 2
+        if not self._ml_on:
+            start = None
+            cands = []
+            est = self.estimate()
+            if est.stage == "iv":
+                mod = est.model
+                cands.append(np.concatenate((mod.a, mod.b, [mod.gamma[0]], mod.gamma[2:])))
+            t = self._theta_ls if self._kf is None else self._kf.x[:, 0]
+            cands.append(np.concatenate((t[:na], t[na : na + nb], np.zeros(r))))
+            best = -math.inf
+            for phi in cands:
+                ll = self._ml_loglik(phi)
+                if ll is not None and ll > best:
+                    start, best = phi, ll
+            if start is None:
+                self._ml_skips += 1
+                return
+            self._phi = start
+            self._ml_on = True
+            iters = 20
+        for _ in range(iters):
+            if not self._ml_newton():
+                break
+
+    def _hist_add(self, Y: np.ndarray, decay: float, w: np.ndarray | None) -> None:
+        B = self._ML_BINS
+        if self._hdelta == 0.0:
+            lo, hi = float(Y.min()), float(Y.max())
+            width = max(hi - lo, 1e-3 * max(1.0, abs(lo), abs(hi))) * 4.0
+            self._hdelta = width / B
+            self._horigin = 0.5 * (lo + hi) - 0.5 * width
+        while True:
+            idx = np.floor((Y - self._horigin) / self._hdelta)
+            lo_i, hi_i = float(idx.min()), float(idx.max())
+            if lo_i >= 0 and hi_i < B:
+                break
+            # widen: merge bin pairs, keep the old range in the half towards the data
+            n, s1 = self._hn, self._hs
+            if lo_i < 0:
+                self._horigin -= B * self._hdelta
+                n = np.concatenate((np.zeros(B), n))
+                s1 = np.concatenate((np.zeros(B), s1))
+            else:
+                n = np.concatenate((n, np.zeros(B)))
+                s1 = np.concatenate((s1, np.zeros(B)))
+            self._hn = n.reshape(B, 2).sum(axis=1)
+            self._hs = s1.reshape(B, 2).sum(axis=1)
+            self._hdelta *= 2.0
+        idx = idx.astype(np.intp)
+        wt = np.ones(Y.size) if w is None else w
+        self._hn = decay * self._hn + np.bincount(idx, weights=wt, minlength=B)
+        self._hs = decay * self._hs + np.bincount(idx, weights=wt * Y, minlength=B)
+
+    def _ml_parts(self, phi: np.ndarray):
+        """``w(phi)`` and ``d w / d phi`` for ``sum e^2 = w^T S w``."""
+        na, nb, r = self.na, self.nb, self.r
+        c = np.concatenate(([1.0], phi[:na]))
+        gam = np.concatenate(([phi[na + nb], 1.0], phi[na + nb + 1 :]))
+        D = (na + 1) * (r + 1) + nb
+        wv = np.empty(D)
+        wv[: (na + 1) * (r + 1)] = np.outer(c, gam).ravel()
+        wv[(na + 1) * (r + 1) :] = -phi[na : na + nb]
+        q = na + nb + r
+        J = np.zeros((D, q))
+        for mm in range(1, na + 1):
+            J[mm * (r + 1) : (mm + 1) * (r + 1), mm - 1] = gam
+        for mm in range(nb):
+            J[(na + 1) * (r + 1) + mm, na + mm] = -1.0
+        free = [0] + list(range(2, r + 1))
+        for col, j in enumerate(free):
+            J[np.arange(na + 1) * (r + 1) + j, na + nb + col] = c
+        return wv, J, gam
+
+    def _ml_loglik(self, phi: np.ndarray) -> float | None:
+        """Profile log-likelihood (up to a constant) on the statistics; ``None`` if invalid."""
+        if not self._ml_valid(phi):
+            return None
+        wv, _, gam = self._ml_parts(phi)
+        Q = float(wv @ self._S @ wv)
+        mask = self._hn > 0
+        ybar = self._hs[mask] / self._hn[mask]
+        dg = np.polynomial.polynomial.polyval(ybar, np.polynomial.polynomial.polyder(gam))
+        if not (Q > 0 and np.all(dg > 0)):
+            return None
+        N = self._Nw
+        return -0.5 * N * math.log(Q / N) + float(self._hn[mask] @ np.log(dg))
+
+    def _ml_newton(self) -> bool:
+        """One damped scoring step; ``False`` when no improving step exists."""
+        na, nb, r = self.na, self.nb, self.r
+        phi = self._phi
+        base = self._ml_loglik(phi)
+        if base is None:
+            # New data where g' <= 0: restore feasibility by pulling the
+            # nonlinearity towards g(y) = y (always monotone) just far enough.
+            self._ml_skips += 1
+            k = na + nb + 1
+            lo, hi = 0.0, 1.0
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                cand = phi.copy()
+                cand[k:] *= mid
+                if self._ml_loglik(cand) is None:
+                    hi = mid
+                else:
+                    lo = mid
+            phi = phi.copy()
+            phi[k:] *= lo
+            base = self._ml_loglik(phi)
+            if base is None:
+                return False
+            self._phi = phi
+        wv, J, gam = self._ml_parts(phi)
+        Sw = self._S @ wv
+        Q = float(wv @ Sw)
+        N = self._Nw
+        mask = self._hn > 0
+        n = self._hn[mask]
+        ybar = self._hs[mask] / n
+        dg = np.polynomial.polynomial.polyval(ybar, np.polynomial.polynomial.polyder(gam))
+        q = na + nb + r
+        kappa = np.zeros((ybar.size, q))
+        for col, j in enumerate(range(2, r + 1), start=na + nb + 1):
+            kappa[:, col] = j * ybar ** (j - 1) / dg
+        grad = -(N / Q) * (J.T @ Sw) + kappa.T @ n
+        H = (N / Q) * (J.T @ self._S @ J) + (kappa * n[:, None]).T @ kappa
+        step = _solve(H, grad)
+        if step is None:
+            return False
+        for _ in range(30):
+            cand = phi + step
+            ll = self._ml_loglik(cand)
+            if ll is not None and ll >= base:
+                self._phi = cand
+                self._ml_ll = ll
+                return bool(ll > base)
+            step = 0.5 * step
+        return False
+
+    def _ml_model(self, phi: np.ndarray) -> WienerModel:
+        na, nb = self.na, self.nb
+        gamma = np.concatenate(([phi[na + nb], 1.0], phi[na + nb + 1 :]))
+        return WienerModel(a=phi[:na], b=phi[na : na + nb], gamma=gamma)
+
+    def _ml_valid(self, phi: np.ndarray) -> bool:
+        """Finite with a stable ``A`` (``g' > 0`` on the data is checked by :meth:`_ml_loglik`)."""
+        return bool(np.all(np.isfinite(phi))) and is_stable(phi[: self.na])
+
+    def _ml_information(self) -> np.ndarray:
+        """Fisher information of ``phi`` at the estimate (for the standard errors)."""
+        na, nb, r = self.na, self.nb, self.r
+        wv, J, gam = self._ml_parts(self._phi)
+        Q = float(wv @ self._S @ wv)
+        mask = self._hn > 0
+        n = self._hn[mask]
+        ybar = self._hs[mask] / n
+        dg = np.polynomial.polynomial.polyval(ybar, np.polynomial.polynomial.polyder(gam))
+        kappa = np.zeros((ybar.size, na + nb + r))
+        for col, j in enumerate(range(2, r + 1), start=na + nb + 1):
+            kappa[:, col] = j * ybar ** (j - 1) / dg
+        return (self._Nw / Q) * (J.T @ self._S @ J) + (kappa * n[:, None]).T @ kappa
 
     def _refresh_aux(self) -> None:
         """Refresh the auxiliary model ``B/A`` (34) from the Stage I LS estimate.
@@ -977,7 +1230,7 @@ class OnlineIdentifier:
         if self._kf is not None:
             stage1: tuple[Any, ...] = ("kalman", self._kf.x[:, 0].copy(),
                                        np.diagonal(self._kf.P) / float(self._opts.noise_var))
-        elif stage == "iv":
+        elif self._reports_iv():
             Z = self._Zb[:m].copy() if m else None
             stage1 = ("iv", self._G_iv, self._h_iv, self._Szz, self._theta_iv.copy(), X, Z, Y, lam)
         else:
@@ -1002,17 +1255,18 @@ class OnlineIdentifier:
             _orders=(self.na, self.nb, self.r),
             _stage1=stage1,
             _stage2=stage2,
+            _refined=(self._phi.copy(), self._ml_information()) if self._ml_on else None,
         )
 
     # ------------------------------------------------------------ persistence
     _LISTS = ("_ypl", "_ul", "_spl", "_s2pl", "_sl", "_aux_a", "_aux_b")
     _ARRAYS = (
         "_Xb", "_Zb", "_Yb", "_Q2b", "_Z2b",
-        "_G_ls", "_h_ls", "_G_iv", "_h_iv", "_Szz", "_G2", "_S2", "_theta_ls", "_theta_iv",
+        "_G_ls", "_h_ls", "_G_iv", "_h_iv", "_Szz", "_G2", "_S2", "_theta_ls", "_theta_iv", "_phi", "_S", "_hn", "_hs",
     )
     _SCALARS = (
         "_n", "_nreg", "_niv", "_n2", "_fill", "_m", "_rejected", "_projections", "_resets",
-        "_frozen", "_iv_on", "_iv_ok", "_aux_hold", "_error", "_sigma2", "_wsum",
+        "_frozen", "_iv_on", "_iv_ok", "_aux_hold", "_ml_on", "_ml_skips", "_ml_ll", "_Nw", "_hdelta", "_horigin", "_ymin", "_ymax", "_error", "_sigma2", "_wsum",
     )
 
     def state_dict(self) -> dict[str, Any]:

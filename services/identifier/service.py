@@ -852,8 +852,10 @@ def serve(config: ServiceConfig, *, stop: threading.Event | None = None,
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, on_signal)
+    started = stopped = False
     try:
         svc.start()
+        started = True
         eps = config.zenoh_config()
         svc.log(f"ready: plants {', '.join(key(config.prefix, p, '{u,y}') for p in config.plants)}, "
                 f"orders {' '.join(map(str, config.orders))}, estimate every {config.every}; "
@@ -862,6 +864,7 @@ def serve(config: ServiceConfig, *, stop: threading.Event | None = None,
         while not stop.wait(0.2):
             pass
         t0 = time.monotonic()
+        stopped = True
         svc.stop()
         total = sum(p.fed for p in svc._plants.values())
         svc.log(f"stopped in {time.monotonic() - t0:.2f} s: {len(svc._plants)} plant(s), {total} samples"
@@ -869,6 +872,8 @@ def serve(config: ServiceConfig, *, stop: threading.Event | None = None,
                    if svc._shutdown_dropped else "")
                 + (f", recordings: {', '.join(svc.recordings)}" if svc.recordings else ""))
     finally:
+        if started and not stopped:
+            svc.stop()
         for sig, h in old.items():
             signal.signal(sig, h)
     return 0
