@@ -17,15 +17,16 @@ The dither (a small random binary signal, +-0.001, added to the control input)
 keeps the identifier excited while the loop holds a setpoint.  Only ``g_hat``
 itself is needed, never its inverse.  The noise (``sigma = 2e-4`` before the
 nonlinearity) is small in absolute terms because the whole setpoint range maps to
-``v`` in [-0.066, 0.066]: relative to that range it is as large as the paper's
-``sigma = 0.01`` is relative to its open-loop experiment.  Near ``y = 1`` any noise
+``v`` in [-0.066, 0.066]: relative to that range it is about a third of the
+paper's ``sigma = 0.01`` relative to its open-loop experiment (``v`` within about
++-1).  Near ``y = 1`` any noise
 is amplified without bound (``f0`` has infinite slope there), so the errors at the
 setpoints 0.8 .. 1.2 are mostly noise for both loops.
 
 The comparison loop runs the *same* PI (same gains) on ``y`` without
 linearisation; its error is brought to ``v`` units by one constant, the secant
 slope of the true ``g0`` over the setpoint range, ``(g0(1.8) - g0(0.2)) / 1.6``
-(the best a single fixed gain conversion can know; it even uses the true plant).
+(a natural single-gain conversion, and one that uses the true plant).
 Until the identifier is ready the adaptive loop uses the same secant, so the two
 loops are identical during the start.  Both plants see the same noise and dither.
 
@@ -33,18 +34,22 @@ Identification in closed loop
     The inputs of a feedback loop are mostly a function of past outputs, so the
     linear part ``a, b`` is poorly determined from them.  Stage I IV builds its
     instruments from the linear part of the LS estimate (34); with a poor ``a`` they
-    are weak, and the IV / Stage II ``g`` is far worse than the LS one in this loop
-    (measured with the defaults, seeds 0-2: maximum error of ``g_hat`` on the range
-    0.05 .. 0.26 with the two-stage options, and the linearised loop then does 2 to 5
-    times *worse* than the plain PI; 0.0014 .. 0.0028 with LS).  The LS ``g`` (read
-    from the ``m = 0`` entries (20), (38)) is only slightly biased at this noise
-    level, so the example runs the identifier as recursive LS (``iv_start`` beyond
-    the run).  ``--iv`` switches to the default two-stage options.
+    are weak, and the IV / Stage II ``g`` is unreliable in this loop.  Measured with
+    the defaults and the two-stage options (``--iv``), seeds 0, 1, 2: ``g_hat`` was
+    never usable (seed 0), the linearised loop did 2.0 times *worse* than the plain
+    PI (seed 1), 0.40 of its IAE (seed 2).  The LS ``g`` (read from the ``m = 0``
+    entries (20), (38)) is only slightly biased at this noise level (maximum error
+    on the range 0.002 .. 0.005, seeds 0-5), so the example runs the identifier as
+    recursive LS (``iv_start`` beyond the run): IAE ratio 0.34 .. 0.37 (seeds 0-5).
 
 Run it::
 
     .venv/bin/python examples/adaptive_linearization.py                 # as fast as possible
-    .venv/bin/python examples/adaptive_linearization.py --rate 500      # paced at 500 Hz
+    .venv/bin/python examples/adaptive_linearization.py --rate 100      # paced at 100 Hz
+
+The simulated plant inverts ``g0`` by bisection (:meth:`WienerModel.f`), a few
+milliseconds per sample, which limits ``--rate`` to about 200 Hz here; the loop counts
+the samples it could not deliver on time (``overruns``).
     .venv/bin/python examples/adaptive_linearization.py --plot loop.png
 
 Examples

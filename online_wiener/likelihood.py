@@ -68,6 +68,20 @@ The noise level is a nuisance parameter: with ``E[e_i psi_i] = sigma^2 E[h_i]``
 information on ``p`` with ``sigma`` unknown is the Schur complement
 ``I_pp - (2/n) (sum h_i)(sum h_i)^T``, the curvature of the profile likelihood.
 
+Monotonicity
+------------
+The change of variables is valid only if ``g`` is a bijection of the output
+range, so :func:`ml` keeps ``g`` increasing on the whole data interval
+``[min y, max y]``, not just on the samples.  The difference matters for the
+paper's system: ``f`` has an infinite slope at ``v = 0``, so the outputs avoid a
+neighbourhood of ``y = 1`` (where ``g' = (y - 1)^4`` vanishes) and the samples
+leave a gap there.  Checked on the samples only, the maximiser bends ``g``
+below zero slope inside the gap (14 of 16 data sets at N = 1e5,
+sigma = 0.01), which is not an invertible model and costs accuracy (mean MSE
+index 1.2-1.8 times the bound below); with the constraint on the interval the
+estimate touches ``g' = 0`` in the gap, like the truth, and lands below the
+bound (which ignores the constraint).
+
 Examples
 --------
 >>> from online_wiener.systems import paper_system, generate
@@ -626,24 +640,34 @@ def ml(
     instruments: str = DEFAULT_STAGE2_INSTRUMENTS,
     monotone_margin: float = 1e-12,
 ) -> BatchResult:
-    """Maximum-likelihood estimate of ``(a, b, gamma)`` by Fisher scoring.
+    """Maximum-likelihood estimate of ``(a, b, gamma)`` by constrained Fisher scoring.
 
     Maximises the exact profile log-likelihood (module notes) over
-    ``p = (a, b, gamma_0, gamma_2..gamma_r)``.  Each iteration solves
-    ``I delta = grad`` with the scoring metric ``I = J^T J / sigma^2 + sum h h^T``
-    (:func:`information` without the nuisance term: positive definite away from
-    the optimum) and tries ``p + t delta`` with ``t = 1, 1/2, 1/4, ...``: a trial
-    point is accepted only if ``g'(y_i) > 0`` on *every* sample and the
-    likelihood strictly increases.  Since ``g'(y_i)`` is linear in ``gamma``, the
-    set of such points is convex and contains the segment back to the current
-    iterate, so the search always finds one unless ``delta`` is at rounding level.
+    ``p = (a, b, gamma_0, gamma_2..gamma_r)`` subject to ``g`` increasing on the
+    whole data interval, ``g'(y) >= monotone_margin`` on ``[min y, max y]``
+    (see "Monotonicity" in the module notes: this contains ``g'(y_i) > 0`` on
+    every sample).
 
-    Iterations stop (``converged``) when the scoring decrement
-    ``grad^T I^{-1} grad`` -- the squared step in units of standard errors --
-    falls below ``tol``; when the equation error is at rounding level (noise-free
-    data: ``sigma^2 -> 0``); or when no step increases the likelihood although
-    the predicted gain is below the rounding of the log-likelihood.  Otherwise
-    the best iterate is returned with ``converged = False``.
+    Each iteration solves ``I delta = grad`` with the scoring metric
+    ``I = J^T J / sigma^2 + sum h h^T`` (:func:`information` without the nuisance
+    term: positive definite away from the optimum) and tries
+    ``t = 1, 1/2, 1/4, ...`` (at most 9/10 of the way to the nearest sample
+    where ``g'`` would vanish): a trial point is accepted only if ``g`` stays
+    increasing on the data interval -- checked exactly, at the roots of ``g''`` --
+    and the likelihood strictly increases.  A step that crosses the constraint
+    is cut where ``g'`` first touches the margin, at a point ``s`` between the
+    samples, and the iterations go on along that face of the constraint, with
+    ``g'(y) = (y - s)^2 q(y) + margin`` and ``(s, q)`` as coordinates (a second
+    touching point is added the same way when ``r`` allows it; a touching point
+    is released when its Lagrange multiplier says the free step leaves the
+    face).  Since ``g'`` is linear in ``gamma`` the feasible set is convex.
+
+    Iterations stop (``converged``) when the scoring decrement -- the squared
+    step in units of standard errors -- falls below ``tol``; when the equation
+    error is at rounding level (noise-free data: ``sigma^2 -> 0``); or when no
+    step increases the likelihood although the predicted gain is below the
+    rounding of the log-likelihood (or 1e-6).  Otherwise the last iterate is
+    returned with ``converged = False``.
 
     Parameters
     ----------
@@ -653,9 +677,10 @@ def ml(
         Orders of ``A``, ``B`` and ``g``.
     start : {"auto", "2siv", "ls"} or WienerModel, default "auto"
         ``"auto"``: the 2SIV estimate (:func:`~online_wiener.batch.two_stage_iv`)
-        unless 2SIV raises, returns an unstable ``A`` or a ``g`` with
-        ``g'(y_i) <= 0`` on some sample; then the LS (24) linear part with
-        ``g(y) = y``.  ``"2siv"`` insists on 2SIV (raises instead of falling
+        unless 2SIV raises, returns an unstable ``A`` or a ``g`` that is not
+        increasing on the data interval (``g' <= margin`` somewhere on
+        ``[min y, max y]``, which includes every sample); then the LS (24)
+        linear part with ``g(y) = y``.  ``"2siv"`` insists on 2SIV (raises instead of falling
         back), ``"ls"`` forces the LS start, a model is used as given.
     max_iter : int, default 200
         Largest number of accepted scoring steps.
@@ -665,6 +690,10 @@ def ml(
         Step halvings tried per iteration.
     iv_iterations, rho, instruments
         Passed to 2SIV for the start (``iterations``, ``rho``, ``instruments``).
+    monotone_margin : float, default 1e-12
+        Smallest ``g'`` allowed on the data interval.  A positive margin keeps a
+        touching point a pair of complex roots of ``g'``, so the estimate passes
+        :meth:`~online_wiener.model.WienerModel.is_monotone` and can be inverted.
 
     Returns
     -------
@@ -679,8 +708,13 @@ def ml(
         from the inverse information with ``sigma`` a nuisance; 0 for the fixed
         ``gamma_1``), ``start`` (``"2siv"``, ``"ls"`` or ``"model"``),
         ``start_reason`` (why 2SIV was not used), ``decrement``, ``halvings``
-        (total step halvings) and ``min_gprime`` (``min_i g'(y_i)`` of the start
-        and of every accepted iterate, all > 0).
+        (total step halvings), ``min_gprime`` (the exact minimum of ``g'`` on
+        ``[min y, max y]`` -- so also over the samples -- for the start and every
+        accepted iterate: all >= ``monotone_margin`` up to rounding),
+        ``touching_points`` (where the final ``g'`` touches the margin; empty if
+        the constraint is not active) and ``face_changes``.  When the constraint
+        is active the standard errors are those of the unconstrained problem
+        (conservative in the constrained direction).
 
     Raises
     ------

@@ -132,7 +132,7 @@ ESTIMATE_SCHEMA: dict[str, Any] = {
         "seq": {"type": "integer", "minimum": 0, "description": "seq of the last sample included"},
         "t": {"type": "integer", "minimum": 0, "description": "sample time of that sample, ns"},
         "n": {"type": "integer", "minimum": 0, "description": "number of samples the estimate includes"},
-        "stage": {"type": "string", "enum": ["warming", "ls", "iv"], "description": "estimator stage"},
+        "stage": {"type": "string", "enum": ["warming", "ls", "iv", "ml"], "description": "estimator stage"},
         "a": _num_array("a_1..a_na of A(q^-1), eq. (9)"),
         "b": _num_array("b_1..b_nb of B(q^-1), eq. (10)"),
         "gamma": _num_array("gamma_0..gamma_r of g(y), eq. (12), gamma_1 = 1"),

@@ -160,6 +160,23 @@ class WienerModel:
                 raise ModelError(f"y_range must be a finite interval lo < hi, got {self.y_range!r}")
             object.__setattr__(self, "y_range", (lo, hi))
 
+    @classmethod
+    def _trusted(cls, a: np.ndarray, b: np.ndarray, gamma: np.ndarray) -> "WienerModel":
+        """Fast constructor for estimators: finite float arrays of valid sizes, ``gamma[1] == 1``.
+
+        Skips the validation of ``__init__`` (which costs more than a recursive update);
+        non-finite values still raise :class:`ModelError`.
+        """
+        if not math.isfinite(float(a.sum() + b.sum() + gamma.sum())) or gamma[1] != 1.0:
+            return cls(a=a, b=b, gamma=gamma)  # raises the proper error
+        obj = object.__new__(cls)
+        for name, arr in (("a", a), ("b", b), ("gamma", gamma)):
+            arr = np.array(arr, dtype=float)
+            arr.setflags(write=False)
+            object.__setattr__(obj, name, arr)
+        object.__setattr__(obj, "y_range", None)
+        return obj
+
     # ------------------------------------------------------------------ orders
     @property
     def na(self) -> int:

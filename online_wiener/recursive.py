@@ -195,16 +195,21 @@ def _matrix(spec: Any, p: int, what: str) -> np.ndarray:
     return out
 
 
+def _finite(*arrays: np.ndarray) -> bool:
+    """Whether every entry is finite (one reduction per array: a non-finite entry makes the sum non-finite)."""
+    return all(math.isfinite(float(np.sum(a))) for a in arrays)
+
+
 def _solve(G: np.ndarray, h: np.ndarray) -> np.ndarray | None:
     """``G^{-1} h`` with column equilibration; ``None`` when singular or non-finite."""
     scale = np.sqrt(np.einsum("ij,ij->j", G, G))
-    if not np.all(np.isfinite(scale)) or np.any(scale == 0.0):
+    if not _finite(scale) or not scale.all():
         return None
     try:
         sol = np.linalg.solve(G / scale, h) / scale
     except np.linalg.LinAlgError:
         return None
-    return sol if np.all(np.isfinite(sol)) else None
+    return sol if _finite(sol) else None
 
 
 def _add_rows(S: np.ndarray, Z: np.ndarray, V: np.ndarray, lam: float) -> np.ndarray:
@@ -214,6 +219,18 @@ def _add_rows(S: np.ndarray, Z: np.ndarray, V: np.ndarray, lam: float) -> np.nda
     m = Z.shape[0]
     w = lam ** np.arange(m - 1, -1, -1, dtype=float)
     return lam**m * S + (Z * w[:, None]).T @ V
+
+
+def _inverse(G: np.ndarray) -> np.ndarray | None:
+    """``G^{-1}`` with column equilibration; ``None`` when singular or non-finite."""
+    scale = np.sqrt(np.einsum("ij,ij->j", G, G))
+    if not _finite(scale) or not scale.all():
+        return None
+    try:
+        inv = np.linalg.inv(G / scale) / scale[:, None]
+    except np.linalg.LinAlgError:
+        return None
+    return inv if _finite(inv) else None
 
 
 def _gamma_direct(theta: np.ndarray, sd: np.ndarray, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
@@ -230,6 +247,39 @@ def _gamma_direct(theta: np.ndarray, sd: np.ndarray, na: int, nb: int, r: int) -
         gamma[j] = theta[k]
         se[j] = sd[k]
     return gamma, se
+
+
+def _ml_parts(phi: np.ndarray, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``w(phi)``, ``d w / d phi`` and ``gamma`` for ``sum e_i^2 = w^T S w`` (refinement)."""
+    c = np.concatenate(([1.0], phi[:na]))
+    gam = np.concatenate(([phi[na + nb], 1.0], phi[na + nb + 1 :]))
+    D = (na + 1) * (r + 1) + nb
+    wv = np.empty(D)
+    wv[: (na + 1) * (r + 1)] = np.outer(c, gam).ravel()
+    wv[(na + 1) * (r + 1) :] = -phi[na : na + nb]
+    J = np.zeros((D, na + nb + r))
+    for mm in range(1, na + 1):
+        J[mm * (r + 1) : (mm + 1) * (r + 1), mm - 1] = gam
+    for mm in range(nb):
+        J[(na + 1) * (r + 1) + mm, na + mm] = -1.0
+    for col, j in enumerate([0] + list(range(2, r + 1))):
+        J[np.arange(na + 1) * (r + 1) + j, na + nb + col] = c
+    return wv, J, gam
+
+
+def _ml_information(phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float,
+                    na: int, nb: int, r: int) -> np.ndarray:
+    """Fisher information of the refinement parameters on the statistics (standard errors)."""
+    wv, J, gam = _ml_parts(phi, na, nb, r)
+    Q = float(wv @ S @ wv)
+    mask = hn > 0
+    n = hn[mask]
+    ybar = hs[mask] / n
+    dg = np.polynomial.polynomial.polyval(ybar, np.polynomial.polynomial.polyder(gam))
+    kappa = np.zeros((ybar.size, na + nb + r))
+    for col, j in enumerate(range(2, r + 1), start=na + nb + 1):
+        kappa[:, col] = j * ybar ** (j - 1) / dg
+    return (Nw / Q) * (J.T @ S @ J) + (kappa * n[:, None]).T @ kappa
 
 
 @dataclass(frozen=True, eq=False)
@@ -278,7 +328,7 @@ class Estimate:
     _orders: tuple[int, int, int] = field(repr=False)
     _stage1: tuple[Any, ...] = field(repr=False)
     _stage2: tuple[Any, ...] | None = field(repr=False)
-    _refined: tuple[np.ndarray, np.ndarray] | None = field(repr=False, default=None)
+    _refined: tuple[Any, ...] | None = field(repr=False, default=None)
 
     @cached_property
     def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:
@@ -291,13 +341,10 @@ class Estimate:
             G, h = _add_rows(G, Z, X, lam), _add_rows(h, Z, Y, lam)
             if Szz is not None:
                 Szz = _add_rows(Szz, Z, Z, lam)
-        theta = _solve(G, h)
-        if theta is None:
+        Ginv = _inverse(G)
+        theta = None if Ginv is None else Ginv @ h
+        if theta is None or not _finite(theta):
             return fallback, np.full(fallback.size, np.inf)
-        try:
-            Ginv = np.linalg.inv(G)
-        except np.linalg.LinAlgError:
-            return theta, np.full(theta.size, np.inf)
         if Szz is None:
             return theta, np.diagonal(Ginv).copy()
         return theta, np.einsum("ij,jk,ik->i", Ginv, Szz, Ginv)
@@ -320,7 +367,7 @@ class Estimate:
         """``(gamma, se_gamma)``: refined, Stage II (48) when settled, else (20)/(38)."""
         na, nb, r = self._orders
         if self._refined is not None:
-            phi, R = self._refined
+            phi = self._refined[0]
             se = self._refined_se
             k = na + nb
             return (np.concatenate(([phi[k], 1.0], phi[k + 1 :])),
@@ -335,10 +382,12 @@ class Estimate:
             M = G2[:, :k].reshape(r, r, na + 1) @ c
             rhs = G2[:, -1] - G2[:, k : k + na + nb] @ theta[: na + nb]
             try:
-                if np.linalg.cond(M) < _STAGE2_MAX_COND:
-                    Minv = np.linalg.inv(M)
+                Minv = np.linalg.inv(M)
+                # 1-norm condition number: cheap, within a factor r of the 2-norm one
+                cond = np.abs(M).sum(axis=0).max() * np.abs(Minv).sum(axis=0).max()
+                if cond < _STAGE2_MAX_COND:
                     theta2 = -(Minv @ rhs)
-                    if np.all(np.isfinite(theta2)):
+                    if _finite(theta2):
                         se2 = np.sqrt(np.abs(self.sigma2 * np.diag(Minv @ S2 @ Minv.T)))
                         gamma = np.concatenate(([theta2[0], 1.0], theta2[1:]))
                         se = np.concatenate(([se2[0], 0.0], se2[1:]))
@@ -350,7 +399,8 @@ class Estimate:
     @cached_property
     def _refined_se(self) -> np.ndarray:
         """Standard errors of the refinement: ``sqrt(diag(R^-1))`` (``R`` is the information)."""
-        _, R = self._refined  # type: ignore[misc]
+        phi, S, hn, hs, Nw = self._refined  # type: ignore[misc]
+        R = _ml_information(phi, S, hn, hs, Nw, *self._orders)
         try:
             return np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
         except np.linalg.LinAlgError:
@@ -401,7 +451,7 @@ class Estimate:
     @cached_property
     def model(self) -> WienerModel:
         """The current :class:`~online_wiener.model.WienerModel`."""
-        return WienerModel(a=self.a, b=self.b, gamma=self._solution[0])
+        return WienerModel._trusted(self.a, self.b, self._solution[0])
 
     def to_dict(self) -> dict[str, Any]:
         """Flat JSON-able dict: the estimate message of the MCAP/Zenoh contract.
@@ -513,8 +563,7 @@ class OnlineIdentifier:
         # exact-likelihood refinement (refine="ml")
         self._ml_on = False
         self._ml_skips = 0
-        self._ymin = math.inf
-        self._ymax = -math.inf
+        self._ml_blocks = 0
         self._phi = np.zeros(na + nb + r)
         D = (na + 1) * (r + 1) + nb
         self._S = np.zeros((D, D))
@@ -937,7 +986,7 @@ class OnlineIdentifier:
             G_ls = 0.5 * (G_ls + G_ls.T)
             h_ls = decay * self._h_ls + Xw.T @ Y
             theta_ls = _solve(G_ls, h_ls)
-            if np.all(np.isfinite(G_ls)) and np.all(np.isfinite(h_ls)):
+            if _finite(G_ls, h_ls):
                 self._G_ls, self._h_ls = G_ls, h_ls
                 if theta_ls is not None:
                     self._theta_ls = theta_ls
@@ -950,7 +999,7 @@ class OnlineIdentifier:
             G_iv = decay * self._G_iv + Zw.T @ X
             h_iv = decay * self._h_iv + Zw.T @ Y
             Szz = decay * self._Szz + Zw.T @ Z
-            if np.all(np.isfinite(G_iv)) and np.all(np.isfinite(h_iv)) and np.all(np.isfinite(Szz)):
+            if _finite(G_iv, h_iv, Szz):
                 self._G_iv, self._h_iv, self._Szz = G_iv, h_iv, Szz
                 theta_iv = _solve(G_iv, h_iv)
                 if theta_iv is not None:
@@ -966,7 +1015,7 @@ class OnlineIdentifier:
             Z2w = Z2 if w is None else Z2 * w[:, None]
             G2 = decay * self._G2 + Z2w.T @ Q2
             S2 = decay * self._S2 + Z2w.T @ Z2
-            if np.all(np.isfinite(G2)) and np.all(np.isfinite(S2)):
+            if _finite(G2, S2):
                 self._G2, self._S2 = G2, S2
                 self._n2 += m
             else:
@@ -1032,19 +1081,18 @@ class OnlineIdentifier:
         self._S = decay * self._S + Vw.T @ V
         self._Nw = decay * self._Nw + (float(m) if w is None else float(w.sum()))
         self._hist_add(Y, decay, w)
-        self._ymin = min(self._ymin, float(Y.min()))
-        self._ymax = max(self._ymax, float(Y.max()))
         iters = 2
-        if not self._ml_on:
-            start = None
-            cands = []
-            est = self.estimate()
+        self._ml_blocks += 1
+        if not self._ml_on or self._ml_blocks % 20 == 0:
+            # (re)start from the best of: current estimate, Stage II, LS with g(y) = y
+            cands = [self._phi] if self._ml_on else []
+            est = self._estimate_without_refinement()
             if est.stage == "iv":
                 mod = est.model
                 cands.append(np.concatenate((mod.a, mod.b, [mod.gamma[0]], mod.gamma[2:])))
             t = self._theta_ls if self._kf is None else self._kf.x[:, 0]
             cands.append(np.concatenate((t[:na], t[na : na + nb], np.zeros(r))))
-            best = -math.inf
+            start, best = None, -math.inf
             for phi in cands:
                 ll = self._ml_loglik(phi)
                 if ll is not None and ll > best:
@@ -1052,9 +1100,10 @@ class OnlineIdentifier:
             if start is None:
                 self._ml_skips += 1
                 return
+            if not self._ml_on or start is not self._phi:
+                iters = 20
             self._phi = start
             self._ml_on = True
-            iters = 20
         for _ in range(iters):
             if not self._ml_newton():
                 break
@@ -1089,24 +1138,7 @@ class OnlineIdentifier:
         self._hs = decay * self._hs + np.bincount(idx, weights=wt * Y, minlength=B)
 
     def _ml_parts(self, phi: np.ndarray):
-        """``w(phi)`` and ``d w / d phi`` for ``sum e^2 = w^T S w``."""
-        na, nb, r = self.na, self.nb, self.r
-        c = np.concatenate(([1.0], phi[:na]))
-        gam = np.concatenate(([phi[na + nb], 1.0], phi[na + nb + 1 :]))
-        D = (na + 1) * (r + 1) + nb
-        wv = np.empty(D)
-        wv[: (na + 1) * (r + 1)] = np.outer(c, gam).ravel()
-        wv[(na + 1) * (r + 1) :] = -phi[na : na + nb]
-        q = na + nb + r
-        J = np.zeros((D, q))
-        for mm in range(1, na + 1):
-            J[mm * (r + 1) : (mm + 1) * (r + 1), mm - 1] = gam
-        for mm in range(nb):
-            J[(na + 1) * (r + 1) + mm, na + mm] = -1.0
-        free = [0] + list(range(2, r + 1))
-        for col, j in enumerate(free):
-            J[np.arange(na + 1) * (r + 1) + j, na + nb + col] = c
-        return wv, J, gam
+        return _ml_parts(phi, self.na, self.nb, self.r)
 
     def _ml_loglik(self, phi: np.ndarray) -> float | None:
         """Profile log-likelihood (up to a constant) on the statistics; ``None`` if invalid."""
@@ -1183,20 +1215,6 @@ class OnlineIdentifier:
         """Finite with a stable ``A`` (``g' > 0`` on the data is checked by :meth:`_ml_loglik`)."""
         return bool(np.all(np.isfinite(phi))) and is_stable(phi[: self.na])
 
-    def _ml_information(self) -> np.ndarray:
-        """Fisher information of ``phi`` at the estimate (for the standard errors)."""
-        na, nb, r = self.na, self.nb, self.r
-        wv, J, gam = self._ml_parts(self._phi)
-        Q = float(wv @ self._S @ wv)
-        mask = self._hn > 0
-        n = self._hn[mask]
-        ybar = self._hs[mask] / n
-        dg = np.polynomial.polynomial.polyval(ybar, np.polynomial.polynomial.polyder(gam))
-        kappa = np.zeros((ybar.size, na + nb + r))
-        for col, j in enumerate(range(2, r + 1), start=na + nb + 1):
-            kappa[:, col] = j * ybar ** (j - 1) / dg
-        return (self._Nw / Q) * (J.T @ self._S @ J) + (kappa * n[:, None]).T @ kappa
-
     def _refresh_aux(self) -> None:
         """Refresh the auxiliary model ``B/A`` (34) from the Stage I LS estimate.
 
@@ -1215,6 +1233,14 @@ class OnlineIdentifier:
         self._aux_a, self._aux_b = a.tolist(), b.tolist()
 
     # --------------------------------------------------------------- snapshot
+    def _estimate_without_refinement(self) -> Estimate:
+        on = self._ml_on
+        self._ml_on = False
+        try:
+            return self.estimate()
+        finally:
+            self._ml_on = on
+
     def estimate(self) -> Estimate:
         """The current estimate: an immutable snapshot including every sample so far.
 
@@ -1255,7 +1281,7 @@ class OnlineIdentifier:
             _orders=(self.na, self.nb, self.r),
             _stage1=stage1,
             _stage2=stage2,
-            _refined=(self._phi.copy(), self._ml_information()) if self._ml_on else None,
+            _refined=((self._phi.copy(), self._S, self._hn, self._hs, self._Nw) if self._ml_on else None),
         )
 
     # ------------------------------------------------------------ persistence
@@ -1266,7 +1292,7 @@ class OnlineIdentifier:
     )
     _SCALARS = (
         "_n", "_nreg", "_niv", "_n2", "_fill", "_m", "_rejected", "_projections", "_resets",
-        "_frozen", "_iv_on", "_iv_ok", "_aux_hold", "_ml_on", "_ml_skips", "_ml_ll", "_Nw", "_hdelta", "_horigin", "_ymin", "_ymax", "_error", "_sigma2", "_wsum",
+        "_frozen", "_iv_on", "_iv_ok", "_aux_hold", "_ml_on", "_ml_skips", "_ml_blocks", "_ml_ll", "_Nw", "_hdelta", "_horigin", "_error", "_sigma2", "_wsum",
     )
 
     def state_dict(self) -> dict[str, Any]:

@@ -456,8 +456,9 @@ def test_rotated_recordings_resume_the_identifier_state(router, data, tmp_path):
         else:
             assert resume is not None and rec.metadata["previous"] == files[k - 1].name
             state = resume["p5"]["state"]
-            assert state == ident.state_dict()     # the file starts where the previous one ended
-            ident = OnlineIdentifier.from_state_dict(state)
+            # the file starts where the previous one ended (compared as the JSON the metadata holds)
+            assert state == json.loads(encode(ident.state_dict()))
+            ident = OnlineIdentifier.from_state_dict(state)   # and the state can be restored
         if "p5" in rec.plants and rec.plants["p5"].n:
             pd = rec.plants["p5"]
             est = ident.update_many(pd.u, pd.y)
