@@ -4,7 +4,8 @@ With nothing else installed or running, :func:`run_demo`
 
 1. opens an embedded Zenoh router on a free loopback port (``tcp/127.0.0.1:PORT``,
    multicast scouting and gossip off);
-2. starts the identifier service (:class:`services.identifier.IdentifierService`)
+2. starts the identifier service (:class:`services.identifier.IdentifierService`,
+   with the exact-likelihood refinement ``refine="ml"``)
    and the simulated plant (:class:`services.plant.PlantPublisher`, the paper
    system (49)-(51) with uniform input and noise (52)) as threads, each with its
    own Zenoh session connected to that router;
@@ -138,7 +139,7 @@ def run_demo(*, duration: float = 20.0, output: str = "demo-output", rate: float
         raise ConfigError(f"--output {output}: {exc.strerror or exc}") from None
     truth = SYSTEMS[system]()
     orders = truth.orders
-    OnlineIdentifier(*orders)  # fail early on an unusable configuration
+    OnlineIdentifier(*orders, refine="ml")  # fail early on an unusable configuration
 
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
@@ -155,6 +156,7 @@ def run_demo(*, duration: float = 20.0, output: str = "demo-output", rate: float
         router = open_router(ep)
         cfg = config_from_file(
             None, connect=[ep], plants=[plant], orders=orders, every=every, record=output,
+            options={"refine": "ml"},
             metadata={"system": system, "sigma": sigma, "seed": seed, "rate_hz": rate,
                       "truth": [{"seq": 0, "model": truth.to_dict()}]})
         svc = IdentifierService(cfg, log=lambda s: None)
