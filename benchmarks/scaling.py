@@ -32,6 +32,7 @@ import zenoh  # noqa: E402
 
 from online_wiener.systems import generate, paper_system  # noqa: E402
 from online_wiener.transport import (  # noqa: E402
+    ROUTER_PROGRAM,
     batch_payload,
     close_session,
     free_port,
@@ -41,16 +42,6 @@ from online_wiener.transport import (  # noqa: E402
     zenoh_config,
 )
 
-ROUTER = """
-import signal, sys, threading
-from online_wiener.transport import open_router
-r = open_router(sys.argv[1])
-print("up", flush=True)
-stop = threading.Event()
-signal.signal(signal.SIGTERM, lambda *a: stop.set())
-stop.wait()
-r.close()
-"""
 CLK = os.sysconf("SC_CLK_TCK")
 
 
@@ -83,7 +74,7 @@ def main(argv=None) -> int:
     plants = [f"plant-{i:02d}" for i in range(20)]
     owners = {"A": "plant-0$*", "B": "plant-1$*"}
     ep = loopback_endpoint(free_port())
-    router = subprocess.Popen([sys.executable, "-c", ROUTER, ep], stdout=subprocess.PIPE, text=True)
+    router = subprocess.Popen([sys.executable, "-c", ROUTER_PROGRAM, ep], stdout=subprocess.PIPE, text=True)
     procs: dict[str, subprocess.Popen] = {}
     sess = None
     ents = []

@@ -47,6 +47,7 @@ import zenoh  # noqa: E402
 from online_wiener.mcap_io import sample_payload  # noqa: E402
 from online_wiener.systems import generate, paper_system  # noqa: E402
 from online_wiener.transport import (  # noqa: E402
+    ROUTER_PROGRAM,
     batch_payload,
     close_session,
     free_port,
@@ -56,16 +57,6 @@ from online_wiener.transport import (  # noqa: E402
     zenoh_config,
 )
 
-ROUTER = """
-import signal, sys, threading
-from online_wiener.transport import open_router
-r = open_router(sys.argv[1])
-print("up", flush=True)
-stop = threading.Event()
-signal.signal(signal.SIGTERM, lambda *a: stop.set())
-stop.wait()
-r.close()
-"""
 
 CLK = os.sysconf("SC_CLK_TCK")
 
@@ -77,7 +68,7 @@ def cpu_seconds(pid: int) -> float:
 
 
 def start_router(ep: str) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-c", ROUTER, ep], stdout=subprocess.PIPE, text=True)
+    p = subprocess.Popen([sys.executable, "-c", ROUTER_PROGRAM, ep], stdout=subprocess.PIPE, text=True)
     if p.stdout.readline().strip() != "up":
         raise RuntimeError("router did not start")
     return p

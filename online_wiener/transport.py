@@ -68,6 +68,8 @@ __all__ = [
     "zenoh_config",
     "open_session",
     "open_router",
+    "run_router",
+    "ROUTER_PROGRAM",
     "close_session",
     "is_matched",
     "wait_matching",
@@ -642,6 +644,31 @@ def open_router(endpoint: str) -> Any:
     >>> r.close()
     """
     return open_session(zenoh_config(mode="router", listen=[endpoint]))
+
+
+def run_router(endpoint: str) -> None:
+    """Run an embedded router on ``endpoint`` until SIGTERM or SIGINT (a stand-alone process).
+
+    Prints ``up`` once it listens, so a parent process can wait for it::
+
+        python -c "import sys; from online_wiener.transport import run_router; run_router(sys.argv[1])" tcp/127.0.0.1:7447
+    """
+    import signal
+    import threading
+
+    router = open_router(endpoint)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    print("up", flush=True)
+    try:
+        stop.wait()
+    finally:
+        router.close()
+
+
+#: ``python -c`` program that runs :func:`run_router` on ``sys.argv[1]``.
+ROUTER_PROGRAM = "import sys; from online_wiener.transport import run_router; run_router(sys.argv[1])"
 
 
 def close_session(session: Any, entities: Iterable[Any] = ()) -> None:

@@ -26,6 +26,7 @@ from online_wiener.mcap_io import encode, estimate_message, read_recording, samp
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
 from online_wiener.transport import (
+    ROUTER_PROGRAM,
     batch_payload,
     close_session,
     free_port,
@@ -330,20 +331,10 @@ def test_malformed_payloads_are_counted_and_the_service_keeps_running(router, da
         svc.kill()
 
 
-ROUTER = """
-import signal, sys, threading
-from online_wiener.transport import open_router
-r = open_router(sys.argv[1])
-print("up", flush=True)
-stop = threading.Event()
-signal.signal(signal.SIGTERM, lambda *a: stop.set())
-stop.wait()
-r.close()
-"""
 
 
 def _start_router(ep):
-    p = subprocess.Popen([sys.executable, "-c", ROUTER, ep], stdout=subprocess.PIPE, text=True)
+    p = subprocess.Popen([sys.executable, "-c", ROUTER_PROGRAM, ep], stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "up"
     return p
 
