@@ -195,6 +195,14 @@ def _matrix(spec: Any, p: int, what: str) -> np.ndarray:
     return out
 
 
+def _pows(v: float, r: int) -> list[float]:
+    """``[v, v^2, .., v^r]`` by repeated multiplication, as :func:`~online_wiener.regressors.powers`."""
+    out = [v] * r
+    for j in range(1, r):
+        out[j] = out[j - 1] * v
+    return out
+
+
 def _finite(*arrays: np.ndarray) -> bool:
     """Whether every entry is finite (one reduction per array: a non-finite entry makes the sum non-finite)."""
     return all(math.isfinite(float(np.sum(a))) for a in arrays)
@@ -732,10 +740,7 @@ class OnlineIdentifier:
             lag = None
 
         for u, y in zip(us, ys):
-            pw_last = y
-            for _ in range(1, r):
-                pw_last *= y
-            if not (math.isfinite(u) and math.isfinite(pw_last)):
+            if not (math.isfinite(u) and math.isfinite(_pows(y, r)[-1])):
                 build()
                 self._sync_lags(yl, sv)
                 self._rejected += 1
@@ -780,15 +785,8 @@ class OnlineIdentifier:
     def _sync_lags(self, yl: list[float], sv: list[float]) -> None:
         """Rebuild the power lists of :meth:`_push` from the lag values."""
         r = self.r
-
-        def pw(v: float) -> list[float]:
-            out = [v] * r
-            for j in range(1, r):
-                out[j] = out[j - 1] * v
-            return out
-
-        self._ypl = [pw(v) for v in yl]
-        self._spl = [pw(v) for v in sv]
+        self._ypl = [_pows(v, r) for v in yl]
+        self._spl = [_pows(v, r) for v in sv]
 
     def _build_rows(self, lag: tuple[list[float], list[float], list[float]],
                     ys: list[float], us: list[float], ss: list[float]) -> None:
@@ -852,9 +850,7 @@ class OnlineIdentifier:
             self.restart_lags()
             return
         r = self.r
-        pw = [y] * r
-        for j in range(1, r):
-            pw[j] = pw[j - 1] * y
+        pw = _pows(y, r)
         if not (math.isfinite(u) and math.isfinite(pw[-1])):
             self._rejected += 1
             self.restart_lags()
@@ -870,12 +866,9 @@ class OnlineIdentifier:
             s += bm * um
         for am, sm in zip(self._aux_a, sl):
             s -= am * sm
-        spw = [s] * r
-        for j in range(1, r):
-            spw[j] = spw[j - 1] * s
         spl = self._spl
         spl.pop()
-        spl.insert(0, spw)
+        spl.insert(0, _pows(s, r))
         if self._fill >= self._n0:
             m = self._m
             row = [-ypl[k][0] for k in range(1, na + 1)]
@@ -927,12 +920,9 @@ class OnlineIdentifier:
             st = 0.0
             for xv, tv in zip(row[: na + nb], theta[: na + nb].tolist()):
                 st += xv * tv
-            pw = [st] * r
-            for j in range(1, r):
-                pw[j] = pw[j - 1] * st
             wp = self._s2pl
             wp.pop()
-            wp.insert(0, pw)
+            wp.insert(0, _pows(st, r))
         zb = [0.0] * r
         zb[0] = sum(c)
         for j in range(1, r):
