@@ -30,10 +30,11 @@ Part 2 (tracking): the paper system whose ``(a_1, a_2)`` jump from (-1.6253, 0.6
 ``--jump-a`` (-1.3, 0.4; poles 0.8, 0.5) at ``N/2``, ``sigma = --jump-sigma`` (0.01),
 ``--jump-seeds`` data sets (5), identifier with ``forgetting = 0.999`` (and ``1`` for
 contrast).  The estimate is read every 10 samples (a checkpoint).  **Samples to
-re-converge**: the number of samples from the jump to the first checkpoint from which the
-estimate stays within the band for the rest of the run, the band being
-``max(|a_1 - a_1new|, |a_2 - a_2new|) <= --band`` (0.1).  A run that is outside the band
-at its last checkpoint has not re-converged.
+re-converge** into a band: the number of samples from the jump to the first checkpoint
+from which the estimate stays within the band for the rest of the run, the band being
+``max(|a_1 - a_1new|, |a_2 - a_2new|) <= b`` for each ``b`` in ``--band`` (0.1 and 0.05).
+A run that is outside the band at its last checkpoint has not re-converged.  Also printed:
+the share of the checkpoints of the second half after the jump that are inside the band.
 
 Runs are spread over ``--jobs`` worker processes (2).  Exit code 0 when the targets are
 met, 1 otherwise.
@@ -135,9 +136,19 @@ def jump_data(n: int, sigma: float, seed: int, a_new: tuple[float, float], at: i
     return u, np.asarray(m0.f(np.asarray(v)))
 
 
-def jump_run(task: tuple[int, int, float, tuple[float, float], float, float]) -> dict[str, Any]:
+def _reconverge(dev: np.ndarray, band: float) -> int | None:
+    """Samples from the jump to the first checkpoint from which ``dev <= band`` holds to the end."""
+    outside = np.flatnonzero(dev > band)
+    if outside.size == 0:
+        return CHECK_EVERY  # inside from the first checkpoint on
+    if outside[-1] == dev.size - 1:
+        return None
+    return int((outside[-1] + 2) * CHECK_EVERY)
+
+
+def jump_run(task: tuple[int, int, float, tuple[float, float], float, tuple[float, ...]]) -> dict[str, Any]:
     """One jump data set with one forgetting factor: a-estimates at every checkpoint after the jump."""
-    seed, n, sigma, a_new, lam, band = task
+    seed, n, sigma, a_new, lam, bands = task
     at = n // 2
     u, y = jump_data(n, sigma, seed, a_new, at)
     ident = OnlineIdentifier(NA, NB, NR, forgetting=lam)
@@ -150,16 +161,10 @@ def jump_run(task: tuple[int, int, float, tuple[float, float], float, float]) ->
         dev.append(float(np.max(np.abs(a - np.asarray(a_new)))) if np.all(np.isfinite(a)) else math.inf)
         stages[est.stage] += 1
     dev_arr = np.asarray(dev)
-    outside = np.flatnonzero(dev_arr > band)
-    if outside.size == 0:
-        reconv: int | None = CHECK_EVERY  # inside from the first checkpoint on
-    elif outside[-1] == dev_arr.size - 1:
-        reconv = None
-    else:
-        reconv = int((outside[-1] + 2) * CHECK_EVERY)
-    return {"seed": seed, "lambda": lam, "reconverge": reconv, "final_a": est.model.a.tolist(),
-            "final_dev": float(dev_arr[-1]), "frac_inside_last_half": float(np.mean(dev_arr[dev_arr.size // 2 :] <= band)),
-            "stages": dict(stages)}
+    half = dev_arr[dev_arr.size // 2 :]
+    return {"seed": seed, "lambda": lam, "final_a": est.model.a.tolist(), "final_dev": float(dev_arr[-1]),
+            "reconverge": {b: _reconverge(dev_arr, b) for b in bands},
+            "inside": {b: float(np.mean(half <= b)) for b in bands}, "stages": dict(stages)}
 
 
 def _fmt(x: float) -> str:
@@ -177,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jump-sigma", type=float, default=0.01, help="noise level of the jump test (default 0.01)")
     ap.add_argument("--jump-a", type=float, nargs=2, default=[-1.3, 0.4], metavar=("A1", "A2"),
                     help="(a_1, a_2) after the jump (default -1.3 0.4)")
-    ap.add_argument("--band", type=float, default=0.1, help="re-convergence band on max |a - a_new| (default 0.1)")
+    ap.add_argument("--band", type=float, nargs="+", default=[0.1, 0.05],
+                    help="re-convergence bands on max |a - a_new| (default 0.1 0.05)")
     ns = ap.parse_args(argv)
     if ns.seeds < 1 or ns.samples < 1000 or ns.jobs < 1:
         ap.error("need --seeds >= 1, --samples >= 1000, --jobs >= 1")
@@ -185,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     wall0 = time.perf_counter()
     tasks = [(s, ns.seed + k, ns.samples) for s in ns.sigmas for k in range(ns.seeds)]
     a_new = (float(ns.jump_a[0]), float(ns.jump_a[1]))
-    jtasks = [(ns.seed + 1000 + k, ns.samples, ns.jump_sigma, a_new, lam, ns.band)
+    bands = tuple(float(b) for b in ns.band)
+    jtasks = [(ns.seed + 1000 + k, ns.samples, ns.jump_sigma, a_new, lam, bands)
               for k in range(ns.jump_seeds) for lam in (0.999, 1.0)]
     print(f"online_accuracy: N = {ns.samples}, {ns.seeds} seeds x sigma {ns.sigmas}, {ns.jobs} workers, "
           f"load average {os.getloadavg()[0]:.1f}", flush=True)
@@ -243,20 +250,24 @@ def main(argv: list[str] | None = None) -> int:
     if jres:
         print()
         print(f"Part 2: jump of (a_1, a_2) to {a_new} at N/2 = {ns.samples // 2}, sigma {ns.jump_sigma}; "
-              f"band max|a - a_new| <= {ns.band}, checked every {CHECK_EVERY} samples")
-        print(f"{'seed':>6} {'lambda':>7} {'re-converged after':>19} {'final a':>22} {'final dev':>9} "
-              f"{'inside (2nd half)':>17}  stages after the jump")
+              f"estimate checked every {CHECK_EVERY} samples; band: max|a - a_new| <= b")
+        cols = "".join(f" {'re-conv. b=' + format(b, 'g'):>17} {'inside':>6}" for b in bands)
+        print(f"{'seed':>6} {'lambda':>7}{cols} {'final a':>18} {'final dev':>9}  stages after the jump")
         for r in sorted(jres, key=lambda r: (r["lambda"], r["seed"])):
-            rc = f"{r['reconverge']} samples" if r["reconverge"] is not None else "not re-converged"
+            cells = ""
+            for b in bands:
+                rc = r["reconverge"][b]
+                cells += f" {(str(rc) + ' samples') if rc is not None else 'never':>17} {100 * r['inside'][b]:5.0f}%"
             fa = "[" + ", ".join(f"{v:.4f}" for v in r["final_a"]) + "]"
             st = ", ".join(f"{k} {v}" for k, v in sorted(r["stages"].items()))
-            print(f"{r['seed']:6d} {r['lambda']:7.3f} {rc:>19} {fa:>22} {r['final_dev']:9.4f} "
-                  f"{100 * r['frac_inside_last_half']:16.0f}%  {st}")
+            print(f"{r['seed']:6d} {r['lambda']:7.3f}{cells} {fa:>18} {r['final_dev']:9.4f}  {st}")
+        print("('inside': share of the checkpoints of the second half after the jump within the band)")
         for lam in (0.999, 1.0):
-            rr = [r["reconverge"] for r in jres if r["lambda"] == lam]
-            done = [v for v in rr if v is not None]
-            print(f"lambda {lam}: re-converged {len(done)}/{len(rr)}"
-                  + (f", median {int(np.median(done))} samples, max {max(done)}" if done else ""))
+            for b in bands:
+                rr = [r["reconverge"][b] for r in jres if r["lambda"] == lam]
+                done = [v for v in rr if v is not None]
+                print(f"lambda {lam}, band {b:g}: re-converged {len(done)}/{len(rr)}"
+                      + (f", median {int(np.median(done))} samples, max {max(done)}" if done else ""))
     print()
     print(f"wall time {wall:.1f} s; CPU time of the workers {child.ru_utime + child.ru_stime:.1f} s; "
           f"load average now {os.getloadavg()[0]:.1f}")

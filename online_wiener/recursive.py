@@ -37,11 +37,13 @@ up to the current one.  Work per sample is O(p^2 + p^3 / aux_every), memory
 O(p^2 + aux_every p).
 
 Forgetting (``lambda < 1``) weights sample ``i`` by ``lambda^(n - i)`` in every
-sum.  Anti-windup: a block that would let a diagonal element of the LS
-information fall below the prior information ``G0`` is added without
-forgetting, so the covariance stays bounded by ``p0`` during poor excitation.
+sum and forgets *towards the prior*: ``G <- lambda^m G + (1 - lambda^m) G0 + ...``
+and ``h <- lambda^m h + (1 - lambda^m) G0 theta + ...`` (anchored at the current
+estimate).  So ``G >= G0`` always and the covariance stays bounded by ``p0``
+during poor excitation (anti-windup), while the estimate stays where it is.
 
-Bad samples (NaN, infinity, a value whose ``r``-th power overflows) are rejected
+Bad samples (NaN, infinity, a non-number, ``|u|`` or ``|y|^r`` above 1e150, where the
+sums could overflow) are rejected
 and counted; the estimates are left exactly as they were and the lag buffers
 restart: the next ``max(na, nb)`` samples refill them and are used for nothing
 else (the auxiliary simulation restarts from rest).  :meth:`OnlineIdentifier.restart_lags`
@@ -78,6 +80,9 @@ from .regressors import n_params, powers, start_index
 __all__ = ["OnlineIdentifier", "Estimate", "Options"]
 
 Stage = Literal["warming", "ls", "iv", "ml"]
+
+#: Largest accepted magnitude of ``u`` and of ``y^r``: beyond it the sums could overflow.
+_MAX_ABS = 1e150
 
 #: Largest condition number accepted for the Stage II solve (48).
 _STAGE2_MAX_COND = 1e12
@@ -182,6 +187,8 @@ def _matrix(spec: Any, p: int, what: str) -> np.ndarray:
         arr = np.array(spec, dtype=float)
     except (TypeError, ValueError):
         raise ConfigError(f"{what} must be a number, a list of {p} numbers or a {p}x{p} matrix") from None
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{what} must be finite")
     if arr.ndim == 0:
         out = np.eye(p) * float(arr)
     elif arr.shape == (p,):
@@ -344,9 +351,13 @@ class Estimate:
         if kind == "kalman":
             _, theta, Pdiag = self._stage1
             return theta, Pdiag
-        _, G, h, Szz, fallback, X, Z, Y, lam = self._stage1
+        _, G, h, Szz, fallback, X, Z, Y, lam, G0 = self._stage1
         if X is not None:
             G, h = _add_rows(G, Z, X, lam), _add_rows(h, Z, Y, lam)
+            if lam != 1.0:
+                keep = 1.0 - lam ** X.shape[0]
+                G = G + keep * G0
+                h = h + keep * (G0 @ fallback)
             if Szz is not None:
                 Szz = _add_rows(Szz, Z, Z, lam)
         Ginv = _inverse(G)
@@ -360,7 +371,9 @@ class Estimate:
     @cached_property
     def theta(self) -> np.ndarray:  # type: ignore[override]
         """Stage I parameters (22)."""
-        return self._theta_cov[0].copy()
+        out = self._theta_cov[0].copy()
+        out.setflags(write=False)
+        return out
 
     @cached_property
     def se_theta(self) -> np.ndarray:
@@ -368,7 +381,9 @@ class Estimate:
         LS, ``sqrt(sigma2 diag(G^-1 S_zz G^-T))`` for IV."""
         d = self._theta_cov[1]
         with np.errstate(invalid="ignore", over="ignore"):
-            return np.sqrt(np.abs(self.sigma2 * d))
+            out = np.sqrt(np.abs(self.sigma2 * d))
+        out.setflags(write=False)
+        return out
 
     @cached_property
     def _solution(self) -> tuple[np.ndarray, np.ndarray]:
@@ -531,7 +546,6 @@ class OnlineIdentifier:
             raise ConfigError("p0 must be symmetric positive definite")
         self._P0 = P0
         self._G0 = np.linalg.inv(P0)
-        self._G0diag = np.diagonal(self._G0).copy()
         self._Q = _matrix(self._opts.drift, self.p, "drift") if self._opts.mode == "kalman" else None
         self._trace_max = float(np.trace(P0))
         self._q2 = self.r * (self.na + 1) + self.na + self.nb + 1  # Stage II row length
@@ -700,8 +714,19 @@ class OnlineIdentifier:
 
         Bit-identical to :meth:`update` on each pair; ``None`` for empty input.
         """
-        us = np.asarray(u, dtype=float).reshape(-1)
-        ys = np.asarray(y, dtype=float).reshape(-1)
+        ua, ya = np.asarray(u), np.asarray(y)
+        if ua.dtype.kind not in "fiu" or ya.dtype.kind not in "fiu":
+            ul = ua.reshape(-1).tolist() if isinstance(u, np.ndarray) else list(u)
+            yl = ya.reshape(-1).tolist() if isinstance(y, np.ndarray) else list(y)
+            if len(ul) != len(yl):
+                raise DataError(f"u and y differ in length ({len(ul)} vs {len(yl)})")
+            if not ul:
+                return None
+            for ui, yi in zip(ul, yl):
+                self._push(ui, yi)
+            return self.estimate()
+        us = ua.astype(float).reshape(-1)
+        ys = ya.astype(float).reshape(-1)
         if us.size != ys.size:
             raise DataError(f"u and y differ in length ({us.size} vs {ys.size})")
         if us.size == 0:
@@ -740,7 +765,7 @@ class OnlineIdentifier:
             lag = None
 
         for u, y in zip(us, ys):
-            if not (math.isfinite(u) and math.isfinite(_pows(y, r)[-1])):
+            if not (abs(u) <= _MAX_ABS and abs(_pows(y, r)[-1]) <= _MAX_ABS):
                 build()
                 self._sync_lags(yl, sv)
                 self._rejected += 1
@@ -842,6 +867,10 @@ class OnlineIdentifier:
         self._m = m0 + k
 
     def _push(self, u: Any, y: Any) -> None:
+        if isinstance(u, (str, bytes, bool, np.bool_)) or isinstance(y, (str, bytes, bool, np.bool_)):
+            self._rejected += 1
+            self.restart_lags()
+            return
         try:
             u = float(u)
             y = float(y)
@@ -851,7 +880,7 @@ class OnlineIdentifier:
             return
         r = self.r
         pw = _pows(y, r)
-        if not (math.isfinite(u) and math.isfinite(pw[-1])):
+        if not (abs(u) <= _MAX_ABS and abs(pw[-1]) <= _MAX_ABS):  # also false for NaN
             self._rejected += 1
             self.restart_lags()
             return
@@ -968,13 +997,9 @@ class OnlineIdentifier:
         decay, w = self._weights(m)
         Xw = X if w is None else X * w[:, None]
         if self._kf is None:
-            G_ls = decay * self._G_ls + Xw.T @ X
-            if decay != 1.0 and np.any(np.diagonal(G_ls) < self._G0diag):
-                # anti-windup: no forgetting on a block with too little excitation
-                decay, w, Xw = 1.0, None, X
-                G_ls = self._G_ls + X.T @ X
+            G_ls = decay * self._G_ls + (1.0 - decay) * self._G0 + Xw.T @ X
             G_ls = 0.5 * (G_ls + G_ls.T)
-            h_ls = decay * self._h_ls + Xw.T @ Y
+            h_ls = decay * self._h_ls + (1.0 - decay) * (self._G0 @ self._theta_ls) + Xw.T @ Y
             theta_ls = _solve(G_ls, h_ls)
             if _finite(G_ls, h_ls):
                 self._G_ls, self._h_ls = G_ls, h_ls
@@ -986,8 +1011,8 @@ class OnlineIdentifier:
         if self._iv_on and self._kf is None:
             Z = self._Zb[:m]
             Zw = Z if w is None else Z * w[:, None]
-            G_iv = decay * self._G_iv + Zw.T @ X
-            h_iv = decay * self._h_iv + Zw.T @ Y
+            G_iv = decay * self._G_iv + (1.0 - decay) * self._G0 + Zw.T @ X
+            h_iv = decay * self._h_iv + (1.0 - decay) * (self._G0 @ self._theta_iv) + Zw.T @ Y
             Szz = decay * self._Szz + Zw.T @ Z
             if _finite(G_iv, h_iv, Szz):
                 self._G_iv, self._h_iv, self._Szz = G_iv, h_iv, Szz
@@ -1248,9 +1273,9 @@ class OnlineIdentifier:
                                        np.diagonal(self._kf.P) / float(self._opts.noise_var))
         elif self._reports_iv():
             Z = self._Zb[:m].copy() if m else None
-            stage1 = ("iv", self._G_iv, self._h_iv, self._Szz, self._theta_iv.copy(), X, Z, Y, lam)
+            stage1 = ("iv", self._G_iv, self._h_iv, self._Szz, self._theta_iv.copy(), X, Z, Y, lam, self._G0)
         else:
-            stage1 = ("ls", self._G_ls, self._h_ls, None, self._theta_ls.copy(), X, X, Y, lam)
+            stage1 = ("ls", self._G_ls, self._h_ls, None, self._theta_ls.copy(), X, X, Y, lam, self._G0)
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             Z2 = self._Z2b[:m].copy() if m else None

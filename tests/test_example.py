@@ -42,7 +42,7 @@ def test_linearised_loop_tracks_clearly_better(example, result):
     0.34 with the example's defaults.
     """
     assert result.samples == 600 + 100 * len(example.DEFAULT_SETPOINTS)
-    assert result.switched_at is not None and result.switched_at <= 600
+    assert result.switched_at is not None and result.switched_at < result.samples // 2
     assert result.ratio < 0.6, (result.iae_linearised, result.iae_baseline)
     # better at the setpoints where the plain PI is far off (its effective gain there is
     # 3x the tuned one: it oscillates), never clearly worse at any setpoint

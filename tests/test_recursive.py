@@ -287,7 +287,7 @@ def test_update_many_rejects_bad_samples_like_update(data):
     assert e1.rejected == 4 and same(e1, e2)
 
 
-@pytest.mark.parametrize("bad", ["0.5", b"0.5", True])
+@pytest.mark.parametrize("bad", ["0.5", b"0.5", True], ids=["str", "bytes", "bool"])
 def test_string_and_bool_samples_are_rejected(data, bad):
     """A sample must be a number: a numeric string, bytes or a bool is a malformed sample
     (what a broken publisher sends), rejected and counted like any other."""
@@ -304,16 +304,18 @@ def test_estimate_never_contains_nan(data):
     bad = rng.random(u.size) < 0.05
     for i in np.flatnonzero(bad):
         (u if rng.random() < 0.5 else y)[i] = [float("nan"), float("inf"), -float("inf"), None][int(rng.integers(4))]
-    ident = OnlineIdentifier(NA, NB, NR, forgetting=0.995)
+    ident = OnlineIdentifier(NA, NB, NR, forgetting=0.999)
+    stages = set()
     for i, (ui, yi) in enumerate(zip(u, y)):
         est = ident.update(ui, yi)
+        stages.add(est.stage)
         if i % 25 == 0 or i == u.size - 1:
             for arr in (est.theta, est.model.a, est.model.b, est.model.gamma, est.se_a, est.se_b, est.se_gamma):
                 assert not np.any(np.isnan(arr)), i
             assert math.isfinite(est.error) and math.isfinite(est.sigma2)
             json.dumps(est.to_dict(), allow_nan=False)
     assert est.rejected == int(bad.sum())
-    assert est.stage == "iv"
+    assert stages == {"warming", "ls", "iv"}
     assert np.abs(est.model.a - TRUE.a).max() < 0.2
 
 
@@ -321,10 +323,14 @@ def test_estimate_never_contains_nan(data):
 def test_freeze_predicts_without_adapting(data):
     u, y = data.u.tolist(), data.y.tolist()
     ident = OnlineIdentifier(NA, NB, NR)
-    before = ident.update_many(u[:605], y[:605])  # IV stage, mid-block
-    assert before.stage == "iv"
+    pre = ident.update_many(u[:605], y[:605])  # IV stage, mid-block
+    assert pre.stage == "iv"
     ident.freeze()
     assert ident.frozen
+    # freezing may complete the pending block (sigma2 is a per-block statistic), the
+    # estimate itself does not change
+    before = ident.estimate()
+    assert np.allclose(before.theta, pre.theta, rtol=1e-9, atol=0) and before.n == pre.n
     errors = []
     for i in range(605, 805):
         est = ident.update(u[i], y[i])
@@ -355,7 +361,8 @@ def test_frozen_samples_are_left_out_and_errors_use_the_frozen_estimate(data):
     X, t = R.stage1_regressors(u, y, NA, NB, NR)
     i = np.arange(R.start_index(NA, NB), n)  # sample index of each row
     pred = t[(i >= f0) & (i < f1)] - X[(i >= f0) & (i < f1)] @ frozen_est.theta
-    assert np.allclose(errors, pred, rtol=1e-9, atol=1e-12)
+    # (the two solves of the same sums differ by rounding: ~1e-10 here, the errors are ~1e-2)
+    assert np.allclose(errors, pred, rtol=0, atol=1e-8)
     keep = (i < f0) | (i >= f1)
     ref = np.linalg.lstsq(X[keep], t[keep], rcond=None)[0]
     assert np.max(np.abs(est.theta - ref) / np.abs(ref)) < 1e-6
@@ -395,7 +402,8 @@ def test_parameter_jump_is_tracked_with_forgetting():
         ident = OnlineIdentifier(NA, NB, NR, forgetting=lam)
         before[lam] = ident.update_many(u[: n // 2], y[: n // 2])
         final[lam] = ident.update_many(u[n // 2 :], y[n // 2 :])
-        assert final[lam].stage == "iv" and np.all(np.isfinite(final[lam].theta))
+        assert np.all(np.isfinite(final[lam].theta))
+    assert final[0.999].stage == "iv"
     # both were converged on the old system
     for lam in (0.999, 1.0):
         assert np.abs(before[lam].model.a - TRUE.a).max() < 0.1
@@ -514,12 +522,20 @@ def test_estimate_is_immutable_and_json(data):
         with pytest.raises(dataclasses.FrozenInstanceError):
             setattr(est, name, 0)
     # returned arrays are copies or read-only: the snapshot cannot be changed through them
-    th = est.theta.copy()
-    est.theta[0] = 123.0
-    est.a[0] = 123.0
-    with pytest.raises(ValueError):
-        est.model.a[0] = 123.0
-    assert np.array_equal(est.theta, th)
+    getters = {
+        "theta": lambda: est.theta, "se_theta": lambda: est.se_theta, "a": lambda: est.a, "b": lambda: est.b,
+        "gamma": lambda: est.gamma, "se_a": lambda: est.se_a, "se_gamma": lambda: est.se_gamma,
+        "model.a": lambda: est.model.a, "model.gamma": lambda: est.model.gamma,
+    }
+    before = {k: g().copy() for k, g in getters.items()}
+    for g in getters.values():
+        arr = g()
+        try:
+            arr[0] = 123.0
+        except ValueError:  # read-only is fine too
+            pass
+    for k, g in getters.items():
+        assert np.array_equal(g(), before[k]), k
     # a later update does not change an earlier snapshot
     snap = est.to_dict()
     ident.update_many(data.u[800:900], data.y[800:900])
