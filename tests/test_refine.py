@@ -1,0 +1,115 @@
+"""The online exact-likelihood refinement (``OnlineIdentifier(..., refine="ml")``)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from online_wiener import OnlineIdentifier, mse_index
+from online_wiener.batch import equation_error, identify
+from online_wiener.systems import generate, paper_system
+
+TRUTH = paper_system()
+
+
+@pytest.fixture(scope="module")
+def data_025():
+    return generate(TRUTH, 20000, 0.025, seed=11)
+
+
+def _refined(d, **opts):
+    ident = OnlineIdentifier(2, 2, 5, refine="ml", **opts)
+    return ident, ident.update_many(d.u, d.y)
+
+
+def test_noise_free_data_recover_the_truth():
+    # Without noise the profile likelihood is unbounded at the truth (sum e^2 -> 0), so
+    # the damped steps approach it without reaching it exactly: 1e-4 after 6000 samples.
+    d = generate(TRUTH, 6000, 0.0, seed=2)
+    _, est = _refined(d)
+    assert est.stage == "ml"
+    assert np.max(np.abs(est.model.gamma - TRUTH.gamma)) < 1e-4
+    assert np.max(np.abs(est.model.a - TRUTH.a)) < 1e-4
+    assert np.max(np.abs(est.model.b - TRUTH.b)) < 1e-4
+
+
+def test_refinement_beats_two_stage_iv_and_nears_batch_ml(data_025):
+    d = data_025
+    _, est = _refined(d)
+    plain = OnlineIdentifier(2, 2, 5).update_many(d.u, d.y)
+    batch_2siv = identify(d.u, d.y, 2, 2, 5, method="2siv")
+    ml = mse_index(est.model, TRUTH)
+    assert ml < mse_index(plain.model, TRUTH) / 5
+    assert ml < mse_index(batch_2siv.model, TRUTH) / 5
+    try:
+        batch_ml = identify(d.u, d.y, 2, 2, 5, method="ml")
+    except Exception:  # batch ML not available: the comparison with 2SIV stands alone
+        return
+    # the online refinement maximises the same likelihood on sufficient statistics
+    assert ml < 10 * mse_index(batch_ml.model, TRUTH) + 1e-6
+
+
+def test_refined_model_is_monotone_on_the_data_and_stable(data_025):
+    d = data_025
+    ident = OnlineIdentifier(2, 2, 5, refine="ml")
+    for k in range(0, d.u.size, 2000):
+        est = ident.update_many(d.u[k : k + 2000], d.y[k : k + 2000])
+        if est.stage == "ml":
+            assert np.all(est.model.g_prime(d.y[: k + 2000]) > 0)
+            assert np.all(np.abs(np.roots(np.r_[1.0, est.model.a])) < 1)
+    assert est.stage == "ml"
+
+
+def test_refinement_converges_where_two_stage_iv_fails():
+    d = generate(TRUTH, 40000, 0.05, seed=3)
+    _, est = _refined(d)
+    assert est.stage == "ml"
+    assert mse_index(est.model, TRUTH) < 1e-3
+    e = equation_error(est.model, d.u, d.y)
+    assert abs(np.std(e) / 0.05 - 1) < 0.05  # the residual is the white noise
+
+
+def test_standard_errors_are_consistent_with_the_errors(data_025):
+    _, est = _refined(data_025)
+    se = est.se_gamma
+    assert se[1] == 0.0 and np.all(se[[0, 2, 3, 4, 5]] > 0)
+    z = np.delete((est.model.gamma - TRUTH.gamma) / np.where(se > 0, se, 1.0), 1)
+    assert np.all(np.abs(z) < 6)
+
+
+def test_paths_and_state_round_trip_are_bit_identical():
+    d = generate(TRUTH, 3000, 0.02, seed=5)
+    a = OnlineIdentifier(2, 2, 5, refine="ml", aux_every=20)
+    for ui, yi in zip(d.u, d.y):
+        ea = a.update(ui, yi)
+    b = OnlineIdentifier(2, 2, 5, refine="ml", aux_every=20)
+    b.update_many(d.u[:1234], d.y[:1234])
+    c = OnlineIdentifier.from_state_dict(json.loads(json.dumps(b.state_dict(), allow_nan=False)))
+    ec = c.update_many(d.u[1234:], d.y[1234:])
+    assert ea.stage == "ml"
+    assert ea.to_dict() == ec.to_dict()
+    assert json.dumps(a.state_dict()) == json.dumps(c.state_dict())
+
+
+def test_freeze_reset_and_bad_samples_with_refinement():
+    d = generate(TRUTH, 3000, 0.02, seed=6)
+    ident = OnlineIdentifier(2, 2, 5, refine="ml")
+    before = ident.update_many(d.u[:2500], d.y[:2500])
+    assert before.stage == "ml"
+    ident.freeze()
+    frozen = ident.estimate().to_dict()
+    ident.update_many(d.u[2500:], d.y[2500:])
+    after = ident.estimate().to_dict()
+    assert after.pop("error") != frozen.pop("error")  # still predicting
+    assert after == frozen  # but not adapting
+    ident.unfreeze()
+    prev = ident.estimate().to_dict()
+    ident.update(float("nan"), 0.0)
+    now = ident.estimate().to_dict()
+    assert now.pop("rejected") == prev.pop("rejected") + 1
+    assert now == prev
+    ident.reset()
+    fresh = OnlineIdentifier(2, 2, 5, refine="ml")
+    assert ident.update_many(d.u, d.y).to_dict() == fresh.update_many(d.u, d.y).to_dict()
