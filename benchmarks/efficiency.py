@@ -133,6 +133,10 @@ def _fmt(x: float | None, spec: str = ".3g") -> str:
     return "-" if x is None or not math.isfinite(x) else format(x, spec)
 
 
+def _ratio(x: float) -> str:
+    return _fmt(x, ".2f") if math.isfinite(x) and abs(x) < 1e5 else _fmt(x, ".3g")
+
+
 def summarize(runs: list[dict[str, Any]], sigmas: list[float], with_online: bool) -> tuple[str, bool]:
     lines: list[str] = []
     ok = True
@@ -151,8 +155,8 @@ def summarize(runs: list[dict[str, Any]], sigmas: list[float], with_online: bool
             fails = sum(1 for r in rs if name in r and "failed" in r[name])
             mean = float(np.mean(vals)) if vals.size else math.nan
             med = float(np.median(vals)) if vals.size else math.nan
-            lines.append(f"{name:<11}{_fmt(mean):>11}{_fmt(med):>11}{_fmt(mean / cm, '.2f'):>10}"
-                         f"{_fmt(med / cmed, '.2f'):>12}{fails:>10}")
+            lines.append(f"{name:<11}{_fmt(mean):>11}{_fmt(med):>11}{_ratio(mean / cm):>10}"
+                         f"{_ratio(med / cmed):>12}{fails:>10}")
             if name in TARGETS:
                 good = fails == 0 and vals.size > 0 and mean <= TARGETS[name] * cm
                 ok &= good

@@ -21,6 +21,11 @@ The bound of the MSE index (53) is ``E[index] >= trace(C_gamma) / r``, with
 squared error of those ``r`` coefficients, and an unbiased estimator's mean
 squared error is at least the variance the bound allows.
 
+The bound knows nothing of the constraint that ``g`` be increasing.  The paper's
+truth lies on that constraint (``g'(1) = 0``), so the constrained maximum
+likelihood estimate of :func:`online_wiener.likelihood.ml`, which is not
+unbiased there, can and does go below it (see ``benchmarks/efficiency.py``).
+
 Examples
 --------
 >>> from online_wiener.systems import paper_system, generate

@@ -78,9 +78,11 @@ neighbourhood of ``y = 1`` (where ``g' = (y - 1)^4`` vanishes) and the samples
 leave a gap there.  Checked on the samples only, the maximiser bends ``g``
 below zero slope inside the gap (14 of 16 data sets at N = 1e5,
 sigma = 0.01), which is not an invertible model and costs accuracy (mean MSE
-index 1.2-1.8 times the bound below); with the constraint on the interval the
-estimate touches ``g' = 0`` in the gap, like the truth, and lands below the
-bound (which ignores the constraint).
+index 1.2 to 2.9 times the Cramér-Rao bound, depending on sigma and seeds).
+With the constraint on the interval the estimate touches ``g' = 0`` in the
+gap in most data sets, like the truth, and its mean index falls *below* the
+bound, which ignores the constraint (``benchmarks/efficiency.py``, 20 data sets
+at N = 1e5: 0.5, 0.7 and 0.8 times the bound at sigma 0.01, 0.025, 0.05).
 
 Examples
 --------
@@ -399,10 +401,11 @@ class _Problem:
         g[self.kg :] += HT.sum(axis=1)
         return g
 
-    def info(self, ev: "_Eval", d: tuple[np.ndarray, np.ndarray], nuisance: bool) -> np.ndarray:
-        """:func:`information` from precomputed derivatives."""
+    def info(self, ev: "_Eval", d: tuple[np.ndarray, np.ndarray], nuisance: bool,
+             jtj: np.ndarray | None = None) -> np.ndarray:
+        """:func:`information` from precomputed derivatives (and ``J^T J`` if at hand)."""
         JT, HT = d
-        M = (JT @ JT.T) / ev.s2
+        M = (JT @ JT.T if jtj is None else jtj) / ev.s2
         k = self.kg
         M[k:, k:] += HT @ HT.T
         if nuisance:
@@ -615,6 +618,8 @@ def _start(u: np.ndarray, y: np.ndarray, prob: _Problem, start: Any, iv_iteratio
             gmin = prob.interval_min(pack(res2.model))[0]
             if not is_stable(res2.model.a):
                 reason = "2siv returned an unstable A"
+            elif res2.stability_actions and start == "auto":
+                reason = f"2siv needed {res2.stability_actions} stability projection(s) of its auxiliary model"
             elif not gmin > margin:
                 reason = f"2siv g is not monotone on the data (min g' = {gmin:.3g} on [min y, max y])"
             else:
@@ -677,10 +682,13 @@ def ml(
         Orders of ``A``, ``B`` and ``g``.
     start : {"auto", "2siv", "ls"} or WienerModel, default "auto"
         ``"auto"``: the 2SIV estimate (:func:`~online_wiener.batch.two_stage_iv`)
-        unless 2SIV raises, returns an unstable ``A`` or a ``g`` that is not
-        increasing on the data interval (``g' <= margin`` somewhere on
-        ``[min y, max y]``, which includes every sample); then the LS (24)
-        linear part with ``g(y) = y``.  ``"2siv"`` insists on 2SIV (raises instead of falling
+        unless 2SIV raises, returns an unstable ``A``, needed a stability
+        projection of its auxiliary model (it diverged on the way) or gives a
+        ``g`` that is not increasing on the data interval (``g' <= margin``
+        somewhere on ``[min y, max y]``, which includes every sample); then the
+        LS (24) linear part with ``g(y) = y``.  The likelihood can have poor
+        local maxima: when the fit from 2SIV does not converge it is redone from
+        the LS start and the better one is kept.  ``"2siv"`` insists on 2SIV (raises instead of falling
         back), ``"ls"`` forces the LS start, a model is used as given.
     max_iter : int, default 200
         Largest number of accepted scoring steps.
@@ -700,7 +708,7 @@ def ml(
     BatchResult
         ``method="ml"``, ``iterations`` the accepted steps, ``theta`` the
         transformed parameters (22) of the estimate, ``cond`` the condition
-        number of the last (equilibrated) scoring system, ``aux_stable`` /
+        number of the equilibrated ``J^T J`` at the last iterate, ``aux_stable`` /
         ``stability_actions`` those of the 2SIV run for the start (also when
         its estimate was then rejected).  ``extra`` holds
         ``loglik`` (profile log-likelihood), ``converged``, ``stop`` (why the
@@ -747,128 +755,151 @@ def ml(
     eps_m = float(monotone_margin)
     prob = _Problem(u, y, na, nb, r)
     p, origin, reason, res2 = _start(u, y, prob, start, iv_iterations, rho, instruments, eps_m)
-    ev = prob.evaluate(p)
-    if not ev.feasible:  # cannot happen: every start is increasing on the data interval
-        raise EstimationError(f"ml: start is not valid (min g' = {ev.gp_min:.3g})")
-    kg = prob.kg
-    touches = np.empty(0)  # touching points of the active face
-    man = _Manifold(r, kg, eps_m, 0)
-    phi = p.copy()
-    min_gprime = [prob.interval_min(p)[0]]
-    iterations = halvings = face_changes = 0
-    converged = False
-    stop = "max_iter reached"
-    cond = float("nan")
-    dec = float("nan")
 
-    def lagrange(grad: np.ndarray, M: np.ndarray) -> np.ndarray:
-        """Multipliers of the active touching points (negative: the free step leaves that face)."""
-        W = np.zeros((touches.size, prob.P))
-        for i, si in enumerate(touches):
-            W[i, kg:] = np.arange(2, r + 1) * si ** np.arange(1, r)  # d g'(s_i) / d gamma_j
-        Mi_g = _solve_psd(M, grad)
-        Mi_W = np.column_stack([_solve_psd(M, w) for w in W])
-        return -np.linalg.lstsq(W @ Mi_W, W @ Mi_g, rcond=None)[0]
+    def run(p: np.ndarray) -> dict[str, Any]:
+        """Constrained scoring from ``p``."""
+        ev = prob.evaluate(p)
+        if not ev.feasible:  # cannot happen: every start is increasing on the data interval
+            raise EstimationError(f"ml: start is not valid (min g' = {ev.gp_min:.3g})")
+        kg = prob.kg
+        touches = np.empty(0)  # touching points of the active face
+        man = _Manifold(r, kg, eps_m, 0)
+        phi = p.copy()
+        min_gprime = [prob.interval_min(p)[0]]
+        iterations = halvings = face_changes = 0
+        converged = False
+        stop = "max_iter reached"
+        cond = float("nan")
+        dec = float("nan")
 
-    while True:
-        der = prob.derivatives(ev)
-        if ev.at_floor:
-            converged, stop = True, "equation error at rounding level"
-            break
-        if iterations >= max_iter:
-            break
-        grad = prob.gradient(ev, der)
-        M = prob.info(ev, der, nuisance=False)
-        cond = _equilibrate(M)[1]  # raises on a singular information
-        if touches.size and face_changes < _MAX_FACE_CHANGES:
-            lam = lagrange(grad, M)
-            i = int(np.argmin(lam))
-            if lam[i] < 0:
-                # release the touching point whose constraint pulls the wrong way
-                touches = np.delete(touches, i)
+        def lagrange(grad: np.ndarray, M: np.ndarray) -> np.ndarray:
+            """Multipliers of the active touching points (negative: the free step leaves that face)."""
+            W = np.zeros((touches.size, prob.P))
+            for i, si in enumerate(touches):
+                W[i, kg:] = np.arange(2, r + 1) * si ** np.arange(1, r)  # d g'(s_i) / d gamma_j
+            Mi_g = _solve_psd(M, grad)
+            Mi_W = np.column_stack([_solve_psd(M, w) for w in W])
+            return -np.linalg.lstsq(W @ Mi_W, W @ Mi_g, rcond=None)[0]
+
+        while True:
+            der = prob.derivatives(ev)
+            if ev.at_floor:
+                converged, stop = True, "equation error at rounding level"
+                break
+            if iterations >= max_iter:
+                break
+            grad = prob.gradient(ev, der)
+            jtj = der[0] @ der[0].T
+            M = prob.info(ev, der, nuisance=False, jtj=jtj)
+            # identifiability is judged on J^T J: the sum h h^T only adds information, and
+            # a sample close to a touching point of the constraint makes it very large
+            cond = _equilibrate(jtj)[1]  # raises on a singular information
+            if touches.size and face_changes < _MAX_FACE_CHANGES:
+                lam = lagrange(grad, M)
+                i = int(np.argmin(lam))
+                if lam[i] < 0:
+                    # release the touching point whose constraint pulls the wrong way
+                    touches = np.delete(touches, i)
+                    man = _Manifold(r, kg, eps_m, touches.size)
+                    phi = man.from_p(p, touches)
+                    face_changes += 1
+            _, T = man.to_p(phi)
+            gphi = T.T @ grad
+            MB = T.T @ M @ T
+            if man.k:
+                # Newton matrix on the curved face; the plain metric if that is not definite
+                MC = MB - man.curvature(phi, grad)
+                d = np.sqrt(np.abs(np.diag(MB)))
+                d[d == 0] = 1.0
+                if float(np.linalg.eigvalsh(MC / np.outer(d, d)).min()) > 1e-10:
+                    MB = MC
+            dphi = _solve_psd(MB, gphi)
+            dec = float(gphi @ dphi)
+            if not math.isfinite(dec):
+                raise EstimationError("ml: non-finite scoring step")
+            if dec <= tol:
+                converged = True
+                stop = "scoring decrement below tol" + (" (on the monotonicity boundary)" if touches.size else "")
+                break
+            t = 1.0
+            if man.k == 0:
+                t = min(1.0, _TO_BOUNDARY * prob.max_feasible_step(ev, dphi))
+            accepted: _Eval | None = None
+            new_face: tuple[np.ndarray, np.ndarray] | None = None
+            tried_face = False
+            for k in range(max_halvings + 1):
+                phi_t = phi + t * dphi
+                ok, qmin, _ = man.feasible(phi_t, prob.lo, prob.hi)
+                if ok:
+                    trial = man.to_p(phi_t)[0]
+                    cand = prob.evaluate(trial)
+                    if cand.feasible and cand.L > ev.L:
+                        accepted, halvings = cand, halvings + k
+                        break
+                elif (not tried_face and math.isfinite(qmin) and r - 1 >= 2 * (touches.size + 1)
+                      and face_changes < _MAX_FACE_CHANGES):
+                    # the step crosses the monotonicity boundary: stop where g' touches the margin
+                    tried_face = True
+                    t_in, t_out = 0.0, t
+                    for _ in range(60):
+                        tm = 0.5 * (t_in + t_out)
+                        if man.feasible(phi + tm * dphi, prob.lo, prob.hi)[0]:
+                            t_in = tm
+                        else:
+                            t_out = tm
+                    phi_b = phi + t_in * dphi
+                    qmin_b, s_new = _poly_min(man.q(phi_b), prob.lo, prob.hi)
+                    if prob.lo < s_new < prob.hi:
+                        pb = man.to_p(phi_b)[0]
+                        ss = np.append(phi_b[kg : kg + touches.size], s_new)
+                        man_b = _Manifold(r, kg, eps_m, ss.size)
+                        phi_nb = man_b.from_p(pb, ss)
+                        if man_b.feasible(phi_nb, prob.lo, prob.hi)[0]:
+                            candb = prob.evaluate(man_b.to_p(phi_nb)[0])
+                            if candb.feasible and candb.L > ev.L:
+                                accepted, halvings = candb, halvings + k
+                                new_face = (ss, phi_nb)
+                                break
+                t *= 0.5
+            if accepted is None:
+                halvings += max_halvings
+                # the likelihood is flat to rounding along the step: the rounding of its
+                # terms, and of e relative to its size (nearly noise-free data)
+                l_round = 1e3 * _EPS * (0.5 * prob.n * (abs(math.log(ev.s2)) + 3.0)
+                                        + float(np.sum(np.abs(np.log(ev.gp))))) \
+                    + prob.n * 64.0 * _EPS * ev.scale / math.sqrt(ev.s2)
+                if 0.5 * dec <= max(l_round, 1e-6):
+                    converged, stop = True, "no increase beyond rounding"
+                else:
+                    stop = "line search failed"
+                break
+            if new_face is not None:
+                touches, phi = new_face
                 man = _Manifold(r, kg, eps_m, touches.size)
-                phi = man.from_p(p, touches)
                 face_changes += 1
-        _, T = man.to_p(phi)
-        gphi = T.T @ grad
-        MB = T.T @ M @ T
-        if man.k:
-            # Newton matrix on the curved face; the plain metric if that is not definite
-            MC = MB - man.curvature(phi, grad)
-            d = np.sqrt(np.abs(np.diag(MB)))
-            d[d == 0] = 1.0
-            if float(np.linalg.eigvalsh(MC / np.outer(d, d)).min()) > 1e-10:
-                MB = MC
-        dphi = _solve_psd(MB, gphi)
-        dec = float(gphi @ dphi)
-        if not math.isfinite(dec):
-            raise EstimationError("ml: non-finite scoring step")
-        if dec <= tol:
-            converged = True
-            stop = "scoring decrement below tol" + (" (on the monotonicity boundary)" if touches.size else "")
-            break
-        t = 1.0
-        if man.k == 0:
-            t = min(1.0, _TO_BOUNDARY * prob.max_feasible_step(ev, dphi))
-        accepted: _Eval | None = None
-        new_face: tuple[np.ndarray, np.ndarray] | None = None
-        tried_face = False
-        for k in range(max_halvings + 1):
-            phi_t = phi + t * dphi
-            ok, qmin, where = man.feasible(phi_t, prob.lo, prob.hi)
-            if ok:
-                trial = man.to_p(phi_t)[0]
-                cand = prob.evaluate(trial)
-                if cand.feasible and cand.L > ev.L:
-                    accepted, halvings = cand, halvings + k
-                    break
-            elif (not tried_face and math.isfinite(qmin) and r - 1 >= 2 * (touches.size + 1)
-                  and face_changes < _MAX_FACE_CHANGES):
-                # the step crosses the monotonicity boundary: stop where g' touches the margin
-                tried_face = True
-                t_in, t_out = 0.0, t
-                for _ in range(60):
-                    tm = 0.5 * (t_in + t_out)
-                    if man.feasible(phi + tm * dphi, prob.lo, prob.hi)[0]:
-                        t_in = tm
-                    else:
-                        t_out = tm
-                phi_b = phi + t_in * dphi
-                qmin_b, s_new = _poly_min(man.q(phi_b), prob.lo, prob.hi)
-                if prob.lo < s_new < prob.hi:
-                    pb = man.to_p(phi_b)[0]
-                    ss = np.append(phi_b[kg : kg + touches.size], s_new)
-                    man_b = _Manifold(r, kg, eps_m, ss.size)
-                    phi_nb = man_b.from_p(pb, ss)
-                    if man_b.feasible(phi_nb, prob.lo, prob.hi)[0]:
-                        candb = prob.evaluate(man_b.to_p(phi_nb)[0])
-                        if candb.feasible and candb.L > ev.L:
-                            accepted, halvings = candb, halvings + k
-                            new_face = (ss, phi_nb)
-                            break
-            t *= 0.5
-        if accepted is None:
-            halvings += max_halvings
-            # the likelihood is flat to rounding along the step: the rounding of its
-            # terms, and of e relative to its size (nearly noise-free data)
-            l_round = 1e3 * _EPS * (0.5 * prob.n * (abs(math.log(ev.s2)) + 3.0)
-                                    + float(np.sum(np.abs(np.log(ev.gp))))) \
-                + prob.n * 64.0 * _EPS * ev.scale / math.sqrt(ev.s2)
-            if 0.5 * dec <= max(l_round, 1e-6):
-                converged, stop = True, "no increase beyond rounding"
             else:
-                stop = "line search failed"
-            break
-        if new_face is not None:
-            touches, phi = new_face
-            man = _Manifold(r, kg, eps_m, touches.size)
-            face_changes += 1
-        else:
-            phi = phi + t * dphi
-            touches = phi[kg : kg + touches.size].copy()  # the touching points move with phi
-        p, ev = accepted.p, accepted
-        iterations += 1
-        min_gprime.append(prob.interval_min(p)[0])
+                phi = phi + t * dphi
+                touches = phi[kg : kg + touches.size].copy()  # the touching points move with phi
+            p, ev = accepted.p, accepted
+            iterations += 1
+            min_gprime.append(prob.interval_min(p)[0])
+        return {"p": p, "ev": ev, "iterations": iterations, "halvings": halvings, "converged": converged,
+                "stop": stop, "cond": cond, "dec": dec, "min_gprime": min_gprime, "touches": touches,
+                "face_changes": face_changes}
+
+    fit = run(p)
+    if origin == "2siv" and not fit["converged"]:
+        # the likelihood can have poor local maxima: try the neutral start too, keep the better
+        p_ls = _start(u, y, prob, "ls", iv_iterations, rho, instruments, eps_m)[0]
+        fit_ls = run(p_ls)
+        if fit_ls["converged"] or fit_ls["ev"].L > fit["ev"].L:
+            fit = fit_ls
+            origin = "ls"
+            reason = "the fit from 2SIV did not converge"
+    p, ev = fit["p"], fit["ev"]
+    iterations, halvings, converged, stop = fit["iterations"], fit["halvings"], fit["converged"], fit["stop"]
+    cond, dec, min_gprime, touches = fit["cond"], fit["dec"], fit["min_gprime"], fit["touches"]
+    face_changes = fit["face_changes"]
 
     # standard errors: sigma is a nuisance parameter (Schur complement)
     der = prob.derivatives(ev)

@@ -1072,7 +1072,8 @@ class OnlineIdentifier:
         After every block a few damped Newton (scoring) steps maximise this
         likelihood from the current estimate; a step that lowers it, makes
         ``g' <= 0`` at a data point (bin mean), or ``A`` unstable, is halved,
-        never accepted.  When new data fall where the current ``g' <= 0``, the
+        never accepted; a light log barrier on a grid keeps ``g' > 0`` also between
+        the data (:meth:`_ml_points`).  When new data fall where the current ``g' <= 0``, the
         coefficients ``gamma_2..r`` are scaled towards ``g(y) = y`` just enough to
         be monotone on them again (counted in ``ml_restorations``).  The first steps start from the Stage II model or, if
         that is not monotone on the data, has an unstable ``A`` or a lower
@@ -1161,13 +1162,31 @@ class OnlineIdentifier:
             return None
         wv, _, gam = self._ml_parts(phi)
         Q = float(wv @ self._S @ wv)
-        mask = self._hn > 0
-        ybar = self._hs[mask] / self._hn[mask]
+        ybar, n = self._ml_points()
         dg = np.polynomial.polynomial.polyval(ybar, np.polynomial.polynomial.polyder(gam))
         if not (Q > 0 and np.all(dg > 0)):
             return None
         N = self._Nw
-        return -0.5 * N * math.log(Q / N) + float(self._hn[mask] @ np.log(dg))
+        return -0.5 * N * math.log(Q / N) + float(n @ np.log(dg))
+
+    #: points and weight of the barrier that keeps ``g' > 0`` between the data
+    _ML_GRID = 256
+    _ML_BARRIER = 1e-3
+
+    def _ml_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where ``log g'`` is summed: the histogram bin means (weights: their counts)
+        and a grid over their range with a tiny weight.
+
+        The grid is a log barrier: it keeps ``g`` monotone on the whole interval of
+        the data, also in gaps without data (the paper's ``g' = (y - 1)^4`` leaves
+        one around ``y = 1``), at a cost of ``_ML_GRID * _ML_BARRIER`` samples' worth
+        of weight.
+        """
+        mask = self._hn > 0
+        n = self._hn[mask]
+        ybar = self._hs[mask] / n
+        grid = np.linspace(ybar[0], ybar[-1], self._ML_GRID)
+        return np.concatenate((ybar, grid)), np.concatenate((n, np.full(grid.size, self._ML_BARRIER)))
 
     def _ml_newton(self) -> bool:
         """One damped scoring step; ``False`` when no improving step exists."""
@@ -1198,9 +1217,7 @@ class OnlineIdentifier:
         Sw = self._S @ wv
         Q = float(wv @ Sw)
         N = self._Nw
-        mask = self._hn > 0
-        n = self._hn[mask]
-        ybar = self._hs[mask] / n
+        ybar, n = self._ml_points()
         dg = np.polynomial.polynomial.polyval(ybar, np.polynomial.polynomial.polyder(gam))
         q = na + nb + r
         kappa = np.zeros((ybar.size, q))
