@@ -237,12 +237,9 @@ def _add_rows(S: np.ndarray, Z: np.ndarray, V: np.ndarray, lam: float) -> np.nda
 
 
 def _inverse(G: np.ndarray) -> np.ndarray | None:
-    """``G^{-1}`` with column equilibration; ``None`` when singular or non-finite."""
-    scale = np.sqrt(np.einsum("ij,ij->j", G, G))
-    if not _finite(scale) or not scale.all():
-        return None
+    """``G^{-1}``; ``None`` when singular or non-finite."""
     try:
-        inv = np.linalg.inv(G / scale) / scale[:, None]
+        inv = np.linalg.inv(G)
     except np.linalg.LinAlgError:
         return None
     return inv if _finite(inv) else None
