@@ -30,6 +30,11 @@ Stage II
     ``y_i`` and solves (48) with the *current* Stage I estimate when an estimate
     is read: what the batch Stage II would give with the current linear part.
 
+Exact-likelihood refinement (``refine="ml"``)
+    Once Stage II has settled, the exact log-likelihood (ERRATA, last note) is
+    maximised on fixed-size sufficient statistics after every block (see
+    :meth:`OnlineIdentifier._refine_block`); the output then has stage ``"ml"``.
+
 Samples are accumulated in blocks of ``aux_every`` rows; at the end of a block the
 sums take the block as one matrix product, Stage I is solved (O(p^3) once per
 block) and the auxiliary model refreshed.  Every estimate includes every sample
@@ -42,10 +47,9 @@ and ``h <- lambda^m h + (1 - lambda^m) G0 theta + ...`` (anchored at the current
 estimate).  So ``G >= G0`` always and the covariance stays bounded by ``p0``
 during poor excitation (anti-windup), while the estimate stays where it is.
 
-Bad samples (NaN, infinity, a non-number, ``|u|`` or ``|y|^r`` above 1e150, where the
-sums could overflow) are rejected
-and counted; the estimates are left exactly as they were and the lag buffers
-restart: the next ``max(na, nb)`` samples refill them and are used for nothing
+Bad samples (NaN, infinity, a non-number, ``|u|`` or ``|y|^r`` above 1e150, where
+the sums could overflow) are rejected and counted; the estimates are left exactly
+as they were and the lag buffers restart: the next ``max(na, nb)`` samples refill them and are used for nothing
 else (the auxiliary simulation restarts from rest).  :meth:`OnlineIdentifier.restart_lags`
 does the same for a gap in the sample sequence.
 
@@ -967,7 +971,7 @@ class OnlineIdentifier:
     def _kalman_step(self, x: np.ndarray, y: float) -> None:
         """Random-walk Kalman step of Stage I with filterpy (``mode="kalman"``)."""
         kf = self._kf
-        x_prev, P_prev = kf.x.copy(), kf.P.copy()
+        x_prev = kf.x.copy()
         kf.predict()
         kf.update(np.array([[y]]), H=x[None, :])
         tr = float(np.trace(kf.P))
@@ -1088,7 +1092,6 @@ class OnlineIdentifier:
         for j in range(2, r + 1):
             Pw[:, :, j] = -X[:, k0 + (j - 2) * (na + 1) : k0 + (j - 1) * (na + 1)]
         V[:, (na + 1) * (r + 1) :] = X[:, na : na + nb]
-        lam = self._opts.forgetting
         decay, w = self._weights(m)
         Vw = V if w is None else V * w[:, None]
         self._S = decay * self._S + Vw.T @ V
