@@ -573,7 +573,6 @@ class OnlineIdentifier:
         self._n = 0
         self._nreg = 0
         self._niv = 0
-        self._n2 = 0
         self._fill = 0
         self._m = 0  # rows in the current block
         self._rejected = 0
@@ -585,13 +584,11 @@ class OnlineIdentifier:
         self._iv_ok = True
         # exact-likelihood refinement (refine="ml")
         self._ml_on = False
-        self._ml_skips = 0
         self._ml_blocks = 0
         self._phi = np.zeros(na + nb + r)
         D = (na + 1) * (r + 1) + nb
         self._S = np.zeros((D, D))
         self._Nw = 0.0
-        self._ml_ll = 0.0
         self._hn = np.zeros(self._ML_BINS)
         self._hs = np.zeros(self._ML_BINS)
         self._hdelta = 0.0
@@ -1033,9 +1030,8 @@ class OnlineIdentifier:
             S2 = decay * self._S2 + Z2w.T @ Z2
             if _finite(G2, S2):
                 self._G2, self._S2 = G2, S2
-                self._n2 += m
             else:
-                self._G2, self._S2, self._n2 = np.zeros_like(G2), np.zeros_like(S2), 0
+                self._G2, self._S2 = np.zeros_like(G2), np.zeros_like(S2)
                 self._resets += 1
         # a-posteriori residual variance of the block
         res = Y - X @ self._theta_cur()
@@ -1076,7 +1072,7 @@ class OnlineIdentifier:
         never accepted; a light log barrier on a grid keeps ``g' > 0`` also between
         the data (:meth:`_ml_points`).  When new data fall where the current ``g' <= 0``, the
         coefficients ``gamma_2..r`` are scaled towards ``g(y) = y`` just enough to
-        be monotone on them again (counted in ``ml_restorations``).  The first steps start from the Stage II model or, if
+        be monotone on them again.  The first steps start from the Stage II model or, if
         that is not monotone on the data, has an unstable ``A`` or a lower
         likelihood, from the LS linear part with ``g(y) = y``.  Work: O(m D^2)
         per block (``D = (na+1)(r+1) + nb``), nothing per sample.
@@ -1114,7 +1110,6 @@ class OnlineIdentifier:
                 if ll is not None and ll > best:
                     start, best = phi, ll
             if start is None:
-                self._ml_skips += 1
                 return
             if not self._ml_on or start is not self._phi:
                 iters = 20
@@ -1196,7 +1191,6 @@ class OnlineIdentifier:
         if base is None:
             # New data where g' <= 0: restore feasibility by pulling the
             # nonlinearity towards g(y) = y (always monotone) just far enough.
-            self._ml_skips += 1
             k = na + nb + 1
             lo, hi = 0.0, 1.0
             for _ in range(40):
@@ -1233,15 +1227,9 @@ class OnlineIdentifier:
             ll = self._ml_loglik(cand)
             if ll is not None and ll >= base:
                 self._phi = cand
-                self._ml_ll = ll
                 return bool(ll > base)
             step = 0.5 * step
         return False
-
-    def _ml_model(self, phi: np.ndarray) -> WienerModel:
-        na, nb = self.na, self.nb
-        gamma = np.concatenate(([phi[na + nb], 1.0], phi[na + nb + 1 :]))
-        return WienerModel(a=phi[:na], b=phi[na : na + nb], gamma=gamma)
 
     def _ml_valid(self, phi: np.ndarray) -> bool:
         """Finite with a stable ``A`` (``g' > 0`` on the data is checked by :meth:`_ml_loglik`)."""
@@ -1323,8 +1311,8 @@ class OnlineIdentifier:
         "_G_ls", "_h_ls", "_G_iv", "_h_iv", "_Szz", "_G2", "_S2", "_theta_ls", "_theta_iv", "_phi", "_S", "_hn", "_hs",
     )
     _SCALARS = (
-        "_n", "_nreg", "_niv", "_n2", "_fill", "_m", "_rejected", "_projections", "_resets",
-        "_frozen", "_iv_on", "_iv_ok", "_aux_hold", "_ml_on", "_ml_skips", "_ml_blocks", "_ml_ll", "_Nw", "_hdelta", "_horigin", "_error", "_sigma2", "_wsum",
+        "_n", "_nreg", "_niv", "_fill", "_m", "_rejected", "_projections", "_resets",
+        "_frozen", "_iv_on", "_iv_ok", "_aux_hold", "_ml_on", "_ml_blocks", "_Nw", "_hdelta", "_horigin", "_error", "_sigma2", "_wsum",
     )
 
     def state_dict(self) -> dict[str, Any]:
