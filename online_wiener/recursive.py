@@ -367,7 +367,7 @@ class Estimate:
             return fallback, np.full(fallback.size, np.inf)
         if Szz is None:
             return theta, np.diagonal(Ginv).copy()
-        return theta, np.einsum("ij,jk,ik->i", Ginv, Szz, Ginv)
+        return theta, ((Ginv @ Szz) * Ginv).sum(axis=1)  # diag(G^-1 Szz G^-T)
 
     @cached_property
     def theta(self) -> np.ndarray:  # type: ignore[override]
@@ -489,7 +489,7 @@ class Estimate:
             return x if math.isfinite(x) else None
 
         def arr(x: np.ndarray) -> list[float | None]:
-            return [num(v) for v in x]
+            return x.tolist() if _finite(x) else [num(v) for v in x]
 
         m = self.model
         return {
