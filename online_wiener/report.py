@@ -173,7 +173,7 @@ def _plot_nonlinearity(path: str, pdata: PlantData, model: WienerModel,
     ax.set_ylabel("$v = g(y)$")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title(title)
+    ax.set_title(title.replace(": ", "\n", 1), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
