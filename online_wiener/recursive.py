@@ -1050,6 +1050,9 @@ class OnlineIdentifier:
             # start the IV sums (from the prior alone; see the module notes)
             self._iv_on = True
             self._theta_iv = self._theta_ls.copy()
+        # fresh block buffers: snapshots keep views of the old ones
+        for name in ("_Xb", "_Zb", "_Yb", "_Q2b", "_Z2b"):
+            setattr(self, name, np.zeros_like(getattr(self, name)))
 
     # ------------------------------------------------------------- refinement
     #: histogram bins of the output for the log-Jacobian term of the likelihood
@@ -1271,20 +1274,21 @@ class OnlineIdentifier:
         stage = self.stage
         m = self._m
         lam = self._opts.forgetting
-        X = self._Xb[:m].copy() if m else None
-        Y = self._Yb[:m].copy() if m else None
+        # Views, not copies: rows below m never change, and a flush replaces the buffers.
+        X = self._Xb[:m] if m else None
+        Y = self._Yb[:m] if m else None
         if self._kf is not None:
             stage1: tuple[Any, ...] = ("kalman", self._kf.x[:, 0].copy(),
                                        np.diagonal(self._kf.P) / float(self._opts.noise_var))
         elif self._reports_iv():
-            Z = self._Zb[:m].copy() if m else None
-            stage1 = ("iv", self._G_iv, self._h_iv, self._Szz, self._theta_iv.copy(), X, Z, Y, lam, self._G0)
+            Z = self._Zb[:m] if m else None
+            stage1 = ("iv", self._G_iv, self._h_iv, self._Szz, self._theta_iv, X, Z, Y, lam, self._G0)
         else:
-            stage1 = ("ls", self._G_ls, self._h_ls, None, self._theta_ls.copy(), X, X, Y, lam, self._G0)
+            stage1 = ("ls", self._G_ls, self._h_ls, None, self._theta_ls, X, X, Y, lam, self._G0)
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
-            Z2 = self._Z2b[:m].copy() if m else None
-            Q2 = self._Q2b[:m].copy() if m else None
+            Z2 = self._Z2b[:m] if m else None
+            Q2 = self._Q2b[:m] if m else None
             stage2 = (self._G2, self._S2, Z2, Q2, lam)
         error = self._error
         if m:
