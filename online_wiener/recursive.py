@@ -552,6 +552,7 @@ class OnlineIdentifier:
         self._q2 = self.r * (self.na + 1) + self.na + self.nb + 1  # Stage II row length
         self._n0 = start_index(self.na, self.nb)
         self._kf: Any = None
+        self._gathers: dict[int, tuple[np.ndarray, ...]] = {}
         self.reset()
 
     # ---------------------------------------------------------------- options
@@ -811,57 +812,75 @@ class OnlineIdentifier:
         self._ypl = [_pows(v, r) for v in yl]
         self._spl = [_pows(v, r) for v in sv]
 
-    def _build_rows(self, lag: tuple[list[float], list[float], list[float]],
-                    ys: list[float], us: list[float], ss: list[float]) -> None:
-        """Write rows ``m, m+1, ...`` of the block from consecutive samples (see :meth:`_push_block`)."""
+    def _gather(self, k: int) -> tuple[np.ndarray, ...]:
+        """Index and sign arrays that build ``k`` block rows with one gather each.
+
+        The source vector of a segment is ``[powers of y (row-major), u, 1, powers of s^]``
+        over the segment and its lags (see :meth:`_build_rows`); the result depends on
+        ``k`` only, so it is cached.
+        """
+        cached = self._gathers.get(k)
+        if cached is not None:
+            return cached
         na, nb, r = self.na, self.nb, self.r
-        k = len(ys)
-        m0 = self._m
-        yv = np.array(lag[0] + ys)
-        uv = np.array(lag[1] + us)
-        yp = powers(yv, r)
-        X = self._Xb[m0 : m0 + k]
-        for mm in range(1, na + 1):
-            X[:, mm - 1] = -yv[na - mm : na - mm + k]
-        for mm in range(1, nb + 1):
-            X[:, na + mm - 1] = uv[nb - mm : nb - mm + k]
-        X[:, na + nb] = -1.0
-        col = na + nb + 1
-        for j in range(2, r + 1):
-            for mm in range(na + 1):
-                X[:, col] = -yp[na - mm : na - mm + k, j - 1]
-                col += 1
-        self._Yb[m0 : m0 + k] = ys
-        if self._iv_on:
-            sv = np.array(lag[2] + ss)
-            sp = powers(sv, r)
-            Z = self._Zb[m0 : m0 + k]
-            for mm in range(1, na + 1):
-                Z[:, mm - 1] = -sv[na - mm : na - mm + k]
-            Z[:, na : na + nb] = X[:, na : na + nb]
-            Z[:, na + nb] = 1.0
-            col = na + nb + 1
+        OY = (na + k) * r  # u
+        OC = OY + nb + k  # the constant 1
+        OS = OC + 1  # powers of s^
+        t = np.arange(k)[:, None]
+
+        def rows(y_off: int, const_sign: float, *, q: bool = False):
+            base, stride, sign = [], [], []
+            if not q:
+                for mm in range(1, na + 1):  # -y_{i-mm} (or -s^)
+                    base.append(y_off + (na - mm) * r), stride.append(r), sign.append(-1.0)
+                for mm in range(1, nb + 1):  # u_{i-mm}
+                    base.append(OY + nb - mm), stride.append(1), sign.append(1.0)
+                base.append(OC), stride.append(0), sign.append(const_sign)
+            else:
+                for _ in range(na + 1):
+                    base.append(OC), stride.append(0), sign.append(1.0)
             for j in range(2, r + 1):
                 for mm in range(na + 1):
-                    Z[:, col] = -sp[na - mm : na - mm + k, j - 1]
-                    col += 1
+                    base.append(y_off + (na - mm) * r + j - 1), stride.append(r)
+                    sign.append(1.0 if q else -1.0)
+            if q:  # x~_i (the first na + nb regressors), then y_i
+                for mm in range(1, na + 1):
+                    base.append((na - mm) * r), stride.append(r), sign.append(-1.0)
+                for mm in range(1, nb + 1):
+                    base.append(OY + nb - mm), stride.append(1), sign.append(1.0)
+                base.append(na * r), stride.append(r), sign.append(1.0)
+            return np.asarray(base) + t * np.asarray(stride), np.asarray(sign)
+
+        out = (*rows(0, -1.0), *rows(OS, 1.0), *rows(0, 1.0, q=True))
+        self._gathers[k] = out
+        return out
+
+    def _build_rows(self, lag: tuple[list[float], list[float], list[float]],
+                    ys: list[float], us: list[float], ss: list[float]) -> None:
+        """Write rows ``m, m+1, ...`` of the block from consecutive samples (see :meth:`_push_block`).
+
+        The rows are gathered from the powers of the same values :meth:`_push` uses
+        (copies and sign changes only), so they are identical to the bit.
+        """
+        na, r = self.na, self.r
+        k = len(ys)
+        m0 = self._m
+        yp = powers(np.array(lag[0] + ys), r)
+        sp = powers(np.array(lag[2] + ss), r)
+        src = np.concatenate((yp.ravel(), lag[1], us, (1.0,), sp.ravel()))
+        ix, sx, iz, sz, iq, sq = self._gather(k)
+        self._Xb[m0 : m0 + k] = src[ix] * sx
+        self._Yb[m0 : m0 + k] = ys
+        if self._iv_on:
+            self._Zb[m0 : m0 + k] = src[iz] * sz
+            self._Q2b[m0 : m0 + k] = src[iq] * sq
             c = [1.0] + self._aux_a
             Z2 = self._Z2b[m0 : m0 + k]
             Z2[:, 0] = sum(c)
-            for j in range(2, r + 1):
-                acc = c[0] * sp[na : na + k, j - 1]
-                for mm in range(1, na + 1):
-                    acc = acc + c[mm] * sp[na - mm : na - mm + k, j - 1]
-                Z2[:, j - 1] = acc
-            Q = self._Q2b[m0 : m0 + k]
-            Q[:, : na + 1] = 1.0
-            col = na + 1
-            for j in range(2, r + 1):
-                for mm in range(na + 1):
-                    Q[:, col] = yp[na - mm : na - mm + k, j - 1]
-                    col += 1
-            Q[:, col : col + na + nb] = X[:, : na + nb]
-            Q[:, -1] = ys
+            acc = c[0] * sp[na : na + k, 1:]
+            for mm in range(1, na + 1):
+                acc = acc + c[mm] * sp[na - mm : na - mm + k, 1:]
+            Z2[:, 1:] = acc
         self._m = m0 + k
 
     def _push(self, u: Any, y: Any) -> None:
