@@ -135,16 +135,22 @@ def min_samples(na: int, nb: int, r: int) -> int:
 _MAX_LOG10 = 300.0
 
 
-def _check_data(u: Any, y: Any, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
-    for name, val in (("na", na), ("nb", nb), ("r", r)):
-        if int(val) != val or val < 1:
-            raise DataError(f"{name} must be an integer >= 1, got {val!r}")
+def as_series(u: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``u`` and ``y`` as 1-D float arrays of equal length with finite values (else :class:`DataError`)."""
     u = np.asarray(u, dtype=float).reshape(-1)
     y = np.asarray(y, dtype=float).reshape(-1)
     if u.size != y.size:
         raise DataError(f"u and y differ in length ({u.size} vs {y.size})")
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
         raise DataError("u and y must be finite")
+    return u, y
+
+
+def _check_data(u: Any, y: Any, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
+    for name, val in (("na", na), ("nb", nb), ("r", r)):
+        if int(val) != val or val < 1:
+            raise DataError(f"{name} must be an integer >= 1, got {val!r}")
+    u, y = as_series(u, y)
     need = min_samples(na, nb, r)
     if u.size < need:
         raise DataError(f"orders ({na}, {nb}, {r}) need at least {need} samples, got {u.size}")

@@ -110,6 +110,7 @@ from .batch import (
     MAX_CONDITION,
     BatchResult,
     _check_data,
+    as_series,
     ls,
     two_stage_iv,
 )
@@ -431,12 +432,7 @@ class _Eval:
 
 def _problem(model: WienerModel, u: Any, y: Any) -> tuple[_Problem, np.ndarray]:
     na, nb, r = model.orders
-    u = np.asarray(u, dtype=float).reshape(-1)
-    y = np.asarray(y, dtype=float).reshape(-1)
-    if u.size != y.size:
-        raise DataError(f"u and y differ in length ({u.size} vs {y.size})")
-    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
-        raise DataError("u and y must be finite")
+    u, y = as_series(u, y)
     if u.size < R.start_index(na, nb) + na + nb + r + 1:
         raise DataError(f"orders ({na}, {nb}, {r}) need at least {R.start_index(na, nb) + na + nb + r + 1} "
                         f"samples, got {u.size}")

@@ -746,7 +746,7 @@ class OnlineIdentifier:
         are built with element-wise array operations from the same values, so the
         rows, the sums and hence every estimate are identical to the bit.
         """
-        na, nb, r, n0, K = self.na, self.nb, self.r, self._n0, self._Yb.size
+        na, r, n0, K = self.na, self.r, self._n0, self._Yb.size
         yl = [row[0] for row in self._ypl]  # y_{i-1}..y_{i-1-na} (newest first)
         sv = [row[0] for row in self._spl]  # s^_{i-1}..
         ul, sl = self._ul, self._sl
@@ -797,12 +797,7 @@ class OnlineIdentifier:
             yl.insert(0, y)
             sv.pop()
             sv.insert(0, s)
-            if nb:
-                ul.pop()
-                ul.insert(0, u)
-            if na:
-                sl.pop()
-                sl.insert(0, s)
+            self._shift(u, s)
         build()
         self._sync_lags(yl, sv)
 
@@ -901,7 +896,7 @@ class OnlineIdentifier:
             self._rejected += 1
             self.restart_lags()
             return
-        na, nb = self.na, self.nb
+        na = self.na
         ypl = self._ypl
         ypl.pop()
         ypl.insert(0, pw)  # ypl[m] = powers of y_{i-m}
@@ -947,12 +942,16 @@ class OnlineIdentifier:
         if not self._frozen:
             self._n += 1
         self._fill += 1
-        if nb:
-            ul.pop()
-            ul.insert(0, u)
-        if na:
-            sl.pop()
-            sl.insert(0, s)
+        self._shift(u, s)
+
+    def _shift(self, u: float, s: float) -> None:
+        """``u_i`` and ``s^_i`` into the lag lists for the next sample."""
+        if self.nb:
+            self._ul.pop()
+            self._ul.insert(0, u)
+        if self.na:
+            self._sl.pop()
+            self._sl.insert(0, s)
 
     def _stage2_row(self, m: int, row: list[float], y: float, theta: np.ndarray) -> None:
         """Row ``m`` of the Stage II block: instruments ``z-bar_i`` (44) and
