@@ -162,7 +162,8 @@ class WienerModel:
 
     @classmethod
     def _trusted(cls, a: np.ndarray, b: np.ndarray, gamma: np.ndarray) -> "WienerModel":
-        """Fast constructor for estimators: finite float arrays of valid sizes, ``gamma[1] == 1``.
+        """Fast constructor for estimators: finite float arrays of valid sizes, ``gamma[1] == 1``,
+        that the caller never modifies afterwards (the model keeps read-only views of them).
 
         Skips the validation of ``__init__`` (which costs more than a recursive update);
         non-finite values still raise :class:`ModelError`.
@@ -171,9 +172,9 @@ class WienerModel:
             return cls(a=a, b=b, gamma=gamma)  # raises the proper error
         obj = object.__new__(cls)
         for name, arr in (("a", a), ("b", b), ("gamma", gamma)):
-            arr = np.array(arr, dtype=float)
-            arr.setflags(write=False)
-            object.__setattr__(obj, name, arr)
+            view = np.asarray(arr, dtype=float).view()  # read-only view: the caller owns the data
+            view.setflags(write=False)
+            object.__setattr__(obj, name, view)
         object.__setattr__(obj, "y_range", None)
         return obj
 

@@ -216,7 +216,10 @@ def _pows(v: float, r: int) -> list[float]:
 
 def _finite(*arrays: np.ndarray) -> bool:
     """Whether every entry is finite (one reduction per array: a non-finite entry makes the sum non-finite)."""
-    return all(math.isfinite(float(np.sum(a))) for a in arrays)
+    for a in arrays:
+        if not math.isfinite(a.sum()):
+            return False
+    return True
 
 
 def _solve(G: np.ndarray, h: np.ndarray) -> np.ndarray | None:
@@ -407,12 +410,12 @@ class Estimate:
             rhs = G2[:, -1] - G2[:, k : k + na + nb] @ theta[: na + nb]
             try:
                 Minv = np.linalg.inv(M)
-                # 1-norm condition number: cheap, within a factor r of the 2-norm one
-                cond = np.abs(M).sum(axis=0).max() * np.abs(Minv).sum(axis=0).max()
+                # max-norm condition estimate: cheap, within a factor r^2 of the 2-norm one
+                cond = float(np.abs(M).max()) * float(np.abs(Minv).max()) * M.shape[0]
                 if cond < _STAGE2_MAX_COND:
                     theta2 = -(Minv @ rhs)
                     if _finite(theta2):
-                        se2 = np.sqrt(np.abs(self.sigma2 * np.diag(Minv @ S2 @ Minv.T)))
+                        se2 = np.sqrt(np.abs(self.sigma2 * ((Minv @ S2) * Minv).sum(axis=1)))
                         gamma = np.concatenate(([theta2[0], 1.0], theta2[1:]))
                         se = np.concatenate(([se2[0], 0.0], se2[1:]))
                         return gamma, se
@@ -489,7 +492,8 @@ class Estimate:
             return x if math.isfinite(x) else None
 
         def arr(x: np.ndarray) -> list[float | None]:
-            return x.tolist() if _finite(x) else [num(v) for v in x]
+            out = x.tolist()
+            return out if all(map(math.isfinite, out)) else [num(v) for v in out]
 
         m = self.model
         return {
