@@ -495,13 +495,12 @@ class Estimate:
             out = x.tolist()
             return out if all(map(math.isfinite, out)) else [num(v) for v in out]
 
-        m = self.model
         return {
             "n": self.n,
             "stage": self.stage,
-            "a": arr(m.a),
-            "b": arr(m.b),
-            "gamma": arr(m.gamma),
+            "a": arr(self.a),
+            "b": arr(self.b),
+            "gamma": arr(self._solution[0]),
             "sigma2": num(self.sigma2),
             "error": num(self.error),
             "se_a": arr(self.se_a),
