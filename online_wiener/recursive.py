@@ -48,7 +48,7 @@ estimate).  So ``G >= G0`` always and the covariance stays bounded by ``p0``
 during poor excitation (anti-windup), while the estimate stays where it is.
 
 Bad samples (NaN, infinity, a non-number, ``|u|`` or ``|y|^r`` above 1e150, where
-the sums could overflow) are rejected and counted; the estimates are left exactly
+the sums could overflow; ``|y|`` is compared with ``1e150^(1/r)``) are rejected and counted; the estimates are left exactly
 as they were and the lag buffers restart: the next ``max(na, nb)`` samples refill them and are used for nothing
 else (the auxiliary simulation restarts from rest).  :meth:`OnlineIdentifier.restart_lags`
 does the same for a gap in the sample sequence.
@@ -554,6 +554,7 @@ class OnlineIdentifier:
         self._trace_max = float(np.trace(P0))
         self._q2 = self.r * (self.na + 1) + self.na + self.nb + 1  # Stage II row length
         self._n0 = start_index(self.na, self.nb)
+        self._ylim = _MAX_ABS ** (1.0 / self.r)  # |y|^r <= _MAX_ABS
         self._kf: Any = None
         self._gathers: dict[int, tuple[np.ndarray, ...]] = {}
         self.reset()
@@ -749,7 +750,7 @@ class OnlineIdentifier:
         are built with element-wise array operations from the same values, so the
         rows, the sums and hence every estimate are identical to the bit.
         """
-        na, r, n0, K = self.na, self.r, self._n0, self._Yb.size
+        na, n0, K, ylim = self.na, self._n0, self._Yb.size, self._ylim
         yl = [row[0] for row in self._ypl]  # y_{i-1}..y_{i-1-na} (newest first)
         sv = [row[0] for row in self._spl]  # s^_{i-1}..
         ul, sl = self._ul, self._sl
@@ -767,7 +768,7 @@ class OnlineIdentifier:
             lag = None
 
         for u, y in zip(us, ys):
-            if not (abs(u) <= _MAX_ABS and abs(_pows(y, r)[-1]) <= _MAX_ABS):
+            if not (abs(u) <= _MAX_ABS and abs(y) <= ylim):  # also false for NaN
                 build()
                 self._sync_lags(yl, sv)
                 self._rejected += 1
@@ -893,16 +894,14 @@ class OnlineIdentifier:
             self._rejected += 1
             self.restart_lags()
             return
-        r = self.r
-        pw = _pows(y, r)
-        if not (abs(u) <= _MAX_ABS and abs(pw[-1]) <= _MAX_ABS):  # also false for NaN
+        if not (abs(u) <= _MAX_ABS and abs(y) <= self._ylim):  # also false for NaN
             self._rejected += 1
             self.restart_lags()
             return
-        na = self.na
+        na, r = self.na, self.r
         ypl = self._ypl
         ypl.pop()
-        ypl.insert(0, pw)  # ypl[m] = powers of y_{i-m}
+        ypl.insert(0, _pows(y, r))  # ypl[m] = powers of y_{i-m}
         ul, sl = self._ul, self._sl
         # s^_i = B/A u_i (34) from u_{i-1}.. and s^_{i-1}..
         s = 0.0
