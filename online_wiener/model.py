@@ -412,17 +412,30 @@ class WienerModel:
 
 
 def _ar_filter(a: np.ndarray, drive: np.ndarray) -> np.ndarray:
-    """Solve ``A(q^-1) v = drive`` from rest (plain Python loop over floats: fast for small na)."""
+    """Solve ``A(q^-1) v = drive`` from rest (a loop over Python floats: fast for small na).
+
+    ``v_i = drive_i - a_1 v_{i-1} - a_2 v_{i-2} - ...``, subtracted in that order.
+    """
     coef = [float(x) for x in a]
     na = len(coef)
-    out = [0.0] * drive.size
+    d = drive.tolist()
+    out = [0.0] * len(d)
+    if na == 2:  # the common case, unrolled
+        c0, c1 = coef
+        p1 = p2 = 0.0
+        for i, di in enumerate(d):
+            acc = di - c0 * p1 - c1 * p2
+            out[i] = acc
+            p2, p1 = p1, acc
+        return np.asarray(out)
     hist = [0.0] * na  # hist[m-1] = v_{i-m}
-    for i, d in enumerate(drive.tolist()):
-        acc = d
+    for i, di in enumerate(d):
+        acc = di
         for m in range(na):
             acc -= coef[m] * hist[m]
         out[i] = acc
-        hist = [acc] + hist[:-1]
+        hist.insert(0, acc)
+        hist.pop()
     return np.asarray(out)
 
 

@@ -12,22 +12,22 @@
     20 000 samples, seed 1; estimates with forgetting factor lambda = 0.999 after
     every 20th sample.  The linear block keeps its state across the change.
 
-With ``--check`` the files are written to a temporary directory and compared
-byte for byte with the committed ones (the files depend only on their inputs:
-``log_time`` is the sample time).
+With ``--check`` the files are written to a temporary directory and their content
+(metadata, every sample and every encoded estimate) is compared with the committed
+ones.  The content depends only on the inputs (``log_time`` is the sample time);
+the byte layout does not quite: the writer also closes a chunk once a second.
 """
 
 from __future__ import annotations
 
 import argparse
-import filecmp
 import os
 import sys
 import tempfile
 
 import numpy as np
 
-from online_wiener.mcap_io import write_simulation
+from online_wiener.mcap_io import read_recording, write_simulation
 from online_wiener.model import WienerModel
 from online_wiener.systems import Dataset, generate, paper_system
 
@@ -87,6 +87,16 @@ def make(outdir: str) -> list[str]:
     return [paper, change]
 
 
+def _content(path: str) -> tuple:
+    """What a recording says: metadata, samples and encoded estimates per plant."""
+    rec = read_recording(path)
+    plants = tuple(
+        (name, p.seq.tolist(), p.u.tolist(), p.y.tolist(), [repr(e) for e in p.estimates])
+        for name, p in sorted(rec.plants.items())
+    )
+    return tuple(sorted(rec.metadata.items())), plants
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="regenerate in a temporary directory and compare")
@@ -96,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             ok = True
             for path in make(tmp):
                 name = os.path.basename(path)
-                same = filecmp.cmp(path, os.path.join(HERE, name), shallow=False)
+                same = _content(path) == _content(os.path.join(HERE, name))
                 print(f"{name}: {'identical' if same else 'DIFFERENT'}")
                 ok &= same
             return 0 if ok else 1
