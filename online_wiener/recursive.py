@@ -728,8 +728,8 @@ class OnlineIdentifier:
             for ui, yi in zip(ul, yl):
                 self._push(ui, yi)
             return self.estimate()
-        us = ua.astype(float).reshape(-1)
-        ys = ya.astype(float).reshape(-1)
+        us = np.asarray(ua, dtype=float).reshape(-1)
+        ys = np.asarray(ya, dtype=float).reshape(-1)
         if us.size != ys.size:
             raise DataError(f"u and y differ in length ({us.size} vs {ys.size})")
         if us.size == 0:
@@ -850,7 +850,10 @@ class OnlineIdentifier:
                 base.append(na * r), stride.append(r), sign.append(1.0)
             return np.asarray(base) + t * np.asarray(stride), np.asarray(sign)
 
-        out = (*rows(0, -1.0), *rows(OS, 1.0), *rows(0, 1.0, q=True))
+        ix, sx = rows(0, -1.0)
+        iz, sz = rows(OS, 1.0)
+        iq, sq = rows(0, 1.0, q=True)
+        out = (ix, sx, np.hstack((ix, iz, iq)), np.concatenate((sx, sz, sq)))
         self._gathers[k] = out
         return out
 
@@ -867,12 +870,14 @@ class OnlineIdentifier:
         yp = powers(np.array(lag[0] + ys), r)
         sp = powers(np.array(lag[2] + ss), r)
         src = np.concatenate((yp.ravel(), lag[1], us, (1.0,), sp.ravel()))
-        ix, sx, iz, sz, iq, sq = self._gather(k)
-        self._Xb[m0 : m0 + k] = src[ix] * sx
+        ix, sx, iall, sall = self._gather(k)
         self._Yb[m0 : m0 + k] = ys
         if self._iv_on:
-            self._Zb[m0 : m0 + k] = src[iz] * sz
-            self._Q2b[m0 : m0 + k] = src[iq] * sq
+            rows = src[iall] * sall  # [x_i, z_i, q_i] side by side
+            p = self.p
+            self._Xb[m0 : m0 + k] = rows[:, :p]
+            self._Zb[m0 : m0 + k] = rows[:, p : 2 * p]
+            self._Q2b[m0 : m0 + k] = rows[:, 2 * p :]
             c = [1.0] + self._aux_a
             Z2 = self._Z2b[m0 : m0 + k]
             Z2[:, 0] = sum(c)
@@ -880,6 +885,8 @@ class OnlineIdentifier:
             for mm in range(1, na + 1):
                 acc = acc + c[mm] * sp[na - mm : na - mm + k, 1:]
             Z2[:, 1:] = acc
+        else:
+            self._Xb[m0 : m0 + k] = src[ix] * sx
         self._m = m0 + k
 
     def _push(self, u: Any, y: Any) -> None:
