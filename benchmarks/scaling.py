@@ -32,7 +32,6 @@ import zenoh  # noqa: E402
 
 from online_wiener.systems import generate, paper_system  # noqa: E402
 from online_wiener.transport import (  # noqa: E402
-    ROUTER_PROGRAM,
     batch_payload,
     close_session,
     free_port,
@@ -42,24 +41,7 @@ from online_wiener.transport import (  # noqa: E402
     zenoh_config,
 )
 
-CLK = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        parts = f.read().rsplit(")", 1)[1].split()
-    return (int(parts[11]) + int(parts[12])) / CLK
-
-
-def stop_proc(p: subprocess.Popen) -> int | None:
-    if p.poll() is None:
-        p.terminate()
-        try:
-            return p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=10)
-    return p.returncode
+from _procs import cpu_seconds, start_router, stop_proc  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -74,14 +56,12 @@ def main(argv=None) -> int:
     plants = [f"plant-{i:02d}" for i in range(20)]
     owners = {"A": "plant-0$*", "B": "plant-1$*"}
     ep = loopback_endpoint(free_port())
-    router = subprocess.Popen([sys.executable, "-c", ROUTER_PROGRAM, ep], stdout=subprocess.PIPE, text=True)
+    router = start_router(ep)
     procs: dict[str, subprocess.Popen] = {}
     sess = None
     ents = []
     rc = 1
     try:
-        if router.stdout.readline().strip() != "up":
-            raise RuntimeError("router did not start")
         for name, expr in owners.items():
             procs[name] = subprocess.Popen(
                 [sys.executable, "-m", "online_wiener.cli", "serve", "--connect", ep, "--plant", expr,

@@ -47,7 +47,6 @@ import zenoh  # noqa: E402
 from online_wiener.mcap_io import sample_payload  # noqa: E402
 from online_wiener.systems import generate, paper_system  # noqa: E402
 from online_wiener.transport import (  # noqa: E402
-    ROUTER_PROGRAM,
     batch_payload,
     close_session,
     free_port,
@@ -58,31 +57,7 @@ from online_wiener.transport import (  # noqa: E402
 )
 
 
-CLK = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        parts = f.read().rsplit(")", 1)[1].split()
-    return (int(parts[11]) + int(parts[12])) / CLK  # utime, stime
-
-
-def start_router(ep: str) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-c", ROUTER_PROGRAM, ep], stdout=subprocess.PIPE, text=True)
-    if p.stdout.readline().strip() != "up":
-        raise RuntimeError("router did not start")
-    return p
-
-
-def stop_proc(p: subprocess.Popen, timeout: float = 10.0) -> int | None:
-    if p.poll() is None:
-        p.terminate()
-        try:
-            return p.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=timeout)
-    return p.returncode
+from _procs import cpu_seconds, start_router, stop_proc  # noqa: E402
 
 
 def status(session, plant: str) -> dict | None:

@@ -418,17 +418,21 @@ class Recorder:
         return cid
 
     # ---------------------------------------------------------------- writes
+    def _checked(self, seq: int, t: int) -> tuple[int, int]:
+        """``(seq, t)`` as ints, for an open recorder; else the error to raise."""
+        if self._file is None:
+            raise RecordingError(f"recorder for {self.path} is closed")
+        seq, t = int(seq), int(t)
+        if seq < 0 or t < 0:
+            raise DataError(f"seq and t must be >= 0, got seq={seq} t={t}")
+        return seq, t
+
     def write_sample(self, plant: str, kind: str, seq: int, t: int, value: float,
                      log_time: int | None = None) -> None:
         """Record sample ``seq`` (time ``t`` ns) of the input (``kind='u'``) or output (``'y'``)."""
         if kind not in ("u", "y"):
             raise DataError(f"sample kind must be 'u' or 'y', got {kind!r}")
-        if self._file is None:
-            raise RecordingError(f"recorder for {self.path} is closed")
-        seq = int(seq)
-        t = int(t)
-        if seq < 0 or t < 0:
-            raise DataError(f"seq and t must be >= 0, got seq={seq} t={t}")
+        seq, t = self._checked(seq, t)
         data = sample_payload(seq, t, value)
         lt = time.time_ns() if log_time is None else int(log_time)
         with _GUARD:
@@ -444,12 +448,7 @@ class Recorder:
         Returns the encoded message (what :func:`encode` gives for
         :func:`estimate_message`).
         """
-        if self._file is None:
-            raise RecordingError(f"recorder for {self.path} is closed")
-        seq = int(seq)
-        t = int(t)
-        if seq < 0 or t < 0:
-            raise DataError(f"seq and t must be >= 0, got seq={seq} t={t}")
+        seq, t = self._checked(seq, t)
         data = encode(estimate_message(estimate, seq, t))
         lt = time.time_ns() if log_time is None else int(log_time)
         with _GUARD:
@@ -465,12 +464,7 @@ class Recorder:
 
         The caller vouches that ``data`` follows the channel's schema.
         """
-        if self._file is None:
-            raise RecordingError(f"recorder for {self.path} is closed")
-        seq = int(seq)
-        t = int(t)
-        if seq < 0 or t < 0:
-            raise DataError(f"seq and t must be >= 0, got seq={seq} t={t}")
+        seq, t = self._checked(seq, t)
         lt = time.time_ns() if log_time is None else int(log_time)
         with _GUARD:
             self._writer.add_message(self._channel(plant, kind), log_time=lt, data=bytes(data), publish_time=t,
