@@ -193,10 +193,13 @@ def encode(msg: Mapping[str, Any]) -> bytes:
     b'{"a":[0.5,null]}'
     """
     try:
-        s = json.dumps(msg, allow_nan=False, sort_keys=True, separators=(",", ":"))
+        s = _ENCODER.encode(msg)
     except (TypeError, ValueError):
-        s = json.dumps(_clean(msg), allow_nan=False, sort_keys=True, separators=(",", ":"))
+        s = _ENCODER.encode(_clean(msg))
     return s.encode("utf-8")
+
+
+_ENCODER = json.JSONEncoder(allow_nan=False, sort_keys=True, separators=(",", ":"))
 
 
 def sample_payload(seq: int, t: int, value: float) -> bytes:
@@ -228,8 +231,12 @@ def estimate_message(estimate: Any, seq: int, t: int) -> dict[str, Any]:
     >>> m["seq"], m["n"], m["sigma2"]
     (9, 10, None)
     """
-    d = estimate.to_dict() if hasattr(estimate, "to_dict") else dict(estimate)
-    msg = _clean(d)
+    from .recursive import Estimate
+
+    if isinstance(estimate, Estimate):
+        msg = estimate.to_dict()  # plain JSON values already (None for non-finite)
+    else:
+        msg = _clean(estimate.to_dict() if hasattr(estimate, "to_dict") else dict(estimate))
     msg["seq"] = int(seq)
     msg["t"] = int(t)
     return msg
@@ -629,6 +636,10 @@ class Recording:
 # The C scanner of the standard JSON decoder: decodes one value at an index, 3x
 # faster than json.loads for small messages (no encoding detection).
 _SCAN = json.JSONDecoder().scan_once
+# A sample message as encode() writes it (sorted keys, no spaces, JSON numbers): decoded without json.
+_INT = rb"-?(?:0|[1-9][0-9]*)"
+_SAMPLE_RE = re.compile(rb'\{"seq":(0|[1-9][0-9]*),"t":(' + _INT + rb'),"value":(' + _INT
+                        + rb'(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?)\}')
 _TOPIC_RE = re.compile(r"^(?P<prefix>.+)/(?P<plant>[^/]+)/(?P<kind>u|y|estimate)$")
 _MSG_HEAD = struct.Struct("<HIQQ")
 _REC_HEAD = struct.Struct("<BQ")
@@ -685,20 +696,6 @@ _OP_NAMES = {0x01: "header", 0x02: "footer", 0x03: "schema", 0x04: "channel", 0x
 
 class _Stop(Exception):
     """Reading stopped before the footer (truncated or corrupt file)."""
-
-
-def _chunk_records(data: bytes) -> Iterator[tuple[int, bytes]]:
-    """Yield ``(opcode, body)`` of the records inside a decompressed chunk."""
-    off, n = 0, len(data)
-    while off < n:
-        if off + 9 > n:
-            raise ValueError("chunk ends inside a record header")
-        op, ln = _REC_HEAD.unpack_from(data, off)
-        off += 9
-        if off + ln > n:
-            raise ValueError("chunk ends inside a record")
-        yield op, data[off:off + ln]
-        off += ln
 
 
 def _parse(cls: Any, body: bytes) -> Any:
@@ -772,6 +769,7 @@ def read_recording(
     footer = False
     stopped_at: str | None = None
     msgs: dict[tuple[str, str], list[tuple[bytes, int]]] = {}
+    by_channel: dict[int, list[tuple[bytes, int]] | None] = {}
     message_count = 0
     in_summary = False
 
@@ -786,22 +784,46 @@ def read_recording(
         _schema_ok(kind, schemas.get(ch.schema_id), ch, ch.topic)
         chan_info[ch.id] = (m.group("prefix"), m.group("plant"), kind)
 
-    def on_message(body: bytes) -> None:
+    def target(cid: int) -> list[tuple[bytes, int]] | None:
+        """The message list of channel ``cid`` (None: a channel of another prefix/topic)."""
+        lst = by_channel.get(cid, False)
+        if lst is False:
+            info = chan_info.get(cid)
+            if info is None:
+                if cid not in seen_channels:
+                    raise ValueError(f"message on unknown channel id {cid}")
+                by_channel[cid] = None
+                return None
+            lst = by_channel[cid] = msgs.setdefault((info[1], info[2]), [])
+        return lst
+
+    def on_records(data: bytes, off: int, n: int) -> None:
+        """The records of ``data[off:n]`` (a decompressed chunk, or one record); messages inline."""
         nonlocal message_count
-        cid, _s, _lt, pt = _MSG_HEAD.unpack_from(body, 0)
-        message_count += 1
-        info = chan_info.get(cid)
-        if info is None:
-            if cid not in seen_channels:
-                raise ValueError(f"message on unknown channel id {cid}")
-            return
-        msgs.setdefault((info[1], info[2]), []).append((body[22:], pt))
+        rec_head, msg_head = _REC_HEAD.unpack_from, _MSG_HEAD.unpack_from
+        while off < n:
+            if off + 9 > n:
+                raise ValueError("chunk ends inside a record header")
+            op, ln = rec_head(data, off)
+            off += 9
+            end = off + ln
+            if end > n:
+                raise ValueError("chunk ends inside a record")
+            if op == _OP_MESSAGE:
+                if ln < 22:
+                    raise ValueError("message record shorter than its header")
+                cid, _s, _lt, pt = msg_head(data, off)
+                message_count += 1
+                lst = target(cid)
+                if lst is not None:
+                    lst.append((data[off + 22 : end], pt))
+            else:
+                dispatch(op, data[off:end])
+            off = end
 
     def dispatch(op: int, body: bytes) -> None:
         nonlocal metadata
-        if op == _OP_MESSAGE:
-            on_message(body)
-        elif op == _OP_SCHEMA:
+        if op == _OP_SCHEMA:
             sc = _parse(Schema, body)
             schemas.setdefault(sc.id, sc)
         elif op == _OP_CHANNEL:
@@ -851,10 +873,9 @@ def read_recording(
                     data = _decompress(chunk)
                     if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
                         raise ValueError("chunk CRC mismatch")
-                    for cop, cbody in _chunk_records(data):
-                        dispatch(cop, cbody)
+                    on_records(data, 0, len(data))
                 else:
-                    dispatch(op, body)
+                    on_records(head + body, 0, 9 + ln)
                 if not in_summary:
                     crc = zlib.crc32(body, zlib.crc32(head, crc))
                 pos += 9 + ln
@@ -926,25 +947,30 @@ def _decode_samples(lst: list[tuple[bytes, int]], counts: dict[str, int]) -> dic
     out: dict[int, tuple[int, float]] = {}
     last = -1
     scan = _SCAN
+    fast = _SAMPLE_RE.fullmatch
     for payload, _pt in lst:
-        try:
-            text = payload.decode("utf-8")
+        g = fast(payload)
+        if g is not None:  # the canonical form this package writes: same values as json.loads
+            seq, t, v = int(g[1]), int(g[2]), float(g[3])
+        else:
             try:
-                m, end = scan(text, 0)
-                if end != len(text) and text[end:].strip():
-                    raise ValueError("trailing data")
-            except StopIteration:
-                m = json.loads(text)  # leading whitespace, or invalid (raises ValueError)
-            seq = m["seq"]
-            t = m["t"]
-            v = m["value"]
-        except (ValueError, TypeError, KeyError, IndexError, UnicodeDecodeError):
-            counts["invalid"] += 1
-            continue
-        if (type(seq) is not int or type(t) is not int or seq < 0
-                or not (v is None or type(v) is float or type(v) is int)):
-            counts["invalid"] += 1
-            continue
+                text = payload.decode("utf-8")
+                try:
+                    m, end = scan(text, 0)
+                    if end != len(text) and text[end:].strip():
+                        raise ValueError("trailing data")
+                except StopIteration:
+                    m = json.loads(text)  # leading whitespace, or invalid (raises ValueError)
+                seq = m["seq"]
+                t = m["t"]
+                v = m["value"]
+            except (ValueError, TypeError, KeyError, IndexError, UnicodeDecodeError):
+                counts["invalid"] += 1
+                continue
+            if (type(seq) is not int or type(t) is not int or seq < 0
+                    or not (v is None or type(v) is float or type(v) is int)):
+                counts["invalid"] += 1
+                continue
         if v is None or not math.isfinite(v):
             counts["nonfinite"] += 1
             continue

@@ -867,8 +867,7 @@ class OnlineIdentifier:
         na, r = self.na, self.r
         k = len(ys)
         m0 = self._m
-        yp = powers(np.array(lag[0] + ys), r)
-        sp = powers(np.array(lag[2] + ss), r)
+        yp, sp = powers(np.array((lag[0] + ys, lag[2] + ss)), r)
         src = np.concatenate((yp.ravel(), lag[1], us, (1.0,), sp.ravel()))
         ix, sx, iall, sall = self._gather(k)
         self._Yb[m0 : m0 + k] = ys

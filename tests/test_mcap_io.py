@@ -427,6 +427,34 @@ def test_nonfinite_and_invalid_values_are_counted_and_leave_a_gap(tmp_path):
     assert any("3 nonfinite" in line for line in d.problems())
 
 
+def test_sample_values_decode_as_json_does_in_every_spelling(tmp_path):
+    # canonical payloads take a fast path; every other spelling goes through json: same values either way
+    spellings = [b'{"seq":%d,"t":%d,"value":1}', b'{"seq":%d,"t":%d,"value":-0.0}',
+                 b'{"seq":%d,"t":%d,"value":2.5e-300}', b'{"seq":%d,"t":%d,"value":1E+2}',
+                 b'{"seq":%d,"t":%d,"value":0.1}', b'{"t":%d,"seq":%d,"value":0.1}',
+                 b'{ "seq": %d, "t": %d, "value": 3.25 }', b'{"seq":%d,"t":%d,"value":-7}',
+                 b'{"seq":%d,"t":%d,"value":1e400}', b'{"seq":%d,"t":%d,"value":01}',
+                 b'{"seq":%d,"t":%d,"value":1.}', b'{"seq":%d,"t":%d,"value":.5}']
+    p = tmp_path / "spell.mcap"
+    msgs, want = [], {}
+    for s, form in enumerate(spellings):
+        y = form % (s, s)
+        msgs.append(("wiener/p/u", sample_payload(s, s, 0.5), s))
+        msgs.append(("wiener/p/y", y, s))
+        try:
+            v = json.loads(y)["value"]
+        except ValueError:
+            continue
+        if math.isfinite(v):
+            want[s] = float(v)
+    raw_mcap(p, {"wiener/p/u": JS, "wiener/p/y": JS}, msgs)
+    d = read_recording(p).plant()
+    got = dict(zip(d.seq.tolist(), d.y.tolist()))
+    assert got.keys() == want.keys()
+    assert all(math.copysign(1.0, got[s]) == math.copysign(1.0, want[s]) and got[s] == want[s] for s in want)
+    assert d.counts["nonfinite"] == 1 and d.counts["invalid"] == 3  # 1e400; 01, 1., .5
+
+
 def test_time_range_and_plant_selection(tmp_path):
     p = tmp_path / "two.mcap"
     write_fake(p, n=1000, plants=("a", "b"))
