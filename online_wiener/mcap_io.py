@@ -636,10 +636,13 @@ class Recording:
 # The C scanner of the standard JSON decoder: decodes one value at an index, 3x
 # faster than json.loads for small messages (no encoding detection).
 _SCAN = json.JSONDecoder().scan_once
-# A sample message as encode() writes it (sorted keys, no spaces, JSON numbers): decoded without json.
 _INT = rb"-?(?:0|[1-9][0-9]*)"
-_SAMPLE_RE = re.compile(rb'\{"seq":(0|[1-9][0-9]*),"t":(' + _INT + rb'),"value":(' + _INT
-                        + rb'(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?)\}')
+#: A sample message exactly as :func:`sample_payload` writes it (sorted keys, no
+#: spaces); groups ``seq``, ``t``, ``value`` (JSON numbers: ``int()``/``float()``
+#: of them give what ``json.loads`` gives).  Readers use it as a fast path and
+#: hand anything else to ``json``.
+CANONICAL_SAMPLE = re.compile(rb'\{"seq":(0|[1-9][0-9]*),"t":(' + _INT + rb'),"value":(' + _INT
+                              + rb'(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?)\}')
 _TOPIC_RE = re.compile(r"^(?P<prefix>.+)/(?P<plant>[^/]+)/(?P<kind>u|y|estimate)$")
 _MSG_HEAD = struct.Struct("<HIQQ")
 _REC_HEAD = struct.Struct("<BQ")
@@ -947,7 +950,7 @@ def _decode_samples(lst: list[tuple[bytes, int]], counts: dict[str, int]) -> dic
     out: dict[int, tuple[int, float]] = {}
     last = -1
     scan = _SCAN
-    fast = _SAMPLE_RE.fullmatch
+    fast = CANONICAL_SAMPLE.fullmatch
     for payload, _pt in lst:
         g = fast(payload)
         if g is not None:  # the canonical form this package writes: same values as json.loads

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, NamedTuple, Sequence
 
 from .errors import ConfigError, DataError
+from .mcap_io import CANONICAL_SAMPLE
 
 __all__ = [
     "DEFAULT_PREFIX",
@@ -120,6 +121,7 @@ def _bad_constant(name: str) -> float:
 
 
 _decode = json.JSONDecoder(parse_constant=_bad_constant).decode
+_canonical = CANONICAL_SAMPLE.fullmatch
 
 
 def _int_field(d: Mapping[str, Any], name: str, lo: int) -> int:
@@ -174,6 +176,11 @@ def parse_payload(data: bytes | bytearray | memoryview | str, *, max_bytes: int 
     """
     if len(data) > max_bytes:
         raise PayloadError("oversized", f"payload of {len(data)} bytes exceeds {max_bytes}")
+    g = _canonical(data) if type(data) is bytes else None
+    if g is not None:  # fast path: a valid single-sample message as sample_payload writes it
+        seq, t, v = int(g[1]), int(g[2]), float(g[3])
+        if seq < _INT64 and 0 <= t < _INT64 and v - v == 0.0:
+            return Message(seq, t, 0, (v,))
     try:
         text = data if isinstance(data, str) else bytes(data).decode("utf-8")
         d = _decode(text)

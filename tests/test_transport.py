@@ -76,6 +76,25 @@ def test_malformed_payloads_are_rejected_with_a_reason(payload, reason):
     assert "\n" not in str(ei.value)
 
 
+@pytest.mark.parametrize("payload", [
+    b'{"seq":0,"t":0,"value":0.5}', b'{"seq":12,"t":34,"value":-7}', b'{"seq":1,"t":2,"value":-0.0}',
+    b'{"seq":1,"t":2,"value":2.5E-310}', b'{"seq":1,"t":2,"value":123456789012345678901234567890}',
+    b'{"seq":9223372036854775807,"t":0,"value":1.5}', b'{"seq":9223372036854775808,"t":0,"value":1.5}',
+    b'{"seq":0,"t":9223372036854775808,"value":1.5}', b'{"seq":0,"t":-1,"value":1.5}',
+    b'{"seq":0,"t":0,"value":1e400}', b'{"seq":0,"t":0,"value":-1e309}', b'{"seq":00,"t":0,"value":1.0}',
+])
+def test_canonical_fast_path_agrees_with_the_json_path(payload):
+    # bytes in the canonical form take a regex fast path; a str always goes through json
+    def outcome(data):
+        try:
+            m = parse_payload(data)
+            return ("ok", m.seq, m.t, m.dt, [float.hex(v) for v in m.values])
+        except PayloadError as exc:
+            return ("error", exc.reason)
+
+    assert outcome(payload) == outcome(payload.decode())
+
+
 def test_oversized_payload_and_batch():
     big = b'{"seq": 0, "t": 0, "value": 1.0' + b" " * 2000 + b"}"
     with pytest.raises(PayloadError) as ei:
