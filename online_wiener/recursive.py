@@ -70,7 +70,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from functools import cached_property
 from typing import Any, Iterable, Literal, Mapping
 
 import numpy as np
@@ -243,15 +242,6 @@ def _add_rows(S: np.ndarray, Z: np.ndarray, V: np.ndarray, lam: float) -> np.nda
     return lam**m * S + (Z * w[:, None]).T @ V
 
 
-def _inverse(G: np.ndarray) -> np.ndarray | None:
-    """``G^{-1}``; ``None`` when singular or non-finite."""
-    try:
-        inv = np.linalg.inv(G)
-    except np.linalg.LinAlgError:
-        return None
-    return inv if _finite(inv) else None
-
-
 def _gamma_direct(theta: np.ndarray, sd: np.ndarray, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
     """``gamma`` from (38) and the ``m = 0`` entries of (20), as batch LS does."""
     gamma = np.empty(r + 1)
@@ -299,6 +289,37 @@ def _ml_information(phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarr
     for col, j in enumerate(range(2, r + 1), start=na + nb + 1):
         kappa[:, col] = j * ybar ** (j - 1) / dg
     return (Nw / Q) * (J.T @ S @ J) + (kappa * n[:, None]).T @ kappa
+
+
+class _lazy:
+    """A computed-once attribute of an immutable snapshot (``functools.cached_property``
+    without its lock: a race only computes the same value twice)."""
+
+    def __init__(self, fn: Any) -> None:
+        self.fn = fn
+        self.name = fn.__name__
+        self.__doc__ = fn.__doc__
+
+    def __get__(self, obj: Any, cls: Any = None) -> Any:
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.fn(obj)
+        return value
+
+
+def _std_errors(sigma2: float, d: np.ndarray) -> list[float]:
+    """``sqrt(|sigma2 d|)`` element by element, on Python floats (no warnings: an
+    overflow gives inf, ``0 * inf`` gives nan)."""
+    return [math.sqrt(abs(sigma2 * v)) for v in d.tolist()]
+
+
+def _json_num(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _json_list(xs: list[float]) -> list[float | None]:
+    return xs if all(map(math.isfinite, xs)) else [v if math.isfinite(v) else None for v in xs]
 
 
 @dataclass(frozen=True, eq=False)
@@ -349,8 +370,9 @@ class Estimate:
     _stage2: tuple[Any, ...] | None = field(repr=False)
     _refined: tuple[Any, ...] | None = field(repr=False, default=None)
 
-    @cached_property
+    @_lazy
     def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(theta, d)``: Stage I parameters and ``diag(cov) / sigma2`` (inf when unsolvable)."""
         kind = self._stage1[0]
         if kind == "kalman":
             _, theta, Pdiag = self._stage1
@@ -364,66 +386,70 @@ class Estimate:
                 h = h + keep * (G0 @ fallback)
             if Szz is not None:
                 Szz = _add_rows(Szz, Z, Z, lam)
-        Ginv = _inverse(G)
-        theta = None if Ginv is None else Ginv @ h
-        if theta is None or not _finite(theta):
-            return fallback, np.full(fallback.size, np.inf)
-        if Szz is None:
-            return theta, np.diagonal(Ginv).copy()
-        return theta, ((Ginv @ Szz) * Ginv).sum(axis=1)  # diag(G^-1 Szz G^-T)
+        try:
+            Ginv = np.linalg.inv(G)
+        except np.linalg.LinAlgError:
+            Ginv = None
+        if Ginv is not None and math.isfinite(Ginv.sum()):
+            theta = Ginv @ h
+            if math.isfinite(theta.sum()):
+                if Szz is None:
+                    return theta, np.diagonal(Ginv).copy()
+                return theta, ((Ginv @ Szz) * Ginv).sum(axis=1)  # diag(G^-1 Szz G^-T)
+        return fallback, np.full(fallback.size, np.inf)
 
-    @cached_property
+    @_lazy
     def theta(self) -> np.ndarray:  # type: ignore[override]
         """Stage I parameters (22)."""
         out = self._theta_cov[0].copy()
         out.setflags(write=False)
         return out
 
-    @cached_property
+    @_lazy
+    def _se1(self) -> list[float]:
+        """Standard errors of Stage I as a list (see :attr:`se_theta`)."""
+        return _std_errors(self.sigma2, self._theta_cov[1])
+
+    @_lazy
     def se_theta(self) -> np.ndarray:
         """Standard errors of the Stage I parameters: ``sqrt(sigma2 diag(G^-1))`` for
         LS, ``sqrt(sigma2 diag(G^-1 S_zz G^-T))`` for IV."""
-        d = self._theta_cov[1]
-        with np.errstate(invalid="ignore", over="ignore"):
-            out = np.sqrt(np.abs(self.sigma2 * d))
+        out = np.array(self._se1)
         out.setflags(write=False)
         return out
 
-    @cached_property
-    def _solution(self) -> tuple[np.ndarray, np.ndarray]:
+    @_lazy
+    def _solution(self) -> tuple[list[float], list[float]]:
         """``(gamma, se_gamma)``: refined, Stage II (48) when settled, else (20)/(38)."""
         na, nb, r = self._orders
         if self._refined is not None:
-            phi = self._refined[0]
-            se = self._refined_se
             k = na + nb
-            return (np.concatenate(([phi[k], 1.0], phi[k + 1 :])),
-                    np.concatenate(([se[k], 0.0], se[k + 1 :])))
-        theta = self.theta
+            phi = self._refined[0].tolist()
+            se = self._refined_se.tolist()
+            return [phi[k], 1.0] + phi[k + 1 :], [se[k], 0.0] + se[k + 1 :]
+        theta = self._theta_cov[0]
         if self._stage2 is not None:
             G2, S2, Z2, Q2, lam = self._stage2
             if Z2 is not None:
                 G2, S2 = _add_rows(G2, Z2, Q2, lam), _add_rows(S2, Z2, Z2, lam)
             k = r * (na + 1)
-            c = np.concatenate(([1.0], theta[:na]))
+            c = np.array([1.0] + theta[:na].tolist())
             M = G2[:, :k].reshape(r, r, na + 1) @ c
             rhs = G2[:, -1] - G2[:, k : k + na + nb] @ theta[: na + nb]
             try:
                 Minv = np.linalg.inv(M)
-                # max-norm condition estimate: cheap, within a factor r^2 of the 2-norm one
-                cond = float(np.abs(M).max()) * float(np.abs(Minv).max()) * M.shape[0]
-                if cond < _STAGE2_MAX_COND:
-                    theta2 = -(Minv @ rhs)
-                    if _finite(theta2):
-                        se2 = np.sqrt(np.abs(self.sigma2 * ((Minv @ S2) * Minv).sum(axis=1)))
-                        gamma = np.concatenate(([theta2[0], 1.0], theta2[1:]))
-                        se = np.concatenate(([se2[0], 0.0], se2[1:]))
-                        return gamma, se
             except np.linalg.LinAlgError:
-                pass
-        return _gamma_direct(theta, self.se_theta, na, nb, r)
+                Minv = None
+            # max-norm condition estimate: cheap, within a factor r^2 of the 2-norm one
+            if Minv is not None and float(np.abs(M).max()) * float(np.abs(Minv).max()) * r < _STAGE2_MAX_COND:
+                theta2 = (-(Minv @ rhs)).tolist()
+                if all(map(math.isfinite, theta2)):
+                    se2 = _std_errors(self.sigma2, ((Minv @ S2) * Minv).sum(axis=1))
+                    return [theta2[0], 1.0] + theta2[1:], [se2[0], 0.0] + se2[1:]
+        gamma, se = _gamma_direct(theta, self.se_theta, na, nb, r)
+        return gamma.tolist(), se.tolist()
 
-    @cached_property
+    @_lazy
     def _refined_se(self) -> np.ndarray:
         """Standard errors of the refinement: ``sqrt(diag(R^-1))`` (``R`` is the information)."""
         phi, S, hn, hs, Nw = self._refined  # type: ignore[misc]
@@ -433,52 +459,47 @@ class Estimate:
         except np.linalg.LinAlgError:
             return np.full(R.shape[0], np.inf)
 
+    def _ab(self) -> tuple[list[float], list[float]]:
+        """``[a, b]`` and their standard errors as lists."""
+        k = self._orders[0] + self._orders[1]
+        if self._refined is not None:
+            return self._refined[0][:k].tolist(), self._refined_se[:k].tolist()
+        return self._theta_cov[0][:k].tolist(), self._se1[:k]
+
     @property
     def a(self) -> np.ndarray:
         """``a_1..a_na`` (of the refined model when stage is ``"ml"``)."""
-        na = self._orders[0]
-        if self._refined is not None:
-            return self._refined[0][:na].copy()
-        return self.theta[:na].copy()
+        return np.array(self._ab()[0][: self._orders[0]])
 
     @property
     def b(self) -> np.ndarray:
         """``b_1..b_nb``."""
-        na, nb, _ = self._orders
-        if self._refined is not None:
-            return self._refined[0][na : na + nb].copy()
-        return self.theta[na : na + nb].copy()
+        return np.array(self._ab()[0][self._orders[0] :])
 
     @property
     def gamma(self) -> np.ndarray:
         """``gamma_0..gamma_r`` (``gamma_1 = 1``)."""
-        return self._solution[0].copy()
+        return np.array(self._solution[0])
 
     @property
     def se_a(self) -> np.ndarray:
         """Standard errors of ``a``."""
-        na = self._orders[0]
-        if self._refined is not None:
-            return self._refined_se[:na].copy()
-        return self.se_theta[:na].copy()
+        return np.array(self._ab()[1][: self._orders[0]])
 
     @property
     def se_b(self) -> np.ndarray:
         """Standard errors of ``b``."""
-        na, nb, _ = self._orders
-        if self._refined is not None:
-            return self._refined_se[na : na + nb].copy()
-        return self.se_theta[na : na + nb].copy()
+        return np.array(self._ab()[1][self._orders[0] :])
 
     @property
     def se_gamma(self) -> np.ndarray:
         """Standard errors of ``gamma`` (0 for the fixed ``gamma_1``)."""
-        return self._solution[1].copy()
+        return np.array(self._solution[1])
 
-    @cached_property
+    @_lazy
     def model(self) -> WienerModel:
         """The current :class:`~online_wiener.model.WienerModel`."""
-        return WienerModel._trusted(self.a, self.b, self._solution[0])
+        return WienerModel._trusted(self.a, self.b, self.gamma)
 
     def to_dict(self) -> dict[str, Any]:
         """Flat JSON-able dict: the estimate message of the MCAP/Zenoh contract.
@@ -486,26 +507,20 @@ class Estimate:
         Keys ``n, stage, a, b, gamma, sigma2, error, se_a, se_b, se_gamma,
         rejected, projections, resets``; a non-finite number is written as ``None``.
         """
-
-        def num(x: float) -> float | None:
-            x = float(x)
-            return x if math.isfinite(x) else None
-
-        def arr(x: np.ndarray) -> list[float | None]:
-            out = x.tolist()
-            return out if all(map(math.isfinite, out)) else [num(v) for v in out]
-
+        na = self._orders[0]
+        ab, se_ab = self._ab()
+        gamma, se_gamma = self._solution
         return {
             "n": self.n,
             "stage": self.stage,
-            "a": arr(self.a),
-            "b": arr(self.b),
-            "gamma": arr(self._solution[0]),
-            "sigma2": num(self.sigma2),
-            "error": num(self.error),
-            "se_a": arr(self.se_a),
-            "se_b": arr(self.se_b),
-            "se_gamma": arr(self.se_gamma),
+            "a": _json_list(ab[:na]),
+            "b": _json_list(ab[na:]),
+            "gamma": _json_list(gamma),
+            "sigma2": _json_num(self.sigma2),
+            "error": _json_num(self.error),
+            "se_a": _json_list(se_ab[:na]),
+            "se_b": _json_list(se_ab[na:]),
+            "se_gamma": _json_list(se_gamma),
             "rejected": self.rejected,
             "projections": self.projections,
             "resets": self.resets,

@@ -400,7 +400,7 @@ class IdentifierService:
                     self._plant(p)  # declare its token and publisher now
             for p in cfg.plants:
                 for kind in ("u", "y"):
-                    self._subs.append(self._session.declare_subscriber(key(cfg.prefix, p, kind), self._callback(kind)))
+                    self._subs.append(self._session.declare_subscriber(key(cfg.prefix, p, kind), self._callback(kind, p)))
                 for kind in ("model", "status"):
                     self._queryables.append(self._session.declare_queryable(
                         key(cfg.prefix, p, kind), self._query_callback(kind)))
@@ -449,21 +449,21 @@ class IdentifierService:
             self._rec = None
 
     # ------------------------------------------------------------- callbacks
-    def _callback(self, kind: str) -> Callable[[Any], None]:
+    def _callback(self, kind: str, pattern: str) -> Callable[[Any], None]:
         put = self._queue.put
         head = len(self.cfg.prefix) + 1
         tail = -(len(kind) + 1)
         maxp = self.cfg.max_payload
-        now = time.time_ns
+        fixed = None if any(c in pattern for c in _WILDCARDS) else pattern
 
         def on_sample(sample: Any) -> None:
-            plant = str(sample.key_expr)[head:tail]
+            plant = fixed or str(sample.key_expr)[head:tail]
             payload = sample.payload
             if len(payload) > maxp:
                 with self._cb_lock:
                     self._cb_rejects[plant] = self._cb_rejects.get(plant, 0) + 1
                 return
-            if not put((plant, kind, payload.to_bytes(), now())):
+            if not put((plant, kind, payload.to_bytes())):
                 with self._cb_lock:
                     self._cb_drops[plant] = self._cb_drops.get(plant, 0) + 1
 
@@ -527,7 +527,7 @@ class IdentifierService:
     def _ingest(self, items: list[Any], now: float) -> set[str]:
         touched: set[str] = set()
         maxb, plants = self.cfg.max_payload, self._plants
-        for plant, kind, data, _recv in items:
+        for plant, kind, data in items:
             try:
                 ps = plants.get(plant) or self._plant(plant)
             except Exception as exc:  # e.g. the session is closing: counted, the other items go on
