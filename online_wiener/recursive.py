@@ -78,7 +78,7 @@ from . import __version__
 from .batch import DEFAULT_STAGE2_INSTRUMENTS
 from .errors import ConfigError, DataError
 from .model import WienerModel, is_stable, stabilize
-from .regressors import n_params, powers, start_index
+from .regressors import n_params, start_index
 
 __all__ = ["OnlineIdentifier", "Estimate", "Options"]
 
@@ -829,44 +829,46 @@ class OnlineIdentifier:
     def _gather(self, k: int) -> tuple[np.ndarray, ...]:
         """Index and sign arrays that build ``k`` block rows with one gather each.
 
-        The source vector of a segment is ``[powers of y (row-major), u, 1, powers of s^]``
-        over the segment and its lags (see :meth:`_build_rows`); the result depends on
-        ``k`` only, so it is cached.
+        The source vector of a segment is ``[P (r rows, row-major), u, 1]`` where
+        ``P[j - 1]`` holds the ``j``-th powers of ``[y lags, y of the segment, s^ lags,
+        s^ of the segment]`` (see :meth:`_build_rows`); the result depends on ``k``
+        only, so it is cached.
         """
         cached = self._gathers.get(k)
         if cached is not None:
             return cached
         na, nb, r = self.na, self.nb, self.r
-        OY = (na + k) * r  # u
-        OC = OY + nb + k  # the constant 1
-        OS = OC + 1  # powers of s^
+        n2 = 2 * (na + k)  # values per power row
+        OU = r * n2  # u: lags oldest first, then the segment
+        OC = OU + nb + k  # the constant 1
         t = np.arange(k)[:, None]
 
-        def rows(y_off: int, const_sign: float, *, q: bool = False):
+        def rows(v_off: int, const_sign: float, *, q: bool = False):
+            # v_off: first y (0) or s^ (na + k) value in a power row
             base, stride, sign = [], [], []
             if not q:
                 for mm in range(1, na + 1):  # -y_{i-mm} (or -s^)
-                    base.append(y_off + (na - mm) * r), stride.append(r), sign.append(-1.0)
+                    base.append(v_off + na - mm), stride.append(1), sign.append(-1.0)
                 for mm in range(1, nb + 1):  # u_{i-mm}
-                    base.append(OY + nb - mm), stride.append(1), sign.append(1.0)
+                    base.append(OU + nb - mm), stride.append(1), sign.append(1.0)
                 base.append(OC), stride.append(0), sign.append(const_sign)
             else:
                 for _ in range(na + 1):
                     base.append(OC), stride.append(0), sign.append(1.0)
             for j in range(2, r + 1):
                 for mm in range(na + 1):
-                    base.append(y_off + (na - mm) * r + j - 1), stride.append(r)
+                    base.append((j - 1) * n2 + v_off + na - mm), stride.append(1)
                     sign.append(1.0 if q else -1.0)
             if q:  # x~_i (the first na + nb regressors), then y_i
                 for mm in range(1, na + 1):
-                    base.append((na - mm) * r), stride.append(r), sign.append(-1.0)
+                    base.append(na - mm), stride.append(1), sign.append(-1.0)
                 for mm in range(1, nb + 1):
-                    base.append(OY + nb - mm), stride.append(1), sign.append(1.0)
-                base.append(na * r), stride.append(r), sign.append(1.0)
+                    base.append(OU + nb - mm), stride.append(1), sign.append(1.0)
+                base.append(na), stride.append(1), sign.append(1.0)
             return np.asarray(base) + t * np.asarray(stride), np.asarray(sign)
 
         ix, sx = rows(0, -1.0)
-        iz, sz = rows(OS, 1.0)
+        iz, sz = rows(na + k, 1.0)
         iq, sq = rows(0, 1.0, q=True)
         out = (ix, sx, np.hstack((ix, iz, iq)), np.concatenate((sx, sz, sq)))
         self._gathers[k] = out
@@ -876,14 +878,19 @@ class OnlineIdentifier:
                     ys: list[float], us: list[float], ss: list[float]) -> None:
         """Write rows ``m, m+1, ...`` of the block from consecutive samples (see :meth:`_push_block`).
 
-        The rows are gathered from the powers of the same values :meth:`_push` uses
-        (copies and sign changes only), so they are identical to the bit.
+        The rows are gathered from the powers of the same values :meth:`_push` uses,
+        computed by the same repeated multiplication (copies and sign changes
+        only), so they are identical to the bit.
         """
         na, r = self.na, self.r
         k = len(ys)
         m0 = self._m
-        yp, sp = powers(np.array((lag[0] + ys, lag[2] + ss)), r)
-        src = np.concatenate((yp.ravel(), lag[1], us, (1.0,), sp.ravel()))
+        v = np.array(lag[0] + ys + lag[2] + ss)
+        P = np.empty((r, v.size))
+        P[0] = v
+        for j in range(1, r):
+            np.multiply(P[j - 1], v, out=P[j])
+        src = np.concatenate((P.ravel(), lag[1] + us + [1.0]))
         ix, sx, iall, sall = self._gather(k)
         self._Yb[m0 : m0 + k] = ys
         if self._iv_on:
@@ -895,10 +902,11 @@ class OnlineIdentifier:
             c = [1.0] + self._aux_a
             Z2 = self._Z2b[m0 : m0 + k]
             Z2[:, 0] = sum(c)
-            acc = c[0] * sp[na : na + k, 1:]
+            o = 2 * na + k  # s^_i in a power row
+            acc = c[0] * P[1:, o : o + k]
             for mm in range(1, na + 1):
-                acc = acc + c[mm] * sp[na - mm : na - mm + k, 1:]
-            Z2[:, 1:] = acc
+                acc = acc + c[mm] * P[1:, o - mm : o - mm + k]
+            Z2[:, 1:] = acc.T
         else:
             self._Xb[m0 : m0 + k] = src[ix] * sx
         self._m = m0 + k

@@ -47,8 +47,8 @@ def start_index(na: int, nb: int) -> int:
 def powers(y: np.ndarray, r: int) -> np.ndarray:
     """``out[..., j - 1] = y ** j`` for ``j = 1..r`` by repeated multiplication.
 
-    The recursive identifier uses the same function, so batch and recursive
-    regressors are equal to the bit.
+    The recursive identifier computes its powers by the same repeated
+    multiplication, so batch and recursive regressors are equal to the bit.
     """
     y = np.asarray(y, dtype=float)
     out = np.empty(y.shape + (r,))

@@ -198,15 +198,18 @@ def test_from_state_dict_rejects_garbage(data):
             OnlineIdentifier.from_state_dict(json.loads(json.dumps(bad)))
 
 
-@pytest.mark.parametrize("opts", [{}, {"forgetting": 0.99}], ids=["default", "forgetting"])
-def test_update_and_update_many_are_bit_identical(data, opts):
+@pytest.mark.parametrize("opts, orders", [({}, (NA, NB, NR)), ({"forgetting": 0.99}, (NA, NB, NR)),
+                                          ({}, (1, 1, 1)), ({}, (1, 3, 2)), ({}, (3, 1, 3))],
+                         ids=["default", "forgetting", "1-1-1", "1-3-2", "3-1-3"])
+def test_update_and_update_many_are_bit_identical(data, opts, orders):
     n = 1200
     u, y = data.u[:n], data.y[:n]
-    one = OnlineIdentifier(NA, NB, NR, **opts)
+    one = OnlineIdentifier(*orders, **opts)
     per_sample = [one.update(ui, yi) for ui, yi in zip(u.tolist(), y.tolist())]
+    assert any(e.stage == "iv" for e in per_sample)  # the Stage II rows are exercised too
     rng = np.random.default_rng(5)
     for _ in range(3):
-        many = OnlineIdentifier(NA, NB, NR, **opts)
+        many = OnlineIdentifier(*orders, **opts)
         k = 0
         while k < n:
             step = int(rng.integers(1, 60))
@@ -218,7 +221,7 @@ def test_update_and_update_many_are_bit_identical(data, opts):
         assert same(many.estimate(), per_sample[-1])
         assert many.state_dict() == one.state_dict()
     # lists, numpy scalars and arrays give the same as floats
-    lst = OnlineIdentifier(NA, NB, NR, **opts)
+    lst = OnlineIdentifier(*orders, **opts)
     assert same(lst.update_many(list(u), list(y)), per_sample[-1])
 
 
