@@ -68,7 +68,7 @@ def status(session, plant: str) -> dict | None:
 
 
 def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds: float, data, queue: int,
-              drain: float) -> dict:
+              drain: float, router_pid: int) -> dict:
     plant = f"bench-{label}"
     log = open(os.path.join(os.environ.get("TMPDIR", "/tmp"), f"service_load_{label}.log"), "wb")
     svc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", "--connect", ep, "--plant", plant,
@@ -99,6 +99,7 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         period = 1.0 / rate
         dt_ns = int(round(1e9 / rate))
         cpu0 = cpu_seconds(svc.pid)
+        others0 = cpu_seconds(router_pid), cpu_seconds(os.getpid())
         t0 = time.monotonic()
         t0_ns = time.time_ns()
         i = 0
@@ -126,6 +127,8 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
             i = j
         wall = time.monotonic() - t0
         cpu = cpu_seconds(svc.pid) - cpu0
+        router_cpu = cpu_seconds(router_pid) - others0[0]
+        pub_cpu = cpu_seconds(os.getpid()) - others0[1]
         st_end = status(sess, plant) or {}
         # drain: wait until every published pair is processed, or no progress for 5 s, or --drain
         end = time.monotonic() + drain
@@ -169,6 +172,7 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         "lat_p99": float(np.percentile(lat, 99)) if lat.size else float("nan"),
         "lat_max": float(lat.max()) if lat.size else float("nan"),
         "cpu_pct": 100.0 * cpu / wall, "service_rate": st_end.get("rate_hz", 0.0),
+        "router_cpu_pct": 100.0 * router_cpu / wall, "pub_cpu_pct": 100.0 * pub_cpu / wall,
     }
 
 
@@ -198,7 +202,7 @@ def main(argv=None) -> int:
             rate, batch, every = phases[p]
             print(f"phase {p}: {rate:.0f} samples/s, {batch} sample(s)/message, estimate every {every}, "
                   f"{ns.seconds:g} s ...", flush=True)
-            rows.append(run_phase(ep, p, rate, batch, every, ns.seconds, data, ns.queue, ns.drain))
+            rows.append(run_phase(ep, p, rate, batch, every, ns.seconds, data, ns.queue, ns.drain, router.pid))
     finally:
         stop_proc(router)
     print()
@@ -206,20 +210,22 @@ def main(argv=None) -> int:
           f"({os.cpu_count()} cores), loopback")
     hdr = (f"{'phase':<6} {'rate/s':>8} {'batch':>5} {'K':>4} {'published':>10} {'processed':>10} {'lost':>8} "
            f"{'qdrops':>7} {'qleft':>6} {'estimates':>9} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9} {'cpu %':>6} "
-           f"{'svc/s':>8}")
+           f"{'svc/s':>8} {'router%':>7} {'pub%':>5}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         print(f"{r['phase']:<6} {r['achieved_rate']:8.0f} {r['batch']:5d} {r['every']:4d} {r['published']:10d} "
               f"{r['processed']:10d} {r['lost']:8d} {r['queue_drops_msgs']:7d} {r['queue_left']:6d} {r['estimates']:9d} "
               f"{r['lat_p50']:9.2f} {r['lat_p99']:9.2f} {r['lat_max']:9.1f} {r['cpu_pct']:6.0f} "
-              f"{r['service_rate']:8.0f}")
+              f"{r['service_rate']:8.0f} {r['router_cpu_pct']:7.0f} {r['pub_cpu_pct']:5.0f}")
     print()
     print("lost = published - processed after the drain; qdrops = messages refused by the service's full queue;")
     print("qleft = messages still queued in the service when the drain wait ended (--drain)")
     print("latency = y publication -> reception of the estimate including that sample, measured for the sample "
           "that triggers each estimate (K=1: every sample; K>1: every K-th; batch: last sample of each batch)")
     print("svc/s = samples/s the service fed to the identifier (status rate_hz, last 5 s of the phase)")
+    print(f"cpu % / router% / pub% = CPU of the service, the router and this publishing process, in % of one "
+          f"core (the host has {os.cpu_count()})")
     ok10 = [r for r in rows if r["phase"] == "10k"]
     if ok10:
         r = ok10[0]
