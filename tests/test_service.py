@@ -458,6 +458,104 @@ def test_rotated_recordings_resume_the_identifier_state(router, data, tmp_path):
     assert total == 1205 and last == final
 
 
+def test_recordings_rotate_by_size(router, data, tmp_path):
+    recdir = tmp_path / "rec"
+    svc = Service(tmp_path, "--connect", router, "--plant", "p6", "--record", str(recdir), "--every", "10",
+                  "--rotate-mb", "0.02")
+    cl = Client(router)
+    try:
+        cl.subscribe_estimates()
+        pu, py = cl.pubs("p6")
+        send(pu, py, data, range(1500))
+        first = cl.wait_status("p6", lambda s: s["pairs"] == 1500, "samples")["recording"]
+        cl.wait_status("p6", lambda s: s["recording"] != first, "rotation by size")
+        send(pu, py, data, range(1500, 1600))
+        cl.wait_status("p6", lambda s: s["pairs"] == 1600, "more samples")
+        rc, _ = svc.terminate()
+        assert rc == 0, svc.log()
+        final = wait_until(lambda: [m for m in cl.got("p6") if json.loads(m)["n"] == 1600], what="final")[-1]
+    finally:
+        cl.close()
+        svc.kill()
+    assert "rotating the recording (size " in svc.log()
+    files = sorted(recdir.glob("*.mcap"))
+    assert len(files) >= 2
+    assert os.path.getsize(files[0]) >= 0.02e6  # the first file reached the limit before it rotated
+    ident, total = None, 0
+    for k, f in enumerate(files):
+        rec = read_recording(f)
+        assert not rec.truncated
+        ident = (OnlineIdentifier(*rec.orders, **rec.options) if k == 0
+                 else OnlineIdentifier.from_state_dict(rec.meta_json("resume")["p6"]["state"]))
+        if "p6" in rec.plants and rec.plants["p6"].n:
+            pd = rec.plants["p6"]
+            est = ident.update_many(pd.u, pd.y)
+            total += pd.n
+            last = encode(estimate_message(est, int(pd.seq[-1]), int(pd.t[-1])))
+    assert total == 1600 and last == final
+
+
+def _file_size_limit(limit):
+    """preexec_fn: writes past ``limit`` bytes fail with EFBIG (SIGXFSZ ignored, so no kill)."""
+    import resource
+
+    def apply():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return apply
+
+
+@pytest.mark.parametrize("where", ["chunk", "flush"])
+def test_a_recording_write_error_stops_the_recording_not_the_service(router, data, tmp_path, where):
+    # "chunk": the error hits while samples are written (a full chunk); "flush": in the periodic
+    # flush, after a burst smaller than a chunk
+    limit, n = (40_000, 2800) if where == "chunk" else (6_000, 300)
+    recdir = tmp_path / "rec"
+    recdir.mkdir()
+    log_path = tmp_path / "svc.log"
+    conf = tmp_path / "svc.json5"  # Zenoh's shared-memory segment would hit the limit too
+    conf.write_text("{ zenoh: { transport: { shared_memory: { enabled: false } } } }")
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", "--config", str(conf),
+                                 "--connect", router, "--plant", "p7", "--record", str(recdir), "--every", "10"],
+                                stdout=log, stderr=subprocess.STDOUT, preexec_fn=_file_size_limit(limit))
+    cl = Client(router)
+    try:
+        cl.subscribe_estimates()
+        pu, py = cl.pubs("p7")
+        first = 0
+        if where == "flush":  # a few samples, and once the recorder has flushed them, the burst: the
+            # burst stays in memory until the next periodic flush (a second later), which fails
+            (path,) = recdir.glob("*.mcap")
+            size0 = os.path.getsize(path)
+            send(pu, py, data, range(10))  # fed (and recorded) with the estimate at the 10th
+            wait_until(lambda: os.path.getsize(path) > size0, what="the first flush", interval=0.01)
+            first = 10
+        send(pu, py, data, range(first, n))
+        st = cl.wait_status("p7", lambda s: s["pairs"] == n and s["recording_error"], "a recording error")
+        assert st["recording"] is None and "File too large" in st["recording_error"]
+        assert st["rejected"] == 0
+        send(pu, py, data, range(n, n + 100))  # the service goes on without a recording
+        wait_until(lambda: any(json.loads(m)["n"] == n + 100 for m in cl.got("p7")), what="estimates go on")
+        st = cl.status("p7")
+        assert st["fed"] == n + 100 and st["errors"] == 1 and st["recording"] is None
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        cl.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    text = log_path.read_text(errors="replace")
+    assert text.count("recording stopped after an error") == 1 and "Traceback" not in text
+    (path,) = recdir.glob("*.mcap")
+    assert os.path.getsize(path) <= limit
+    if where == "chunk":  # what was written before the error is readable
+        rec = read_recording(path)
+        assert rec.truncated and 0 < rec.plants["p7"].n < n
+
+
 @pytest.mark.integration
 def test_replay_rate_republishes_a_recording_into_a_live_service(router, tmp_path):
     from online_wiener.mcap_io import write_simulation

@@ -664,7 +664,11 @@ class IdentifierService:
             ps.rate = (h[-1][1] - old[1]) / (now - old[0]) if now > old[0] else 0.0
         rec = self._rec
         if rec is not None:
-            rec.maybe_flush()
+            try:
+                rec.maybe_flush()
+            except Exception as exc:
+                self._recording_failed(exc)
+                return
             if now - self._rec_checked >= 1.0:
                 self._rec_checked = now
                 try:
