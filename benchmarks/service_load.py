@@ -25,7 +25,8 @@ Measured per phase:
 * **CPU** of the service process (utime + stime from ``/proc/<pid>/stat``)
   during the phase, in % of one core.
 
-Run: ``.venv/bin/python benchmarks/service_load.py [--seconds 30]``.
+Run: ``.venv/bin/python benchmarks/service_load.py [--seconds 30] [--every K] [--phases 1k,5k,10k,batch]
+[--record DIR]`` (the recording files of a phase are removed after it).
 """
 
 from __future__ import annotations
@@ -33,8 +34,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -68,11 +71,15 @@ def status(session, plant: str) -> dict | None:
 
 
 def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds: float, data, queue: int,
-              drain: float, router_pid: int) -> dict:
+              drain: float, router_pid: int, record: str | None = None) -> dict:
     plant = f"bench-{label}"
+    if record:
+        os.makedirs(record, exist_ok=True)
+        record = tempfile.mkdtemp(prefix=f"{label}-", dir=record)
     log = open(os.path.join(os.environ.get("TMPDIR", "/tmp"), f"service_load_{label}.log"), "wb")
     svc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", "--connect", ep, "--plant", plant,
-                            "--every", str(every), "--queue", str(queue)], stdout=log, stderr=subprocess.STDOUT)
+                            "--every", str(every), "--queue", str(queue), *(["--record", record] if record else [])],
+                           stdout=log, stderr=subprocess.STDOUT)
     sess = open_session(zenoh_config(connect=[ep]))
     ents = []
     recv: list[tuple[int, int]] = []
@@ -155,6 +162,10 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         close_session(sess, ents)
         stop_proc(svc)
         log.close()
+        rec_mb = 0.0
+        if record:
+            rec_mb = sum(os.path.getsize(os.path.join(record, f)) for f in os.listdir(record)) / 1e6
+            shutil.rmtree(record, ignore_errors=True)
     lat = []
     for rns, payload in got:
         s = json.loads(payload)["seq"]
@@ -172,7 +183,7 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         "lat_p99": float(np.percentile(lat, 99)) if lat.size else float("nan"),
         "lat_max": float(lat.max()) if lat.size else float("nan"),
         "cpu_pct": 100.0 * cpu / wall, "service_rate": st_end.get("rate_hz", 0.0),
-        "router_cpu_pct": 100.0 * router_cpu / wall, "pub_cpu_pct": 100.0 * pub_cpu / wall,
+        "router_cpu_pct": 100.0 * router_cpu / wall, "pub_cpu_pct": 100.0 * pub_cpu / wall, "rec_mb": rec_mb,
     }
 
 
@@ -183,6 +194,8 @@ def main(argv=None) -> int:
     ap.add_argument("--queue", type=int, default=65536, help="service queue capacity in messages")
     ap.add_argument("--drain", type=float, default=60.0, help="max seconds to wait for the backlog (default 60)")
     ap.add_argument("--phases", default="1k,5k,10k,batch", help="comma list of 1k,5k,10k,batch")
+    ap.add_argument("--record", metavar="DIR", default=None,
+                    help="run the service with --record DIR (MCAP recording of every sample and estimate)")
     ap.add_argument("--every", type=int, default=1,
                     help="K of the single-sample phases (default 1: every sample's latency is measured)")
     ns = ap.parse_args(argv)
@@ -202,12 +215,13 @@ def main(argv=None) -> int:
             rate, batch, every = phases[p]
             print(f"phase {p}: {rate:.0f} samples/s, {batch} sample(s)/message, estimate every {every}, "
                   f"{ns.seconds:g} s ...", flush=True)
-            rows.append(run_phase(ep, p, rate, batch, every, ns.seconds, data, ns.queue, ns.drain, router.pid))
+            rows.append(run_phase(ep, p, rate, batch, every, ns.seconds, data, ns.queue, ns.drain, router.pid,
+                                  ns.record))
     finally:
         stop_proc(router)
     print()
     print(f"service load, {ns.seconds:g} s per phase, router + service + publisher on one host "
-          f"({os.cpu_count()} cores), loopback")
+          f"({os.cpu_count()} cores), loopback; recording: {ns.record or 'off'}")
     hdr = (f"{'phase':<6} {'rate/s':>8} {'batch':>5} {'K':>4} {'published':>10} {'processed':>10} {'lost':>8} "
            f"{'qdrops':>7} {'qleft':>6} {'estimates':>9} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9} {'cpu %':>6} "
            f"{'svc/s':>8} {'router%':>7} {'pub%':>5}")
@@ -224,6 +238,8 @@ def main(argv=None) -> int:
     print("latency = y publication -> reception of the estimate including that sample, measured for the sample "
           "that triggers each estimate (K=1: every sample; K>1: every K-th; batch: last sample of each batch)")
     print("svc/s = samples/s the service fed to the identifier (status rate_hz, last 5 s of the phase)")
+    if ns.record:
+        print("recorded: " + ", ".join(f"{r['phase']} {r['rec_mb']:.1f} MB" for r in rows))
     print(f"cpu % / router% / pub% = CPU of the service, the router and this publishing process, in % of one "
           f"core (the host has {os.cpu_count()})")
     ok10 = [r for r in rows if r["phase"] == "10k"]

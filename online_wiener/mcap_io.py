@@ -23,10 +23,13 @@ The contract (shared with the Zenoh service):
   file at least every ``flush_interval`` seconds, so a writer killed with
   SIGKILL leaves every complete chunk readable.
 
-:func:`read_recording` reads a file in file order with the non-seeking
-:class:`mcap.stream_reader.StreamReader`, so a truncated file (a killed
-writer) yields everything up to the last complete chunk, and reports where it
-stopped.
+:class:`Recorder` writes through a small chunk writer of this module whose
+records, except the per-sample message record, are serialised by the ``mcap``
+package (``mcap.records``); the tests read its files with the official Python
+(CRC validation) and TypeScript readers.  :func:`read_recording` reads a file
+in file order, record by record, with the record parsers of the ``mcap``
+package, so a truncated file (a killed writer) yields everything up to the last
+complete chunk, and reports where it stopped.
 
 Alignment policy of :func:`read_recording` (every case is counted in
 :attr:`PlantData.counts`, nothing is dropped silently):
@@ -322,6 +325,181 @@ def _raise_for_signal(signum: int) -> None:
     raise SystemExit(128 + signum)
 
 
+class _Writer:
+    """A chunked MCAP writer: zstd chunks with CRCs, message and chunk indexes,
+    metadata index, statistics, the repeated schemas and channels and summary
+    offsets in the summary section, and the data-section CRC.
+
+    The records are those of ``mcap.writer.Writer`` and every record but the
+    message is serialised by the ``mcap`` package itself (``mcap.records``); a
+    message, the one record written per sample, is packed here with one
+    ``struct.pack`` (``mcap.writer.Writer.add_message`` costs about five times
+    as much, which bounds the rate of a recording service).  Files are checked
+    with the official readers (Python with CRC validation, TypeScript) in the
+    tests.
+    """
+
+    def __init__(self, stream: IO[bytes], chunk_size: int) -> None:
+        import zstandard
+
+        self._stream = stream
+        self._chunk_size = int(chunk_size)
+        self._zstd = zstandard.ZstdCompressor()
+        self._pos = 0  # bytes written
+        self._crc = 0  # of the data section
+        self._schemas: list[Any] = []
+        self._channels: list[Any] = []
+        self._chunk_indexes: list[Any] = []
+        self._metadata_indexes: list[Any] = []
+        self._counts: dict[int, int] = {}  # messages per channel
+        self._messages = 0
+        self._start = self._end = 0  # message log times of the file
+        self._metadata_count = 0
+        self._buf = bytearray()  # records of the chunk in progress
+        self._index: dict[int, list[tuple[int, int]]] = {}  # channel -> (log_time, offset) in the chunk
+        self._chunk_messages = 0
+        self._chunk_start = self._chunk_end = 0
+
+    @staticmethod
+    def _bytes(record: Any) -> bytes:
+        from mcap.data_stream import RecordBuilder
+
+        b = RecordBuilder()
+        record.write(b)
+        return b.end()
+
+    def _write(self, data: bytes) -> None:
+        self._stream.write(data)
+        self._crc = zlib.crc32(data, self._crc)
+        self._pos += len(data)
+
+    def start(self, library: str) -> None:
+        from mcap.records import Header
+
+        self._write(_MAGIC)
+        self._write(self._bytes(Header(profile="", library=library)))
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        from mcap.records import Metadata, MetadataIndex
+
+        rec = self._bytes(Metadata(name=name, metadata=dict(data)))
+        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(rec), name=name))
+        self._metadata_count += 1
+        self._write(rec)
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        from mcap.records import Schema
+
+        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._buf += self._bytes(schema)
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: Mapping[str, str]) -> int:
+        from mcap.records import Channel
+
+        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
+                          schema_id=schema_id, metadata=dict(metadata))
+        self._channels.append(channel)
+        self._counts[channel.id] = 0
+        self._buf += self._bytes(channel)
+        return channel.id
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        buf = self._buf
+        index = self._index.get(channel_id)
+        if index is None:
+            index = self._index[channel_id] = []
+        index.append((log_time, len(buf)))
+        buf += _MSG_RECORD.pack(_OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
+        buf += data
+        self._counts[channel_id] += 1
+        if self._chunk_messages:
+            if log_time < self._chunk_start:
+                self._chunk_start = log_time
+            if log_time > self._chunk_end:
+                self._chunk_end = log_time
+        else:
+            self._chunk_start = self._chunk_end = log_time
+        self._chunk_messages += 1
+        if len(buf) > self._chunk_size:
+            self._finish_chunk()
+
+    def _finish_chunk(self) -> None:
+        from mcap.records import Chunk, ChunkIndex, MessageIndex
+
+        if not self._chunk_messages:
+            return  # schemas and channels wait for the first message, as in mcap.writer
+        data = bytes(self._buf)
+        packed = self._zstd.compress(data)
+        t0, t1 = self._chunk_start, self._chunk_end
+        rec = self._bytes(Chunk(compression="zstd", data=packed, message_start_time=t0, message_end_time=t1,
+                                uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data)))
+        start = self._pos
+        self._write(rec)
+        offsets: dict[int, int] = {}
+        parts = []
+        at = self._pos
+        for cid, records in self._index.items():
+            offsets[cid] = at
+            part = self._bytes(MessageIndex(channel_id=cid, records=records))
+            parts.append(part)
+            at += len(part)
+        indexes = b"".join(parts)
+        self._write(indexes)
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=t0, message_end_time=t1, chunk_start_offset=start, chunk_length=len(rec),
+            message_index_offsets=offsets, message_index_length=len(indexes), compression="zstd",
+            compressed_size=len(packed), uncompressed_size=len(data)))
+        if self._messages:
+            self._start, self._end = min(self._start, t0), max(self._end, t1)
+        else:
+            self._start, self._end = t0, t1
+        self._messages += self._chunk_messages
+        self._buf = bytearray()
+        self._index = {}
+        self._chunk_messages = 0
+
+    def flush(self) -> None:
+        """Close the chunk in progress (if it holds a message) and flush the stream."""
+        self._finish_chunk()
+        self._stream.flush()
+
+    def finish(self) -> None:
+        """Last chunk, data end, summary section, footer and closing magic (the stream stays open)."""
+        from mcap.opcode import Opcode
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+
+        self._finish_chunk()
+        self._write(self._bytes(DataEnd(data_section_crc=self._crc)))
+        summary_start = self._pos
+        stats = Statistics(message_count=self._messages, schema_count=len(self._schemas),
+                           channel_count=len(self._channels), attachment_count=0,
+                           metadata_count=self._metadata_count, chunk_count=len(self._chunk_indexes),
+                           message_start_time=self._start, message_end_time=self._end,
+                           channel_message_counts=dict(self._counts))
+        groups = [(Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels), (Opcode.STATISTICS, [stats]),
+                  (Opcode.CHUNK_INDEX, self._chunk_indexes), (Opcode.ATTACHMENT_INDEX, []),
+                  (Opcode.METADATA_INDEX, self._metadata_indexes)]
+        summary = bytearray()
+        offsets = []
+        for opcode, records in groups:
+            start = len(summary)
+            for r in records:
+                summary += self._bytes(r)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
+                                         group_length=len(summary) - start))
+        offset_start = summary_start + len(summary)
+        for o in offsets:
+            summary += self._bytes(o)
+        crc = zlib.crc32(bytes(summary))
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), crc)
+        self._stream.write(bytes(summary))
+        self._stream.write(self._bytes(Footer(summary_start=summary_start, summary_offset_start=offset_start,
+                                              summary_crc=crc)))
+        self._stream.write(_MAGIC)
+
+
 class Recorder:
     """Write samples and estimates of one or more plants to an MCAP file.
 
@@ -365,8 +543,6 @@ class Recorder:
         chunk_size: int = 32 * 1024,
         flush_interval: float = 1.0,
     ) -> None:
-        from mcap.writer import CompressionType, IndexType, Writer
-
         if not prefix or prefix.startswith("/") or prefix.endswith("/"):
             raise DataError(f"invalid topic prefix {prefix!r}")
         self.path = os.fspath(path)
@@ -375,7 +551,7 @@ class Recorder:
         self._file: IO[bytes] | None = open(self.path, "wb")
         try:
             with _GUARD:
-                self._start(Writer, CompressionType, IndexType, metadata, chunk_size)
+                self._start(metadata, chunk_size)
         except BaseException:
             self._file.close()
             self._file = None
@@ -384,21 +560,12 @@ class Recorder:
         self._last_flush = time.monotonic()
         self.message_count = 0
 
-    def _start(self, Writer: Any, CompressionType: Any, IndexType: Any, metadata: Mapping[str, Any],
-           chunk_size: int) -> None:
+    def _start(self, metadata: Mapping[str, Any], chunk_size: int) -> None:
         prefix = self.prefix
-        self._writer = Writer(
-            self._file,
-            chunk_size=int(chunk_size),
-            compression=CompressionType.ZSTD,
-            # All indexes, message indexes included (16 bytes per message, ~40 % of a
-            # sample recording): the indexed TypeScript reader (Foxglove) refuses chunk
-            # indexes without them.
-            index_types=IndexType.ALL,
-            enable_crcs=True,
-            enable_data_crcs=True,
-        )
-        self._writer.start(profile="", library=f"online-wiener {__version__}")
+        # all indexes, message indexes included (16 bytes per message, ~40 % of a sample
+        # recording): the indexed TypeScript reader (Foxglove) refuses chunk indexes without them
+        self._writer = _Writer(self._file, chunk_size)
+        self._writer.start(library=f"online-wiener {__version__}")
         self.metadata = _metadata_strings(metadata, prefix)
         self._writer.add_metadata(METADATA_NAME, self.metadata)
         self._schema_ids = {
@@ -446,6 +613,34 @@ class Recorder:
             self._writer.add_message(self._channel(plant, kind), log_time=lt, data=data, publish_time=t,
                                      sequence=seq & 0xFFFFFFFF)
             self.message_count += 1
+            self.maybe_flush()
+
+    def write_pairs(self, plant: str, seq: Sequence[int], tu: Sequence[int], u: Sequence[float],
+                    ty: Sequence[int], y: Sequence[float], log_times: Sequence[int] | None = None) -> None:
+        """Record the pairs ``k``: input sample ``seq[k]`` at ``tu[k]`` and output sample at ``ty[k]``.
+
+        The same records as :meth:`write_sample` on each ``u`` then ``y`` sample,
+        with one argument check and one flush check for the whole batch.
+        ``log_times`` (one per pair) defaults to the current time.
+        """
+        if self._file is None:
+            raise RecordingError(f"recorder for {self.path} is closed")
+        seq, tu, ty = [int(v) for v in seq], [int(v) for v in tu], [int(v) for v in ty]
+        n = len(seq)
+        if not len(tu) == len(u) == len(ty) == len(y) == n or (log_times is not None and len(log_times) != n):
+            raise DataError("write_pairs: the sequences differ in length")
+        if not n:
+            return
+        if min(seq) < 0 or min(tu) < 0 or min(ty) < 0:
+            raise DataError("seq and t must be >= 0")
+        lts = [time.time_ns()] * n if log_times is None else [int(v) for v in log_times]
+        cu, cy = self._channel(plant, "u"), self._channel(plant, "y")
+        add = self._writer.add_message
+        with _GUARD:
+            for s, a, ua, b, yb, lt in zip(seq, tu, u, ty, y, lts):
+                add(cu, lt, sample_payload(s, a, ua), a, s & 0xFFFFFFFF)
+                add(cy, lt, sample_payload(s, b, yb), b, s & 0xFFFFFFFF)
+            self.message_count += 2 * n
             self.maybe_flush()
 
     def write_estimate(self, plant: str, estimate: Any, seq: int, t: int,
@@ -645,6 +840,7 @@ CANONICAL_SAMPLE = re.compile(rb'\{"seq":(0|[1-9][0-9]*),"t":(' + _INT + rb'),"v
                               + rb'(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?)\}')
 _TOPIC_RE = re.compile(r"^(?P<prefix>.+)/(?P<plant>[^/]+)/(?P<kind>u|y|estimate)$")
 _MSG_HEAD = struct.Struct("<HIQQ")
+_MSG_RECORD = struct.Struct("<BQHIQQ")  # opcode, record length, then _MSG_HEAD
 _REC_HEAD = struct.Struct("<BQ")
 
 
@@ -1090,13 +1286,14 @@ def write_simulation(
     n_est = 0
     last = len(u) - 1
     with Recorder(path, metadata=md, prefix=prefix) as rec:
-        for i, (ui, yi) in enumerate(zip(u, y)):
-            t = i * SIMULATION_DT_NS
-            rec.write_sample(plant, "u", i, t, ui, log_time=t)
-            rec.write_sample(plant, "y", i, t, yi, log_time=t)
+        for a in range(0, len(u), every):  # a block of samples, then its estimate
+            b = min(a + every, len(u))
+            seq = list(range(a, b))
+            ts = [i * SIMULATION_DT_NS for i in seq]
+            rec.write_pairs(plant, seq, ts, u[a:b], ts, y[a:b], log_times=ts)
             if ident is not None:
-                est = ident.update(ui, yi)
-                if (i + 1) % every == 0 or i == last:
-                    rec.write_estimate(plant, est, i, t, log_time=t)
+                est = ident.update_many(u[a:b], y[a:b])
+                if b % every == 0 or b - 1 == last:
+                    rec.write_estimate(plant, est, b - 1, ts[-1], log_time=ts[-1])
                     n_est += 1
     return n_est

@@ -308,6 +308,7 @@ def replay(
             plant=pdata.plant, every=every, **carry), prefix=rec.prefix or DEFAULT_PREFIX)
 
     u, y = pdata.u, pdata.y
+    u_list, y_list = (u.tolist(), y.tolist()) if output and output_samples else ([], [])
     name = pdata.plant
     bar = _Progress(n, progress)
     messages: list[dict[str, Any]] = []
@@ -322,9 +323,8 @@ def replay(
                 ident.restart_lags()
             est = ident.update_many(u[pos:b + 1], y[pos:b + 1])
             if writer is not None and output_samples:
-                for k in range(pos, b + 1):
-                    writer.write_sample(name, "u", seq_list[k], ts[k], u[k])
-                    writer.write_sample(name, "y", seq_list[k], ts[k], y[k])
+                tk = ts[pos : b + 1]
+                writer.write_pairs(name, seq_list[pos : b + 1], tk, u_list[pos : b + 1], tk, y_list[pos : b + 1])
             pos = b + 1
             if b in emit:
                 s = seq_list[b]

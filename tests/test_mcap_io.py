@@ -258,6 +258,37 @@ def test_recorder_rejects_bad_arguments(tmp_path):
             rec.write_sample("*", "u", 0, 0, 1.0)
 
 
+def test_write_pairs_writes_what_write_sample_writes(tmp_path):
+    rng = np.random.default_rng(3)
+    u, y = rng.normal(size=300).tolist(), rng.normal(size=300).tolist()
+    u[7] = float("nan")  # written as null, read back as a non-finite sample
+    seq = list(range(300))
+    tu, ty = [1000 * s for s in seq], [1000 * s + 3 for s in seq]
+    one, many = tmp_path / "one.mcap", tmp_path / "many.mcap"
+    with Recorder(one, metadata={}, chunk_size=2048) as rec:
+        for k in seq:
+            rec.write_sample("p", "u", seq[k], tu[k], u[k], log_time=5)
+            rec.write_sample("p", "y", seq[k], ty[k], y[k], log_time=5)
+    with Recorder(many, metadata={}, chunk_size=2048) as rec:
+        for a in range(0, 300, 37):
+            rec.write_pairs("p", seq[a:a + 37], tu[a:a + 37], u[a:a + 37], ty[a:a + 37], y[a:a + 37],
+                            log_times=[5] * len(seq[a:a + 37]))
+        assert rec.message_count == 600
+        with pytest.raises(DataError):
+            rec.write_pairs("p", [1, 2], [0], [0.0], [0], [0.0])
+        with pytest.raises(DataError):
+            rec.write_pairs("p", [-1], [0], [0.0], [0], [0.0])
+        assert rec.message_count == 600  # nothing written by a refused call
+    msgs = []
+    for path in (one, many):
+        with open(path, "rb") as f:
+            msgs.append([(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+                         for _, c, m in make_reader(f, validate_crcs=True).iter_messages(log_time_order=False)])
+    assert msgs[0] == msgs[1] and len(msgs[0]) == 600
+    with pytest.raises(RecordingError):
+        rec.write_pairs("p", [0], [0], [0.0], [0], [0.0])
+
+
 @pytest.mark.skipif(threading.current_thread() is not threading.main_thread(), reason="signals need the main thread")
 def test_closing_on_signals_restores_handlers():
     before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)

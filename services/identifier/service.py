@@ -612,11 +612,8 @@ class IdentifierService:
         if rec is None:
             return
         try:
-            now_ns = time.time_ns()
-            name, ws = ps.name, rec.write_sample
-            for k in range(a, b):
-                ws(name, "u", ps.chunk_seq[k], ps.chunk_tu[k], ps.chunk_u[k], log_time=now_ns)
-                ws(name, "y", ps.chunk_seq[k], ps.chunk_ty[k], ps.chunk_y[k], log_time=now_ns)
+            rec.write_pairs(ps.name, ps.chunk_seq[a:b], ps.chunk_tu[a:b], ps.chunk_u[a:b], ps.chunk_ty[a:b],
+                            ps.chunk_y[a:b])
         except Exception as exc:
             self._recording_failed(exc)
 
