@@ -416,30 +416,35 @@ def test_two_plants_at_once_with_wildcard(router, tmp_path):
 
 
 @pytest.mark.integration
-def test_rotated_recordings_resume_the_identifier_state(router, data, tmp_path):
+@pytest.mark.parametrize("by", ["age", "size"])
+def test_rotated_recordings_resume_the_identifier_state(router, data, tmp_path, by):
     recdir = tmp_path / "rec"
-    svc = Service(tmp_path, "--connect", router, "--plant", "p5", "--record", str(recdir), "--every", "10",
-                  "--rotate-s", "1")
+    flag, n1, n2 = (["--rotate-s", "1"], 600, 1205) if by == "age" else (["--rotate-mb", "0.02"], 1500, 1600)
+    svc = Service(tmp_path, "--connect", router, "--plant", "p5", "--record", str(recdir), "--every", "10", *flag)
     cl = Client(router)
     try:
         cl.subscribe_estimates()
         pu, py = cl.pubs("p5")
-        send(pu, py, data, range(600))
-        first = cl.wait_status("p5", lambda s: s["pairs"] == 600, "first part")["recording"]
-        cl.wait_status("p5", lambda s: s["recording"] != first, "rotation by age")
-        send(pu, py, data, range(600, 1205))
-        cl.wait_status("p5", lambda s: s["pairs"] == 1205, "second part")
+        send(pu, py, data, range(n1))
+        first = cl.wait_status("p5", lambda s: s["pairs"] == n1, "first part")["recording"]
+        cl.wait_status("p5", lambda s: s["recording"] != first, f"rotation by {by}")
+        send(pu, py, data, range(n1, n2))
+        cl.wait_status("p5", lambda s: s["pairs"] == n2, "second part")
         rc, _ = svc.terminate()
         assert rc == 0, svc.log()
-        final = wait_until(lambda: [m for m in cl.got("p5") if json.loads(m)["n"] == 1205], what="final")[-1]
+        final = wait_until(lambda: [m for m in cl.got("p5") if json.loads(m)["n"] == n2], what="final")[-1]
     finally:
         cl.close()
         svc.kill()
+    assert f"rotating the recording ({by} " in svc.log()
     files = sorted(recdir.glob("*.mcap"))
     assert len(files) >= 2
+    if by == "size":
+        assert os.path.getsize(files[0]) >= 0.02e6  # the first file reached the limit before it rotated
     ident, total, last = None, 0, None
     for k, f in enumerate(files):
         rec = read_recording(f)
+        assert not rec.truncated
         resume = rec.meta_json("resume")
         if k == 0:
             assert resume is None
@@ -455,44 +460,7 @@ def test_rotated_recordings_resume_the_identifier_state(router, data, tmp_path):
             est = ident.update_many(pd.u, pd.y)
             total += pd.n
             last = encode(estimate_message(est, int(pd.seq[-1]), int(pd.t[-1])))
-    assert total == 1205 and last == final
-
-
-def test_recordings_rotate_by_size(router, data, tmp_path):
-    recdir = tmp_path / "rec"
-    svc = Service(tmp_path, "--connect", router, "--plant", "p6", "--record", str(recdir), "--every", "10",
-                  "--rotate-mb", "0.02")
-    cl = Client(router)
-    try:
-        cl.subscribe_estimates()
-        pu, py = cl.pubs("p6")
-        send(pu, py, data, range(1500))
-        first = cl.wait_status("p6", lambda s: s["pairs"] == 1500, "samples")["recording"]
-        cl.wait_status("p6", lambda s: s["recording"] != first, "rotation by size")
-        send(pu, py, data, range(1500, 1600))
-        cl.wait_status("p6", lambda s: s["pairs"] == 1600, "more samples")
-        rc, _ = svc.terminate()
-        assert rc == 0, svc.log()
-        final = wait_until(lambda: [m for m in cl.got("p6") if json.loads(m)["n"] == 1600], what="final")[-1]
-    finally:
-        cl.close()
-        svc.kill()
-    assert "rotating the recording (size " in svc.log()
-    files = sorted(recdir.glob("*.mcap"))
-    assert len(files) >= 2
-    assert os.path.getsize(files[0]) >= 0.02e6  # the first file reached the limit before it rotated
-    ident, total = None, 0
-    for k, f in enumerate(files):
-        rec = read_recording(f)
-        assert not rec.truncated
-        ident = (OnlineIdentifier(*rec.orders, **rec.options) if k == 0
-                 else OnlineIdentifier.from_state_dict(rec.meta_json("resume")["p6"]["state"]))
-        if "p6" in rec.plants and rec.plants["p6"].n:
-            pd = rec.plants["p6"]
-            est = ident.update_many(pd.u, pd.y)
-            total += pd.n
-            last = encode(estimate_message(est, int(pd.seq[-1]), int(pd.t[-1])))
-    assert total == 1600 and last == final
+    assert total == n2 and last == final
 
 
 def _file_size_limit(limit):
