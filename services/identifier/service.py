@@ -117,7 +117,7 @@ class ServiceConfig:
     rotate_mb: float = 256.0
     rotate_s: float = 3600.0
     queue: int = 65536
-    window: int = 4096
+    window: int = 16384
     max_wait: float = 0.5
     max_plants: int = 1024
     max_payload: int = MAX_PAYLOAD_BYTES
@@ -455,6 +455,7 @@ class IdentifierService:
         tail = -(len(kind) + 1)
         maxp = self.cfg.max_payload
         fixed = None if any(c in pattern for c in _WILDCARDS) else pattern
+        clock = time.monotonic
 
         def on_sample(sample: Any) -> None:
             plant = fixed or str(sample.key_expr)[head:tail]
@@ -463,7 +464,7 @@ class IdentifierService:
                 with self._cb_lock:
                     self._cb_rejects[plant] = self._cb_rejects.get(plant, 0) + 1
                 return
-            if not put((plant, kind, payload.to_bytes())):
+            if not put((plant, kind, payload.to_bytes(), clock())):
                 with self._cb_lock:
                     self._cb_drops[plant] = self._cb_drops.get(plant, 0) + 1
 
@@ -502,12 +503,16 @@ class IdentifierService:
             stopping = self._stop_worker.is_set()
             items = q.get_many(16 if stopping else limit, timeout=0.0 if stopping else 0.05)
             now = time.monotonic()
+            # The aligner's clock: the arrival time of the last item while a backlog is worked
+            # off (a partner that arrived in time is not declared missing because the worker is
+            # behind), the current time once the queue is empty.
+            decide = items[-1][3] if items and len(q) else now
             try:
-                touched = self._ingest(items, now) if items else set()
+                touched = self._ingest(items) if items else set()
                 if now - self._last_tick >= 0.05:
                     touched = set(self._plants)
                 for name in touched:
-                    self._process(self._plants[name], now)
+                    self._process(self._plants[name], decide)
                 if now - self._last_tick >= 0.05:
                     self._tick(now)
             except Exception as exc:  # never let the worker die
@@ -524,10 +529,10 @@ class IdentifierService:
             self.log(f"error (#{self._errors}): {msg}")
         self._last_error = msg
 
-    def _ingest(self, items: list[Any], now: float) -> set[str]:
+    def _ingest(self, items: list[Any]) -> set[str]:
         touched: set[str] = set()
         maxb, plants = self.cfg.max_payload, self._plants
-        for plant, kind, data in items:
+        for plant, kind, data, recv in items:
             try:
                 ps = plants.get(plant) or self._plant(plant)
             except Exception as exc:  # e.g. the session is closing: counted, the other items go on
@@ -546,11 +551,11 @@ class IdentifierService:
             ps.samples[kind] += len(vals)
             push = ps.aligner.push
             if len(vals) == 1:
-                push(kind, msg.seq, msg.t, vals[0], now)
+                push(kind, msg.seq, msg.t, vals[0], recv)
             else:
                 s, t, dt = msg.seq, msg.t, msg.dt
                 for k, v in enumerate(vals):
-                    push(kind, s + k, t + k * dt, v, now)
+                    push(kind, s + k, t + k * dt, v, recv)
         return touched
 
     def _process(self, ps: _Plant, now: float, force: bool = False) -> None:
