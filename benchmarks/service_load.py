@@ -15,9 +15,10 @@ Measured per phase:
   queue, counted by the service;
 * **latency**: from the publication of ``y_i`` (this process's clock, just
   before ``put``) to the reception here of the estimate that includes sample
-  ``i``.  The service publishes an estimate every K samples: K = 1 (``--every``)
-  for the single-sample phases (every sample's latency is measured; with K > 1,
-  that of every K-th sample, the one that triggers an estimate), K = batch for
+  ``i``.  The service publishes an estimate every K samples: K = 10 (``--every``, the
+  service's default) for the single-sample phases (the latency of every K-th
+  sample, the one that triggers an estimate, is measured; with K = 1 that of
+  every sample), K = batch for
   the batch phase (an estimate per batch; the latency is that of the batch's
   last sample, published with the batch).  Estimates that arrive after the
   phase (backlog drain) are included, so a service that falls behind shows
@@ -196,8 +197,9 @@ def main(argv=None) -> int:
     ap.add_argument("--phases", default="1k,5k,10k,batch", help="comma list of 1k,5k,10k,batch")
     ap.add_argument("--record", metavar="DIR", default=None,
                     help="run the service with --record DIR (MCAP recording of every sample and estimate)")
-    ap.add_argument("--every", type=int, default=1,
-                    help="K of the single-sample phases (default 1: every sample's latency is measured)")
+    ap.add_argument("--every", type=int, default=10,
+                    help="K of the single-sample phases (default 10, the service's default; "
+                         "1: an estimate, and a latency, per sample)")
     ns = ap.parse_args(argv)
     k1 = ns.every
     phases = {"1k": (1000.0, 1, k1), "5k": (5000.0, 1, k1), "10k": (10000.0, 1, k1),
