@@ -65,7 +65,7 @@ import numpy as np  # noqa: E402
 from online_wiener import batch as B  # noqa: E402
 from online_wiener.model import is_stable, mse_index  # noqa: E402
 from online_wiener.recursive import OnlineIdentifier  # noqa: E402
-from online_wiener.systems import generate, paper_system  # noqa: E402
+from online_wiener.systems import generate, generate_with_change, paper_system  # noqa: E402
 
 NA, NB, NR = 2, 2, 5
 CAUSES = ("exception", "non-finite", "unstable A", "index>1")
@@ -119,21 +119,8 @@ def accuracy_run(task: tuple[float, int, int]) -> dict[str, Any]:
 
 def jump_data(n: int, sigma: float, seed: int, a_new: tuple[float, float], at: int) -> tuple[np.ndarray, np.ndarray]:
     """Paper system with ``(a_1, a_2)`` switched to ``a_new`` from sample ``at`` on."""
-    m0 = paper_system()
-    rng = np.random.default_rng(seed)
-    u = rng.uniform(-1.0, 1.0, n)
-    eps = rng.standard_normal(n) * sigma
-    b1, b2 = m0.b.tolist()
-    ul, el, v = u.tolist(), eps.tolist(), [0.0] * n
-    for i in range(n):
-        a1, a2 = m0.a.tolist() if i < at else a_new
-        acc = el[i]
-        if i >= 1:
-            acc += b1 * ul[i - 1] - a1 * v[i - 1]
-        if i >= 2:
-            acc += b2 * ul[i - 2] - a2 * v[i - 2]
-        v[i] = acc
-    return u, np.asarray(m0.f(np.asarray(v)))
+    d = generate_with_change(paper_system(), n, sigma, seed, at=at, a_after=a_new)
+    return d.u, d.y
 
 
 def _reconverge(dev: np.ndarray, band: float) -> int | None:

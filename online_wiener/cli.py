@@ -19,6 +19,7 @@ from . import __version__
 from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, identify, min_samples
 from .data import read_csv, write_csv
 from .errors import DataError, OnlineWienerError
+from .mcap_io import jsonable
 from .systems import SYSTEMS, generate
 
 __all__ = ["main", "build_parser", "dumps"]
@@ -37,23 +38,7 @@ class _UsageError(Exception):
 
 def dumps(obj: Any, **kw: Any) -> str:
     """``json.dumps`` that never writes NaN/Infinity: non-finite floats become ``null``."""
-    return json.dumps(_json_clean(obj), allow_nan=False, **kw)
-
-
-def _json_clean(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _json_clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_clean(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_clean(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    return x
+    return json.dumps(jsonable(obj), allow_nan=False, **kw)
 
 
 def _orders(ns: argparse.Namespace) -> tuple[int, int, int]:

@@ -85,6 +85,7 @@ __all__ = [
     "DEFAULT_PREFIX",
     "estimate_message",
     "encode",
+    "jsonable",
     "sample_payload",
     "topic",
     "make_metadata",
@@ -158,18 +159,29 @@ _REQUIRED_PROPS = {"u": ("seq", "t", "value"), "y": ("seq", "t", "value"), "esti
 
 
 # ------------------------------------------------------------------ encoding
-def _clean(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
+    """``x`` with plain JSON values: non-finite floats become ``None``, numpy
+    scalars and arrays plain numbers and lists, tuples lists, keys strings.
+
+    What :func:`encode` writes, and what ``json.dumps(..., allow_nan=False)``
+    accepts.
+
+    Examples
+    --------
+    >>> jsonable({"a": np.array([1.0, np.nan]), 2: (np.int64(3), float("inf"))})
+    {'a': [1.0, None], '2': [3, None]}
+    """
     tx = type(x)
     if tx is float:
         return x if math.isfinite(x) else None
     if tx is int or tx is str or tx is bool or x is None:
         return x
     if tx is list or tx is tuple:
-        return [_clean(v) for v in x]
+        return [jsonable(v) for v in x]
     if tx is dict or isinstance(x, Mapping):
-        return {str(k): _clean(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, np.ndarray):
-        return _clean(x.tolist())
+        return jsonable(x.tolist())
     if isinstance(x, (bool, np.bool_)):
         return bool(x)
     if isinstance(x, (int, np.integer)):
@@ -177,7 +189,7 @@ def _clean(x: Any) -> Any:
     if isinstance(x, (float, np.floating)):
         return float(x) if math.isfinite(x) else None
     if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
+        return [jsonable(v) for v in x]
     return x
 
 
@@ -198,7 +210,7 @@ def encode(msg: Mapping[str, Any]) -> bytes:
     try:
         s = _ENCODER.encode(msg)
     except (TypeError, ValueError):
-        s = _ENCODER.encode(_clean(msg))
+        s = _ENCODER.encode(jsonable(msg))
     return s.encode("utf-8")
 
 
@@ -239,7 +251,7 @@ def estimate_message(estimate: Any, seq: int, t: int) -> dict[str, Any]:
     if isinstance(estimate, Estimate):
         msg = estimate.to_dict()  # plain JSON values already (None for non-finite)
     else:
-        msg = _clean(estimate.to_dict() if hasattr(estimate, "to_dict") else dict(estimate))
+        msg = jsonable(estimate.to_dict() if hasattr(estimate, "to_dict") else dict(estimate))
     msg["seq"] = int(seq)
     msg["t"] = int(t)
     return msg
@@ -278,7 +290,7 @@ def make_metadata(
     if orders is not None:
         md["orders"] = [int(v) for v in orders]
     if options is not None:
-        md["options"] = _clean(dict(options))
+        md["options"] = jsonable(dict(options))
     md.update(extra)
     return md
 
@@ -286,7 +298,7 @@ def make_metadata(
 def _metadata_strings(metadata: Mapping[str, Any], prefix: str) -> dict[str, str]:
     out: dict[str, str] = {"version": __version__, "prefix": prefix}
     for k, v in metadata.items():
-        out[str(k)] = v if isinstance(v, str) else json.dumps(_clean(v), allow_nan=False, sort_keys=True)
+        out[str(k)] = v if isinstance(v, str) else json.dumps(jsonable(v), allow_nan=False, sort_keys=True)
     out["prefix"] = prefix
     return out
 

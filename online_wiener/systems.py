@@ -9,7 +9,7 @@ import numpy as np
 from .errors import ModelError
 from .model import WienerModel
 
-__all__ = ["paper_system", "Dataset", "generate", "SYSTEMS"]
+__all__ = ["paper_system", "Dataset", "generate", "generate_with_change", "SYSTEMS"]
 
 
 def paper_system() -> WienerModel:
@@ -77,3 +77,52 @@ def generate(
     v = model.linear_output(u, eps)
     y = model.f(v)
     return Dataset(u=u, y=np.asarray(y), v=v, eps=eps, sigma=float(sigma), model=model)
+
+
+def generate_with_change(
+    model: WienerModel,
+    n_samples: int,
+    sigma: float,
+    seed: int | np.random.Generator | None,
+    *,
+    at: int,
+    a_after: "np.ndarray | list[float] | tuple[float, ...]",
+) -> Dataset:
+    """As :func:`generate`, with ``A`` switched to ``a_after`` from sample ``at`` on.
+
+    ``A_i(q) v_i = B0(q) u_i + eps_i`` (eq. (1) with (25), time-varying ``A``) runs
+    through the change with its state, from rest; ``y_i = f0(v_i)`` (``B`` and
+    ``g`` unchanged).  Input and noise are drawn as in :func:`generate`.  The
+    returned ``model`` is the one after the change.
+
+    Examples
+    --------
+    >>> d = generate_with_change(paper_system(), 200, 0.01, seed=1, at=100, a_after=[-1.5, 0.5339])
+    >>> d.model.a.tolist(), d.y.shape
+    ([-1.5, 0.5339], (200,))
+    """
+    after = WienerModel(a=np.asarray(a_after, dtype=float), b=model.b, gamma=model.gamma)
+    if n_samples < 1:
+        raise ModelError("n_samples must be >= 1")
+    if not (sigma >= 0 and np.isfinite(sigma)):
+        raise ModelError("sigma must be a finite number >= 0")
+    if after.a.size != model.a.size:
+        raise ModelError(f"a_after must have {model.a.size} entries, got {after.a.size}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    u = rng.uniform(-1.0, 1.0, n_samples)
+    eps = rng.standard_normal(n_samples) * sigma
+    ul, el, b = u.tolist(), eps.tolist(), model.b.tolist()
+    a0, a1 = model.a.tolist(), after.a.tolist()
+    v = [0.0] * n_samples
+    for i in range(n_samples):
+        a = a0 if i < at else a1
+        acc = el[i]
+        for k, bk in enumerate(b, start=1):
+            if i - k >= 0:
+                acc += bk * ul[i - k]
+        for k, ak in enumerate(a, start=1):
+            if i - k >= 0:
+                acc -= ak * v[i - k]
+        v[i] = acc
+    va = np.asarray(v)
+    return Dataset(u=u, y=np.asarray(after.f(va)), v=va, eps=eps, sigma=float(sigma), model=after)

@@ -25,11 +25,9 @@ import os
 import sys
 import tempfile
 
-import numpy as np
 
 from online_wiener.mcap_io import read_recording, write_simulation
-from online_wiener.model import WienerModel
-from online_wiener.systems import Dataset, generate, paper_system
+from online_wiener.systems import Dataset, generate, generate_with_change, paper_system
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 N = 20_000
@@ -39,37 +37,9 @@ CHANGE_AT = N // 2
 A_AFTER = (-1.5, 0.5339)
 
 
-def changed_system() -> WienerModel:
-    """The paper system with ``a = A_AFTER``."""
-    p = paper_system()
-    return WienerModel(a=A_AFTER, b=p.b, gamma=p.gamma)
-
-
 def parameter_change_dataset(seed: int = 1) -> Dataset:
-    """``A_i(q) v_i = B(q) u_i + eps_i`` with ``A_i`` switching at ``CHANGE_AT``; ``y_i = f(v_i)``.
-
-    The input and the noise are drawn as in :func:`~online_wiener.systems.generate`
-    (u first, then eps, from one seeded generator); the recursion runs through
-    the change with its state (eq. (1) with (25), time-varying ``A``).
-    """
-    m1, m2 = paper_system(), changed_system()
-    rng = np.random.default_rng(seed)
-    u = rng.uniform(-1.0, 1.0, N)
-    eps = rng.standard_normal(N) * SIGMA
-    v = np.zeros(N)
-    b = m1.b
-    for i in range(N):
-        a = m1.a if i < CHANGE_AT else m2.a
-        acc = eps[i]
-        for k, bk in enumerate(b, start=1):
-            if i - k >= 0:
-                acc += bk * u[i - k]
-        for k, ak in enumerate(a, start=1):
-            if i - k >= 0:
-                acc -= ak * v[i - k]
-        v[i] = acc
-    y = np.asarray(m2.f(v))  # f is the same for both (g unchanged)
-    return Dataset(u=u, y=y, v=v, eps=eps, sigma=SIGMA, model=m2)
+    """The paper system with ``A`` switching to ``A_AFTER`` at ``CHANGE_AT``, its state carried through."""
+    return generate_with_change(paper_system(), N, SIGMA, seed, at=CHANGE_AT, a_after=A_AFTER)
 
 
 def make(outdir: str) -> list[str]:
@@ -79,9 +49,10 @@ def make(outdir: str) -> list[str]:
     write_simulation(paper, generate(paper_system(), N, SIGMA, seed=0), with_estimates=True, seed=0,
                      system="paper", every=EVERY)
     change = os.path.join(outdir, "parameter_change.mcap")
-    write_simulation(change, parameter_change_dataset(seed=1), with_estimates=True, seed=1,
+    data = parameter_change_dataset(seed=1)
+    write_simulation(change, data, with_estimates=True, seed=1,
                      system="paper-parameter-change", every=EVERY, options={"forgetting": 0.999},
-                     truth=[(0, paper_system()), (CHANGE_AT, changed_system())],
+                     truth=[(0, paper_system()), (CHANGE_AT, data.model)],
                      extra_metadata={"change_at": CHANGE_AT,
                                      "generator": "recordings/make_recordings.py"})
     return [paper, change]

@@ -24,7 +24,7 @@ from online_wiener import cli
 from online_wiener import regressors as R
 from online_wiener.data import read_csv, write_csv
 from online_wiener.errors import ConfigError
-from online_wiener.systems import generate, paper_system
+from online_wiener.systems import generate, generate_with_change, paper_system
 
 NA, NB, NR = 2, 2, 5
 TRUE = paper_system()
@@ -50,25 +50,9 @@ def same(e1: Estimate, e2: Estimate, skip: tuple[str, ...] = ()) -> bool:
 
 
 def jump_data(n: int, sigma: float, seed: int, a_new, at: int | None = None):
-    """Paper system whose ``a_1, a_2`` change to ``a_new`` at sample ``at`` (default n/2).
-
-    ``v_i = -a_1(i) v_{i-1} - a_2(i) v_{i-2} + B0 u_i + eps_i`` from rest, ``y_i = f0(v_i)``.
-    """
-    at = n // 2 if at is None else at
-    rng = np.random.default_rng(seed)
-    u = rng.uniform(-1.0, 1.0, n)
-    eps = rng.standard_normal(n) * sigma
-    b1, b2 = TRUE.b.tolist()
-    ul, el, v = u.tolist(), eps.tolist(), [0.0] * n
-    for i in range(n):
-        a1, a2 = TRUE.a.tolist() if i < at else list(a_new)
-        acc = el[i]
-        if i >= 1:
-            acc += b1 * ul[i - 1] - a1 * v[i - 1]
-        if i >= 2:
-            acc += b2 * ul[i - 2] - a2 * v[i - 2]
-        v[i] = acc
-    return u, np.asarray(TRUE.f(np.asarray(v)))
+    """Paper system whose ``a_1, a_2`` change to ``a_new`` at sample ``at`` (default n/2)."""
+    d = generate_with_change(TRUE, n, sigma, seed, at=n // 2 if at is None else at, a_after=a_new)
+    return d.u, d.y
 
 
 # --------------------------------------------------------------- exactness

@@ -47,6 +47,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from online_wiener import __version__
 from online_wiener.errors import ConfigError, OnlineWienerError
+from online_wiener.mcap_io import jsonable
 from online_wiener.transport import (
     DEFAULT_PREFIX,
     MAX_PAYLOAD_BYTES,
@@ -779,7 +780,7 @@ class IdentifierService:
         est = ps.last_est
         d = est.model.to_dict()
         d.update({"plant": plant, "n": int(est.n), "stage": est.stage, "seq": ps.last_seq, "t": ps.last_t})
-        return _finite(d)
+        return jsonable(d)
 
     def status(self, plant: str) -> dict[str, Any]:
         """The counters of ``plant`` (see the README's status table)."""
@@ -792,7 +793,7 @@ class IdentifierService:
         reasons = dict(ps.reasons)
         if oversized:
             reasons["oversized"] = reasons.get("oversized", 0) + oversized
-        return _finite({
+        return jsonable({
             "plant": plant,
             "version": __version__,
             "pid": os.getpid(),
@@ -828,18 +829,6 @@ class IdentifierService:
             "recording_error": self._rec_error,
             "shutdown_dropped": self._shutdown_dropped,
         })
-
-
-def _finite(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if hasattr(x, "tolist"):
-        return _finite(x.tolist())
-    return x
 
 
 # ----------------------------------------------------------------------- serve
