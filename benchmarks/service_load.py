@@ -11,8 +11,8 @@ Measured per phase:
 
 * **lost**: samples published minus samples the service aligned and fed to
   the identifier (``pairs`` in its status) once its backlog has drained (at
-  most ``--drain`` seconds); ``queue_drops`` is the part refused by its full
-  queue, counted by the service;
+  most ``--drain`` seconds); ``gap_samples`` is the part the service counted
+  as missing (its receive channels drop their oldest message when full);
 * **latency**: from the publication of ``y_i`` (this process's clock, just
   before ``put``) to the reception here of the estimate that includes sample
   ``i``.  The service publishes an estimate every K samples: K = 10 (``--every``, the
@@ -144,8 +144,8 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         st = st_end
         while time.monotonic() < end:
             st = status(sess, plant) or st
-            done = st.get("pairs", 0) + st.get("queue_drops", 0) // 2
-            if st.get("pairs", 0) >= n_total and st.get("pending", 0) == 0:
+            done = st.get("pairs", 0) + st.get("gap_samples", 0)
+            if done >= n_total and st.get("pending", 0) == 0:
                 break
             if done != last:
                 last, last_change = done, time.monotonic()
@@ -177,9 +177,8 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         "phase": label, "rate": rate, "batch": batch, "every": every, "published": n_total,
         "achieved_rate": n_total / wall, "behind_ms": behind * 1e3,
         "processed_in_phase": st_end.get("pairs", 0), "processed": st.get("pairs", 0),
-        "lost": n_total - st.get("pairs", 0), "queue_drops_msgs": st.get("queue_drops", 0),
+        "lost": n_total - st.get("pairs", 0), "gap_samples": st.get("gap_samples", 0),
         "rejected": st.get("rejected", 0), "estimates": len(got),
-        "queue_left": (st.get("queue") or {}).get("size", 0),
         "lat_p50": float(np.percentile(lat, 50)) if lat.size else float("nan"),
         "lat_p99": float(np.percentile(lat, 99)) if lat.size else float("nan"),
         "lat_max": float(lat.max()) if lat.size else float("nan"),
@@ -192,7 +191,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="seconds per phase (default 30)")
     ap.add_argument("--batch", type=int, default=100, help="samples per batch message (default 100)")
-    ap.add_argument("--queue", type=int, default=65536, help="service queue capacity in messages")
+    ap.add_argument("--queue", type=int, default=65536, help="capacity of each service receive channel in messages")
     ap.add_argument("--drain", type=float, default=60.0, help="max seconds to wait for the backlog (default 60)")
     ap.add_argument("--phases", default="1k,5k,10k,batch", help="comma list of 1k,5k,10k,batch")
     ap.add_argument("--record", metavar="DIR", default=None,
@@ -225,18 +224,18 @@ def main(argv=None) -> int:
     print(f"service load, {ns.seconds:g} s per phase, router + service + publisher on one host "
           f"({os.cpu_count()} cores), loopback; recording: {ns.record or 'off'}")
     hdr = (f"{'phase':<6} {'rate/s':>8} {'batch':>5} {'K':>4} {'published':>10} {'processed':>10} {'lost':>8} "
-           f"{'qdrops':>7} {'qleft':>6} {'estimates':>9} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9} {'cpu %':>6} "
+           f"{'gapped':>7} {'estimates':>9} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9} {'cpu %':>6} "
            f"{'svc/s':>8} {'router%':>7} {'pub%':>5}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         print(f"{r['phase']:<6} {r['achieved_rate']:8.0f} {r['batch']:5d} {r['every']:4d} {r['published']:10d} "
-              f"{r['processed']:10d} {r['lost']:8d} {r['queue_drops_msgs']:7d} {r['queue_left']:6d} {r['estimates']:9d} "
+              f"{r['processed']:10d} {r['lost']:8d} {r['gap_samples']:7d} {r['estimates']:9d} "
               f"{r['lat_p50']:9.2f} {r['lat_p99']:9.2f} {r['lat_max']:9.1f} {r['cpu_pct']:6.0f} "
               f"{r['service_rate']:8.0f} {r['router_cpu_pct']:7.0f} {r['pub_cpu_pct']:5.0f}")
     print()
-    print("lost = published - processed after the drain; qdrops = messages refused by the service's full queue;")
-    print("qleft = messages still queued in the service when the drain wait ended (--drain)")
+    print("lost = published - processed after the drain; gapped = samples the service counted as missing "
+          "(gap_samples: dropped by its full receive channels, or never received)")
     print("latency = y publication -> reception of the estimate including that sample, measured for the sample "
           "that triggers each estimate (K=1: every sample; K>1: every K-th; batch: last sample of each batch)")
     print("svc/s = samples/s the service fed to the identifier (status rate_hz, last 5 s of the phase)")

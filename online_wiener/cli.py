@@ -360,7 +360,7 @@ def _add_service_commands(sub: Any) -> None:
     sv.add_argument("--record", default=None, metavar="DIR", help="record u, y and estimates to MCAP files in DIR")
     sv.add_argument("--rotate-mb", type=float, default=None, help="new recording file after this many MB (default 256)")
     sv.add_argument("--rotate-s", type=float, default=None, help="new recording file after this many seconds (default 3600)")
-    sv.add_argument("--queue", type=int, default=None, help="capacity of the sample queue in messages (default 65536)")
+    sv.add_argument("--queue", type=int, default=None, help="capacity of each receive channel in messages (default 65536; when full the oldest message is dropped)")
     sv.add_argument("--window", type=int, default=None, help="reorder window in samples (default 16384)")
     sv.add_argument("--max-wait", type=float, default=None,
                     help="seconds a missing sample may hold back later ones before it is a gap (default 0.5)")

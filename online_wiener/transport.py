@@ -64,6 +64,7 @@ __all__ = [
     "Gap",
     "Aligner",
     "BoundedQueue",
+    "Inbox",
     "free_port",
     "loopback_endpoint",
     "zenoh_config",
@@ -493,6 +494,94 @@ class BoundedQueue:
     def wake(self) -> None:
         """Wake a worker blocked in :meth:`get_many`."""
         self._ev.set()
+
+
+class Inbox:
+    """The u/y sample streams of a set of plants, received into Zenoh ring channels.
+
+    One subscriber per stream and plant pattern, ``<prefix>/<pattern>/u`` and
+    ``.../y``, each with a ``zenoh.handlers.RingChannel(capacity)``: Zenoh's
+    receiving threads put the samples there without running any Python code
+    (no callback, so no contention for the interpreter lock with the worker:
+    measured, this took the service's 10 kHz p99 latency from 10-16 ms to 3 ms).
+    The one worker takes them with :meth:`take`.
+
+    A full channel drops its **oldest** message (Zenoh's ring policy): receiving
+    never blocks the session, so a slow identifier never slows the publishers,
+    the router or the status queries.  The samples lost that way are missing
+    ``seq`` numbers when the streams are aligned: the :class:`Aligner` counts
+    them in ``gaps`` / ``gap_samples``, as it counts samples lost anywhere else.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        Open session (the inbox declares and undeclares its subscribers).
+    prefix : str
+        Key prefix.
+    patterns : sequence of str
+        Plant names or key-expression chunks (``*``, ``p1$*``).
+    capacity : int
+        Messages each channel holds.
+    max_payload : int
+        Larger payloads are not copied: :meth:`take` gives ``None`` for them.
+    """
+
+    KINDS = ("u", "y")
+
+    def __init__(self, session: Any, prefix: str, patterns: Sequence[str], capacity: int,
+                 max_payload: int = MAX_PAYLOAD_BYTES) -> None:
+        import zenoh
+
+        if capacity < 1:
+            raise ConfigError(f"queue size must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self._max = int(max_payload)
+        self._head = len(prefix) + 1
+        self._subs: list[tuple[str | None, str, Any]] = []
+        try:
+            for p in patterns:
+                fixed = None if any(c in p for c in "*$") else p
+                for kind in self.KINDS:
+                    sub = session.declare_subscriber(key(prefix, p, kind), zenoh.handlers.RingChannel(self.capacity))
+                    self._subs.append((fixed, kind, sub))
+        except BaseException:
+            self.undeclare()
+            raise
+
+    def take(self, limit: int = 1024) -> list[tuple[str, str, bytes | None]]:
+        """Up to about ``limit`` waiting messages as ``(plant, kind, payload)``, never blocking.
+
+        The channels are taken in turns of a few messages each, so that u and y
+        stay close in the result even with long backlogs of batch messages.
+        ``payload`` is ``None`` for a message larger than ``max_payload``.
+        """
+        out: list[tuple[str, str, bytes | None]] = []
+        head, mx = self._head, self._max
+        live = [(fixed, kind, sub.try_recv) for fixed, kind, sub in self._subs]
+        while live and len(out) < limit:
+            for entry in list(live):
+                fixed, kind, recv = entry
+                for _ in range(8):
+                    try:
+                        smp = recv()
+                    except Exception:  # undeclared meanwhile
+                        smp = None
+                    if smp is None:
+                        live.remove(entry)
+                        break
+                    plant = fixed or str(smp.key_expr)[head:-2]
+                    pl = smp.payload
+                    out.append((plant, kind, pl.to_bytes() if len(pl) <= mx else None))
+        return out
+
+    def undeclare(self) -> None:
+        """Undeclare the subscribers (what their channels still hold is discarded)."""
+        subs, self._subs = self._subs, []
+        for _, _, sub in subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
 
 
 # ---------------------------------------------------------------------- zenoh

@@ -232,7 +232,7 @@ def test_estimates_arrive_live_equals_replay_and_sigterm_leaves_complete_mcap(ro
         send(pu, py, data, range(n))
         st = cl.wait_status("p1", lambda s: s["pairs"] == n, "all pairs aligned")
         wait_until(lambda: len(cl.got("p1")) >= n // 10, what="estimates")
-        assert st["rejected"] == 0 and st["queue_drops"] == 0 and st["gaps"] == 0
+        assert st["rejected"] == 0 and st["gaps"] == 0
         assert cl.query("p1", "model")[0]["n"] == (n // 10) * 10
         rc, secs = svc.terminate()
         assert rc == 0, svc.log()
@@ -333,6 +333,33 @@ def test_malformed_payloads_are_counted_and_the_service_keeps_running(router, da
 
 
 
+@pytest.mark.integration
+def test_a_full_receive_queue_drops_oldest_and_counts_the_samples_as_gaps(router, data, tmp_path):
+    # one message per channel: a burst overflows it for sure; every lost sample must show in gap_samples
+    svc = Service(tmp_path, "--connect", router, "--plant", "p9", "--every", "10", "--queue", "1",
+                  "--max-wait", "0.1")
+    cl = Client(router)
+    try:
+        cl.subscribe_estimates()
+        pu, py = cl.pubs("p9")
+        send(pu, py, data, range(1))
+        cl.wait_status("p9", lambda s: s["pairs"] == 1, "the first pair")
+        n = 2000
+        send(pu, py, data, range(1, n))  # as fast as the publisher goes
+        time.sleep(0.5)
+        send(pu, py, data, range(n, n + 1))  # a complete last pair: everything before it is decided
+        st = cl.wait_status("p9", lambda s: s["pairs"] + s["gap_samples"] == n + 1, "pairs + gap samples")
+        assert st["gap_samples"] > 0 and st["gaps"] > 0, st
+        assert st["pairs"] >= 2 and st["rejected"] == 0 and st["errors"] == 0
+        assert st["queue"] == {"capacity": 1}
+        assert svc.proc.poll() is None
+        rc, _ = svc.terminate()
+        assert rc == 0, svc.log()
+    finally:
+        cl.close()
+        svc.kill()
+
+
 def _start_router(ep):
     p = subprocess.Popen([sys.executable, "-c", ROUTER_PROGRAM, ep], stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "up"
@@ -366,7 +393,7 @@ def test_service_survives_a_router_restart(data, tmp_path):
         assert seq[0] < len(data.u)
         assert svc.proc.poll() is None
         st = cl.wait_status("p4", lambda s: s["pairs"] > 500, "status after restart")
-        assert st["rejected"] == 0 and st["queue_drops"] == 0
+        assert st["rejected"] == 0
         rc, _ = svc.terminate()
         assert rc == 0, svc.log()
     finally:

@@ -4,10 +4,11 @@ One :class:`~online_wiener.recursive.OnlineIdentifier` per plant, fed from the
 ``<prefix>/<plant>/u`` and ``<prefix>/<plant>/y`` sample streams (the key
 contract of :mod:`online_wiener.transport`).  Threads:
 
-* the **Zenoh callbacks** only copy the payload and put it into a bounded
-  queue (a full queue is counted in ``queue_drops``, an oversized payload in
-  ``rejected``); they never parse or run the estimator;
-* the **worker** parses and validates the messages (a malformed one is counted
+* **Zenoh's receiving threads** put the samples into bounded ring channels
+  (:class:`~online_wiener.transport.Inbox`; no Python callback runs for a
+  sample); a full channel drops its oldest message, which the alignment then
+  counts as missing samples (``gaps``, ``gap_samples``);
+* the **worker** takes the messages from the channels, parses and validates the messages (a malformed one is counted
   in ``rejected``), aligns u and y by ``seq`` (:class:`~online_wiener.transport.Aligner`),
   feeds the identifier with the pair ``(u_i, y_i)`` of sample ``i`` -- by (1)
   the update at ``i`` uses ``y_i`` and ``u`` up to ``i-1``; ``u_i`` enters the
@@ -25,9 +26,9 @@ live estimates bit for bit.  When a source restarts its numbering, the
 recording is rotated (``seq`` of one file never goes back); every rotated file
 holds, in its metadata (``resume``), the identifier state it starts from.
 
-Shutdown (SIGINT/SIGTERM, :meth:`IdentifierService.stop`): the subscribers are
-undeclared (no new samples), the queue is drained (bounded in time), the
-pending samples are fed and a last estimate published, the recording is
+Shutdown (SIGINT/SIGTERM, :meth:`IdentifierService.stop`): the worker takes
+what the channels hold and undeclares the subscribers (no new samples), the
+messages are processed (bounded in time), the pending samples are fed and a last estimate published, the recording is
 finalised, the queryables, tokens and publishers are undeclared and the
 session closed.
 """
@@ -54,6 +55,7 @@ from online_wiener.transport import (
     Aligner,
     BoundedQueue,
     Gap,
+    Inbox,
     PayloadError,
     close_session,
     key,
@@ -66,6 +68,7 @@ __all__ = ["ServiceConfig", "IdentifierService", "load_config_file", "serve", "D
 
 DEFAULT_ORDERS = (2, 2, 5)
 _WILDCARDS = "*$"
+_POLL_MIN, _POLL_MAX = 0.0002, 0.005  # seconds between polls of the receive channels
 _FORBIDDEN = "/?#"
 
 
@@ -92,7 +95,7 @@ class ServiceConfig:
     rotate_mb, rotate_s : float
         Start a new recording file after this many MB or seconds.
     queue : int
-        Capacity (messages) of the queue between the Zenoh callbacks and the worker.
+        Capacity (messages) of each receive channel (one per stream and plant pattern).
     window : int
         Reorder window (samples) of the u/y alignment.
     max_wait : float
@@ -337,18 +340,14 @@ class IdentifierService:
     def __init__(self, config: ServiceConfig, *, log: Callable[[str], None] | None = None) -> None:
         self.cfg = config
         self.log = log or (lambda s: print(f"online-wiener serve: {s}", file=sys.stderr, flush=True))
-        self._queue = BoundedQueue(config.queue)
+        self._inbox: Inbox | None = None
         self._queries = BoundedQueue(256)
         self._plants: dict[str, _Plant] = {}
-        self._cb_lock = threading.Lock()
-        self._cb_drops: dict[str, int] = {}
-        self._cb_rejects: dict[str, int] = {}
         self._over_limit = 0
         self._query_drops = 0
         self._errors = 0
         self._last_error = ""
         self._session: Any = None
-        self._subs: list[Any] = []
         self._queryables: list[Any] = []
         self._worker: threading.Thread | None = None
         self._querier: threading.Thread | None = None
@@ -399,9 +398,8 @@ class IdentifierService:
             for p in cfg.plants:
                 if not any(c in p for c in _WILDCARDS):
                     self._plant(p)  # declare its token and publisher now
+            self._inbox = Inbox(self._session, cfg.prefix, cfg.plants, cfg.queue, cfg.max_payload)
             for p in cfg.plants:
-                for kind in ("u", "y"):
-                    self._subs.append(self._session.declare_subscriber(key(cfg.prefix, p, kind), self._callback(kind, p)))
                 for kind in ("model", "status"):
                     self._queryables.append(self._session.declare_queryable(
                         key(cfg.prefix, p, kind), self._query_callback(kind)))
@@ -418,15 +416,8 @@ class IdentifierService:
 
     def stop(self, drain_timeout: float = 0.8) -> None:
         """Stop taking samples, drain, publish the last estimates, finalise, undeclare, close."""
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
-        self._subs = []
         self._drain_deadline = time.monotonic() + drain_timeout
         self._stop_worker.set()
-        self._queue.wake()
         if self._worker is not None:
             self._worker.join(timeout=drain_timeout + 1.0)
         self._stop_queries.set()
@@ -436,10 +427,12 @@ class IdentifierService:
         self._close_all()
 
     def _close_all(self) -> None:
-        ents: list[Any] = list(self._subs) + list(self._queryables)
+        if self._inbox is not None:
+            self._inbox.undeclare()
+        ents: list[Any] = list(self._queryables)
         for p in list(self._plants.values()):
             ents += [p.token, p.pub]
-        self._subs, self._queryables = [], []
+        self._queryables = []
         close_session(self._session, ents)
         self._session = None
         if self._rec is not None:  # worker did not finish in time
@@ -450,27 +443,6 @@ class IdentifierService:
             self._rec = None
 
     # ------------------------------------------------------------- callbacks
-    def _callback(self, kind: str, pattern: str) -> Callable[[Any], None]:
-        put = self._queue.put
-        head = len(self.cfg.prefix) + 1
-        tail = -(len(kind) + 1)
-        maxp = self.cfg.max_payload
-        fixed = None if any(c in pattern for c in _WILDCARDS) else pattern
-        clock = time.monotonic
-
-        def on_sample(sample: Any) -> None:
-            plant = fixed or str(sample.key_expr)[head:tail]
-            payload = sample.payload
-            if len(payload) > maxp:
-                with self._cb_lock:
-                    self._cb_rejects[plant] = self._cb_rejects.get(plant, 0) + 1
-                return
-            if not put((plant, kind, payload.to_bytes(), clock())):
-                with self._cb_lock:
-                    self._cb_drops[plant] = self._cb_drops.get(plant, 0) + 1
-
-        return on_sample
-
     def _query_callback(self, kind: str) -> Callable[[Any], None]:
         def on_query(query: Any) -> None:
             if not self._queries.put((kind, query)):
@@ -498,30 +470,43 @@ class IdentifierService:
 
     # ----------------------------------------------------------------- worker
     def _work(self) -> None:
-        q = self._queue
-        limit = 512
+        inbox = self._inbox
+        assert inbox is not None
+        idle_since = time.monotonic()
         while True:
-            stopping = self._stop_worker.is_set()
-            items = q.get_many(16 if stopping else limit, timeout=0.0 if stopping else 0.05)
-            now = time.monotonic()
-            # The aligner's clock: the arrival time of the last item while a backlog is worked
-            # off (a partner that arrived in time is not declared missing because the worker is
-            # behind), the current time once the queue is empty.
-            decide = items[-1][3] if items and len(q) else now
-            try:
-                touched = self._ingest(items) if items else set()
-                if now - self._last_tick >= 0.05:
-                    touched = set(self._plants)
-                for name in touched:
-                    self._process(self._plants[name], decide)
-                if now - self._last_tick >= 0.05:
-                    self._tick(now)
-            except Exception as exc:  # never let the worker die
-                self._error(exc)
-            if stopping and (not items or now >= self._drain_deadline):
+            if self._stop_worker.is_set():
+                # what was received until now, then no more samples
+                items = inbox.take(1 << 40)
+                inbox.undeclare()
+                for a in range(0, len(items), 512):
+                    if time.monotonic() > self._drain_deadline:
+                        self._shutdown_dropped += len(items) - a
+                        break
+                    self._step(items[a : a + 512], time.monotonic())
                 break
-        self._shutdown_dropped += len(q)
+            items = inbox.take(512)
+            now = time.monotonic()
+            self._step(items, now)
+            if items:
+                idle_since = now
+            else:
+                # A ring channel has no blocking wait over several channels: poll, in short
+                # sleeps while samples flow, longer ones (at most _POLL_MAX) when idle.
+                time.sleep(min(_POLL_MAX, max(_POLL_MIN, 0.25 * (now - idle_since))))
         self._finish()
+
+    def _step(self, items: list[Any], now: float) -> None:
+        """Ingest ``items`` (received at ``now``), process the plants they touched, tick."""
+        try:
+            touched = self._ingest(items, now) if items else set()
+            if now - self._last_tick >= 0.05:
+                touched = set(self._plants)
+            for name in touched:
+                self._process(self._plants[name], now)
+            if now - self._last_tick >= 0.05:
+                self._tick(now)
+        except Exception as exc:  # never let the worker die
+            self._error(exc)
 
     def _error(self, exc: BaseException) -> None:
         self._errors += 1
@@ -530,10 +515,10 @@ class IdentifierService:
             self.log(f"error (#{self._errors}): {msg}")
         self._last_error = msg
 
-    def _ingest(self, items: list[Any]) -> set[str]:
+    def _ingest(self, items: list[Any], recv: float) -> set[str]:
         touched: set[str] = set()
         maxb, plants = self.cfg.max_payload, self._plants
-        for plant, kind, data, recv in items:
+        for plant, kind, data in items:
             try:
                 ps = plants.get(plant) or self._plant(plant)
             except Exception as exc:  # e.g. the session is closing: counted, the other items go on
@@ -542,6 +527,9 @@ class IdentifierService:
             if ps is None:
                 continue
             touched.add(plant)
+            if data is None:  # larger than max_payload, not copied
+                ps.reject("oversized")
+                continue
             try:
                 msg = parse_payload(data, max_bytes=maxb)
             except PayloadError as exc:
@@ -787,12 +775,6 @@ class IdentifierService:
         ps = self._plants[plant]
         al = ps.aligner
         est = ps.last_est
-        with self._cb_lock:
-            drops = self._cb_drops.get(plant, 0)
-            oversized = self._cb_rejects.get(plant, 0)
-        reasons = dict(ps.reasons)
-        if oversized:
-            reasons["oversized"] = reasons.get("oversized", 0) + oversized
         return jsonable({
             "plant": plant,
             "version": __version__,
@@ -805,9 +787,8 @@ class IdentifierService:
             "seq": ps.last_seq,
             "messages": dict(ps.messages),
             "samples": dict(ps.samples),
-            "rejected": ps.rejected + oversized,
-            "rejected_reasons": reasons,
-            "queue_drops": drops,
+            "rejected": ps.rejected,
+            "rejected_reasons": dict(ps.reasons),
             "duplicates": al.duplicates,
             "late": al.late,
             "gaps": al.gaps,
@@ -821,8 +802,7 @@ class IdentifierService:
             "latency_ms": ps.latency.summary(),
             "identifier": ({"rejected": est.rejected, "projections": est.projections, "resets": est.resets}
                            if est is not None else None),
-            "queue": {"size": len(self._queue), "capacity": self._queue.maxsize,
-                      "high_water": self._queue.high_water, "drops_total": self._queue.dropped},
+            "queue": {"capacity": self.cfg.queue},
             "plants_over_limit": self._over_limit,
             "errors": self._errors,
             "recording": self._rec.path if self._rec is not None else None,
