@@ -548,17 +548,19 @@ class Inbox:
             self.undeclare()
             raise
 
-    def take(self, limit: int = 1024) -> list[tuple[str, str, bytes | None]]:
+    def take(self, limit: int = 1024, until: float = math.inf) -> list[tuple[str, str, bytes | None]]:
         """Up to about ``limit`` waiting messages as ``(plant, kind, payload)``, never blocking.
 
         The channels are taken in turns of a few messages each, so that u and y
         stay close in the result even with long backlogs of batch messages.
-        ``payload`` is ``None`` for a message larger than ``max_payload``.
+        ``payload`` is ``None`` for a message larger than ``max_payload``.  No
+        new turn starts after the monotonic time ``until``.
         """
         out: list[tuple[str, str, bytes | None]] = []
         head, mx = self._head, self._max
         live = [(fixed, kind, sub.try_recv) for fixed, kind, sub in self._subs]
-        while live and len(out) < limit:
+        clock = time.monotonic
+        while live and len(out) < limit and (until == math.inf or clock() <= until):
             for entry in list(live):
                 fixed, kind, recv = entry
                 for _ in range(8):
@@ -573,6 +575,19 @@ class Inbox:
                     pl = smp.payload
                     out.append((plant, kind, pl.to_bytes() if len(pl) <= mx else None))
         return out
+
+    def discard(self, limit: int = 100_000) -> int:
+        """Empty the channels without reading the payloads; the number of messages (at most ``limit``)."""
+        n = 0
+        for _, _, sub in self._subs:
+            while n < limit:
+                try:
+                    if sub.try_recv() is None:
+                        break
+                except Exception:
+                    break
+                n += 1
+        return n
 
     def undeclare(self) -> None:
         """Undeclare the subscribers (what their channels still hold is discarded)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import pytest
 
@@ -14,10 +15,16 @@ from online_wiener.transport import (
     Aligner,
     BoundedQueue,
     Gap,
+    Inbox,
     Message,
     PayloadError,
     batch_payload,
+    close_session,
+    free_port,
+    loopback_endpoint,
+    open_session,
     parse_payload,
+    wait_matching,
     zenoh_config,
 )
 from online_wiener.mcap_io import sample_payload
@@ -274,6 +281,76 @@ def test_bounded_queue_wakes_a_waiting_consumer():
     q.put("x")
     t.join(timeout=10.0)
     assert out == ["x"]
+
+
+@pytest.fixture
+def sessions():
+    """Two real Zenoh sessions on a free loopback port (a listening peer and a client)."""
+    ep = loopback_endpoint(free_port())
+    a = open_session(zenoh_config(listen=[ep]))
+    b = open_session(zenoh_config(connect=[ep]))
+    ents = []
+    try:
+        yield a, b, ents
+    finally:
+        close_session(b, ents)
+        close_session(a)
+
+
+def _take_all(inbox, n, timeout=10.0):
+    out, end = [], time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < end:
+        got = inbox.take(1000)
+        out += got
+        if not got:
+            time.sleep(0.01)
+    return out
+
+
+def test_inbox_takes_both_streams_in_turns_names_plants_and_skips_oversized(sessions):
+    a, b, ents = sessions
+    inbox = Inbox(a, "w", ["fixed", "p$*"], capacity=1000, max_payload=64)
+    pubs = {k: b.declare_publisher(k) for k in ("w/fixed/u", "w/fixed/y", "w/p7/u", "w/p7/y")}
+    ents += list(pubs.values())
+    assert wait_matching(pubs.values(), 10.0)
+    for i in range(40):
+        pubs["w/fixed/u"].put(sample_payload(i, i, 0.5))
+    for i in range(40):
+        pubs["w/fixed/y"].put(sample_payload(i, i, 0.25))
+    pubs["w/p7/y"].put(b"x" * 65)  # larger than max_payload: not copied
+    pubs["w/p7/u"].put(sample_payload(0, 0, 1.0))
+    time.sleep(0.5)  # everything in the channels (loopback) before the first take
+    got = _take_all(inbox, 82)
+    assert len(got) == 82
+    fixed = [(kind, data) for plant, kind, data in got if plant == "fixed"]
+    assert [d for k, d in fixed if k == "u"] == [sample_payload(i, i, 0.5) for i in range(40)]
+    assert [d for k, d in fixed if k == "y"] == [sample_payload(i, i, 0.25) for i in range(40)]
+    # in turns: the y stream is not left behind the whole u backlog
+    first_y = next(j for j, (k, _) in enumerate(fixed) if k == "y")
+    assert first_y <= 8
+    assert sorted((p, k, d) for p, k, d in got if p == "p7") == [("p7", "u", sample_payload(0, 0, 1.0)),
+                                                                 ("p7", "y", None)]
+    inbox.undeclare()
+    assert inbox.take() == []  # undeclared: nothing, no error
+
+
+def test_inbox_full_channel_drops_the_oldest(sessions):
+    a, b, ents = sessions
+    inbox = Inbox(a, "w", ["q"], capacity=5)
+    pu = b.declare_publisher("w/q/u")
+    ents.append(pu)
+    assert wait_matching([pu], 10.0)
+    for i in range(50):
+        pu.put(sample_payload(i, i, 0.0))
+    time.sleep(0.5)  # all delivered to the channel meanwhile (loopback)
+    got = [d for _, _, d in inbox.take()]
+    assert got == [sample_payload(i, i, 0.0) for i in range(45, 50)]
+    inbox.undeclare()
+
+
+def test_inbox_rejects_a_zero_capacity(sessions):
+    with pytest.raises(ConfigError, match="queue size"):
+        Inbox(sessions[0], "w", ["x"], capacity=0)
 
 
 # ------------------------------------------------------------------- config

@@ -69,6 +69,7 @@ __all__ = ["ServiceConfig", "IdentifierService", "load_config_file", "serve", "D
 DEFAULT_ORDERS = (2, 2, 5)
 _WILDCARDS = "*$"
 _POLL_MIN, _POLL_MAX = 0.0002, 0.005  # seconds between polls of the receive channels
+_DRAIN_MESSAGES = 16384  # messages taken from the channels at shutdown
 _FORBIDDEN = "/?#"
 
 
@@ -353,7 +354,8 @@ class IdentifierService:
         self._querier: threading.Thread | None = None
         self._stop_worker = threading.Event()
         self._stop_queries = threading.Event()
-        self._shutdown_dropped = 0
+        self._shutdown_dropped = 0  # samples
+        self._shutdown_unread = 0  # messages received but not parsed
         self._drain_deadline = math.inf
         self._started = 0.0
         self._rec: Any = None
@@ -414,7 +416,7 @@ class IdentifierService:
         self._worker.start()
         self._querier.start()
 
-    def stop(self, drain_timeout: float = 0.8) -> None:
+    def stop(self, drain_timeout: float = 0.5) -> None:
         """Stop taking samples, drain, publish the last estimates, finalise, undeclare, close."""
         self._drain_deadline = time.monotonic() + drain_timeout
         self._stop_worker.set()
@@ -475,12 +477,14 @@ class IdentifierService:
         idle_since = time.monotonic()
         while True:
             if self._stop_worker.is_set():
-                # what was received until now, then no more samples
-                items = inbox.take(1 << 40)
+                # What was received until now, then no more samples.  At most what the
+                # drain time can process (~30 us a message); a longer backlog is counted.
+                items = inbox.take(_DRAIN_MESSAGES, until=self._drain_deadline)
+                self._shutdown_unread += inbox.discard()
                 inbox.undeclare()
                 for a in range(0, len(items), 512):
                     if time.monotonic() > self._drain_deadline:
-                        self._shutdown_dropped += len(items) - a
+                        self._shutdown_unread += len(items) - a
                         break
                     self._step(items[a : a + 512], time.monotonic())
                 break
@@ -843,8 +847,8 @@ def serve(config: ServiceConfig, *, stop: threading.Event | None = None,
         svc.stop()
         total = sum(p.fed for p in svc._plants.values())
         svc.log(f"stopped in {time.monotonic() - t0:.2f} s: {len(svc._plants)} plant(s), {total} samples"
-                + (f", {svc._shutdown_dropped} samples left unprocessed at the shutdown deadline"
-                   if svc._shutdown_dropped else "")
+                + (f", {svc._shutdown_dropped} samples and {svc._shutdown_unread} received messages left "
+                   "unprocessed at the shutdown deadline" if svc._shutdown_dropped or svc._shutdown_unread else "")
                 + (f", recordings: {', '.join(svc.recordings)}" if svc.recordings else ""))
     finally:
         if started and not stopped:
