@@ -3,9 +3,9 @@
 Phases (each ``--seconds`` long, default 30): single-sample messages at 1, 5
 and 10 kHz, and batch messages (``--batch`` samples each, default 100) at
 100 000 samples/s.  Topology: a Zenoh router (subprocess), the service
-(subprocess, client of the router, a fresh process per phase) and this
-process (client) publishing u/y with congestion control BLOCK and
-subscribing to the estimates.  All on loopback, multicast scouting off.
+(subprocess, client of the router, a fresh process per phase), this process
+(client) publishing u/y with congestion control BLOCK, and a probe process
+(client) subscribing to the estimates.  All on loopback, multicast scouting off.
 
 Measured per phase:
 
@@ -14,7 +14,7 @@ Measured per phase:
   most ``--drain`` seconds); ``gap_samples`` is the part the service counted
   as missing (its receive channels drop their oldest message when full);
 * **latency**: from the publication of ``y_i`` (this process's clock, just
-  before ``put``) to the reception here of the estimate that includes sample
+  before ``put``) to the arrival at the probe of the estimate that includes sample
   ``i``.  The service publishes an estimate every K samples: K = 10 (``--every``, the
   service's default) for the single-sample phases (the latency of every K-th
   sample, the one that triggers an estimate, is measured; with K = 1 that of
@@ -26,8 +26,13 @@ Measured per phase:
 * **CPU** of the service process (utime + stime from ``/proc/<pid>/stat``)
   during the phase, in % of one core.
 
+With ``--baseline`` each single-sample phase is run a second time against a
+bare echo process in place of the service (the same receive path,
+:class:`online_wiener.transport.Inbox`, and a parse of each ``y``, but no
+identifier): the share of the latency that is transport and scheduling.
+
 Run: ``.venv/bin/python benchmarks/service_load.py [--seconds 30] [--every K] [--phases 1k,5k,10k,batch]
-[--record DIR]`` (the recording files of a phase are removed after it).
+[--record DIR] [--baseline]`` (the recording files of a phase are removed after it).
 """
 
 from __future__ import annotations
@@ -63,6 +68,62 @@ from online_wiener.transport import (  # noqa: E402
 
 from _procs import cpu_seconds, start_router, stop_proc  # noqa: E402
 
+#: The receiving end of the latency: a process of its own that only subscribes to the estimates and
+#: takes the arrival time in the callback (in the publishing process the callback would wait for
+#: the interpreter lock held by the publishing loop, and that wait would be measured).  It writes
+#: ``[[arrival ns, seq], ...]`` to the file argv[3] when its stdin closes.  argv: endpoint, key, file.
+PROBE_PROGRAM = r"""
+import json, sys, time
+from online_wiener.transport import close_session, open_session, zenoh_config
+ep, key, out = sys.argv[1:4]
+got = []
+s = open_session(zenoh_config(connect=[ep]))
+sub = s.declare_subscriber(key, lambda sample: got.append((time.time_ns(), sample.payload.to_bytes())))
+print("up", flush=True)
+sys.stdin.read()
+close_session(s, [sub])
+with open(out, "w") as f:
+    json.dump([(t, json.loads(p)["seq"]) for t, p in got], f)
+"""
+
+#: ``--baseline``: a bare echo in place of the service (same receive path, no identifier): it parses
+#: each ``y`` message and publishes ``{"seq": s}`` for every K-th, and answers ``status`` with the
+#: counters this script reads.  argv: endpoint, plant, K.
+ECHO_PROGRAM = r"""
+import json, signal, sys, time
+import zenoh
+from online_wiener.transport import Inbox, close_session, open_session, parse_payload, zenoh_config
+ep, plant, every = sys.argv[1], sys.argv[2], int(sys.argv[3])
+stop = []
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+s = open_session(zenoh_config(connect=[ep]))
+inbox = Inbox(s, "wiener", [plant], 65536)
+pub = s.declare_publisher(f"wiener/{plant}/estimate")
+qs = s.declare_queryable(f"wiener/{plant}/status", zenoh.handlers.FifoChannel(64))
+st = {"pairs": 0, "pending": 0, "gap_samples": 0, "seq": None, "rate_hz": 0.0}
+idle = time.monotonic()
+while not stop:
+    items = inbox.take(512)
+    for _, kind, data in items:
+        if kind == "y":
+            seq = parse_payload(data).seq
+            st["pairs"] += 1
+            if (seq + 1) % every == 0:
+                pub.put(json.dumps({"seq": seq}))
+                st["seq"] = seq
+    q = qs.try_recv()
+    if q is not None:
+        q.reply(q.key_expr, json.dumps(st))
+        q.drop()
+    now = time.monotonic()
+    if items:
+        idle = now
+    else:
+        time.sleep(min(0.005, max(0.0002, 0.25 * (now - idle))))
+inbox.undeclare()
+close_session(s, [qs, pub])
+"""
+
 
 def status(session, plant: str) -> dict | None:
     for rep in session.get(f"wiener/{plant}/status", timeout=3.0):
@@ -72,24 +133,28 @@ def status(session, plant: str) -> dict | None:
 
 
 def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds: float, data, queue: int,
-              drain: float, router_pid: int, record: str | None = None) -> dict:
-    plant = f"bench-{label}"
+              drain: float, router_pid: int, record: str | None = None, echo: bool = False) -> dict:
+    plant = f"bench-{label}{'-echo' if echo else ''}"
     if record:
         os.makedirs(record, exist_ok=True)
         record = tempfile.mkdtemp(prefix=f"{label}-", dir=record)
     log = open(os.path.join(os.environ.get("TMPDIR", "/tmp"), f"service_load_{label}.log"), "wb")
-    svc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", "--connect", ep, "--plant", plant,
-                            "--every", str(every), "--queue", str(queue), *(["--record", record] if record else [])],
-                           stdout=log, stderr=subprocess.STDOUT)
+    if echo:
+        cmd = [sys.executable, "-c", ECHO_PROGRAM, ep, plant, str(every)]
+    else:
+        cmd = [sys.executable, "-m", "online_wiener.cli", "serve", "--connect", ep, "--plant", plant,
+               "--every", str(every), "--queue", str(queue), *(["--record", record] if record else [])]
+    probe_out = os.path.join(os.environ.get("TMPDIR", "/tmp"), f"service_load_{label}_{os.getpid()}.json")
+    probe = subprocess.Popen([sys.executable, "-c", PROBE_PROGRAM, ep, f"wiener/{plant}/estimate", probe_out],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    if probe.stdout.readline().strip() != "up":
+        stop_proc(probe)
+        raise RuntimeError("the estimate probe did not start")
+    svc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
     sess = open_session(zenoh_config(connect=[ep]))
     ents = []
-    recv: list[tuple[int, int]] = []
-
-    def on_est(sample):
-        recv.append((time.time_ns(), sample.payload.to_bytes()))
-
+    got: list[tuple[int, int]] = []
     try:
-        ents.append(sess.declare_subscriber(f"wiener/{plant}/estimate", on_est))
         block = zenoh.CongestionControl.BLOCK
         pu = sess.declare_publisher(f"wiener/{plant}/u", congestion_control=block)
         py = sess.declare_publisher(f"wiener/{plant}/y", congestion_control=block)
@@ -152,29 +217,29 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
             elif time.monotonic() - last_change > 5.0:
                 break
             time.sleep(0.2)
-        last_seq = st.get("seq")
-        deadline = time.monotonic() + 3.0  # the last estimate in flight
-        while last_seq is not None and time.monotonic() < deadline:
-            if recv and json.loads(recv[-1][1])["seq"] >= last_seq:
-                break
-            time.sleep(0.02)
-        got = list(recv)
+        time.sleep(1.0)  # the last estimates in flight
+        probe.stdin.close()
+        probe.wait(timeout=30)
+        with open(probe_out) as f:
+            got = [tuple(x) for x in json.load(f)]
     finally:
         close_session(sess, ents)
         stop_proc(svc)
+        stop_proc(probe)
+        if os.path.exists(probe_out):
+            os.remove(probe_out)
         log.close()
         rec_mb = 0.0
         if record:
             rec_mb = sum(os.path.getsize(os.path.join(record, f)) for f in os.listdir(record)) / 1e6
             shutil.rmtree(record, ignore_errors=True)
     lat = []
-    for rns, payload in got:
-        s = json.loads(payload)["seq"]
+    for rns, s in got:
         if 0 <= s < n_total and pub_ns[s]:
             lat.append(rns - pub_ns[s])
     lat = np.array(lat, dtype=float) / 1e6
     return {
-        "phase": label, "rate": rate, "batch": batch, "every": every, "published": n_total,
+        "phase": label + (" echo" if echo else ""), "rate": rate, "batch": batch, "every": every, "published": n_total,
         "achieved_rate": n_total / wall, "behind_ms": behind * 1e3,
         "processed_in_phase": st_end.get("pairs", 0), "processed": st.get("pairs", 0),
         "lost": n_total - st.get("pairs", 0), "gap_samples": st.get("gap_samples", 0),
@@ -199,6 +264,9 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=10,
                     help="K of the single-sample phases (default 10, the service's default; "
                          "1: an estimate, and a latency, per sample)")
+    ap.add_argument("--baseline", action="store_true",
+                    help="after each single-sample phase, the same phase against a bare echo process "
+                         "(same receive path, no identifier): the transport's share of the latency")
     ns = ap.parse_args(argv)
     k1 = ns.every
     phases = {"1k": (1000.0, 1, k1), "5k": (5000.0, 1, k1), "10k": (10000.0, 1, k1),
@@ -218,18 +286,22 @@ def main(argv=None) -> int:
                   f"{ns.seconds:g} s ...", flush=True)
             rows.append(run_phase(ep, p, rate, batch, every, ns.seconds, data, ns.queue, ns.drain, router.pid,
                                   ns.record))
+            if ns.baseline and batch == 1:
+                print(f"phase {p} against the bare echo ...", flush=True)
+                rows.append(run_phase(ep, p, rate, batch, every, ns.seconds, data, ns.queue, ns.drain, router.pid,
+                                      echo=True))
     finally:
         stop_proc(router)
     print()
     print(f"service load, {ns.seconds:g} s per phase, router + service + publisher on one host "
           f"({os.cpu_count()} cores), loopback; recording: {ns.record or 'off'}")
-    hdr = (f"{'phase':<6} {'rate/s':>8} {'batch':>5} {'K':>4} {'published':>10} {'processed':>10} {'lost':>8} "
+    hdr = (f"{'phase':<9} {'rate/s':>8} {'batch':>5} {'K':>4} {'published':>10} {'processed':>10} {'lost':>8} "
            f"{'gapped':>7} {'estimates':>9} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9} {'cpu %':>6} "
            f"{'svc/s':>8} {'router%':>7} {'pub%':>5}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
-        print(f"{r['phase']:<6} {r['achieved_rate']:8.0f} {r['batch']:5d} {r['every']:4d} {r['published']:10d} "
+        print(f"{r['phase']:<9} {r['achieved_rate']:8.0f} {r['batch']:5d} {r['every']:4d} {r['published']:10d} "
               f"{r['processed']:10d} {r['lost']:8d} {r['gap_samples']:7d} {r['estimates']:9d} "
               f"{r['lat_p50']:9.2f} {r['lat_p99']:9.2f} {r['lat_max']:9.1f} {r['cpu_pct']:6.0f} "
               f"{r['service_rate']:8.0f} {r['router_cpu_pct']:7.0f} {r['pub_cpu_pct']:5.0f}")
@@ -243,6 +315,8 @@ def main(argv=None) -> int:
         print("recorded: " + ", ".join(f"{r['phase']} {r['rec_mb']:.1f} MB" for r in rows))
     print(f"cpu % / router% / pub% = CPU of the service, the router and this publishing process, in % of one "
           f"core (the host has {os.cpu_count()})")
+    if ns.baseline:
+        print("echo = the same phase against a bare echo process (no identifier; svc/s not reported)")
     ok10 = [r for r in rows if r["phase"] == "10k"]
     if ok10:
         r = ok10[0]

@@ -360,6 +360,47 @@ def test_a_full_receive_queue_drops_oldest_and_counts_the_samples_as_gaps(router
         svc.kill()
 
 
+@pytest.mark.integration
+def test_sigterm_with_a_backlog_counts_what_is_left_and_finalises(router, tmp_path):
+    # batches published without pause: the service falls behind; SIGTERM must still end it promptly
+    recdir = tmp_path / "rec"
+    svc = Service(tmp_path, "--connect", router, "--plant", "p8", "--every", "100", "--record", str(recdir))
+    cl = Client(router)
+    stop = threading.Event()
+    sent = [0]
+
+    def flood():
+        k, vals = 0, [0.1 * (i % 7) - 0.3 for i in range(200)]
+        while not stop.is_set() and k < 20_000_000:
+            pu.put(batch_payload(k, k, 1000, vals))
+            py.put(batch_payload(k, k, 1000, [v * v for v in vals]))
+            k += 200
+        sent[0] = k
+
+    try:
+        pu, py = cl.pubs("p8")
+        th = threading.Thread(target=flood, daemon=True)
+        th.start()
+        cl.wait_status("p8", lambda s: s["pairs"] > 5000, "pairs during the flood")
+        time.sleep(1.0)
+        rc, secs = svc.terminate()
+        stop.set()
+        th.join(timeout=10)
+        assert rc == 0, svc.log()
+        assert secs < 5.0, f"shutdown took {secs:.2f} s"  # hang check; the 2 s target is tested above
+        line = [ln for ln in svc.log().splitlines() if "stopped in" in ln][-1]
+        assert "left unprocessed at the shutdown deadline" in line, line
+    finally:
+        stop.set()
+        cl.close()
+        svc.kill()
+    files = sorted(recdir.glob("*.mcap"))
+    assert len(files) == 1
+    rec, pd, _ = offline_replay(files[0], "p8")
+    assert not rec.truncated and 5000 < pd.n < sent[0]
+    assert pd.estimates and pd.estimates[-1]["n"] == pd.n  # the last estimate includes every fed sample
+
+
 def _start_router(ep):
     p = subprocess.Popen([sys.executable, "-c", ROUTER_PROGRAM, ep], stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "up"
