@@ -308,12 +308,13 @@ def main(argv=None) -> int:
     print()
     print("lost = published - processed after the drain; gapped = samples the service counted as missing "
           "(gap_samples: dropped by its full receive channels, or never received)")
-    print("latency = y publication -> reception of the estimate including that sample, measured for the sample "
-          "that triggers each estimate (K=1: every sample; K>1: every K-th; batch: last sample of each batch)")
+    print("latency = y publication -> arrival at the probe process of the estimate including that sample, "
+          "measured for the sample that triggers each estimate (K=1: every sample; K>1: every K-th; "
+          "batch: last sample of each batch)")
     print("svc/s = samples/s the service fed to the identifier (status rate_hz, last 5 s of the phase)")
     if ns.record:
         print("recorded: " + ", ".join(f"{r['phase']} {r['rec_mb']:.1f} MB" for r in rows))
-    print(f"cpu % / router% / pub% = CPU of the service, the router and this publishing process, in % of one "
+    print(f"cpu % / router% / pub% = CPU of the service (or echo), the router and this publishing process, in % of one "
           f"core (the host has {os.cpu_count()})")
     if ns.baseline:
         print("echo = the same phase against a bare echo process (no identifier; svc/s not reported)")

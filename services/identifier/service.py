@@ -8,9 +8,9 @@ contract of :mod:`online_wiener.transport`).  Threads:
   (:class:`~online_wiener.transport.Inbox`; no Python callback runs for a
   sample); a full channel drops its oldest message, which the alignment then
   counts as missing samples (``gaps``, ``gap_samples``);
-* the **worker** takes the messages from the channels, parses and validates the messages (a malformed one is counted
-  in ``rejected``), aligns u and y by ``seq`` (:class:`~online_wiener.transport.Aligner`),
-  feeds the identifier with the pair ``(u_i, y_i)`` of sample ``i`` -- by (1)
+* the **worker** takes the messages from the channels, parses and validates
+  them (a malformed one is counted in ``rejected``), aligns u and y by
+  ``seq`` (:class:`~online_wiener.transport.Aligner`), feeds the identifier with the pair ``(u_i, y_i)`` of sample ``i`` -- by (1)
   the update at ``i`` uses ``y_i`` and ``u`` up to ``i-1``; ``u_i`` enters the
   lag buffers -- publishes ``<prefix>/<plant>/estimate`` every ``every``
   samples, records to MCAP and rotates the files;
@@ -28,9 +28,9 @@ holds, in its metadata (``resume``), the identifier state it starts from.
 
 Shutdown (SIGINT/SIGTERM, :meth:`IdentifierService.stop`): the worker takes
 what the channels hold and undeclares the subscribers (no new samples), the
-messages are processed (bounded in time), the pending samples are fed and a last estimate published, the recording is
-finalised, the queryables, tokens and publishers are undeclared and the
-session closed.
+messages are processed (bounded in time; what is left is counted), the pending
+samples are fed and a last estimate published, the recording is finalised,
+the queryables, tokens and publishers are undeclared and the session closed.
 """
 
 from __future__ import annotations
