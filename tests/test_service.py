@@ -74,6 +74,13 @@ class Service:
         rc = self.proc.wait(timeout=timeout)
         return rc, time.monotonic() - t0
 
+    def stop_ok(self):
+        """The service is still running; SIGTERM makes it exit with 0. The seconds it took."""
+        assert self.proc.poll() is None, self.log()
+        rc, secs = self.terminate()
+        assert rc == 0, self.log()
+        return secs
+
     def kill(self):
         if self.proc.poll() is None:
             self.proc.kill()
@@ -319,18 +326,15 @@ def test_malformed_payloads_are_counted_and_the_service_keeps_running(router, da
         st = cl.wait_status("p3", lambda s: s["rejected"] == len(bad), "rejected count")
         assert st["rejected_reasons"]["oversized"] == 1 and st["rejected_reasons"]["non-finite"] == 3
         assert st["pairs"] == 0
-        assert svc.proc.poll() is None
+        assert svc.proc.poll() is None, svc.log()
         send(pu, py, data, range(100))
         wait_until(lambda: any(json.loads(m)["n"] == 100 for m in cl.got("p3")), what="estimates after garbage")
         st = cl.status("p3")
         assert st["rejected"] == len(bad) and st["pairs"] == 100 and st["errors"] == 0
-        rc, _ = svc.terminate()
-        assert rc == 0, svc.log()
+        svc.stop_ok()
     finally:
         cl.close()
         svc.kill()
-
-
 
 
 @pytest.mark.integration
@@ -352,9 +356,7 @@ def test_a_full_receive_queue_drops_oldest_and_counts_the_samples_as_gaps(router
         assert st["gap_samples"] > 0 and st["gaps"] > 0, st
         assert st["pairs"] >= 2 and st["rejected"] == 0 and st["errors"] == 0
         assert st["queue"] == {"capacity": 1}
-        assert svc.proc.poll() is None
-        rc, _ = svc.terminate()
-        assert rc == 0, svc.log()
+        svc.stop_ok()
     finally:
         cl.close()
         svc.kill()
@@ -383,10 +385,9 @@ def test_sigterm_with_a_backlog_counts_what_is_left_and_finalises(router, tmp_pa
         th.start()
         cl.wait_status("p8", lambda s: s["pairs"] > 5000, "pairs during the flood")
         time.sleep(1.0)
-        rc, secs = svc.terminate()
+        secs = svc.stop_ok()
         stop.set()
         th.join(timeout=10)
-        assert rc == 0, svc.log()
         assert secs < 5.0, f"shutdown took {secs:.2f} s"  # hang check; the 2 s target is tested above
         line = [ln for ln in svc.log().splitlines() if "stopped in" in ln][-1]
         assert "left unprocessed at the shutdown deadline" in line, line
