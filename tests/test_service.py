@@ -214,8 +214,9 @@ def test_config_file_json5_sections_and_overrides(tmp_path):
         with pytest.raises(ConfigError, match=needle) as ei:
             config_from_file(str(bad))
         assert "\n" not in str(ei.value)
-    with pytest.raises(ConfigError):
-        config_from_file(None, plants=["a/b"])
+    for plants in (["a/b"], ["**"], ["line-**"], [""]):
+        with pytest.raises(ConfigError, match="invalid plant"):
+            config_from_file(None, plants=plants)
 
 
 def test_serve_bad_arguments_exit_2_without_traceback(tmp_path):

@@ -146,8 +146,8 @@ class ServiceConfig:
         if not self.plants:
             raise ConfigError("no plant given (use a name or '*')")
         for p in self.plants:
-            if not isinstance(p, str) or not p or any(c in p for c in _FORBIDDEN):
-                raise ConfigError(f"invalid plant {p!r}: one key chunk (no / ? #), a name or a pattern like '*'")
+            if not isinstance(p, str) or not p or any(c in p for c in _FORBIDDEN) or "**" in p:
+                raise ConfigError(f"invalid plant {p!r}: one key chunk (no / ? # **), a name or a pattern like '*'")
         try:
             o = tuple(int(v) for v in self.orders)
         except (TypeError, ValueError):
