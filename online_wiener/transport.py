@@ -524,6 +524,25 @@ class Inbox:
         Messages each channel holds.
     max_payload : int
         Larger payloads are not copied: :meth:`take` gives ``None`` for them.
+
+    Examples
+    --------
+    >>> ep = loopback_endpoint(free_port())
+    >>> a, b = open_router(ep), open_session(zenoh_config(connect=[ep]))
+    >>> inbox = Inbox(a, "wiener", ["p1"], capacity=1024)
+    >>> pub = b.declare_publisher("wiener/p1/y")
+    >>> wait_matching([pub], 10.0)
+    True
+    >>> pub.put(b'{"seq": 0, "t": 0, "value": 0.5}')
+    >>> got = []
+    >>> for _ in range(500):  # the worker polls
+    ...     got += inbox.take()
+    ...     if got:
+    ...         break
+    ...     time.sleep(0.01)
+    >>> got
+    [('p1', 'y', b'{"seq": 0, "t": 0, "value": 0.5}')]
+    >>> inbox.undeclare(); close_session(b, [pub]); close_session(a)
     """
 
     KINDS = ("u", "y")
