@@ -119,7 +119,7 @@ while not stop:
     if items:
         idle = now
     else:
-        time.sleep(min(0.005, max(0.0002, 0.25 * (now - idle))))
+        inbox.wait(now - idle)
 inbox.undeclare()
 close_session(s, [qs, pub])
 """

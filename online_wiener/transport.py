@@ -546,6 +546,8 @@ class Inbox:
     """
 
     KINDS = ("u", "y")
+    #: seconds between two takes without messages: the shortest while samples flow, the longest when idle
+    POLL_MIN, POLL_MAX = 0.0002, 0.005
 
     def __init__(self, session: Any, prefix: str, patterns: Sequence[str], capacity: int,
                  max_payload: int = MAX_PAYLOAD_BYTES) -> None:
@@ -594,6 +596,16 @@ class Inbox:
                     pl = smp.payload
                     out.append((plant, kind, pl.to_bytes() if len(pl) <= mx else None))
         return out
+
+    def wait(self, idle: float) -> None:
+        """Sleep before the next :meth:`take` when the last one found nothing.
+
+        A ring channel has no blocking wait over several channels, so the
+        worker polls: ``idle`` is the time since messages last came; the sleep
+        is a quarter of it, from :attr:`POLL_MIN` while samples flow up to
+        :attr:`POLL_MAX` when idle (about 1 % of a core).
+        """
+        time.sleep(min(self.POLL_MAX, max(self.POLL_MIN, 0.25 * idle)))
 
     def discard(self, limit: int = 100_000) -> int:
         """Empty the channels without reading the payloads; the number of messages (at most ``limit``)."""

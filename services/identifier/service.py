@@ -68,7 +68,6 @@ __all__ = ["ServiceConfig", "IdentifierService", "load_config_file", "serve", "D
 
 DEFAULT_ORDERS = (2, 2, 5)
 _WILDCARDS = "*$"
-_POLL_MIN, _POLL_MAX = 0.0002, 0.005  # seconds between polls of the receive channels
 _DRAIN_MESSAGES = 16384  # messages taken from the channels at shutdown
 _FORBIDDEN = "/?#"
 
@@ -494,9 +493,7 @@ class IdentifierService:
             if items:
                 idle_since = now
             else:
-                # A ring channel has no blocking wait over several channels: poll, in short
-                # sleeps while samples flow, longer ones (at most _POLL_MAX) when idle.
-                time.sleep(min(_POLL_MAX, max(_POLL_MIN, 0.25 * (now - idle_since))))
+                inbox.wait(now - idle_since)
         self._finish()
 
     def _step(self, items: list[Any], now: float) -> None:
