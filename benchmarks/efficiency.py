@@ -11,8 +11,7 @@ index (53).
 Per data set: LS (24), 2SIV (39)-(48), the batch ML estimate
 (:func:`online_wiener.likelihood.ml`, default options: 2SIV start with the LS
 fallback), the online identifier with ``refine="ml"`` (final estimate after the
-last sample; only if :class:`online_wiener.recursive.OnlineIdentifier` accepts
-that option), and the Cramér-Rao bound of the index for the same data
+last sample; skipped with ``--no-online``), and the Cramér-Rao bound of the index for the same data
 (:func:`online_wiener.bounds.crb`, ``sigma`` unknown).
 
 A run *fails* when the estimator raises, gives a non-finite index, or (ML) does
@@ -30,10 +29,7 @@ from __future__ import annotations
 
 import os
 
-# One BLAS thread per process: the systems solved are small, and threaded BLAS on a
-# shared machine slows everything down.  Must be set before numpy is imported.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import _blas  # noqa: F401  (one BLAS thread per process; before numpy)
 
 import argparse  # noqa: E402
 import math  # noqa: E402
@@ -49,24 +45,14 @@ from online_wiener import likelihood as LK  # noqa: E402
 from online_wiener.bounds import crb  # noqa: E402
 from online_wiener.cli import dumps  # noqa: E402
 from online_wiener.model import mse_index  # noqa: E402
+from online_wiener.recursive import OnlineIdentifier  # noqa: E402
 from online_wiener.systems import generate, paper_system  # noqa: E402
 
 NA, NB, R = 2, 2, 5
 METHODS = ["LS", "2SIV", "ML", "online ML"]
 #: Target ratios of the mean index to the mean CRB.
 TARGETS = {"ML": 1.5, "online ML": 2.0}
-NA_ONLINE = "n/a (online refine not available)"
-
-
-def online_available() -> bool:
-    """Whether ``OnlineIdentifier`` takes ``refine="ml"``."""
-    try:
-        from online_wiener.recursive import OnlineIdentifier
-
-        OnlineIdentifier(NA, NB, R, refine="ml")
-    except (TypeError, ImportError):
-        return False
-    return True
+NA_ONLINE = "n/a (--no-online)"
 
 
 def _increasing_on(model: Any, y: np.ndarray) -> bool:
@@ -107,8 +93,6 @@ def run_one(job: tuple[float, int, int, bool]) -> dict[str, Any]:
         if not (x["converged"] and out["ML"]["monotone"]):
             out["ML"]["failed"] = f"converged={x['converged']} monotone={out['ML']['monotone']} ({x['stop']})"
     if with_online:
-        from online_wiener.recursive import OnlineIdentifier
-
         def online() -> Any:
             return OnlineIdentifier(NA, NB, R, refine="ml").update_many(d.u, d.y)
 
@@ -207,10 +191,10 @@ def main(argv: list[str] | None = None) -> int:
     ns = ap.parse_args(argv)
     if ns.seeds < 1 or ns.samples < 100 or ns.jobs < 1:
         ap.error("--seeds and --jobs must be >= 1, --samples >= 100")
-    with_online = (not ns.no_online) and online_available()
+    with_online = not ns.no_online
     jobs = [(s, ns.seed + k, ns.samples, with_online) for s in ns.sigmas for k in range(ns.seeds)]
     print(f"efficiency: paper system, N = {ns.samples}, {ns.seeds} data sets x sigma {ns.sigmas}, "
-          f"{ns.jobs} workers, online refine {'on' if with_online else 'not available/off'}")
+          f"{ns.jobs} workers, online refine {'on' if with_online else 'off'}")
     sys.stdout.flush()
     t0 = time.perf_counter()
     with mp.get_context("spawn").Pool(ns.jobs) as pool:

@@ -44,9 +44,7 @@ from __future__ import annotations
 
 import os
 
-# One BLAS thread per process (small systems, shared machine); before numpy is imported.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import _blas  # noqa: F401  (one BLAS thread per process; before numpy)
 
 import argparse  # noqa: E402
 import math  # noqa: E402
@@ -117,12 +115,6 @@ def accuracy_run(task: tuple[float, int, int]) -> dict[str, Any]:
     return out
 
 
-def jump_data(n: int, sigma: float, seed: int, a_new: tuple[float, float], at: int) -> tuple[np.ndarray, np.ndarray]:
-    """Paper system with ``(a_1, a_2)`` switched to ``a_new`` from sample ``at`` on."""
-    d = generate_with_change(paper_system(), n, sigma, seed, at=at, a_after=a_new)
-    return d.u, d.y
-
-
 def _reconverge(dev: np.ndarray, band: float) -> int | None:
     """Samples from the jump to the first checkpoint from which ``dev <= band`` holds to the end."""
     outside = np.flatnonzero(dev > band)
@@ -137,7 +129,8 @@ def jump_run(task: tuple[int, int, float, tuple[float, float], float, tuple[floa
     """One jump data set with one forgetting factor: a-estimates at every checkpoint after the jump."""
     seed, n, sigma, a_new, lam, bands = task
     at = n // 2
-    u, y = jump_data(n, sigma, seed, a_new, at)
+    d = generate_with_change(paper_system(), n, sigma, seed, at=at, a_after=a_new)  # (a_1, a_2) -> a_new at `at`
+    u, y = d.u, d.y
     ident = OnlineIdentifier(NA, NB, NR, forgetting=lam)
     ident.update_many(u[:at], y[:at])
     dev = []

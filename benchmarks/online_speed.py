@@ -33,8 +33,7 @@ from __future__ import annotations
 
 import os
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import _blas  # noqa: F401  (one BLAS thread per process; before numpy)
 
 import argparse  # noqa: E402
 import platform  # noqa: E402

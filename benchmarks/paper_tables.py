@@ -32,10 +32,7 @@ from __future__ import annotations
 
 import os
 
-# One BLAS thread per process: the systems solved are small, and threaded BLAS on a
-# shared machine slows everything down.  Must be set before numpy is imported.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import _blas  # noqa: F401  (one BLAS thread per process; before numpy)
 
 import argparse  # noqa: E402
 import multiprocessing as mp  # noqa: E402

@@ -134,10 +134,11 @@ def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, order
 
 
 def _online_options(ns: argparse.Namespace) -> dict[str, Any]:
+    """``--forgetting`` and ``--refine`` (of identify, replay and serve) as identifier options."""
     opts: dict[str, Any] = {}
-    if getattr(ns, "forgetting", None) is not None:
+    if ns.forgetting is not None:
         opts["forgetting"] = ns.forgetting
-    if getattr(ns, "refine", None):
+    if ns.refine is not None:
         opts["refine"] = ns.refine
     return opts
 
@@ -190,11 +191,7 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
     from .replay import default_progress_stream, replay
 
     orders = _orders(ns) if ns.orders is not None else None
-    options = _option_pairs(ns.option)
-    if ns.forgetting is not None:
-        options["forgetting"] = ns.forgetting
-    if ns.refine is not None:
-        options["refine"] = ns.refine
+    options = {**_option_pairs(ns.option), **_online_options(ns)}
     if ns.every is not None and ns.every < 1:
         raise DataError("--every must be >= 1")
     if ns.output is not None and os.path.abspath(ns.output) == os.path.abspath(ns.recording):
@@ -283,11 +280,7 @@ def _add_recording_commands(sub: Any) -> None:
 def _cmd_serve(ns: argparse.Namespace) -> int:
     from services.identifier import config_from_file, serve
 
-    opts = _option_pairs(ns.option)
-    if ns.forgetting is not None:
-        opts["forgetting"] = ns.forgetting
-    if ns.refine is not None:
-        opts["refine"] = ns.refine
+    opts = {**_option_pairs(ns.option), **_online_options(ns)}
     cfg = config_from_file(
         ns.config, prefix=ns.prefix, plants=ns.plant, orders=_orders(ns) if ns.orders is not None else None,
         every=ns.every, record=ns.record, rotate_mb=ns.rotate_mb, rotate_s=ns.rotate_s, queue=ns.queue,

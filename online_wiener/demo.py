@@ -139,7 +139,8 @@ def run_demo(*, duration: float = 20.0, output: str = "demo-output", rate: float
         raise ConfigError(f"--output {output}: {exc.strerror or exc}") from None
     truth = SYSTEMS[system]()
     orders = truth.orders
-    OnlineIdentifier(*orders, refine="ml")  # fail early on an unusable configuration
+    options = {"refine": "ml"}
+    OnlineIdentifier(*orders, **options)  # fail early on an unusable configuration
 
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
@@ -156,7 +157,7 @@ def run_demo(*, duration: float = 20.0, output: str = "demo-output", rate: float
         router = open_router(ep)
         cfg = config_from_file(
             None, connect=[ep], plants=[plant], orders=orders, every=every, record=output,
-            options={"refine": "ml"},
+            options=options,
             metadata={"system": system, "sigma": sigma, "seed": seed, "rate_hz": rate,
                       "truth": [{"seq": 0, "model": truth.to_dict()}]})
         svc = IdentifierService(cfg, log=lambda s: None)

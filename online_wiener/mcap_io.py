@@ -1085,8 +1085,10 @@ def read_recording(
                     if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
                         raise ValueError("chunk CRC mismatch")
                     on_records(data, 0, len(data))
-                else:
+                elif op == _OP_MESSAGE:  # a message outside chunks
                     on_records(head + body, 0, 9 + ln)
+                else:
+                    dispatch(op, body)
                 if not in_summary:
                     crc = zlib.crc32(body, zlib.crc32(head, crc))
                 pos += 9 + ln
@@ -1296,7 +1298,6 @@ def write_simulation(
         **dict(extra_metadata or {}),
     )
     n_est = 0
-    last = len(u) - 1
     with Recorder(path, metadata=md, prefix=prefix) as rec:
         for a in range(0, len(u), every):  # a block of samples, then its estimate
             b = min(a + every, len(u))
@@ -1304,8 +1305,6 @@ def write_simulation(
             ts = [i * SIMULATION_DT_NS for i in seq]
             rec.write_pairs(plant, seq, ts, u[a:b], ts, y[a:b], log_times=ts)
             if ident is not None:
-                est = ident.update_many(u[a:b], y[a:b])
-                if b % every == 0 or b - 1 == last:
-                    rec.write_estimate(plant, est, b - 1, ts[-1], log_time=ts[-1])
-                    n_est += 1
+                rec.write_estimate(plant, ident.update_many(u[a:b], y[a:b]), b - 1, ts[-1], log_time=ts[-1])
+                n_est += 1
     return n_est

@@ -308,7 +308,7 @@ def replay(
             plant=pdata.plant, every=every, **carry), prefix=rec.prefix or DEFAULT_PREFIX)
 
     u, y = pdata.u, pdata.y
-    u_list, y_list = (u.tolist(), y.tolist()) if output and output_samples else ([], [])
+    u_list, y_list = (u.tolist(), y.tolist()) if writer is not None and output_samples else ([], [])
     name = pdata.plant
     bar = _Progress(n, progress)
     messages: list[dict[str, Any]] = []
