@@ -258,15 +258,21 @@ def _gamma_direct(theta: np.ndarray, sd: np.ndarray, na: int, nb: int, r: int) -
     return gamma, se
 
 
-def _ml_parts(phi: np.ndarray, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``w(phi)``, ``d w / d phi`` and ``gamma`` for ``sum e_i^2 = w^T S w`` (refinement)."""
+def _ml_w(phi: np.ndarray, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """``w(phi)`` and ``gamma`` for ``sum e_i^2 = w^T S w`` (refinement)."""
     c = np.concatenate(([1.0], phi[:na]))
     gam = np.concatenate(([phi[na + nb], 1.0], phi[na + nb + 1 :]))
-    D = (na + 1) * (r + 1) + nb
-    wv = np.empty(D)
+    wv = np.empty((na + 1) * (r + 1) + nb)
     wv[: (na + 1) * (r + 1)] = np.outer(c, gam).ravel()
     wv[(na + 1) * (r + 1) :] = -phi[na : na + nb]
-    J = np.zeros((D, na + nb + r))
+    return wv, gam
+
+
+def _ml_parts(phi: np.ndarray, na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``w(phi)``, ``d w / d phi`` and ``gamma`` (see :func:`_ml_w`)."""
+    wv, gam = _ml_w(phi, na, nb, r)
+    c = np.concatenate(([1.0], phi[:na]))
+    J = np.zeros((wv.size, na + nb + r))
     for mm in range(1, na + 1):
         J[mm * (r + 1) : (mm + 1) * (r + 1), mm - 1] = gam
     for mm in range(nb):
@@ -353,8 +359,9 @@ class Estimate:
 
     Notes
     -----
-    The snapshot holds copies of the sums; the Stage I and Stage II solves and the
-    standard errors are computed the first time they are read.
+    The snapshot holds references to the identifier's sums and views of its block
+    rows (neither is modified in place afterwards); the Stage I and Stage II
+    solves and the standard errors are computed the first time they are read.
     """
 
     n: int
@@ -610,6 +617,7 @@ class OnlineIdentifier:
         self._S = np.zeros((D, D))
         self._Nw = 0.0
         self._hn = np.zeros(self._ML_BINS)
+        self._ml_pts: tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None
         self._hs = np.zeros(self._ML_BINS)
         self._hdelta = 0.0
         self._horigin = 0.0
@@ -701,9 +709,12 @@ class OnlineIdentifier:
     @property
     def stage(self) -> Stage:
         """Current stage."""
+        return self._stage(self._ml_on)
+
+    def _stage(self, refined: bool) -> Stage:
         if self._nreg < self.p:
             return "warming"
-        if self._ml_on:
+        if refined:
             return "ml"
         return "iv" if self._reports_iv() else "ls"
 
@@ -1150,7 +1161,7 @@ class OnlineIdentifier:
         if not self._ml_on or self._ml_blocks % 20 == 0:
             # (re)start from the best of: current estimate, Stage II, LS with g(y) = y
             cands = [self._phi] if self._ml_on else []
-            est = self._estimate_without_refinement()
+            est = self._snapshot(refined=False)
             if est.stage == "iv":
                 mod = est.model
                 cands.append(np.concatenate((mod.a, mod.b, [mod.gamma[0]], mod.gamma[2:])))
@@ -1167,8 +1178,10 @@ class OnlineIdentifier:
                 iters = 20
             self._phi = start
             self._ml_on = True
+        ll: float | None = None
         for _ in range(iters):
-            if not self._ml_newton():
+            ll = self._ml_newton(ll)
+            if ll is None:
                 break
 
     def _hist_add(self, Y: np.ndarray, decay: float, w: np.ndarray | None) -> None:
@@ -1200,14 +1213,11 @@ class OnlineIdentifier:
         self._hn = decay * self._hn + np.bincount(idx, weights=wt, minlength=B)
         self._hs = decay * self._hs + np.bincount(idx, weights=wt * Y, minlength=B)
 
-    def _ml_parts(self, phi: np.ndarray):
-        return _ml_parts(phi, self.na, self.nb, self.r)
-
     def _ml_loglik(self, phi: np.ndarray) -> float | None:
         """Profile log-likelihood (up to a constant) on the statistics; ``None`` if invalid."""
         if not self._ml_valid(phi):
             return None
-        wv, _, gam = self._ml_parts(phi)
+        wv, gam = _ml_w(phi, self.na, self.nb, self.r)
         Q = float(wv @ self._S @ wv)
         ybar, n = self._ml_points()
         dg = np.polynomial.polynomial.polyval(ybar, np.polynomial.polynomial.polyder(gam))
@@ -1229,17 +1239,25 @@ class OnlineIdentifier:
         one around ``y = 1``), at a cost of ``_ML_GRID * _ML_BARRIER`` samples' worth
         of weight.
         """
-        mask = self._hn > 0
-        n = self._hn[mask]
-        ybar = self._hs[mask] / n
+        hn, hs = self._hn, self._hs
+        cached = self._ml_pts
+        if cached is not None and cached[0] is hn and cached[1] is hs:  # the arrays are replaced, not changed
+            return cached[2]
+        mask = hn > 0
+        n = hn[mask]
+        ybar = hs[mask] / n
         grid = np.linspace(ybar[0], ybar[-1], self._ML_GRID)
-        return np.concatenate((ybar, grid)), np.concatenate((n, np.full(grid.size, self._ML_BARRIER)))
+        pts = np.concatenate((ybar, grid)), np.concatenate((n, np.full(grid.size, self._ML_BARRIER)))
+        self._ml_pts = (hn, hs, pts)
+        return pts
 
-    def _ml_newton(self) -> bool:
-        """One damped scoring step; ``False`` when no improving step exists."""
+    def _ml_newton(self, base: float | None = None) -> float | None:
+        """One damped scoring step from ``_phi`` (log-likelihood ``base``, computed when ``None``);
+        the log-likelihood it reached, ``None`` when no improving step exists."""
         na, nb, r = self.na, self.nb, self.r
         phi = self._phi
-        base = self._ml_loglik(phi)
+        if base is None:
+            base = self._ml_loglik(phi)
         if base is None:
             # New data where g' <= 0: restore feasibility by pulling the
             # nonlinearity towards g(y) = y (always monotone) just far enough.
@@ -1257,9 +1275,9 @@ class OnlineIdentifier:
             phi[k:] *= lo
             base = self._ml_loglik(phi)
             if base is None:
-                return False
+                return None
             self._phi = phi
-        wv, J, gam = self._ml_parts(phi)
+        wv, J, gam = _ml_parts(phi, na, nb, r)
         Sw = self._S @ wv
         Q = float(wv @ Sw)
         N = self._Nw
@@ -1273,15 +1291,15 @@ class OnlineIdentifier:
         H = (N / Q) * (J.T @ self._S @ J) + (kappa * n[:, None]).T @ kappa
         step = _solve(H, grad)
         if step is None:
-            return False
+            return None
         for _ in range(30):
             cand = phi + step
             ll = self._ml_loglik(cand)
             if ll is not None and ll >= base:
                 self._phi = cand
-                return bool(ll > base)
+                return ll if ll > base else None
             step = 0.5 * step
-        return False
+        return None
 
     def _ml_valid(self, phi: np.ndarray) -> bool:
         """Finite with a stable ``A`` (``g' > 0`` on the data is checked by :meth:`_ml_loglik`)."""
@@ -1305,22 +1323,19 @@ class OnlineIdentifier:
         self._aux_a, self._aux_b = a.tolist(), b.tolist()
 
     # --------------------------------------------------------------- snapshot
-    def _estimate_without_refinement(self) -> Estimate:
-        on = self._ml_on
-        self._ml_on = False
-        try:
-            return self.estimate()
-        finally:
-            self._ml_on = on
-
     def estimate(self) -> Estimate:
         """The current estimate: an immutable snapshot including every sample so far.
 
-        Cheap to take: it holds references to the sums (which the identifier
-        replaces, never modifies in place) and copies of the unfinished block's
-        rows; solves happen when the snapshot is read.
+        Cheap to take: it holds references to the sums (replaced, never
+        modified in place) and views of the unfinished block's rows (rows
+        written once; a flush starts new buffers); solves happen when the
+        snapshot is read.
         """
-        stage = self.stage
+        return self._snapshot(self._ml_on)
+
+    def _snapshot(self, refined: bool) -> Estimate:
+        """:meth:`estimate`, with or without the refinement (the Stage I/II estimate it starts from)."""
+        stage = self._stage(refined)
         m = self._m
         lam = self._opts.forgetting
         # Views, not copies: rows below m never change, and a flush replaces the buffers.
@@ -1354,7 +1369,7 @@ class OnlineIdentifier:
             _orders=(self.na, self.nb, self.r),
             _stage1=stage1,
             _stage2=stage2,
-            _refined=((self._phi.copy(), self._S, self._hn, self._hs, self._Nw) if self._ml_on else None),
+            _refined=((self._phi.copy(), self._S, self._hn, self._hs, self._Nw) if refined else None),
         )
 
     # ------------------------------------------------------------ persistence

@@ -67,16 +67,21 @@ def generate(
     >>> d.u.shape, bool(abs(d.u).max() <= 1)
     ((1000,), True)
     """
+    u, eps = _draw(n_samples, sigma, seed)
+    v = model.linear_output(u, eps)
+    y = model.f(v)
+    return Dataset(u=u, y=np.asarray(y), v=v, eps=eps, sigma=float(sigma), model=model)
+
+
+def _draw(n_samples: int, sigma: float, seed: int | np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+    """The input (uniform on [-1, 1]) and then the noise (std ``sigma``) of :func:`generate`."""
     if n_samples < 1:
         raise ModelError("n_samples must be >= 1")
     if not (sigma >= 0 and np.isfinite(sigma)):
         raise ModelError("sigma must be a finite number >= 0")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     u = rng.uniform(-1.0, 1.0, n_samples)
-    eps = rng.standard_normal(n_samples) * sigma
-    v = model.linear_output(u, eps)
-    y = model.f(v)
-    return Dataset(u=u, y=np.asarray(y), v=v, eps=eps, sigma=float(sigma), model=model)
+    return u, rng.standard_normal(n_samples) * sigma
 
 
 def generate_with_change(
@@ -102,15 +107,9 @@ def generate_with_change(
     ([-1.5, 0.5339], (200,))
     """
     after = WienerModel(a=np.asarray(a_after, dtype=float), b=model.b, gamma=model.gamma)
-    if n_samples < 1:
-        raise ModelError("n_samples must be >= 1")
-    if not (sigma >= 0 and np.isfinite(sigma)):
-        raise ModelError("sigma must be a finite number >= 0")
     if after.a.size != model.a.size:
         raise ModelError(f"a_after must have {model.a.size} entries, got {after.a.size}")
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    u = rng.uniform(-1.0, 1.0, n_samples)
-    eps = rng.standard_normal(n_samples) * sigma
+    u, eps = _draw(n_samples, sigma, seed)
     ul, el, b = u.tolist(), eps.tolist(), model.b.tolist()
     a0, a1 = model.a.tolist(), after.a.tolist()
     v = [0.0] * n_samples
