@@ -10,16 +10,27 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import signal
 import sys
+import threading
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from . import __version__
 from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, identify, min_samples
+from .contract import jsonable
 from .data import read_csv, write_csv
-from .errors import DataError, OnlineWienerError
-from .mcap_io import jsonable
+from .demo import run_demo
+from .errors import ConfigError, DataError, OnlineWienerError
+from .mcap_io import closing_on_signals, read_recording, write_simulation
+from .recursive import OnlineIdentifier
+from .replay import default_progress_stream, replay
+from .report import make_report
+from .republish import republish
+from .service import PlantPublisher, config_from_file, serve
 from .systems import SYSTEMS, generate
 
 __all__ = ["main", "build_parser", "dumps"]
@@ -49,6 +60,16 @@ def _orders(ns: argparse.Namespace) -> tuple[int, int, int]:
     return na, nb, r
 
 
+def _same_file(a: str, b: str) -> bool:
+    """Whether paths ``a`` and ``b`` name the same file (links resolved)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
 # ----------------------------------------------------------------- simulate
 def _cmd_simulate(ns: argparse.Namespace) -> int:
     model = SYSTEMS[ns.system]()
@@ -58,8 +79,6 @@ def _cmd_simulate(ns: argparse.Namespace) -> int:
         raise DataError("--sigma must be a finite number >= 0")
     d = generate(model, ns.samples, ns.sigma, seed=ns.seed)
     if str(ns.output).endswith(".mcap"):
-        from .mcap_io import closing_on_signals, write_simulation
-
         with closing_on_signals():  # SIGTERM/SIGINT close the writer: a complete file with a summary
             write_simulation(ns.output, d, with_estimates=ns.with_estimates, seed=ns.seed, system=ns.system)
     else:
@@ -105,8 +124,6 @@ def _cmd_identify(ns: argparse.Namespace) -> int:
 
 
 def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, orders: tuple[int, int, int]) -> int:
-    from .recursive import OnlineIdentifier
-
     ident = OnlineIdentifier(*orders, **_online_options(ns))
     trace = open(ns.trace, "w", encoding="utf-8") if ns.trace else None
     try:
@@ -172,30 +189,22 @@ def _option_pairs(pairs: Sequence[str] | None) -> dict[str, Any]:
 
 
 def _cmd_replay(ns: argparse.Namespace) -> int:
-    import os
-
-    from .errors import ConfigError
-
     if ns.rate is not None or ns.connect is not None:
         if ns.rate is None or ns.connect is None:
             raise ConfigError("--rate and --connect go together (re-publish the recording live)")
         if not (ns.rate > 0 and np.isfinite(ns.rate)):
             raise ConfigError("--rate must be a finite number > 0")
-        try:
-            from .transport import republish  # type: ignore[attr-defined]
-        except ImportError:
-            raise ConfigError("live re-publishing (--rate/--connect) is not available in this build") from None
         return int(republish(ns.recording, rate=ns.rate, connect=ns.connect, plant=ns.plant, prefix=ns.prefix) or 0)
-
-    from .mcap_io import closing_on_signals, read_recording
-    from .replay import default_progress_stream, replay
-
+    for name in ("start", "end"):
+        v = getattr(ns, name)
+        if v is not None and not math.isfinite(v):
+            raise DataError(f"--{name} must be a finite number of seconds, got {v}")
     orders = _orders(ns) if ns.orders is not None else None
     options = {**_option_pairs(ns.option), **_online_options(ns)}
     if ns.every is not None and ns.every < 1:
         raise DataError("--every must be >= 1")
-    if ns.output is not None and os.path.abspath(ns.output) == os.path.abspath(ns.recording):
-        raise DataError("--output must differ from the recording")
+    if ns.output is not None and _same_file(ns.output, ns.recording):
+        raise DataError("--output must differ from the recording (it names the same file)")
     rec = read_recording(ns.recording, plant=ns.plant, start=ns.start, end=ns.end)
     if rec.truncated:
         print(f"online-wiener: warning: {ns.recording} is incomplete, read up to {rec.stopped_at}", file=sys.stderr)
@@ -229,8 +238,6 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
 
 
 def _cmd_report(ns: argparse.Namespace) -> int:
-    from .report import make_report
-
     orders = _orders(ns) if ns.orders is not None else None
     for path in make_report(ns.recording, ns.output, plant=ns.plant, orders=orders):
         print(path)
@@ -278,27 +285,20 @@ def _add_recording_commands(sub: Any) -> None:
 
 # ------------------------------------------------------ serve, plant, demo
 def _cmd_serve(ns: argparse.Namespace) -> int:
-    from services.identifier import config_from_file, serve
-
     opts = {**_option_pairs(ns.option), **_online_options(ns)}
     cfg = config_from_file(
         ns.config, prefix=ns.prefix, plants=ns.plant, orders=_orders(ns) if ns.orders is not None else None,
         every=ns.every, record=ns.record, rotate_mb=ns.rotate_mb, rotate_s=ns.rotate_s, queue=ns.queue,
         window=ns.window, max_wait=ns.max_wait, mode=ns.mode, connect=ns.connect, listen=ns.listen,
-        options=opts or None)
+        queue_mb=ns.queue_mb, plant_idle=ns.plant_idle, max_plants=ns.max_plants, options=opts or None)
     return serve(cfg)
 
 
 def _cmd_plant(ns: argparse.Namespace) -> int:
-    from services.plant import PlantPublisher
-
     pl = PlantPublisher(system=ns.system, rate=ns.rate, batch=ns.batch, samples=ns.samples, duration=ns.duration,
                         sigma=ns.sigma, seed=ns.seed, name=ns.name, prefix=ns.prefix, mode=ns.mode,
                         connect=ns.connect, listen=ns.listen, wait=ns.wait, start_seq=ns.start_seq)
     print(f"plant {ns.name!r}: simulating {pl.samples} samples of system {ns.system!r}...", file=sys.stderr)
-    import signal
-    import threading
-
     stop = threading.Event()
     old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -311,8 +311,6 @@ def _cmd_plant(ns: argparse.Namespace) -> int:
 
 
 def _cmd_demo(ns: argparse.Namespace) -> int:
-    from .demo import run_demo
-
     res = run_demo(duration=ns.duration, output=ns.output, rate=ns.rate, sigma=ns.sigma, seed=ns.seed,
                    every=ns.every)
     if res.final is not None:
@@ -354,7 +352,12 @@ def _add_service_commands(sub: Any) -> None:
     sv.add_argument("--rotate-mb", type=float, default=None, help="new recording file after this many MB (default 256)")
     sv.add_argument("--rotate-s", type=float, default=None, help="new recording file after this many seconds (default 3600)")
     sv.add_argument("--queue", type=int, default=None, help="capacity of each receive channel in messages (default 65536; when full the oldest message is dropped)")
+    sv.add_argument("--queue-mb", type=float, default=None,
+                    help="memory budget of all receive channels in MiB (default 1024; bounds --queue)")
     sv.add_argument("--window", type=int, default=None, help="reorder window in samples (default 16384)")
+    sv.add_argument("--max-plants", type=int, default=None, help="most plants identified at once (default 1024)")
+    sv.add_argument("--plant-idle", type=float, default=None, metavar="S",
+                    help="release a plant after S seconds without a message (default 3600)")
     sv.add_argument("--max-wait", type=float, default=None,
                     help="seconds a missing sample may hold back later ones before it is a gap (default 0.5)")
     sv.add_argument("--forgetting", type=float, default=None, help="identifier forgetting factor lambda")

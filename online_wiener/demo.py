@@ -4,9 +4,9 @@ With nothing else installed or running, :func:`run_demo`
 
 1. opens an embedded Zenoh router on a free loopback port (``tcp/127.0.0.1:PORT``,
    multicast scouting and gossip off);
-2. starts the identifier service (:class:`services.identifier.IdentifierService`,
+2. starts the identifier service (:class:`online_wiener.service.IdentifierService`,
    with the exact-likelihood refinement ``refine="ml"``)
-   and the simulated plant (:class:`services.plant.PlantPublisher`, the paper
+   and the simulated plant (:class:`online_wiener.service.PlantPublisher`, the paper
    system (49)-(51) with uniform input and noise (52)) as threads, each with its
    own Zenoh session connected to that router;
 3. subscribes to ``wiener/<plant>/estimate`` and shows the live convergence in
@@ -32,10 +32,14 @@ from typing import IO, Any
 
 import numpy as np
 
+from .contract import key
 from .errors import ConfigError
 from .model import WienerModel, mse_index
+from .recursive import OnlineIdentifier
+from .report import make_report
+from .service import IdentifierService, PlantPublisher, config_from_file
 from .systems import SYSTEMS
-from .transport import close_session, free_port, key, loopback_endpoint, open_router, open_session, zenoh_config
+from .transport import close_session, free_port, loopback_endpoint, open_router, open_session, zenoh_config
 
 __all__ = ["run_demo", "DemoResult"]
 
@@ -120,11 +124,6 @@ def run_demo(*, duration: float = 20.0, output: str = "demo-output", rate: float
     stop : threading.Event, optional
         Set to stop early (the demo also stops on SIGINT/SIGTERM in the main thread).
     """
-    from services.identifier import IdentifierService, config_from_file
-    from services.plant import PlantPublisher
-
-    from .recursive import OnlineIdentifier
-
     if not (duration > 0 and np.isfinite(duration)):
         raise ConfigError(f"--duration must be a positive number, got {duration!r}")
     if not (rate > 0 and np.isfinite(rate)):
@@ -218,8 +217,6 @@ def run_demo(*, duration: float = 20.0, output: str = "demo-output", rate: float
     recs = svc.recordings if svc is not None else []
     if recs and final is not None:
         try:
-            from .report import make_report
-
             report = make_report(recs[-1], output, plant=plant)
         except Exception as exc:  # the demo still leaves its recording
             notes.append(f"report not written: {exc}")

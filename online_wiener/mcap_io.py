@@ -26,55 +26,65 @@ The contract (shared with the Zenoh service):
 :class:`Recorder` writes through a small chunk writer of this module whose
 records, except the per-sample message record, are serialised by the ``mcap``
 package (``mcap.records``); the tests read its files with the official Python
-(CRC validation) and TypeScript readers.  :func:`read_recording` reads a file
-in file order, record by record, with the record parsers of the ``mcap``
-package, so a truncated file (a killed writer) yields everything up to the last
-complete chunk, and reports where it stopped.
-
-Alignment policy of :func:`read_recording` (every case is counted in
-:attr:`PlantData.counts`, nothing is dropped silently):
-
-``invalid``
-    a u/y message that is not a JSON object with an integer ``seq >= 0``, an
-    integer ``t`` and a numeric (or ``null``) ``value``: dropped.
-``nonfinite``
-    ``value`` is ``null``, NaN or infinite: the sample is dropped.
-``duplicates``
-    a ``seq`` already seen on the same channel: the later message is dropped
-    (the first one wins).
-``out_of_order``
-    a ``seq`` lower than an earlier one on the same channel: kept, and put in
-    its place (samples are ordered by ``seq``, not by file position).
-``unpaired``
-    a ``seq`` present on only one of u and y (after the rules above): dropped.
-``gaps``
-    the number of places where the paired ``seq`` values are not consecutive;
-    :attr:`PlantData.segment_starts` gives the index of the first sample after
-    each gap, so that a replay can restart its lag buffers there.
-``invalid_estimates``
-    an estimate message that is not a JSON object with an integer ``seq``.
+(CRC validation) and TypeScript readers.  Reading is in
+:mod:`online_wiener.mcap_reader` (:func:`read_recording`, re-exported here):
+file order, record by record, budgets on every chunk, the sample validator of
+:mod:`online_wiener.contract` and the alignment policy of
+:mod:`online_wiener.alignment`, each case counted in :attr:`PlantData.counts`.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
-import re
 import signal
 import struct
 import threading
 import time
 import zlib
 from contextlib import contextmanager
-from dataclasses import dataclass, field
-from io import BytesIO
 from typing import IO, Any, Iterator, Mapping, Sequence
 
 import numpy as np
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
 from . import __version__
+from .contract import (
+    CANONICAL_SAMPLE,
+    CHANNEL_SCHEMAS,
+    DEFAULT_PREFIX,
+    ESTIMATE_SCHEMA,
+    ESTIMATE_SCHEMA_NAME,
+    MESSAGE_ENCODING,
+    SAMPLE_SCHEMA,
+    SAMPLE_SCHEMA_NAME,
+    SCHEMA_ENCODING,
+    check_prefix,
+    encode,
+    estimate_message,
+    jsonable,
+    sample_payload,
+    topic,
+)
 from .errors import DataError, RecordingError
+from .mcap_reader import MAGIC, METADATA_NAME, OP_MESSAGE, PlantData, Recording, read_recording
+from .recursive import OnlineIdentifier
 
 __all__ = [
     "SAMPLE_SCHEMA",
@@ -88,6 +98,7 @@ __all__ = [
     "jsonable",
     "sample_payload",
     "topic",
+    "CANONICAL_SAMPLE",
     "make_metadata",
     "Recorder",
     "PlantData",
@@ -96,180 +107,6 @@ __all__ = [
     "write_simulation",
     "closing_on_signals",
 ]
-
-DEFAULT_PREFIX = "wiener"
-METADATA_NAME = "online-wiener"
-SAMPLE_SCHEMA_NAME = "online_wiener.Sample"
-ESTIMATE_SCHEMA_NAME = "online_wiener.Estimate"
-SCHEMA_ENCODING = "jsonschema"
-MESSAGE_ENCODING = "json"
-KINDS = ("u", "y", "estimate")
-
-_NULLABLE = "null stands for a non-finite value (JSON has no NaN/Infinity)"
-_num_or_null = {"type": ["number", "null"], "description": _NULLABLE}
-
-SAMPLE_SCHEMA: dict[str, Any] = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": SAMPLE_SCHEMA_NAME,
-    "description": "One sample of the input u or the output y of a plant; u and y with the same seq form sample i of A(q) g(y_i) = B(q) u_i + eps_i.",
-    "type": "object",
-    "properties": {
-        "seq": {"type": "integer", "minimum": 0, "description": "sample index i (pairs u_i with y_i)"},
-        "t": {"type": "integer", "minimum": 0, "description": "sample time in nanoseconds"},
-        "value": {"type": ["number", "null"], "description": "sample value; " + _NULLABLE},
-    },
-    "required": ["seq", "t", "value"],
-}
-
-
-def _num_array(desc: str) -> dict[str, Any]:
-    return {"type": "array", "items": dict(_num_or_null), "description": desc}
-
-
-ESTIMATE_SCHEMA: dict[str, Any] = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": ESTIMATE_SCHEMA_NAME,
-    "description": "Online estimate of the polynomial Wiener model after the sample seq (it includes samples 0..seq). "
-    + _NULLABLE + ".",
-    "type": "object",
-    "properties": {
-        "seq": {"type": "integer", "minimum": 0, "description": "seq of the last sample included"},
-        "t": {"type": "integer", "minimum": 0, "description": "sample time of that sample, ns"},
-        "n": {"type": "integer", "minimum": 0, "description": "number of samples the estimate includes"},
-        "stage": {"type": "string", "enum": ["warming", "ls", "iv", "ml"], "description": "estimator stage"},
-        "a": _num_array("a_1..a_na of A(q^-1), eq. (9)"),
-        "b": _num_array("b_1..b_nb of B(q^-1), eq. (10)"),
-        "gamma": _num_array("gamma_0..gamma_r of g(y), eq. (12), gamma_1 = 1"),
-        "sigma2": dict(_num_or_null, description="estimated variance of eps; " + _NULLABLE),
-        "error": dict(_num_or_null, description="a-priori prediction error of the last sample; " + _NULLABLE),
-        "se_a": _num_array("standard errors of a"),
-        "se_b": _num_array("standard errors of b"),
-        "se_gamma": _num_array("standard errors of gamma"),
-        "rejected": {"type": "integer", "minimum": 0, "description": "samples rejected so far"},
-        "projections": {"type": "integer", "minimum": 0, "description": "stability projections so far"},
-        "resets": {"type": "integer", "minimum": 0, "description": "estimator resets so far"},
-    },
-    "required": ["seq", "t", "n", "stage", "a", "b", "gamma"],
-}
-
-_SCHEMAS = {"u": (SAMPLE_SCHEMA_NAME, SAMPLE_SCHEMA), "y": (SAMPLE_SCHEMA_NAME, SAMPLE_SCHEMA),
-            "estimate": (ESTIMATE_SCHEMA_NAME, ESTIMATE_SCHEMA)}
-# Fields a foreign JSON schema must declare to be accepted for a channel.
-_REQUIRED_PROPS = {"u": ("seq", "t", "value"), "y": ("seq", "t", "value"), "estimate": ("seq", "a", "b", "gamma")}
-
-
-# ------------------------------------------------------------------ encoding
-def jsonable(x: Any) -> Any:
-    """``x`` with plain JSON values: non-finite floats become ``None``, numpy
-    scalars and arrays plain numbers and lists, tuples lists, keys strings.
-
-    What :func:`encode` writes, and what ``json.dumps(..., allow_nan=False)``
-    accepts.
-
-    Examples
-    --------
-    >>> jsonable({"a": np.array([1.0, np.nan]), 2: (np.int64(3), float("inf"))})
-    {'a': [1.0, None], '2': [3, None]}
-    """
-    tx = type(x)
-    if tx is float:
-        return x if math.isfinite(x) else None
-    if tx is int or tx is str or tx is bool or x is None:
-        return x
-    if tx is list or tx is tuple:
-        return [jsonable(v) for v in x]
-    if tx is dict or isinstance(x, Mapping):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, np.ndarray):
-        return jsonable(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    return x
-
-
-def encode(msg: Mapping[str, Any]) -> bytes:
-    """Encode a message as compact JSON with sorted keys (deterministic bytes).
-
-    Non-finite numbers become ``null`` (never NaN/Infinity); numpy scalars and
-    arrays become plain numbers and lists.  Floats are written with Python's
-    shortest round-trip representation, so decoding gives back the same bits.
-
-    Examples
-    --------
-    >>> encode({"t": 5, "seq": 1, "value": float("nan")})
-    b'{"seq":1,"t":5,"value":null}'
-    >>> encode({"a": np.array([0.5, np.inf])})
-    b'{"a":[0.5,null]}'
-    """
-    try:
-        s = _ENCODER.encode(msg)
-    except (TypeError, ValueError):
-        s = _ENCODER.encode(jsonable(msg))
-    return s.encode("utf-8")
-
-
-_ENCODER = json.JSONEncoder(allow_nan=False, sort_keys=True, separators=(",", ":"))
-
-
-def sample_payload(seq: int, t: int, value: float) -> bytes:
-    """The encoded sample message: ``encode({"seq": seq, "t": t, "value": float(value)})``, faster.
-
-    Examples
-    --------
-    >>> sample_payload(3, 3000000, 0.25)
-    b'{"seq":3,"t":3000000,"value":0.25}'
-    >>> sample_payload(3, 0, float("inf")) == encode({"seq": 3, "t": 0, "value": float("inf")})
-    True
-    """
-    v = float(value)
-    vs = repr(v) if math.isfinite(v) else "null"
-    return f'{{"seq":{int(seq)},"t":{int(t)},"value":{vs}}}'.encode()
-
-
-def estimate_message(estimate: Any, seq: int, t: int) -> dict[str, Any]:
-    """The estimate message: ``{"seq": seq, "t": t}`` plus ``estimate.to_dict()``.
-
-    ``estimate`` is an ``Estimate`` (anything with ``to_dict()``) or a mapping of
-    the same fields; ``seq`` and ``t`` given here take precedence.  The values
-    are cleaned (non-finite -> ``None``, numpy -> plain Python).
-
-    Examples
-    --------
-    >>> m = estimate_message({"n": 10, "stage": "ls", "a": [0.1], "b": [0.2], "gamma": [0.0, 1.0],
-    ...                       "sigma2": float("nan")}, seq=9, t=9000000)
-    >>> m["seq"], m["n"], m["sigma2"]
-    (9, 10, None)
-    """
-    from .recursive import Estimate
-
-    if isinstance(estimate, Estimate):
-        msg = estimate.to_dict()  # plain JSON values already (None for non-finite)
-    else:
-        msg = jsonable(estimate.to_dict() if hasattr(estimate, "to_dict") else dict(estimate))
-    msg["seq"] = int(seq)
-    msg["t"] = int(t)
-    return msg
-
-
-def topic(prefix: str, plant: str, kind: str) -> str:
-    """The topic (= Zenoh key) of ``kind`` ('u', 'y' or 'estimate') of ``plant``.
-
-    Examples
-    --------
-    >>> topic("wiener", "paper", "estimate")
-    'wiener/paper/estimate'
-    """
-    if kind not in KINDS:
-        raise DataError(f"unknown channel kind {kind!r} (expected one of {', '.join(KINDS)})")
-    if not plant or "/" in plant or any(c in plant for c in "*$?#"):
-        raise DataError(f"invalid plant name {plant!r} (one non-empty key chunk without / * $ ? #)")
-    return f"{prefix}/{plant}/{kind}"
 
 
 def make_metadata(
@@ -329,6 +166,7 @@ class _SignalGuard(threading.local):
 
 
 _GUARD = _SignalGuard()
+_MSG_RECORD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 
 
 def _raise_for_signal(signum: int) -> None:
@@ -352,8 +190,6 @@ class _Writer:
     """
 
     def __init__(self, stream: IO[bytes], chunk_size: int) -> None:
-        import zstandard
-
         self._stream = stream
         self._chunk_size = int(chunk_size)
         self._zstd = zstandard.ZstdCompressor()
@@ -374,8 +210,6 @@ class _Writer:
 
     @staticmethod
     def _bytes(record: Any) -> bytes:
-        from mcap.data_stream import RecordBuilder
-
         b = RecordBuilder()
         record.write(b)
         return b.end()
@@ -386,30 +220,22 @@ class _Writer:
         self._pos += len(data)
 
     def start(self, library: str) -> None:
-        from mcap.records import Header
-
-        self._write(_MAGIC)
+        self._write(MAGIC)
         self._write(self._bytes(Header(profile="", library=library)))
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        from mcap.records import Metadata, MetadataIndex
-
         rec = self._bytes(Metadata(name=name, metadata=dict(data)))
         self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(rec), name=name))
         self._metadata_count += 1
         self._write(rec)
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
-        from mcap.records import Schema
-
         schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
         self._schemas.append(schema)
         self._buf += self._bytes(schema)
         return schema.id
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: Mapping[str, str]) -> int:
-        from mcap.records import Channel
-
         channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
                           schema_id=schema_id, metadata=dict(metadata))
         self._channels.append(channel)
@@ -423,7 +249,7 @@ class _Writer:
         if index is None:
             index = self._index[channel_id] = []
         index.append((log_time, len(buf)))
-        buf += _MSG_RECORD.pack(_OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
+        buf += _MSG_RECORD.pack(OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
         buf += data
         self._counts[channel_id] += 1
         if self._chunk_messages:
@@ -438,8 +264,6 @@ class _Writer:
             self._finish_chunk()
 
     def _finish_chunk(self) -> None:
-        from mcap.records import Chunk, ChunkIndex, MessageIndex
-
         if not self._chunk_messages:
             return  # schemas and channels wait for the first message, as in mcap.writer
         data = bytes(self._buf)
@@ -479,9 +303,6 @@ class _Writer:
 
     def finish(self) -> None:
         """Last chunk, data end, summary section, footer and closing magic (the stream stays open)."""
-        from mcap.opcode import Opcode
-        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
-
         self._finish_chunk()
         self._write(self._bytes(DataEnd(data_section_crc=self._crc)))
         summary_start = self._pos
@@ -509,7 +330,7 @@ class _Writer:
         self._stream.write(bytes(summary))
         self._stream.write(self._bytes(Footer(summary_start=summary_start, summary_offset_start=offset_start,
                                               summary_crc=crc)))
-        self._stream.write(_MAGIC)
+        self._stream.write(MAGIC)
 
 
 class Recorder:
@@ -555,8 +376,7 @@ class Recorder:
         chunk_size: int = 32 * 1024,
         flush_interval: float = 1.0,
     ) -> None:
-        if not prefix or prefix.startswith("/") or prefix.endswith("/"):
-            raise DataError(f"invalid topic prefix {prefix!r}")
+        check_prefix(prefix)
         self.path = os.fspath(path)
         self.prefix = prefix
         self.flush_interval = float(flush_interval)
@@ -595,7 +415,7 @@ class Recorder:
         if cid is None:
             if self._file is None:
                 raise RecordingError(f"recorder for {self.path} is closed")
-            schema_name = _SCHEMAS[kind][0] if kind in _SCHEMAS else None
+            schema_name = CHANNEL_SCHEMAS[kind][0] if kind in CHANNEL_SCHEMAS else None
             name = topic(self.prefix, plant, kind)
             assert schema_name is not None
             cid = self._writer.register_channel(
@@ -767,471 +587,6 @@ def closing_on_signals() -> Iterator[None]:
         signal.signal(signal.SIGINT, old_int)
 
 
-# ------------------------------------------------------------------ reading
-@dataclass
-class PlantData:
-    """The aligned samples and the recorded estimates of one plant.
-
-    ``seq``, ``t``, ``u`` and ``y`` are ordered by ``seq`` and hold only the
-    pairs that passed the policy of the module docstring; ``counts`` holds the
-    counters of that policy; ``estimates`` the recorded estimate messages
-    (decoded dicts) in file order.
-    """
-
-    plant: str
-    seq: np.ndarray
-    t: np.ndarray
-    u: np.ndarray
-    y: np.ndarray
-    estimates: list[dict[str, Any]]
-    counts: dict[str, int]
-    segment_starts: list[int] = field(default_factory=list)
-
-    @property
-    def n(self) -> int:
-        """Number of aligned samples."""
-        return int(self.seq.size)
-
-    def problems(self) -> list[str]:
-        """One line per non-zero counter of the alignment policy."""
-        return [f"plant {self.plant!r}: {v} {k.replace('_', ' ')}" for k, v in self.counts.items() if v]
-
-
-@dataclass
-class Recording:
-    """What :func:`read_recording` found in a file."""
-
-    path: str
-    plants: dict[str, PlantData]
-    metadata: dict[str, str] | None
-    orders: tuple[int, int, int] | None
-    options: dict[str, Any] | None
-    prefix: str | None
-    truncated: bool
-    stopped_at: str | None
-    library: str
-    message_count: int
-
-    def plant(self, name: str | None = None) -> PlantData:
-        """The data of plant ``name``; with ``None``, the only plant of the recording."""
-        if name is None:
-            if len(self.plants) != 1:
-                raise RecordingError(
-                    f"{self.path}: holds plants {', '.join(sorted(self.plants))}; choose one (--plant)")
-            return next(iter(self.plants.values()))
-        try:
-            return self.plants[name]
-        except KeyError:
-            raise RecordingError(
-                f"{self.path}: no plant {name!r} (plants: {', '.join(sorted(self.plants)) or 'none'})") from None
-
-    @property
-    def foreign(self) -> bool:
-        """Whether the file has no ``online-wiener`` metadata record."""
-        return self.metadata is None
-
-    def meta_json(self, key: str, default: Any = None) -> Any:
-        """A JSON-encoded metadata value, decoded (``default`` when absent)."""
-        if self.metadata is None or key not in self.metadata:
-            return default
-        try:
-            return json.loads(self.metadata[key])
-        except ValueError:
-            raise RecordingError(f"{self.path}: metadata {key!r} is not valid JSON") from None
-
-
-# The C scanner of the standard JSON decoder: decodes one value at an index, 3x
-# faster than json.loads for small messages (no encoding detection).
-_SCAN = json.JSONDecoder().scan_once
-_INT = rb"-?(?:0|[1-9][0-9]*)"
-#: A sample message exactly as :func:`sample_payload` writes it (sorted keys, no
-#: spaces); groups ``seq``, ``t``, ``value`` (JSON numbers: ``int()``/``float()``
-#: of them give what ``json.loads`` gives).  Readers use it as a fast path and
-#: hand anything else to ``json``.
-CANONICAL_SAMPLE = re.compile(rb'\{"seq":(0|[1-9][0-9]*),"t":(' + _INT + rb'),"value":(' + _INT
-                              + rb'(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?)\}')
-_TOPIC_RE = re.compile(r"^(?P<prefix>.+)/(?P<plant>[^/]+)/(?P<kind>u|y|estimate)$")
-_MSG_HEAD = struct.Struct("<HIQQ")
-_MSG_RECORD = struct.Struct("<BQHIQQ")  # opcode, record length, then _MSG_HEAD
-_REC_HEAD = struct.Struct("<BQ")
-
-
-def _schema_ok(kind: str, schema: Any, channel: Any, topic_name: str) -> None:
-    """Raise RecordingError unless the channel carries our JSON sample/estimate schema."""
-    expected_name = _SCHEMAS[kind][0]
-    if channel.message_encoding != MESSAGE_ENCODING or schema is None or schema.encoding != SCHEMA_ENCODING:
-        enc = "none" if schema is None else (schema.encoding or "none")
-        raise RecordingError(
-            f"channel {topic_name!r}: unknown schema {getattr(schema, 'name', '') or '(none)'!r} "
-            f"(schema encoding {enc}, message encoding {channel.message_encoding or 'none'}); "
-            f"expected {expected_name} (jsonschema/json)")
-    if schema.name == expected_name:
-        return
-    try:
-        doc = json.loads(bytes(schema.data))
-        props = doc.get("properties", {})
-        ok = isinstance(props, dict) and all(p in props for p in _REQUIRED_PROPS[kind])
-    except (ValueError, AttributeError, UnicodeDecodeError):
-        ok = False
-    if not ok:
-        raise RecordingError(
-            f"channel {topic_name!r}: unknown schema {schema.name!r}: expected {expected_name} "
-            f"or a JSON schema with properties {', '.join(_REQUIRED_PROPS[kind])}")
-
-
-def _decompress(chunk: Any) -> bytes:
-    comp = chunk.compression
-    if comp == "zstd":
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-    if comp == "lz4":
-        try:
-            import lz4.frame  # type: ignore[import-not-found]
-        except ImportError:
-            raise RecordingError("the recording uses lz4 chunks: install the lz4 package") from None
-        return lz4.frame.decompress(chunk.data)
-    if comp == "":
-        return bytes(chunk.data)
-    raise RecordingError(f"unsupported chunk compression {comp!r}")
-
-
-_MAGIC = b"\x89MCAP0\r\n"
-_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
-_OP_NAMES = {0x01: "header", 0x02: "footer", 0x03: "schema", 0x04: "channel", 0x05: "message", 0x06: "chunk",
-             0x07: "message index", 0x08: "chunk index", 0x09: "attachment", 0x0A: "attachment index",
-             0x0B: "statistics", 0x0C: "metadata", 0x0D: "metadata index", 0x0E: "summary offset",
-             0x0F: "data end"}
-
-
-class _Stop(Exception):
-    """Reading stopped before the footer (truncated or corrupt file)."""
-
-
-def _parse(cls: Any, body: bytes) -> Any:
-    from mcap.data_stream import ReadDataStream
-
-    return cls.read(ReadDataStream(BytesIO(body)))
-
-
-def read_recording(
-    path: str | os.PathLike[str],
-    *,
-    plant: str | None = None,
-    start: float | None = None,
-    end: float | None = None,
-) -> Recording:
-    """Read an MCAP recording of samples and estimates in file order.
-
-    The file is read sequentially, record by record (never through the
-    summary section, which a killed writer never wrote); the records are
-    decoded with the parsers of the ``mcap`` package, chunk CRCs and the data
-    section CRC are checked.  Reading stops at the footer, or at the first
-    record that is incomplete (the file was cut) or unreadable (corrupt): what
-    came before it is kept, and ``truncated``/``stopped_at`` say where it
-    stopped.  A chunk is used whole or not at all.
-
-    Parameters
-    ----------
-    path : str or path-like
-        The MCAP file.
-    plant : str, optional
-        Keep only this plant (RecordingError if it is not in the file).
-    start, end : float, optional
-        Keep the samples and estimates with sample time ``t`` in ``[start,
-        end)``, in seconds from the first sample time of the recording.
-
-    Returns
-    -------
-    Recording
-
-    Raises
-    ------
-    RecordingError
-        Not an MCAP file, a u/y/estimate channel with an unknown schema, a
-        plant with no u or no y channel, no plant at all, invalid metadata, a
-        data-section CRC mismatch.
-
-    Examples
-    --------
-    >>> import os, tempfile
-    >>> path = os.path.join(tempfile.mkdtemp(), "bad.mcap")
-    >>> _ = open(path, "w").write("u,y\\n1,2\\n")
-    >>> read_recording(path)
-    Traceback (most recent call last):
-    ...
-    online_wiener.errors.RecordingError: ...bad.mcap: not an MCAP file (bad magic)
-    """
-    from mcap.records import Channel, Chunk, DataEnd, Header, Metadata, Schema
-
-    path = os.fspath(path)
-    try:
-        size = os.path.getsize(path)
-        f = open(path, "rb")
-    except OSError as exc:
-        raise RecordingError(f"{path}: {exc.strerror or exc}") from None
-
-    schemas: dict[int, Any] = {}
-    chan_info: dict[int, tuple[str, str, str]] = {}  # id -> (prefix, plant, kind)
-    seen_channels: set[int] = set()
-    metadata: dict[str, str] | None = None
-    library = ""
-    footer = False
-    stopped_at: str | None = None
-    msgs: dict[tuple[str, str], list[tuple[bytes, int]]] = {}
-    by_channel: dict[int, list[tuple[bytes, int]] | None] = {}
-    message_count = 0
-    in_summary = False
-
-    def on_channel(ch: Any) -> None:
-        seen_channels.add(ch.id)
-        m = _TOPIC_RE.match(ch.topic)
-        if not m:
-            return
-        if metadata is not None and "prefix" in metadata and m.group("prefix") != metadata["prefix"]:
-            return
-        kind = m.group("kind")
-        _schema_ok(kind, schemas.get(ch.schema_id), ch, ch.topic)
-        chan_info[ch.id] = (m.group("prefix"), m.group("plant"), kind)
-
-    def target(cid: int) -> list[tuple[bytes, int]] | None:
-        """The message list of channel ``cid`` (None: a channel of another prefix/topic)."""
-        lst = by_channel.get(cid, False)
-        if lst is False:
-            info = chan_info.get(cid)
-            if info is None:
-                if cid not in seen_channels:
-                    raise ValueError(f"message on unknown channel id {cid}")
-                by_channel[cid] = None
-                return None
-            lst = by_channel[cid] = msgs.setdefault((info[1], info[2]), [])
-        return lst
-
-    def on_records(data: bytes, off: int, n: int) -> None:
-        """The records of ``data[off:n]`` (a decompressed chunk, or one record); messages inline."""
-        nonlocal message_count
-        rec_head, msg_head = _REC_HEAD.unpack_from, _MSG_HEAD.unpack_from
-        while off < n:
-            if off + 9 > n:
-                raise ValueError("chunk ends inside a record header")
-            op, ln = rec_head(data, off)
-            off += 9
-            end = off + ln
-            if end > n:
-                raise ValueError("chunk ends inside a record")
-            if op == _OP_MESSAGE:
-                if ln < 22:
-                    raise ValueError("message record shorter than its header")
-                cid, _s, _lt, pt = msg_head(data, off)
-                message_count += 1
-                lst = target(cid)
-                if lst is not None:
-                    lst.append((data[off + 22 : end], pt))
-            else:
-                dispatch(op, data[off:end])
-            off = end
-
-    def dispatch(op: int, body: bytes) -> None:
-        nonlocal metadata
-        if op == _OP_SCHEMA:
-            sc = _parse(Schema, body)
-            schemas.setdefault(sc.id, sc)
-        elif op == _OP_CHANNEL:
-            ch = _parse(Channel, body)
-            if ch.id not in seen_channels:
-                on_channel(ch)
-        elif op == _OP_METADATA:
-            md = _parse(Metadata, body)
-            if md.name == METADATA_NAME and metadata is None:
-                metadata = dict(md.metadata)
-
-    with f:
-        magic = f.read(8)
-        if magic != _MAGIC:
-            raise RecordingError(f"{path}: not an MCAP file (bad magic)")
-        crc = zlib.crc32(magic)
-        pos, op = 8, 0
-        try:
-            while True:
-                head = f.read(9)
-                if len(head) < 9:
-                    raise _Stop(("the file ends after a complete record" if not head else
-                                 "the file ends inside a record header") + " (the summary section is missing)")
-                op, ln = _REC_HEAD.unpack(head)
-                if pos + 9 + ln > size:
-                    raise _Stop(f"the file ends inside a {_OP_NAMES.get(op, 'record')} of {ln} bytes"
-                                " (the summary section is missing)")
-                body = f.read(ln)
-                if op == _OP_HEADER and pos == 8:
-                    library = _parse(Header, body).library
-                elif pos == 8:
-                    raise RecordingError(f"{path}: not an MCAP file (no header record)")
-                elif op == _OP_FOOTER:
-                    footer = True
-                    if f.read(8) != _MAGIC:
-                        raise _Stop("the closing magic is missing")
-                    break
-                elif op == _OP_DATA_END:
-                    want = _parse(DataEnd, body).data_section_crc
-                    if want and want != crc:
-                        raise RecordingError(f"{path}: data section CRC mismatch: the file is corrupt")
-                    in_summary = True
-                elif in_summary:
-                    pass  # schemas/channels repeated, statistics, indexes: already known
-                elif op == _OP_CHUNK:
-                    chunk = _parse(Chunk, body)
-                    data = _decompress(chunk)
-                    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-                        raise ValueError("chunk CRC mismatch")
-                    on_records(data, 0, len(data))
-                elif op == _OP_MESSAGE:  # a message outside chunks
-                    on_records(head + body, 0, 9 + ln)
-                else:
-                    dispatch(op, body)
-                if not in_summary:
-                    crc = zlib.crc32(body, zlib.crc32(head, crc))
-                pos += 9 + ln
-        except _Stop as stop:
-            if not library:
-                raise RecordingError(f"{path}: not a complete MCAP file (it ends inside its header record)") from None
-            stopped_at = f"byte {pos} of {size}: {stop}"
-        except RecordingError:
-            raise
-        except Exception as exc:  # struct.error, zstd errors, CRC mismatch, bad UTF-8...
-            if not library:
-                raise RecordingError(f"{path}: not an MCAP file ({exc.__class__.__name__})") from None
-            stopped_at = (f"byte {pos} of {size}: unreadable {_OP_NAMES.get(op, 'record')} "
-                          f"({exc.__class__.__name__}: {str(exc)[:80]})")
-    truncated = not footer or stopped_at is not None
-    if not library:
-        raise RecordingError(f"{path}: not an MCAP file (no header record)")
-
-    orders, options, prefix = None, None, None
-    if metadata is not None:
-        prefix = metadata.get("prefix")
-        try:
-            if "orders" in metadata:
-                o = json.loads(metadata["orders"])
-                if not (isinstance(o, list) and len(o) == 3 and all(isinstance(v, int) and v >= 1 for v in o)):
-                    raise ValueError
-                orders = (o[0], o[1], o[2])
-            if "options" in metadata:
-                options = json.loads(metadata["options"])
-                if not isinstance(options, dict):
-                    raise ValueError
-        except ValueError:
-            raise RecordingError(f"{path}: invalid online-wiener metadata (orders/options)") from None
-
-    plant_names = sorted({p for (p, _k) in msgs} | {info[1] for info in chan_info.values()})
-    if plant is not None:
-        if plant not in plant_names:
-            raise RecordingError(f"{path}: no plant {plant!r} (plants: {', '.join(plant_names) or 'none'})")
-        plant_names = [plant]
-    if not plant_names:
-        why = f" (the file is incomplete: it stops at {stopped_at})" if truncated else ""
-        raise RecordingError(f"{path}: no <prefix>/<plant>/u and /y channels{why}")
-
-    decoded: dict[str, tuple[dict[str, int], dict[int, tuple[int, float]], dict[int, tuple[int, float]]]] = {}
-    for name in plant_names:
-        kinds = {info[2] for info in chan_info.values() if info[1] == name}
-        for k in ("u", "y"):
-            if k not in kinds:
-                raise RecordingError(
-                    f"{path}: plant {name!r} has no {k} channel ({prefix or '<prefix>'}/{name}/{k})")
-        counts = dict.fromkeys(("invalid", "nonfinite", "duplicates", "out_of_order", "unpaired", "gaps",
-                                "invalid_estimates"), 0)
-        decoded[name] = (counts, _decode_samples(msgs.get((name, "u"), []), counts),
-                         _decode_samples(msgs.get((name, "y"), []), counts))
-    lo = hi = None
-    if start is not None or end is not None:
-        # seconds from the first sample time t of the selected plants
-        t0 = min((tv[0] for c, us, ys in decoded.values() for d in (us, ys) for tv in d.values()), default=0)
-        lo = None if start is None else t0 + int(round(start * 1e9))
-        hi = None if end is None else t0 + int(round(end * 1e9))
-    plants = {name: _align(name, *decoded[name], msgs.get((name, "estimate"), []), lo, hi)
-              for name in plant_names}
-    return Recording(path=path, plants=plants, metadata=metadata, orders=orders, options=options,
-                     prefix=prefix, truncated=truncated, stopped_at=stopped_at if truncated else None,
-                     library=library, message_count=message_count)
-
-
-def _decode_samples(lst: list[tuple[bytes, int]], counts: dict[str, int]) -> dict[int, tuple[int, float]]:
-    out: dict[int, tuple[int, float]] = {}
-    last = -1
-    scan = _SCAN
-    fast = CANONICAL_SAMPLE.fullmatch
-    for payload, _pt in lst:
-        g = fast(payload)
-        if g is not None:  # the canonical form this package writes: same values as json.loads
-            seq, t, v = int(g[1]), int(g[2]), float(g[3])
-        else:
-            try:
-                text = payload.decode("utf-8")
-                try:
-                    m, end = scan(text, 0)
-                    if end != len(text) and text[end:].strip():
-                        raise ValueError("trailing data")
-                except StopIteration:
-                    m = json.loads(text)  # leading whitespace, or invalid (raises ValueError)
-                seq = m["seq"]
-                t = m["t"]
-                v = m["value"]
-            except (ValueError, TypeError, KeyError, IndexError, UnicodeDecodeError):
-                counts["invalid"] += 1
-                continue
-            if (type(seq) is not int or type(t) is not int or seq < 0
-                    or not (v is None or type(v) is float or type(v) is int)):
-                counts["invalid"] += 1
-                continue
-        if v is None or not math.isfinite(v):
-            counts["nonfinite"] += 1
-            continue
-        if seq in out:
-            counts["duplicates"] += 1
-            continue
-        if seq < last:
-            counts["out_of_order"] += 1
-        else:
-            last = seq
-        out[seq] = (t, float(v))
-    return out
-
-
-def _align(name: str, counts: dict[str, int], us: dict[int, tuple[int, float]], ys: dict[int, tuple[int, float]],
-           elist: list[tuple[bytes, int]], lo: int | None, hi: int | None) -> PlantData:
-    if lo is not None or hi is not None:
-        a = -(2 ** 63) if lo is None else lo
-        b = 2 ** 63 if hi is None else hi
-        us = {s: tv for s, tv in us.items() if a <= tv[0] < b}
-        ys = {s: tv for s, tv in ys.items() if a <= tv[0] < b}
-    common = us.keys() & ys.keys()
-    counts["unpaired"] = len(us) + len(ys) - 2 * len(common)
-    seq = np.fromiter(sorted(common), dtype=np.int64, count=len(common))
-    sl = seq.tolist()
-    t = np.fromiter((ys[s][0] for s in sl), dtype=np.int64, count=len(sl))
-    u = np.fromiter((us[s][1] for s in sl), dtype=float, count=len(sl))
-    y = np.fromiter((ys[s][1] for s in sl), dtype=float, count=len(sl))
-    starts = (np.flatnonzero(np.diff(seq) != 1) + 1).tolist() if seq.size > 1 else []
-    counts["gaps"] = len(starts)
-    estimates: list[dict[str, Any]] = []
-    for payload, _pt in elist:
-        try:
-            m = json.loads(payload)
-            ok = isinstance(m, dict) and type(m.get("seq")) is int and type(m.get("t", 0)) is int
-        except (ValueError, UnicodeDecodeError):
-            ok = False
-        if not ok:
-            counts["invalid_estimates"] += 1
-            continue
-        tt = m.get("t")
-        if tt is not None and ((lo is not None and tt < lo) or (hi is not None and tt >= hi)):
-            continue
-        estimates.append(m)
-    return PlantData(plant=name, seq=seq, t=t, u=u, y=y, estimates=estimates, counts=counts,
-                     segment_starts=starts)
-
-
 # --------------------------------------------------------------- simulation
 SIMULATION_DT_NS = 1_000_000  # 1 ms between samples of a simulated recording
 
@@ -1284,8 +639,6 @@ def write_simulation(
     orders = tuple(int(v) for v in (orders or model.orders))
     ident = None
     if with_estimates:
-        from .recursive import OnlineIdentifier
-
         ident = OnlineIdentifier(*orders, **dict(options or {}))
         opts = dict(ident.options)
     else:

@@ -32,16 +32,11 @@ from typing import IO, Any, Mapping, Sequence
 
 import numpy as np
 
-from .errors import ConfigError, RecordingError
-from .mcap_io import (
-    DEFAULT_PREFIX,
-    Recorder,
-    Recording,
-    encode,
-    estimate_message,
-    make_metadata,
-    read_recording,
-)
+from .contract import DEFAULT_PREFIX, check_orders, encode, estimate_message, shorten
+from .errors import ConfigError, DataError, OnlineWienerError, RecordingError
+from .mcap_io import Recorder, make_metadata
+from .mcap_reader import PlantData, Recording, read_recording
+from .recursive import OnlineIdentifier
 
 __all__ = ["replay", "ReplayResult", "Mismatch", "first_difference", "DEFAULT_EVERY"]
 
@@ -163,22 +158,113 @@ def _resolve_config(rec: Recording, orders: Sequence[int] | None,
             why = "has no online-wiener metadata" if rec.foreign else "records no orders"
             raise ConfigError(f"{rec.path} {why}: give the orders (--orders NA NB R)")
         orders = rec.orders
-    o = tuple(int(v) for v in orders)
-    if len(o) != 3 or min(o) < 1:
-        raise ConfigError(f"orders must be three integers >= 1, got {list(orders)}")
+    try:
+        o = check_orders(list(orders))
+    except DataError as exc:
+        raise ConfigError(str(exc)) from None
     opts = {**(rec.options or {}), **dict(options or {})}
-    return (o[0], o[1], o[2]), opts
+    return o, opts
 
 
 def _resume_entry(rec: Recording, plant: str) -> dict[str, Any] | None:
-    """The ``resume`` metadata of ``plant`` (service rotation): ``{"state", "since", "next_seq"}``."""
+    """The ``resume`` metadata of ``plant`` (service rotation): ``{"state", "since", "next_seq"}``.
+
+    Raises RecordingError for an entry of another shape (``since`` not an
+    integer >= 0, ``next_seq`` not an integer or null).
+    """
     resume = rec.meta_json("resume")
     if not isinstance(resume, dict):
         return None
     entry = resume.get(plant)
     if not isinstance(entry, dict) or not isinstance(entry.get("state"), dict):
         return None
+    since, nxt = entry.get("since", 0), entry.get("next_seq")
+    if type(since) is not int or since < 0 or not (nxt is None or (type(nxt) is int and nxt >= 0)):
+        raise RecordingError(f"{rec.path}: invalid resume metadata of plant {shorten(plant)} (since/next_seq)")
     return entry
+
+
+@dataclass
+class _Start:
+    """The identifier a replay starts from, and where the recording's estimates fall."""
+
+    ident: Any  # OnlineIdentifier
+    since: int  # samples since the last estimate before the file started
+    next_seq: int | None  # the seq the live service expected first (rotated files)
+
+
+def _start(rec: Recording, plant: str, orders: tuple[int, int, int], opts: dict[str, Any], every: int,
+           fresh: bool) -> _Start:
+    """A new identifier, or (a rotated recording, unless ``fresh``) the one of its resume state."""
+    resume = None if fresh else _resume_entry(rec, plant)
+    if resume is None:
+        return _Start(OnlineIdentifier(*orders, **opts), 0, None)
+    try:
+        ident = OnlineIdentifier.from_state_dict(resume["state"])
+    except OnlineWienerError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError) as exc:
+        raise RecordingError(f"{rec.path}: the resume state of plant {shorten(plant)} is unusable "
+                             f"({exc.__class__.__name__})") from None
+    if ident.orders != orders:
+        raise RecordingError(f"{rec.path}: the resume state has orders {ident.orders}, the metadata {orders}")
+    return _Start(ident, resume["since"] % every, resume.get("next_seq"))
+
+
+@dataclass
+class _Plan:
+    """Where a replay emits estimates, restarts its lag buffers, and what it compares."""
+
+    emit: set[int]  # sample indexes after which an estimate is emitted
+    bounds: list[int]  # sample indexes after which the loop stops (emit or before a segment start)
+    seg_starts: set[int]  # sample indexes where the lag buffers restart
+    recorded: dict[int, dict[str, Any]]  # recorded estimates by seq (compare)
+    missing_seq: int | None  # the lowest recorded seq the replayed samples do not reach
+
+
+def _plan(pdata: PlantData, every: int, since: int, next_seq: int | None, compare: bool) -> _Plan:
+    n = pdata.n
+    seqs = pdata.seq
+    emit = set(range(every - 1 - since, n, every))
+    emit.discard(-1)
+    emit.add(n - 1)
+    recorded: dict[int, dict[str, Any]] = {}
+    missing_seq: int | None = None
+    if compare:
+        for m in pdata.estimates:
+            recorded.setdefault(m["seq"], m)
+        if recorded:
+            rseqs = np.fromiter(recorded, dtype=np.int64, count=len(recorded))
+            idx = np.searchsorted(seqs, rseqs)
+            found = (idx < n) & (seqs[np.minimum(idx, n - 1)] == rseqs)
+            emit.update(idx[found].tolist())
+            if not found.all():
+                missing_seq = int(rseqs[~found].min())
+    seg_starts = set(pdata.segment_starts)
+    if isinstance(next_seq, int) and int(seqs[0]) != next_seq:
+        seg_starts.add(0)  # a gap at the start of a rotated file
+    bounds = sorted(emit | {s - 1 for s in seg_starts if s > 0})
+    return _Plan(emit, bounds, seg_starts, recorded, missing_seq)
+
+
+def _writer(rec: Recording, output: str | os.PathLike[str] | None, orders: tuple[int, int, int],
+            opts: dict[str, Any], plant: str, every: int) -> Recorder | None:
+    if output is None:
+        return None
+    md = rec.metadata or {}
+    carry = {k: md[k] for k in ("system", "seed", "sigma", "dt_ns", "truth") if k in md}
+    return Recorder(output, metadata=make_metadata(
+        orders, opts, source="replay", replayed_from=os.path.basename(rec.path),
+        plant=plant, every=every, **carry), prefix=rec.prefix or DEFAULT_PREFIX)
+
+
+def _every(rec: Recording, every: int | None) -> int:
+    if every is None:
+        md_every = rec.meta_json("every")
+        every = md_every if type(md_every) is int and md_every >= 1 else DEFAULT_EVERY
+    if every < 1:
+        raise ConfigError(f"every must be >= 1, got {every}")
+    return every
 
 
 def replay(
@@ -247,123 +333,102 @@ def replay(
     >>> str(replay(path, compare=True, options={"forgetting": 0.99}).mismatch)[:19]
     "seq 9: field 'a[0]'"
     """
-    from .recursive import OnlineIdentifier
-
     rec = source if isinstance(source, Recording) else read_recording(source, plant=plant, start=start, end=end)
     pdata = rec.plant(plant)
     if pdata.n == 0:
-        raise RecordingError(f"{rec.path}: plant {pdata.plant!r} has no complete u/y sample pair in the selection")
-    (na, nb, r), opts = _resolve_config(rec, orders, options)
-    if every is None:
-        md_every = rec.meta_json("every")
-        every = md_every if isinstance(md_every, int) and md_every >= 1 else DEFAULT_EVERY
-    if every < 1:
-        raise ConfigError(f"every must be >= 1, got {every}")
-    resume = _resume_entry(rec, pdata.plant)
-    if resume is not None and orders is None and not options and start is None:
-        # A rotated recording of the service starts from the identifier state it holds.
-        ident = OnlineIdentifier.from_state_dict(resume["state"])
-        if ident.orders != (na, nb, r):
-            raise RecordingError(f"{rec.path}: the resume state has orders {ident.orders}, "
-                                 f"the metadata {(na, nb, r)}")
-        since = int(resume.get("since", 0)) % every
-        next_seq = resume.get("next_seq")
-    else:
-        ident = OnlineIdentifier(na, nb, r, **opts)
-        since, next_seq = 0, None
-    opts = ident.options
+        raise RecordingError(f"{rec.path}: plant {shorten(pdata.plant)} has no complete u/y sample pair "
+                             "in the selection")
+    orders3, opts = _resolve_config(rec, orders, options)
+    every = _every(rec, every)
+    # A rotated recording of the service starts from the identifier state it holds.
+    st = _start(rec, pdata.plant, orders3, opts, every, fresh=orders is not None or bool(options) or start is not None)
+    plan = _plan(pdata, every, st.since, st.next_seq, compare)
+    writer = _writer(rec, output, orders3, st.ident.options, pdata.plant, every)
+    run = _Run(pdata, st.ident, plan, writer, output_samples, compare, collect, _Progress(pdata.n, progress))
+    run.go()
+    return run.result(rec, orders3, output)
 
-    n = pdata.n
-    seqs = pdata.seq
-    ts = pdata.t.tolist()
-    seq_list = seqs.tolist()
-    emit = set(range(every - 1 - since, n, every))
-    emit.discard(-1)
-    emit.add(n - 1)
 
-    recorded: dict[int, dict[str, Any]] = {}
-    missing_seq: int | None = None
-    if compare:
-        for m in pdata.estimates:
-            recorded.setdefault(m["seq"], m)
-        if recorded:
-            rseqs = np.fromiter(recorded, dtype=np.int64, count=len(recorded))
-            idx = np.searchsorted(seqs, rseqs)
-            found = (idx < n) & (seqs[np.minimum(idx, n - 1)] == rseqs)
-            emit.update(idx[found].tolist())
-            if not found.all():
-                missing_seq = int(rseqs[~found].min())
+class _Run:
+    """The replay loop over the planned segments (emitting, writing and comparing estimates)."""
 
-    seg_starts = set(pdata.segment_starts)
-    if isinstance(next_seq, int) and seq_list[0] != next_seq:
-        seg_starts.add(0)  # a gap at the start of a rotated file
-    bounds = sorted(emit | {s - 1 for s in seg_starts if s > 0})
+    def __init__(self, pdata: PlantData, ident: Any, plan: _Plan, writer: Recorder | None, output_samples: bool,
+                 compare: bool, collect: bool, bar: _Progress) -> None:
+        self.pdata, self.ident, self.plan, self.writer = pdata, ident, plan, writer
+        self.output_samples = output_samples and writer is not None
+        self.compare, self.collect, self.bar = compare, collect, bar
+        self.seq_list = pdata.seq.tolist()
+        self.ts = pdata.t.tolist()
+        self.messages: list[dict[str, Any]] = []
+        self.mismatch: Mismatch | None = None
+        self.compared = self.emitted = 0
+        self.est: Any = None
+        self.pos = 0
+        self.seconds = 0.0
 
-    writer: Recorder | None = None
-    if output is not None:
-        md = rec.metadata or {}
-        carry = {k: md[k] for k in ("system", "seed", "sigma", "dt_ns", "truth") if k in md}
-        writer = Recorder(output, metadata=make_metadata(
-            (na, nb, r), opts, source="replay", replayed_from=os.path.basename(rec.path),
-            plant=pdata.plant, every=every, **carry), prefix=rec.prefix or DEFAULT_PREFIX)
+    def go(self) -> None:
+        pdata, ident, plan, writer = self.pdata, self.ident, self.plan, self.writer
+        u, y, ts, seq_list = pdata.u, pdata.y, self.ts, self.seq_list
+        u_list, y_list = (u.tolist(), y.tolist()) if self.output_samples else ([], [])
+        name = pdata.plant
+        t_start = time.perf_counter()
+        try:
+            for b in plan.bounds:
+                pos = self.pos
+                if pos in plan.seg_starts:
+                    ident.restart_lags()
+                self.est = ident.update_many(u[pos:b + 1], y[pos:b + 1])
+                if writer is not None and self.output_samples:
+                    tk = ts[pos : b + 1]
+                    writer.write_pairs(name, seq_list[pos : b + 1], tk, u_list[pos : b + 1], tk, y_list[pos : b + 1])
+                self.pos = b + 1
+                if b in plan.emit and self._emit(b):
+                    break
+                self.bar(self.pos)
+        finally:
+            self.seconds = time.perf_counter() - t_start
+            if writer is not None:
+                writer.close()
+            if self.mismatch is None:
+                self.bar.close()
+            elif self.bar.stream is not None:
+                self.bar.stream.write("\n")
 
-    u, y = pdata.u, pdata.y
-    u_list, y_list = (u.tolist(), y.tolist()) if writer is not None and output_samples else ([], [])
-    name = pdata.plant
-    bar = _Progress(n, progress)
-    messages: list[dict[str, Any]] = []
-    mismatch: Mismatch | None = None
-    compared = emitted = 0
-    est = None
-    pos = 0
-    t_start = time.perf_counter()
-    try:
-        for b in bounds:
-            if pos in seg_starts:
-                ident.restart_lags()
-            est = ident.update_many(u[pos:b + 1], y[pos:b + 1])
-            if writer is not None and output_samples:
-                tk = ts[pos : b + 1]
-                writer.write_pairs(name, seq_list[pos : b + 1], tk, u_list[pos : b + 1], tk, y_list[pos : b + 1])
-            pos = b + 1
-            if b in emit:
-                s = seq_list[b]
-                msg = estimate_message(est, s, ts[b])
-                data = encode(msg)
-                emitted += 1
-                if writer is not None:
-                    writer.write_encoded(name, "estimate", data, s, ts[b])
-                if collect:
-                    messages.append(msg)
-                if compare and s in recorded:
-                    compared += 1
-                    want = recorded[s]
-                    if encode(want) != data:
-                        diff = first_difference(want, msg) or ("(encoding)", None, None)
-                        mismatch = Mismatch(s, diff[0], diff[1], diff[2])
-                        break
-            bar(pos)
-    finally:
-        seconds = time.perf_counter() - t_start
-        if writer is not None:
-            writer.close()
-        if mismatch is None:
-            bar.close()
-        elif progress is not None:
-            progress.write("\n")
-    if missing_seq is not None and (mismatch is None or missing_seq < mismatch.seq):
-        last = seq_list[min(pos, n) - 1]
-        mismatch = Mismatch(missing_seq, "", None, f"the replayed samples end at seq {last} or skip it")
-    assert est is not None
-    if pos < n:  # stopped at a mismatch: the final estimate is the one compared
-        final = est
-    else:
-        final = ident.estimate()
-    final_msg = estimate_message(final, seq_list[pos - 1], ts[pos - 1])
-    return ReplayResult(plant=name, orders=(na, nb, r), options=opts, samples=pos, final=final,
-                        final_message=final_msg, emitted=emitted, compared=compared, mismatch=mismatch,
-                        recording=rec, seconds=seconds, output=None if output is None else os.fspath(output),
-                        messages=messages)
+    def _emit(self, b: int) -> bool:
+        """Emit the estimate after sample ``b``; whether it differs from the recorded one."""
+        s = self.seq_list[b]
+        msg = estimate_message(self.est, s, self.ts[b])
+        data = encode(msg)
+        self.emitted += 1
+        if self.writer is not None:
+            self.writer.write_encoded(self.pdata.plant, "estimate", data, s, self.ts[b])
+        if self.collect:
+            self.messages.append(msg)
+        want = self.plan.recorded.get(s) if self.compare else None
+        if want is None:
+            return False
+        self.compared += 1
+        if encode(want) == data:
+            return False
+        diff = first_difference(want, msg) or ("(encoding)", None, None)
+        self.mismatch = Mismatch(s, diff[0], diff[1], diff[2])
+        return True
+
+    def result(self, rec: Recording, orders: tuple[int, int, int],
+               output: str | os.PathLike[str] | None) -> ReplayResult:
+        n, pos, seq_list, ts = self.pdata.n, self.pos, self.seq_list, self.ts
+        mismatch = self.mismatch
+        missing = self.plan.missing_seq
+        if missing is not None and (mismatch is None or missing < mismatch.seq):
+            last = seq_list[min(pos, n) - 1]
+            mismatch = Mismatch(missing, "", None, f"the replayed samples end at seq {last} or skip it")
+        assert self.est is not None
+        final = self.est if pos < n else self.ident.estimate()  # stopped at a mismatch: the one compared
+        final_msg = estimate_message(final, seq_list[pos - 1], ts[pos - 1])
+        return ReplayResult(plant=self.pdata.plant, orders=orders, options=self.ident.options, samples=pos,
+                            final=final, final_message=final_msg, emitted=self.emitted, compared=self.compared,
+                            mismatch=mismatch, recording=rec, seconds=self.seconds,
+                            output=None if output is None else os.fspath(output), messages=self.messages)
 
 
 def default_progress_stream() -> IO[str] | None:

@@ -23,16 +23,20 @@ replayed (:func:`~online_wiener.replay.replay`).
 
 from __future__ import annotations
 
-import json
 import os
 from typing import Any, Sequence
 
 import numpy as np
 
+from matplotlib.figure import Figure
+
 from .batch import equation_error
+from .contract import check_orders, parse_json
 from .errors import DataError, ModelError
-from .mcap_io import PlantData, Recording, read_recording
+from .mcap_reader import PlantData, Recording, read_recording
 from .model import WienerModel, stabilize
+from .replay import replay
+from .systems import paper_system
 
 __all__ = ["make_report", "truth_segments"]
 
@@ -48,13 +52,11 @@ def truth_segments(rec: Recording) -> list[tuple[int, WienerModel]]:
     md = rec.metadata or {}
     if "truth" in md:
         try:
-            raw = json.loads(md["truth"])
+            raw = parse_json(md["truth"])
             return [(int(d["seq"]), WienerModel.from_dict(d["model"])) for d in raw]
-        except (ValueError, TypeError, KeyError, ModelError):
+        except (ValueError, TypeError, KeyError, AttributeError, OverflowError, ModelError):
             return []
     if md.get("system") == "paper":
-        from .systems import paper_system
-
         return [(0, paper_system())]
     return []
 
@@ -102,15 +104,14 @@ def _truth_step(truth: list[tuple[int, WienerModel]], key: str, idx: int,
 
 def _plot_parameters(path: str, estimates: list[dict[str, Any]], orders: tuple[int, int, int],
                      truth: list[tuple[int, WienerModel]], title: str) -> None:
-    import matplotlib.pyplot as plt
-
     na, nb, r = orders
     params = [("a", i, f"$a_{{{i + 1}}}$") for i in range(na)] + [("b", i, f"$b_{{{i + 1}}}$") for i in range(nb)]
     params += [("gamma", j, f"$\\gamma_{{{j}}}$") for j in range(r + 1) if j != 1]
     seq = np.array([m.get("seq", k) for k, m in enumerate(estimates)], dtype=float)
     ncol = 3
     nrow = -(-len(params) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 2.6 * nrow), sharex=True, squeeze=False)
+    fig = Figure(figsize=(4.2 * ncol, 2.6 * nrow))
+    axes = fig.subplots(nrow, ncol, sharex=True, squeeze=False)
     x_end = float(seq[-1]) if seq.size else 1.0
     for ax, (key, idx, label) in zip(axes.flat, params):
         val, se = _series(estimates, key, idx)
@@ -136,7 +137,6 @@ def _plot_parameters(path: str, estimates: list[dict[str, Any]], orders: tuple[i
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def _final_model(estimates: list[dict[str, Any]]) -> WienerModel:
@@ -154,8 +154,6 @@ def _thin(n: int) -> np.ndarray:
 
 def _plot_nonlinearity(path: str, pdata: PlantData, model: WienerModel,
                        truth: list[tuple[int, WienerModel]], title: str) -> None:
-    import matplotlib.pyplot as plt
-
     a_stable, projected = stabilize(model.a)
     lin = WienerModel(a=a_stable, b=model.b, gamma=model.gamma)
     v_hat = lin.linear_output(pdata.u)
@@ -163,7 +161,8 @@ def _plot_nonlinearity(path: str, pdata: PlantData, model: WienerModel,
     k = _thin(y.size)
     lo, hi = float(np.min(y)), float(np.max(y))
     grid = np.linspace(lo, hi, 400)
-    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    fig = Figure(figsize=(6.4, 4.6))
+    ax = fig.subplots()
     ax.scatter(y[k], v_hat[k], s=3, alpha=0.3, color="C0",
                label="data: $(y_i, \\hat v_i)$, $\\hat v = \\hat B/\\hat A\\, u$" + (" (A projected)" if projected else ""))
     ax.plot(grid, model.g(grid), color="C1", lw=2, label="estimated $\\hat g(y)$")
@@ -176,16 +175,14 @@ def _plot_nonlinearity(path: str, pdata: PlantData, model: WienerModel,
     ax.set_title(title.replace(": ", "\n", 1), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def _plot_residuals(path: str, pdata: PlantData, model: WienerModel, sigma2: float | None, title: str) -> None:
-    import matplotlib.pyplot as plt
-
     e = equation_error(model, pdata.u, pdata.y)
     seq = pdata.seq[pdata.seq.size - e.size:]
     k = _thin(e.size)
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8), gridspec_kw={"width_ratios": [2.2, 1]})
+    fig = Figure(figsize=(11, 3.8))
+    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [2.2, 1]})
     ax1.plot(seq[k], e[k], lw=0.5, color="C0")
     ax1.set_xlabel("sample seq")
     ax1.set_ylabel("$e_i = \\hat A\\, \\hat g(y_i) - \\hat B\\, u_i$")
@@ -203,7 +200,6 @@ def _plot_residuals(path: str, pdata: PlantData, model: WienerModel, sigma2: flo
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def make_report(
@@ -229,21 +225,16 @@ def make_report(
     >>> [os.path.basename(p) for p in make_report(os.path.join(d, "run.mcap"), os.path.join(d, "rep"))]
     ['parameters.png', 'nonlinearity.png', 'residuals.png']
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-
     rec = source if isinstance(source, Recording) else read_recording(source, plant=plant)
     pdata = rec.plant(plant)
     estimates = pdata.estimates
     if not estimates:
-        from .replay import replay
-
         estimates = replay(rec, plant=pdata.plant, orders=orders, collect=True).messages
     estimates = sorted(estimates, key=lambda m: m["seq"])
     last = estimates[-1]
     try:
-        est_orders = (len(last["a"]), len(last["b"]), len(last["gamma"]) - 1)
+        est_orders = check_orders([len(last["a"]), len(last["b"]), len(last["gamma"]) - 1],
+                                  "the orders of the recorded estimates")
     except (KeyError, TypeError):
         raise DataError("the recorded estimates have no a/b/gamma arrays") from None
     truth = [(s, m) for s, m in truth_segments(rec) if m.orders == est_orders]
@@ -252,8 +243,11 @@ def make_report(
     title = f"{name}: plant {pdata.plant}, {pdata.n} samples, orders {est_orders}"
     model = _final_model(estimates)
     out = [os.path.join(os.fspath(output_dir), f) for f in ("parameters.png", "nonlinearity.png", "residuals.png")]
-    _plot_parameters(out[0], estimates, est_orders, truth, title)
-    _plot_nonlinearity(out[1], pdata, model, truth, title)
-    s2 = last.get("sigma2")
-    _plot_residuals(out[2], pdata, model, float(s2) if isinstance(s2, (int, float)) else None, title)
+    try:
+        _plot_parameters(out[0], estimates, est_orders, truth, title)
+        _plot_nonlinearity(out[1], pdata, model, truth, title)
+        s2 = last.get("sigma2")
+        _plot_residuals(out[2], pdata, model, float(s2) if isinstance(s2, (int, float)) else None, title)
+    except (TypeError, KeyError, IndexError, OverflowError) as exc:  # estimates of another shape or type
+        raise DataError(f"the recorded estimates cannot be plotted ({exc.__class__.__name__})") from None
     return out

@@ -1,4 +1,4 @@
-"""Zenoh transport of the sample/estimate contract: configuration, payloads, alignment.
+"""Zenoh transport of the sample/estimate contract: configuration, sessions, receive channels.
 
 Key contract (prefix configurable, default ``wiener``):
 
@@ -13,25 +13,9 @@ Key contract (prefix configurable, default ``wiener``):
 ``<prefix>/<plant>/alive``
     liveliness token of the service owning the plant.
 
-Sample ``i`` of the system (1) pairs ``u`` and ``y`` with the same ``seq``.
-:class:`Aligner` is the bounded reorder buffer that turns the two streams into
-pairs in ``seq`` order; its policy:
-
-* **duplicates** -- a ``seq`` already received on the same stream (pending or
-  already used) is dropped and counted.
-* **start** -- alignment starts at the lowest ``seq`` received before the
-  first pair is complete.
-* **late** -- a ``seq`` below the next expected one that was skipped by a gap
-  (or precedes the start) is dropped and counted.
-* **gaps** -- when the next pair stays incomplete while a later complete pair
-  waits for ``max_wait`` seconds, or when a sample arrives ``window`` or more
-  ahead of the next expected ``seq``, the missing ``seq`` values are skipped: a
-  :class:`Gap` event is emitted (the service restarts the identifier's lag
-  buffers and keeps the estimates), counted in ``gaps`` and ``gap_samples``.
-* **restarts** -- a ``seq`` more than ``window`` *below* the next expected one
-  means that the source restarted its numbering: pending samples are dropped
-  (counted in ``gap_samples``), a :class:`Gap` with ``restart=True`` is emitted
-  and alignment starts again at that ``seq``.
+The key contract, the payloads and their validation live in
+:mod:`online_wiener.contract`, the alignment policy in
+:mod:`online_wiener.alignment` (both re-exported here).
 
 Every Zenoh configuration built here has multicast scouting and gossip off
 and, unless told otherwise, loopback endpoints only (:func:`zenoh_config`).
@@ -42,15 +26,28 @@ from __future__ import annotations
 import copy
 import json
 import math
+import signal
 import socket
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, NamedTuple, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
-from .errors import ConfigError, DataError
-from .mcap_io import CANONICAL_SAMPLE
+import zenoh
+
+from .alignment import Aligner, Gap
+from .contract import (
+    DEFAULT_PREFIX,
+    MAX_PAYLOAD_BYTES,
+    MAX_BATCH,
+    Message,
+    PayloadError,
+    batch_payload,
+    key,
+    parse_payload,
+    plant_problem,
+)
+from .errors import ConfigError
 
 __all__ = [
     "DEFAULT_PREFIX",
@@ -76,359 +73,10 @@ __all__ = [
     "is_matched",
     "wait_matching",
     "key",
-    "republish",
 ]
 
-DEFAULT_PREFIX = "wiener"
 #: Endpoint of the default configuration (a router on this host, loopback only).
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-#: Largest accepted sample payload (bytes); larger messages are rejected unread.
-MAX_PAYLOAD_BYTES = 1 << 20
-#: Largest accepted number of values in one batch message.
-MAX_BATCH = 65536
-
-_INT64 = 1 << 63
-
-
-# ------------------------------------------------------------------- payloads
-class PayloadError(DataError):
-    """A sample payload that does not follow the contract.
-
-    ``reason`` is one of ``"oversized"``, ``"not-json"``, ``"not-object"``,
-    ``"missing"``, ``"type"``, ``"non-finite"``, ``"range"``.
-    """
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
-
-
-class Message(NamedTuple):
-    """A parsed sample message: ``len(values)`` samples from ``seq`` on, ``dt`` ns apart."""
-
-    seq: int
-    t: int
-    dt: int
-    values: tuple[float, ...]
-
-    def samples(self) -> Iterable[tuple[int, int, float]]:
-        """``(seq, t, value)`` of every sample of the message."""
-        s, t, dt = self.seq, self.t, self.dt
-        return ((s + k, t + k * dt, v) for k, v in enumerate(self.values))
-
-
-def _bad_constant(name: str) -> float:
-    raise PayloadError("non-finite", f"non-finite number {name} (JSON has no NaN/Infinity)")
-
-
-_decode = json.JSONDecoder(parse_constant=_bad_constant).decode
-_canonical = CANONICAL_SAMPLE.fullmatch
-
-
-def _int_field(d: Mapping[str, Any], name: str, lo: int) -> int:
-    if name not in d:
-        raise PayloadError("missing", f"missing field {name!r}")
-    v = d[name]
-    if type(v) is not int:
-        raise PayloadError("type", f"field {name!r} must be an integer, got {type(v).__name__}")
-    if not (lo <= v < _INT64):
-        raise PayloadError("range", f"field {name!r} out of range: {v}")
-    return v
-
-
-def _number(v: Any, name: str) -> float:
-    tv = type(v)
-    if tv is float:
-        if not math.isfinite(v):
-            raise PayloadError("non-finite", f"{name} is not finite")
-        return v
-    if tv is int:
-        try:
-            return float(v)
-        except OverflowError:
-            raise PayloadError("non-finite", f"{name} overflows a double") from None
-    raise PayloadError("type", f"{name} must be a number, got {tv.__name__}")
-
-
-def parse_payload(data: bytes | bytearray | memoryview | str, *, max_bytes: int = MAX_PAYLOAD_BYTES,
-                  max_values: int = MAX_BATCH) -> Message:
-    """Parse and validate one sample message (single or batch).
-
-    ``seq`` must be an integer >= 0, ``t`` an integer >= 0 (ns), ``value``
-    a finite number; a batch has an integer ``dt >= 0`` and a non-empty list
-    ``values`` of at most ``max_values`` finite numbers.  Booleans are not
-    numbers.  Unknown fields are ignored.
-
-    Raises
-    ------
-    PayloadError
-        With ``reason`` naming the violation.
-
-    Examples
-    --------
-    >>> parse_payload(b'{"seq": 4, "t": 1000, "value": 0.5}')
-    Message(seq=4, t=1000, dt=0, values=(0.5,))
-    >>> list(parse_payload(b'{"seq": 0, "t": 0, "dt": 10, "values": [1, 2.5]}').samples())
-    [(0, 0, 1.0), (1, 10, 2.5)]
-    >>> parse_payload(b'{"seq": 1, "t": 0, "value": NaN}')
-    Traceback (most recent call last):
-    ...
-    online_wiener.transport.PayloadError: non-finite number NaN (JSON has no NaN/Infinity)
-    """
-    if len(data) > max_bytes:
-        raise PayloadError("oversized", f"payload of {len(data)} bytes exceeds {max_bytes}")
-    g = _canonical(data) if type(data) is bytes else None
-    if g is not None:  # fast path: a valid single-sample message as sample_payload writes it
-        seq, t, v = int(g[1]), int(g[2]), float(g[3])
-        if seq < _INT64 and 0 <= t < _INT64 and v - v == 0.0:
-            return Message(seq, t, 0, (v,))
-    try:
-        text = data if isinstance(data, str) else bytes(data).decode("utf-8")
-        d = _decode(text)
-    except PayloadError:
-        raise
-    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
-        raise PayloadError("not-json", f"not JSON: {str(exc)[:60]}") from None
-    if type(d) is dict and "values" not in d:  # fast path of a valid single-sample message
-        seq, t, v = d.get("seq"), d.get("t"), d.get("value")
-        if (type(seq) is int and type(t) is int and type(v) is float and 0 <= seq < _INT64
-                and 0 <= t < _INT64 and v - v == 0.0):
-            return Message(seq, t, 0, (v,))
-    if not isinstance(d, dict):
-        raise PayloadError("not-object", f"a sample message is a JSON object, got {type(d).__name__}")
-    seq = _int_field(d, "seq", 0)
-    t = _int_field(d, "t", 0)
-    if "values" in d:
-        if "value" in d:
-            raise PayloadError("type", "a message has either 'value' or 'values', not both")
-        dt = _int_field(d, "dt", 0)
-        vals = d["values"]
-        if type(vals) is not list:
-            raise PayloadError("type", f"field 'values' must be a list, got {type(vals).__name__}")
-        if not vals:
-            raise PayloadError("range", "field 'values' is empty")
-        if len(vals) > max_values:
-            raise PayloadError("oversized", f"batch of {len(vals)} values exceeds {max_values}")
-        if seq + len(vals) > _INT64 or t + len(vals) * dt >= _INT64:
-            raise PayloadError("range", "batch runs past the 64-bit seq/t range")
-        out = []
-        for k, v in enumerate(vals):
-            out.append(_number(v, f"values[{k}]"))
-        return Message(seq, t, dt, tuple(out))
-    if "value" not in d:
-        raise PayloadError("missing", "missing field 'value' (or 'values' for a batch)")
-    return Message(seq, t, 0, (_number(d["value"], "value"),))
-
-
-def batch_payload(seq: int, t: int, dt: int, values: Sequence[float]) -> bytes:
-    """Encode a batch message (floats in shortest round-trip form).
-
-    Examples
-    --------
-    >>> batch_payload(10, 0, 1000, [0.5, -1.0])
-    b'{"seq":10,"t":0,"dt":1000,"values":[0.5,-1.0]}'
-    """
-    vals = ",".join(repr(float(v)) for v in values)
-    return f'{{"seq":{int(seq)},"t":{int(t)},"dt":{int(dt)},"values":[{vals}]}}'.encode()
-
-
-# ------------------------------------------------------------------ alignment
-@dataclass(frozen=True, slots=True)
-class Gap:
-    """Samples ``first .. resume-1`` are missing; alignment resumes at ``resume``.
-
-    ``restart`` is true when the source restarted its numbering (``resume`` is
-    then below ``first``).
-    """
-
-    first: int
-    resume: int
-    restart: bool = False
-
-
-class Aligner:
-    """Bounded reorder buffer pairing the ``u`` and ``y`` streams of one plant by ``seq``.
-
-    Parameters
-    ----------
-    window : int
-        Largest distance (in ``seq``) between the next expected sample and a
-        buffered one; bounds the memory to ``2 window`` samples.
-    max_wait : float
-        Seconds an incomplete next pair may hold back a later complete pair
-        before the missing samples are declared lost (a gap).
-
-    :meth:`push` takes samples in any order, :meth:`pop` returns the events in
-    ``seq`` order: a pair ``(seq, t_u, u, t_y, y)`` or a :class:`Gap`.  The
-    policy is in the module docstring; the counters are attributes
-    (``duplicates``, ``late``, ``gaps``, ``gap_samples``, ``restarts``,
-    ``pairs``).
-
-    Examples
-    --------
-    >>> al = Aligner(window=8, max_wait=0.1)
-    >>> for kind, seq in [("u", 0), ("y", 1), ("y", 0), ("u", 1), ("u", 1)]:
-    ...     _ = al.push(kind, seq, 0, float(seq), now=0.0)
-    >>> [e[0] for e in al.pop(now=0.0)], al.duplicates
-    ([0, 1], 1)
-    >>> for seq in (3, 4):
-    ...     _ = al.push("u", seq, 0, 0.0, now=0.0), al.push("y", seq, 0, 0.0, now=0.0)
-    >>> [e[0] for e in al.pop(now=0.0)]          # seq 2 missing: wait
-    []
-    >>> al.pop(now=0.5)
-    [Gap(first=2, resume=3, restart=False), (3, 0, 0.0, 0, 0.0), (4, 0, 0.0, 0, 0.0)]
-    """
-
-    def __init__(self, window: int = 4096, max_wait: float = 0.5) -> None:
-        if not (isinstance(window, int) and window >= 1):
-            raise ConfigError(f"reorder window must be an integer >= 1, got {window!r}")
-        if not (max_wait >= 0 and math.isfinite(max_wait)):
-            raise ConfigError(f"max_wait must be a finite number >= 0, got {max_wait!r}")
-        self.window = window
-        self.max_wait = float(max_wait)
-        self._u: dict[int, tuple[int, float]] = {}
-        self._y: dict[int, tuple[int, float]] = {}
-        self._next: int | None = None
-        self._start: int | None = None
-        self._skipped: deque[tuple[int, int]] = deque(maxlen=1024)
-        self._stall: float | None = None
-        self._fixed = False  # whether a pair or a gap has been decided (the start is then fixed)
-        self._out: list[Any] = []
-        self.duplicates = 0
-        self.late = 0
-        self.gaps = 0
-        self.gap_samples = 0
-        self.restarts = 0
-        self.pairs = 0
-
-    @property
-    def next_seq(self) -> int | None:
-        """The next ``seq`` to be paired (``None`` before the first sample)."""
-        return self._next
-
-    @property
-    def pending(self) -> int:
-        """Buffered samples (u and y) waiting for their partner or their turn."""
-        return len(self._u) + len(self._y)
-
-    def _was_skipped(self, seq: int) -> bool:
-        if self._start is not None and seq < self._start:
-            return True
-        return any(lo <= seq < hi for lo, hi in self._skipped)
-
-    def _skip(self, resume: int, restart: bool = False) -> None:
-        nxt = self._next
-        assert nxt is not None
-        if restart:
-            self.gap_samples += len(self._u) + len(self._y)
-            self._u.clear()
-            self._y.clear()
-            self._skipped.clear()
-            self._start = resume
-            self.restarts += 1
-        else:
-            for d in (self._u, self._y):
-                for k in [k for k in d if k < resume]:
-                    del d[k]
-            self._skipped.append((nxt, resume))
-            self.gap_samples += resume - nxt
-        self.gaps += 1
-        self._fixed = True
-        self._out.append(Gap(nxt, resume, restart))
-        self._next = resume
-        self._stall = None
-
-    def push(self, kind: str, seq: int, t: int, value: float, now: float) -> bool:
-        """Buffer sample ``seq`` of stream ``kind`` (``'u'`` or ``'y'``); return whether it was kept."""
-        if kind == "u":
-            mine = self._u
-        elif kind == "y":
-            mine = self._y
-        else:
-            raise DataError(f"stream kind must be 'u' or 'y', got {kind!r}")
-        nxt = self._next
-        if nxt is None:
-            self._next = self._start = nxt = seq
-        elif seq < nxt and not self._fixed and nxt - seq < self.window:
-            self._next = self._start = nxt = seq  # nothing decided yet: start at the lowest seq
-        elif seq < nxt:
-            if nxt - seq > self.window:
-                self._emit_ready()
-                self._skip(seq, restart=True)
-            elif self._was_skipped(seq):
-                self.late += 1
-                return False
-            else:
-                self.duplicates += 1
-                return False
-        elif seq >= nxt + self.window:
-            # Make room: everything below seq - window + 1 is decided now.
-            self._emit_ready()
-            base = seq - self.window + 1
-            other = self._y if mine is self._u else self._u
-            while self._next is not None and self._next < base:
-                complete = [k for k in mine if k < base and k in other]
-                if complete:
-                    k = min(complete)
-                    if k > self._next:
-                        self._skip(k)
-                    self._emit_ready()
-                    continue
-                later = [k for k in (*mine, *other) if k >= base]
-                self._skip(min([seq, *later]))
-        if seq in mine:
-            self.duplicates += 1
-            return False
-        mine[seq] = (t, value)
-        return True
-
-    def _emit_ready(self) -> bool:
-        u, y, out = self._u, self._y, self._out
-        nxt = self._next
-        if nxt is None:
-            return False
-        start = nxt
-        while nxt in u and nxt in y:
-            tu, uv = u.pop(nxt)
-            ty, yv = y.pop(nxt)
-            out.append((nxt, tu, uv, ty, yv))
-            nxt += 1
-        self._next = nxt
-        if nxt != start:
-            self.pairs += nxt - start
-            self._fixed = True
-            return True
-        return False
-
-    def pop(self, now: float, force: bool = False) -> list[Any]:
-        """The events that are decided at monotonic time ``now`` (seconds), in ``seq`` order.
-
-        With ``force`` (at shutdown) missing samples are skipped without waiting,
-        so that every complete pair is returned.
-        """
-        while True:
-            if self._emit_ready():
-                self._stall = None
-            if not self._u or not self._y:
-                self._stall = None
-                break
-            if self._stall is None:
-                self._stall = now
-            if now - self._stall < self.max_wait and not force:
-                break
-            u, y = self._u, self._y
-            small, big = (u, y) if len(u) <= len(y) else (y, u)
-            complete = [k for k in small if k in big]
-            if not complete:
-                break
-            self._skip(min(complete))
-        out, self._out = self._out, []
-        return out
-
-    def stats(self) -> dict[str, int]:
-        """The counters as a dict."""
-        return {"pairs": self.pairs, "duplicates": self.duplicates, "late": self.late, "gaps": self.gaps,
-                "gap_samples": self.gap_samples, "restarts": self.restarts, "pending": self.pending}
 
 
 class BoundedQueue:
@@ -551,23 +199,41 @@ class Inbox:
 
     def __init__(self, session: Any, prefix: str, patterns: Sequence[str], capacity: int,
                  max_payload: int = MAX_PAYLOAD_BYTES) -> None:
-        import zenoh
-
-        if capacity < 1:
-            raise ConfigError(f"queue size must be >= 1, got {capacity}")
-        self.capacity = int(capacity)
+        if not (type(capacity) is int and capacity >= 1):
+            raise ConfigError(f"queue size must be an integer >= 1, got {capacity!r}")
+        self.capacity = capacity
         self._max = int(max_payload)
+        self._prefix = prefix
         self._head = len(prefix) + 1
-        self._subs: list[tuple[str | None, str, Any]] = []
+        self._patterns = [zenoh.KeyExpr(key(prefix, p, "u", pattern=True)) for p in patterns]
+        self._owner: dict[str, int] = {}  # plant -> index of the first pattern that includes it
+        #: messages whose key is not ``<prefix>/<plant>/u|y`` with a plant name (wildcards, reserved characters)
+        self.invalid_names = 0
+        self._subs: list[tuple[int, str, Any]] = []
         try:
-            for p in patterns:
-                fixed = None if any(c in p for c in "*$") else p
+            for i, p in enumerate(patterns):
                 for kind in self.KINDS:
-                    sub = session.declare_subscriber(key(prefix, p, kind), zenoh.handlers.RingChannel(self.capacity))
-                    self._subs.append((fixed, kind, sub))
+                    sub = session.declare_subscriber(key(prefix, p, kind, pattern=True),
+                                                     zenoh.handlers.RingChannel(self.capacity))
+                    self._subs.append((i, kind, sub))
         except BaseException:
             self.undeclare()
             raise
+
+    def _owner_of(self, plant: str) -> int:
+        """Index of the first pattern that includes ``plant`` (-1: not a plant name)."""
+        own = self._owner.get(plant)
+        if own is not None:
+            return own
+        own = -1
+        if plant_problem(plant) is None:
+            k = zenoh.KeyExpr(f"{self._prefix}/{plant}/u")
+            own = next((i for i, ke in enumerate(self._patterns) if ke.includes(k)), -1)
+        if own >= 0:
+            if len(self._owner) >= 65536:  # bounded: forgotten names are looked up again
+                self._owner.clear()
+            self._owner[plant] = own
+        return own
 
     def take(self, limit: int = 1024, until: float = math.inf) -> list[tuple[str, str, bytes | None]]:
         """Up to about ``limit`` waiting messages as ``(plant, kind, payload)``, never blocking.
@@ -576,14 +242,20 @@ class Inbox:
         stay close in the result even with long backlogs of batch messages.
         ``payload`` is ``None`` for a message larger than ``max_payload``.  No
         new turn starts after the monotonic time ``until``.
+
+        A message is taken only when its key names one plant (a put on a key
+        expression with wildcards such as ``wiener/*/u`` is counted in
+        :attr:`invalid_names` and dropped) and only from the first pattern that
+        includes that plant (overlapping patterns never deliver a message
+        twice).
         """
         out: list[tuple[str, str, bytes | None]] = []
-        head, mx = self._head, self._max
-        live = [(fixed, kind, sub.try_recv) for fixed, kind, sub in self._subs]
+        head, mx, owner = self._head, self._max, self._owner
+        live = [(i, kind, sub.try_recv) for i, kind, sub in self._subs]
         clock = time.monotonic
         while live and len(out) < limit and (until == math.inf or clock() <= until):
             for entry in list(live):
-                fixed, kind, recv = entry
+                i, kind, recv = entry
                 for _ in range(8):
                     try:
                         smp = recv()
@@ -592,7 +264,14 @@ class Inbox:
                     if smp is None:
                         live.remove(entry)
                         break
-                    plant = fixed or str(smp.key_expr)[head:-2]
+                    plant = str(smp.key_expr)[head:-2]
+                    own = owner.get(plant)
+                    if own is None:
+                        own = self._owner_of(plant)
+                    if own != i:
+                        if own < 0:
+                            self.invalid_names += 1
+                        continue  # another pattern of this inbox delivers it
                     pl = smp.payload
                     out.append((plant, kind, pl.to_bytes() if len(pl) <= mx else None))
         return out
@@ -655,17 +334,6 @@ def loopback_endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{int(port)}"
 
 
-def key(prefix: str, plant: str, kind: str) -> str:
-    """The key ``<prefix>/<plant>/<kind>``.
-
-    Examples
-    --------
-    >>> key("wiener", "paper", "estimate")
-    'wiener/paper/estimate'
-    """
-    return f"{prefix}/{plant}/{kind}"
-
-
 def _check_endpoints(eps: Any, what: str) -> list[str]:
     if isinstance(eps, str):
         eps = [eps]
@@ -720,8 +388,6 @@ def zenoh_config(
     >>> zenoh_config().get_json("connect/endpoints")
     '["tcp/127.0.0.1:7447"]'
     """
-    import zenoh
-
     cfg: dict[str, Any] = copy.deepcopy(dict(base or {}))
     if mode is not None:
         cfg["mode"] = mode
@@ -763,8 +429,6 @@ def _one_line(exc: BaseException) -> str:
 
 def open_session(config: Any) -> Any:
     """``zenoh.open(config)``, with a one-line :class:`ConfigError` on failure."""
-    import zenoh
-
     try:
         return zenoh.open(config)
     except Exception as exc:
@@ -795,9 +459,6 @@ def run_router(endpoint: str) -> None:
 
         python -c "import sys; from online_wiener.transport import run_router; run_router(sys.argv[1])" tcp/127.0.0.1:7447
     """
-    import signal
-    import threading
-
     router = open_router(endpoint)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -852,71 +513,3 @@ def wait_matching(publishers: Iterable[Any], timeout: float) -> bool:
         if time.monotonic() >= deadline:
             return False
         time.sleep(0.01)
-
-
-# ------------------------------------------------------------------ republish
-def republish(path: str, *, rate: float, connect: str | Sequence[str] | None,
-              plant: str | None = None, prefix: str | None = DEFAULT_PREFIX) -> int:
-    """Re-publish the u/y samples of a recording in real time, scaled by ``rate``.
-
-    Samples keep their ``seq`` and value; they are paced by their recorded
-    sample times ``t`` divided by ``rate`` (a recording without increasing
-    times is paced at 1 ms per sample) and published with ``t`` set to the
-    time of re-publication, so that a live service measures meaningful rates
-    and latencies.  All plants of the recording are published unless
-    ``plant`` is given.  ``prefix=None`` uses the recording's prefix.  Returns
-    0 (the exit code of ``replay --rate``).
-
-    Raises
-    ------
-    ConfigError
-        For a rate that is not a positive number or an unusable endpoint.
-    RecordingError
-        For an unreadable recording.
-    """
-    import numpy as np
-
-    from .mcap_io import read_recording, sample_payload
-
-    if not (isinstance(rate, (int, float)) and rate > 0 and math.isfinite(rate)):
-        raise ConfigError(f"--rate must be a positive number, got {rate!r}")
-    rec = read_recording(path, plant=plant)
-    if prefix is None:
-        prefix = rec.prefix or DEFAULT_PREFIX
-    names = [plant] if plant is not None else sorted(rec.plants)
-    events: list[tuple[float, str, int, float, float]] = []
-    for name in names:
-        pd = rec.plants[name]
-        if pd.n == 0:
-            continue
-        t = pd.t.astype(np.int64)
-        rel = (t - t[0]).astype(float) * 1e-9
-        if pd.n > 1 and (not np.all(np.diff(rel) >= 0) or rel[-1] <= 0):
-            rel = np.arange(pd.n) * 1e-3
-        for s, r_, uv, yv in zip(pd.seq.tolist(), (rel / rate).tolist(), pd.u.tolist(), pd.y.tolist()):
-            events.append((r_, name, s, uv, yv))
-    events.sort(key=lambda e: e[0])
-    if not events:
-        raise DataError(f"{path}: no samples to re-publish")
-    eps = [connect] if isinstance(connect, str) else list(connect or [DEFAULT_ENDPOINT])
-    session = open_session(zenoh_config(connect=eps))
-    pubs: dict[tuple[str, str], Any] = {}
-    try:
-        for name in names:
-            for kind in ("u", "y"):
-                pubs[name, kind] = session.declare_publisher(key(prefix, name, kind))
-        wait_matching(pubs.values(), timeout=5.0)
-        start = time.monotonic()
-        for rel_t, name, s, uv, yv in events:
-            delay = start + rel_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            now = time.time_ns()
-            pubs[name, "u"].put(sample_payload(s, now, uv))
-            pubs[name, "y"].put(sample_payload(s, now, yv))
-        elapsed = time.monotonic() - start
-    finally:
-        close_session(session, pubs.values())
-    print(f"re-published {len(events)} samples of {', '.join(names)} on {prefix}/<plant>/u|y "
-          f"to {', '.join(eps)} in {elapsed:.2f} s (rate x{rate:g})")
-    return 0

@@ -37,7 +37,7 @@ from online_wiener.transport import (
     zenoh_config,
 )
 
-from services.identifier import config_from_file, load_config_file
+from online_wiener.service import config_from_file, load_config_file
 from online_wiener.errors import ConfigError
 
 DEADLINE = 30.0  # generous: the machine may be loaded

@@ -3,7 +3,7 @@
 The samples are precomputed with :func:`online_wiener.systems.generate` (so
 publishing costs no simulation time) and published on ``<prefix>/<name>/u``
 and ``<prefix>/<name>/y`` following the key contract of
-:mod:`online_wiener.transport`: one message per sample, or one batch message
+:mod:`online_wiener.contract`: one message per sample, or one batch message
 per ``batch`` samples.  Sample ``i`` gets ``seq = start_seq + i`` and the
 sample time ``t = t0 + i dt`` (wall clock, ns; ``dt = 1/rate``); it is
 published at that time, paced by a monotonic clock (a batch when its last
@@ -22,19 +22,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from online_wiener.errors import ConfigError
-from online_wiener.mcap_io import sample_payload
-from online_wiener.systems import SYSTEMS, Dataset, generate
-from online_wiener.transport import (
-    DEFAULT_PREFIX,
-    MAX_BATCH,
-    batch_payload,
-    close_session,
-    key,
-    open_session,
-    wait_matching,
-    zenoh_config,
-)
+import zenoh
+
+from ..contract import DEFAULT_PREFIX, MAX_BATCH, batch_payload, check_plant, key, sample_payload
+from ..errors import ConfigError, DataError
+from ..systems import SYSTEMS, Dataset, generate
+from ..transport import close_session, open_session, wait_matching, zenoh_config
 
 __all__ = ["PlantPublisher", "PlantStats"]
 
@@ -108,8 +101,11 @@ class PlantPublisher:
             raise ConfigError(f"--samples must be an integer >= 1, got {samples!r}")
         if not (math.isfinite(sigma) and sigma >= 0):
             raise ConfigError(f"--sigma must be a finite number >= 0, got {sigma!r}")
-        if not name or any(c in name for c in "/*$?#"):
-            raise ConfigError(f"invalid plant name {name!r} (one key chunk without / * $ ? #)")
+        try:
+            check_plant(name)
+            key(prefix, name, "u")
+        except DataError as exc:
+            raise ConfigError(str(exc)) from None
         if start_seq < 0:
             raise ConfigError("start seq must be >= 0")
         self.system, self.rate, self.batch, self.samples = system, float(rate), batch, samples
@@ -137,8 +133,6 @@ class PlantPublisher:
         u = np.asarray(d.u, dtype=float)[: self.samples].tolist()
         y = np.asarray(d.y, dtype=float)[: self.samples].tolist()
         n = len(u)
-        import zenoh
-
         session = open_session(self._zcfg)
         pubs: list[Any] = []
         try:

@@ -1,0 +1,254 @@
+"""Configuration of the identifier service: :class:`ServiceConfig`, the JSON5 file, the budgets."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import zenoh
+
+from ..contract import DEFAULT_PREFIX, MAX_PAYLOAD_BYTES, check_orders, check_pattern, check_prefix, shorten
+from ..errors import ConfigError, DataError
+from ..recursive import Options
+from ..transport import zenoh_config
+
+__all__ = ["ServiceConfig", "load_config_file", "config_from_file", "DEFAULT_ORDERS"]
+
+DEFAULT_ORDERS = (2, 2, 5)
+
+#: Upper bounds of the integer options (beyond them a channel or a buffer could not be allocated).
+_INT_LIMITS = {"every": 1 << 20, "queue": 1 << 20, "window": 1 << 22, "max_plants": 1 << 16,
+               "max_payload": 64 << 20, "queue_mb": 1 << 16}
+
+
+@dataclass
+class ServiceConfig:
+    """Configuration of :class:`~online_wiener.service.IdentifierService`.
+
+    Attributes
+    ----------
+    prefix : str
+        Key prefix (default ``wiener``).
+    plants : list of str
+        Plant names or key-expression chunks (``*``, ``p1$*``...), one Zenoh
+        key chunk each; the service owns ``<prefix>/<plant>/...`` for each.
+        A pattern runs one identifier per plant seen.
+    orders : (na, nb, r)
+        Orders of the identifier (default (2, 2, 5), the paper system).
+    every : int
+        Publish an estimate every ``every`` samples (default 10).
+    options : dict
+        :class:`~online_wiener.recursive.OnlineIdentifier` options.
+    record : str or None
+        Directory of the MCAP recordings (``None``: no recording).
+    rotate_mb, rotate_s : float
+        Start a new recording file after this many MB or seconds.
+    rotate_min_s : float
+        Shortest time between two rotations (default 5 s): a source that
+        restarts its numbering more often is not recorded until the next
+        rotation (counted in ``unrecorded``).
+    queue : int
+        Capacity (messages) of each receive channel (one per stream and plant pattern).
+    queue_mb : float
+        Memory budget (MiB) of all receive channels together (default
+        32768): each channel holds at most ``queue_mb / (channels * 4
+        max_payload)`` messages, and at least 4096 (see :attr:`queue_bytes`).
+    window : int
+        Reorder window (samples) of the u/y alignment.
+    max_wait : float
+        Seconds a missing sample may hold back later ones before it counts as lost.
+    max_plants : int
+        Largest number of plants one service identifies (more are refused and counted).
+    plant_idle : float
+        Seconds without a message after which a plant is released (its
+        identifier, buffers, publisher and token; default 3600).
+    max_payload : int
+        Largest accepted message (bytes).  Messages up to ``4 max_payload``
+        reach the receive channels and are counted as ``oversized``; Zenoh
+        drops larger ones at the link (``transport/link/rx/max_message_size``)
+        before they take any memory of the service.
+    zenoh : dict
+        Zenoh configuration passthrough (mode, endpoints, TLS, access control...).
+    mode, connect, listen
+        Override the Zenoh mode and endpoints (see :func:`~online_wiener.transport.zenoh_config`).
+    metadata : dict
+        Extra entries of the recordings' ``online-wiener`` metadata (e.g. ``truth``).
+    """
+
+    prefix: str = DEFAULT_PREFIX
+    plants: list[str] = field(default_factory=lambda: ["*"])
+    orders: tuple[int, int, int] = DEFAULT_ORDERS
+    every: int = 10
+    options: dict[str, Any] = field(default_factory=dict)
+    record: str | None = None
+    rotate_mb: float = 256.0
+    rotate_s: float = 3600.0
+    rotate_min_s: float = 5.0
+    queue: int = 65536
+    queue_mb: float = 32768.0
+    window: int = 16384
+    max_wait: float = 0.5
+    max_plants: int = 1024
+    plant_idle: float = 3600.0
+    max_payload: int = MAX_PAYLOAD_BYTES
+    zenoh: dict[str, Any] = field(default_factory=dict)
+    mode: str | None = None
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    #: keys of the ``service`` section of a configuration file
+    FILE_KEYS = ("prefix", "plants", "plant", "orders", "every", "record", "rotate_mb", "rotate_s", "rotate_min_s",
+                 "queue", "queue_mb", "window", "max_wait", "max_plants", "plant_idle", "max_payload")
+
+    def validate(self) -> "ServiceConfig":
+        """Check every field; raise :class:`ConfigError` with one line otherwise; return self."""
+        try:
+            check_prefix(self.prefix)
+            if isinstance(self.plants, str):
+                self.plants = [self.plants]
+            if not isinstance(self.plants, list) or not self.plants:
+                raise DataError("no plant given (use a name or '*')")
+            for p in self.plants:
+                check_pattern(p)
+            self.orders = check_orders(list(self.orders) if isinstance(self.orders, tuple) else self.orders)
+        except DataError as exc:
+            raise ConfigError(str(exc)) from None
+        if len(self.plants) > 64:
+            raise ConfigError(f"at most 64 plant patterns, got {len(self.plants)}")
+        for name, top in _INT_LIMITS.items():
+            v = getattr(self, name)
+            if name == "queue_mb":
+                continue
+            if type(v) is not int or not 1 <= v <= top:
+                raise ConfigError(f"{name} must be an integer in 1..{top}, got {shorten(str(v), 30)}")
+        for name in ("rotate_mb", "rotate_s", "rotate_min_s", "max_wait", "plant_idle", "queue_mb"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 \
+                    or (v == 0 and name not in ("max_wait", "rotate_min_s")) or v > 1e12:
+                raise ConfigError(f"{name} must be a finite number > 0, got {shorten(str(v), 30)}")
+        if self.record is not None and (not isinstance(self.record, str) or not self.record):
+            raise ConfigError(f"record must be a directory name, got {shorten(str(self.record), 30)}")
+        if not isinstance(self.options, dict):
+            raise ConfigError("identifier options must be an object")
+        if not isinstance(self.zenoh, dict):
+            raise ConfigError("the zenoh section must be an object")
+        Options.from_dict(self.options)  # raises ConfigError for a bad option
+        return self
+
+    @property
+    def max_message(self) -> int:
+        """The largest message the service's Zenoh session receives (bytes)."""
+        return 4 * self.max_payload
+
+    @property
+    def capacity(self) -> int:
+        """Messages each receive channel holds: ``queue``, within the ``queue_mb`` budget (at least 4096)."""
+        channels = 2 * len(self.plants)
+        fit = int(self.queue_mb * (1 << 20)) // (channels * self.max_message)
+        return min(self.queue, max(4096, fit))
+
+    @property
+    def queue_bytes(self) -> int:
+        """The most the receive channels can hold: channels x capacity x largest message (bytes)."""
+        return 2 * len(self.plants) * self.capacity * self.max_message
+
+    def zenoh_config(self) -> Any:
+        """The :class:`zenoh.Config` of the service (safe defaults, see ``transport.zenoh_config``).
+
+        Unless the ``zenoh`` section sets it, ``transport/link/rx/max_message_size``
+        is :attr:`max_message`: a larger message is dropped by Zenoh before it
+        takes any memory of the service.
+        """
+        base = copy.deepcopy(self.zenoh)
+        try:
+            rx = base.setdefault("transport", {}).setdefault("link", {}).setdefault("rx", {})
+            rx.setdefault("max_message_size", self.max_message)
+        except AttributeError:  # not an object: zenoh_config reports it
+            pass
+        return zenoh_config(base, mode=self.mode, connect=self.connect or None, listen=self.listen or None)
+
+
+def load_config_file(path: str) -> dict[str, Any]:
+    """Read a JSON5 service configuration file into ``{"zenoh", "service", "identifier"}`` dicts.
+
+    The file is an object with up to three sections::
+
+        {
+          zenoh: { mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] } },
+          service: { prefix: "wiener", plant: "*", orders: [2, 2, 5], every: 10,
+                     record: "recordings/live", rotate_mb: 256, rotate_s: 3600 },
+          identifier: { forgetting: 1.0, iv_start: 200 },
+        }
+
+    ``zenoh`` is passed to Zenoh as it is (any Zenoh configuration key).  The
+    file is parsed with Zenoh's own JSON5 parser.
+    """
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read(16 << 20)
+    except OSError as exc:
+        raise ConfigError(f"{path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a UTF-8 text file") from None
+    head = "{plugins: {online_wiener: "
+    try:
+        # Zenoh's parser keeps any JSON under "plugins": use it as the JSON5 reader.
+        doc = json.loads(zenoh.Config.from_json5(head + text + "\n}}").get_json("plugins/online_wiener"))
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid JSON5 (nested too deeply)") from None
+    except Exception as exc:
+        msg = str(exc)
+        where = ""
+        for line in msg.splitlines():
+            line = line.strip()
+            if line.startswith("-->"):
+                try:
+                    ln, col = (int(v) for v in line[3:].strip().split(":"))
+                    where = f" at line {ln}, column {col - len(head) if ln == 1 else col}"
+                except ValueError:
+                    pass
+        detail = [s.strip(" =")[:200] for s in msg.splitlines() if s.strip().startswith("=")]
+        raise ConfigError(f"{path}: invalid JSON5{where}" + (f": {detail[0]}" if detail else "")) from None
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: the configuration must be a JSON5 object")
+    unknown = sorted(set(doc) - {"zenoh", "service", "identifier"})
+    if unknown:
+        raise ConfigError(f"{path}: unknown section(s) {shorten(', '.join(unknown), 80)} "
+                          "(expected zenoh, service, identifier)")
+    out = {k: doc.get(k) or {} for k in ("zenoh", "service", "identifier")}
+    for k, v in out.items():
+        if not isinstance(v, dict):
+            raise ConfigError(f"{path}: section {k!r} must be an object")
+    bad = sorted(set(out["service"]) - set(ServiceConfig.FILE_KEYS))
+    if bad:
+        raise ConfigError(f"{path}: unknown service option(s) {shorten(', '.join(bad), 80)}")
+    return out
+
+
+def config_from_file(path: str | None, **overrides: Any) -> ServiceConfig:
+    """A validated :class:`ServiceConfig` from a file (optional) and overrides (``None`` = not given)."""
+    cfg = ServiceConfig()
+    if path is not None:
+        doc = load_config_file(path)
+        svc = dict(doc["service"])
+        if "plant" in svc:
+            svc["plants"] = svc.pop("plant")
+        for k, v in svc.items():
+            setattr(cfg, k, v)
+        cfg.options = dict(doc["identifier"])
+        cfg.zenoh = dict(doc["zenoh"])
+    names = {f.name for f in fields(ServiceConfig)}
+    for k, v in overrides.items():
+        if k not in names:
+            raise ConfigError(f"unknown service option {k!r}")
+        if v is None:
+            continue
+        if k == "options":
+            cfg.options = {**cfg.options, **v}
+        else:
+            setattr(cfg, k, v)
+    return cfg.validate()

@@ -1,0 +1,479 @@
+"""The online identifier as a Zenoh service (``online-wiener serve``).
+
+One :class:`~online_wiener.recursive.OnlineIdentifier` per plant, fed from the
+``<prefix>/<plant>/u`` and ``<prefix>/<plant>/y`` sample streams (the key
+contract of :mod:`online_wiener.contract`).  Threads:
+
+* **Zenoh's receiving threads** put the samples into bounded ring channels
+  (:class:`~online_wiener.transport.Inbox`; no Python callback runs for a
+  sample); a full channel drops its oldest message, which the alignment then
+  counts as missing samples (``gaps``, ``gap_samples``);
+* the **worker** takes the messages from the channels, parses and validates
+  them (:func:`~online_wiener.contract.parse_payload`; a malformed one is
+  counted in ``rejected``), aligns u and y by ``seq``
+  (:class:`~online_wiener.alignment.Aligner`), feeds the identifier with the
+  pair ``(u_i, y_i)`` of sample ``i`` -- by (1) the update at ``i`` uses
+  ``y_i`` and ``u`` up to ``i-1``; ``u_i`` enters the lag buffers --
+  publishes ``<prefix>/<plant>/estimate`` every ``every`` samples, records to
+  MCAP (:class:`~online_wiener.service.recording.ServiceRecording`) and
+  releases the plants that went quiet;
+* the **query thread** (:class:`~online_wiener.service.queries.QueryServer`)
+  answers ``<prefix>/<plant>/model`` and ``<prefix>/<plant>/status``.
+
+Gap policy: when samples are missing (see :mod:`online_wiener.alignment`),
+the identifier's lag buffers are restarted
+(:meth:`~online_wiener.recursive.OnlineIdentifier.restart_lags`) and its
+estimates kept.  The recording then has a gap in ``seq`` and a replay restarts
+its lag buffers at the same place, so that the replay of a recording gives the
+live estimates bit for bit.
+
+Budgets (each refusal is counted in ``status``): the receive channels hold at
+most ``queue_bytes`` (``--queue``, ``--queue-mb``, ``--max-payload``), the
+alignment ``2 window`` samples per plant, the plant table ``max_plants``
+plants (a plant quiet for ``plant_idle`` seconds is released), the query
+queue 256 queries, rotations one per ``rotate_min_s``, error lines 200
+characters.
+
+Shutdown (SIGINT/SIGTERM, :meth:`IdentifierService.stop`): the worker takes
+what the channels hold and undeclares the subscribers (no new samples), the
+messages are processed (bounded in time; what is left is counted), the pending
+samples are fed and a last estimate published, the recording is finalised;
+then the queryables are undeclared and the queries still queued dropped, the
+tokens and publishers undeclared and the session closed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Any, Callable
+
+from .. import __version__
+from ..alignment import COUNTERS, Aligner, Gap
+from ..contract import PayloadError, encode, estimate_message, jsonable, key, parse_payload, shorten
+from ..errors import ConfigError, OnlineWienerError
+from ..recursive import OnlineIdentifier
+from ..transport import Inbox, close_session, open_session
+from .config import ServiceConfig
+from .plant import PlantState
+from .queries import QueryServer
+from .recording import ServiceRecording
+
+__all__ = ["IdentifierService", "serve"]
+
+_DRAIN_MESSAGES = 16384  # messages taken from the channels at shutdown
+
+
+class IdentifierService:
+    """The Zenoh identifier service (see the module docstring).
+
+    Parameters
+    ----------
+    config : ServiceConfig
+        Validated configuration.
+    log : callable, optional
+        Receives one-line messages (default: print to stderr).
+
+    Use :meth:`start` and :meth:`stop` (or :func:`serve`, which adds signal
+    handling).  All Zenoh entities are declared and undeclared by this object.
+    """
+
+    def __init__(self, config: ServiceConfig, *, log: Callable[[str], None] | None = None) -> None:
+        self.cfg = config
+        self.log = log or (lambda s: print(f"online-wiener serve: {s}", file=sys.stderr, flush=True))
+        self._inbox: Inbox | None = None
+        self._plants: dict[str, PlantState] = {}
+        self._refused_plants: set[str] = set()  # names refused by the plant limit (bounded)
+        self._refused = {"plants_over_limit": 0, "messages_over_limit": 0, "released_idle": 0}
+        self._errors = 0
+        self._last_error = ""
+        self._session: Any = None
+        self._worker: threading.Thread | None = None
+        self._stop_worker = threading.Event()
+        self._shutdown_dropped = 0  # samples
+        self._shutdown_unread = 0  # messages received but not parsed
+        self._drain_deadline = math.inf
+        self._started = 0.0
+        self._last_tick = 0.0
+        self.recording = ServiceRecording(config, self.log, self._error)
+        self.queries = QueryServer(config.prefix, lambda: self._plants, self.status, self.model, self._error)
+        self.final_estimates: dict[str, bytes] = {}
+
+    # ------------------------------------------------------------- lifecycle
+    @property
+    def recordings(self) -> list[str]:
+        """Paths of the recording files written so far (in order)."""
+        return list(self.recording.files)
+
+    def start(self) -> None:
+        """Open the session, declare subscribers and queryables, start the threads."""
+        cfg = self.cfg
+        zcfg = cfg.zenoh_config()
+        if cfg.record is not None:
+            try:
+                os.makedirs(cfg.record, exist_ok=True)
+                self.recording.open(resume=None)
+            except OSError as exc:
+                raise ConfigError(f"--record {shorten(cfg.record, 80)}: {exc.strerror or exc}") from None
+        try:
+            self._session = open_session(zcfg)
+        except OnlineWienerError:
+            files = list(self.recording.files)
+            self._close_all()
+            for path in files:  # nothing was recorded: do not leave empty files behind
+                try:
+                    os.remove(path)
+                except OSError:
+                    pass
+            self.recording.files.clear()
+            raise
+        self._started = time.monotonic()
+        try:
+            for p in cfg.plants:
+                if not any(c in p for c in "*$"):
+                    self._plant(p, self._started)  # declare its token and publisher now
+            self._inbox = Inbox(self._session, cfg.prefix, cfg.plants, cfg.capacity, cfg.max_payload)
+            self.queries.declare(self._session, cfg.plants)
+        except OnlineWienerError:
+            self._close_all()
+            raise
+        except Exception as exc:
+            self._close_all()
+            raise ConfigError(f"cannot declare the service keys: {str(exc).splitlines()[0][:200] if str(exc) else exc}") \
+                from None
+        self._worker = threading.Thread(target=self._work, name="identifier-worker", daemon=True)
+        self._worker.start()
+
+    def stop(self, drain_timeout: float = 0.5) -> None:
+        """Stop taking samples, drain, publish the last estimates, finalise, undeclare, close."""
+        self._drain_deadline = time.monotonic() + drain_timeout
+        self._stop_worker.set()
+        if self._worker is not None:
+            self._worker.join(timeout=drain_timeout + 1.0)
+        self._close_all()
+
+    def _close_all(self) -> None:
+        if self._inbox is not None:
+            self._inbox.undeclare()
+        self.queries.close()  # queryables first: no query outlives the session
+        ents: list[Any] = []
+        for p in list(self._plants.values()):
+            ents += [p.token, p.pub]
+        close_session(self._session, ents)
+        self._session = None
+        self.recording.close()  # worker did not finish in time
+
+    # ----------------------------------------------------------------- plants
+    def _plant(self, name: str, now: float) -> PlantState | None:
+        ps = self._plants.get(name)
+        if ps is not None:
+            return ps
+        if len(self._plants) >= self.cfg.max_plants:
+            self._refused["messages_over_limit"] += 1
+            if name not in self._refused_plants:
+                if len(self._refused_plants) >= 65536:
+                    self._refused_plants.clear()
+                self._refused_plants.add(name)
+                self._refused["plants_over_limit"] += 1
+            return None
+        ps = PlantState(name, OnlineIdentifier(*self.cfg.orders, **self.cfg.options),
+                        Aligner(self.cfg.window, self.cfg.max_wait), now)
+        s = self._session
+        ps.pub = s.declare_publisher(key(self.cfg.prefix, name, "estimate"))
+        ps.token = s.liveliness().declare_token(key(self.cfg.prefix, name, "alive"))
+        self._plants[name] = ps
+        if self.recording.was_released(name):  # a new identifier: the file holds the old one's samples
+            self.recording.restart(ps, now, self._plants.values(), self._feed_quietly)
+        return ps
+
+    def _release_idle(self, now: float) -> None:
+        """Release the plants without a message for ``plant_idle`` seconds (fed, published, undeclared)."""
+        idle = self.cfg.plant_idle
+        for ps in [p for p in self._plants.values() if now - p.last_heard >= idle]:
+            self._process(ps, now, force=True)
+            self._feed(ps, publish=bool(len(ps.pending)))
+            del self._plants[ps.name]
+            self.recording.released(ps.name)
+            self._refused["released_idle"] += 1
+            close_session(None, [ps.token, ps.pub])
+            self.log(f"released plant {shorten(ps.name)} after {now - ps.last_heard:.0f} s without a message")
+
+    # ----------------------------------------------------------------- worker
+    def _work(self) -> None:
+        inbox = self._inbox
+        assert inbox is not None
+        idle_since = time.monotonic()
+        while True:
+            if self._stop_worker.is_set():
+                # What was received until now, then no more samples.  At most what the
+                # drain time can process (~30 us a message); a longer backlog is counted.
+                items = inbox.take(_DRAIN_MESSAGES, until=self._drain_deadline)
+                self._shutdown_unread += inbox.discard()
+                inbox.undeclare()
+                for a in range(0, len(items), 512):
+                    if time.monotonic() > self._drain_deadline:
+                        self._shutdown_unread += len(items) - a
+                        break
+                    self._step(items[a : a + 512], time.monotonic())
+                break
+            items = inbox.take(512)
+            now = time.monotonic()
+            self._step(items, now)
+            if items:
+                idle_since = now
+            else:
+                inbox.wait(now - idle_since)
+        self._finish()
+
+    def _step(self, items: list[Any], now: float) -> None:
+        """Ingest ``items`` (received at ``now``), process the plants they touched, tick."""
+        try:
+            touched = self._ingest(items, now) if items else set()
+            tick = now - self._last_tick >= 0.05
+            for name in (list(self._plants) if tick else touched):
+                ps = self._plants.get(name)
+                if ps is not None:
+                    self._process(ps, now)
+            if tick:
+                self._tick(now)
+        except Exception as exc:  # never let the worker die
+            self._error(exc)
+
+    def _error(self, exc: BaseException) -> None:
+        self._errors += 1
+        text = str(exc)
+        msg = f"{exc.__class__.__name__}: {text.splitlines()[0][:200] if text else ''}"
+        if msg != self._last_error or self._errors % 1000 == 1:
+            self.log(f"error (#{self._errors}): {msg}")
+        self._last_error = msg
+
+    def _ingest(self, items: list[Any], recv: float) -> set[str]:
+        touched: set[str] = set()
+        maxb, plants = self.cfg.max_payload, self._plants
+        for plant, kind, data in items:
+            try:
+                ps = plants.get(plant) or self._plant(plant, recv)
+                if ps is None:
+                    continue
+                touched.add(plant)
+                ps.last_heard = recv
+                if data is None:  # larger than max_payload, not copied
+                    ps.reject("oversized")
+                    continue
+                try:
+                    msg = parse_payload(data, max_bytes=maxb)
+                except PayloadError as exc:
+                    ps.reject(exc.reason)
+                    continue
+                ps.messages[kind] += 1
+                vals = msg.values
+                ps.samples[kind] += len(vals)
+                push = ps.aligner.push
+                if len(vals) == 1:
+                    push(kind, msg.seq, msg.t, vals[0], recv)
+                else:
+                    s, t, dt = msg.seq, msg.t, msg.dt
+                    for k, v in enumerate(vals):
+                        push(kind, s + k, t + k * dt, v, recv)
+            except Exception as exc:  # counted; the other items go on
+                self._error(exc)
+        return touched
+
+    def _process(self, ps: PlantState, now: float, force: bool = False) -> None:
+        events = ps.aligner.pop(now, force=force)
+        if not events:
+            return
+        every = self.cfg.every
+        pending = ps.pending
+        for k, ev in enumerate(events):
+            if k & 255 == 255 and self._past_hard_deadline():
+                self._shutdown_dropped += sum(1 for e in events[k:] if type(e) is not Gap)
+                break
+            if type(ev) is Gap:
+                self._feed(ps, publish=False)
+                ps.ident.restart_lags()
+                if ev.restart:
+                    self.recording.restart(ps, now, self._plants.values(), self._feed_quietly)
+                continue
+            pending.append(ev)
+            ps.since += 1
+            if ps.since >= every:
+                self._feed(ps, publish=True)
+
+    def _feed_quietly(self, ps: PlantState) -> None:
+        self._feed(ps, publish=False)
+
+    def _feed(self, ps: PlantState, publish: bool) -> None:
+        """Feed the pending pairs to the identifier (recording them); publish an estimate if asked."""
+        p = ps.pending
+        n = len(p)
+        if not n:
+            return
+        step = 8192  # bounds the time of one call (shutdown deadline)
+        done = 0
+        for a in range(0, n, step):
+            if a and self._past_hard_deadline():
+                self._shutdown_dropped += n - a
+                break
+            b = min(n, a + step)
+            us, ys = (p.u, p.y) if n <= step else (p.u[a:b], p.y[a:b])
+            self.recording.write_pairs(ps, a, b)
+            try:
+                ps.last_est = ps.ident.update_many(us, ys)
+            except Exception as exc:  # the identifier keeps its state on errors; count and go on
+                self._error(exc)
+            done = b
+        ps.fed += done
+        ps.last_seq = p.seq[done - 1]
+        ps.last_t = p.ty[done - 1]
+        ps.lat_pending.extend(p.ty[:done])
+        p.clear()
+        if publish:
+            self._publish(ps)
+
+    def _past_hard_deadline(self) -> bool:
+        return self._stop_worker.is_set() and time.monotonic() > self._drain_deadline + 0.4
+
+    def _publish(self, ps: PlantState) -> None:
+        est, seq, t = ps.last_est, ps.last_seq, ps.last_t
+        if est is None or seq is None or t is None:
+            return
+        data = self.recording.write_estimate(ps, est, seq, t)
+        if data is None:
+            data = encode(estimate_message(est, seq, t))
+        ps.pub.put(data)
+        done = time.time_ns()
+        ps.latency.extend([done - ty for ty in ps.lat_pending])
+        ps.lat_pending = []
+        ps.last_data = data
+        ps.estimates += 1
+        ps.since = 0
+
+    def _tick(self, now: float) -> None:
+        self._last_tick = now
+        for ps in self._plants.values():
+            ps.tick(now)
+        self.recording.tick(now, self._plants.values(), self._feed_quietly)
+        self._release_idle(now)
+
+    def _finish(self) -> None:
+        """Feed what is pending, publish the last estimates, close the recording."""
+        for ps in list(self._plants.values()):
+            try:
+                self._process(ps, time.monotonic(), force=True)
+                if len(ps.pending):
+                    self._feed(ps, publish=True)
+                elif ps.last_data is not None:
+                    ps.pub.put(ps.last_data)  # the last estimate again, for late subscribers
+                if ps.last_data is not None:
+                    self.final_estimates[ps.name] = ps.last_data
+            except Exception as exc:
+                self._error(exc)
+        self.recording.close()
+
+    # ---------------------------------------------------------------- answers
+    def model(self, plant: str) -> dict[str, Any] | None:
+        """The latest model of ``plant`` as JSON-able dict (with ``n``), or ``None`` before the first."""
+        ps = self._plants.get(plant)
+        if ps is None or ps.last_est is None:
+            return None
+        est = ps.last_est
+        d = est.model.to_dict()
+        d.update({"plant": plant, "n": int(est.n), "stage": est.stage, "seq": ps.last_seq, "t": ps.last_t})
+        return jsonable(d)
+
+    def status(self, plant: str) -> dict[str, Any]:
+        """The counters of ``plant`` (see the README's status table)."""
+        ps = self._plants[plant]
+        al = ps.aligner
+        est = ps.last_est
+        inbox = self._inbox
+        refused = dict(self._refused)
+        refused["invalid_names"] = inbox.invalid_names if inbox is not None else 0
+        refused["queries_dropped"] = self.queries.dropped
+        refused["rotations_deferred"] = self.recording.deferred
+        d: dict[str, Any] = {
+            "plant": plant,
+            "version": __version__,
+            "pid": os.getpid(),
+            "uptime_s": round(time.monotonic() - self._started, 3),
+            "orders": list(self.cfg.orders),
+            "every": self.cfg.every,
+            "n": int(est.n) if est is not None else 0,
+            "stage": est.stage if est is not None else "warming",
+            "seq": ps.last_seq,
+            "messages": dict(ps.messages),
+            "samples": dict(ps.samples),
+            "rejected": ps.rejected,
+            "rejected_reasons": dict(ps.reasons),
+        }
+        d.update({c: getattr(al, c) for c in COUNTERS})
+        d.update({
+            "pending": al.pending + len(ps.pending),
+            "pairs": al.pairs,
+            "fed": ps.fed,
+            "unrecorded": ps.unrecorded,
+            "estimates": ps.estimates,
+            "rate_hz": round(ps.rate, 3),
+            "latency_ms": ps.latency.summary(),
+            "identifier": ({"rejected": est.rejected, "projections": est.projections, "resets": est.resets}
+                           if est is not None else None),
+            "queue": {"capacity": self.cfg.capacity},
+            "queue_bytes": self.cfg.queue_bytes,
+            "plants": len(self._plants),
+            "plants_over_limit": refused["plants_over_limit"],
+            "refused": refused,
+            "errors": self._errors,
+            "recording": self.recording.path,
+            "recording_error": self.recording.error,
+            "shutdown_dropped": self._shutdown_dropped,
+        })
+        return jsonable(d)
+
+
+# ----------------------------------------------------------------------- serve
+def serve(config: ServiceConfig, *, stop: threading.Event | None = None,
+          log: Callable[[str], None] | None = None) -> int:
+    """Run the service until SIGINT/SIGTERM (or ``stop`` is set); return the exit code 0.
+
+    Signal handlers are installed only when called from the main thread.
+    """
+    stop = stop or threading.Event()
+    svc = IdentifierService(config, log=log)
+    old: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        def on_signal(signum: int, frame: Any) -> None:
+            stop.set()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, on_signal)
+    started = stopped = False
+    try:
+        svc.start()
+        started = True
+        eps = config.zenoh_config()
+        svc.log(f"ready: plants {', '.join(key(config.prefix, p, 'u', pattern=True)[:-1] + '{u,y}' for p in config.plants)}, "
+                f"orders {' '.join(map(str, config.orders))}, estimate every {config.every}; "
+                f"mode {json.loads(eps.get_json('mode'))}, connect {eps.get_json('connect/endpoints')}, "
+                f"listen {eps.get_json('listen/endpoints')}")
+        while not stop.wait(0.2):
+            pass
+        t0 = time.monotonic()
+        stopped = True
+        svc.stop()
+        total = sum(p.fed for p in svc._plants.values())
+        svc.log(f"stopped in {time.monotonic() - t0:.2f} s: {len(svc._plants)} plant(s), {total} samples"
+                + (f", {svc._shutdown_dropped} samples and {svc._shutdown_unread} received messages left "
+                   "unprocessed at the shutdown deadline" if svc._shutdown_dropped or svc._shutdown_unread else "")
+                + (f", recordings: {', '.join(svc.recordings)}" if svc.recordings else ""))
+    finally:
+        if started and not stopped:
+            svc.stop()
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    return 0

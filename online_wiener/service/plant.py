@@ -1,0 +1,117 @@
+"""What the service holds for one plant: its identifier, alignment, pending pairs and counters."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from typing import Any, Sequence
+
+from ..alignment import Aligner
+
+__all__ = ["PendingPairs", "Latency", "PlantState"]
+
+
+class PendingPairs:
+    """Aligned pairs not yet given to the identifier (``seq``, ``t_u``, ``u``, ``t_y``, ``y`` columns).
+
+    Examples
+    --------
+    >>> p = PendingPairs()
+    >>> p.append((3, 30, 0.5, 31, -0.5)); p.append((4, 40, 0.25, 41, -0.25))
+    >>> len(p), p.seq, p.y
+    (2, [3, 4], [-0.5, -0.25])
+    >>> p.clear(); len(p)
+    0
+    """
+
+    __slots__ = ("seq", "tu", "u", "ty", "y")
+
+    def __init__(self) -> None:
+        self.seq: list[int] = []
+        self.tu: list[int] = []
+        self.u: list[float] = []
+        self.ty: list[int] = []
+        self.y: list[float] = []
+
+    def __len__(self) -> int:
+        return len(self.seq)
+
+    def append(self, pair: tuple[int, int, float, int, float]) -> None:
+        """Add one aligned pair ``(seq, t_u, u, t_y, y)``."""
+        seq, tu, uv, ty, yv = pair
+        self.seq.append(seq)
+        self.tu.append(tu)
+        self.u.append(uv)
+        self.ty.append(ty)
+        self.y.append(yv)
+
+    def clear(self) -> None:
+        """Forget every pair (after they were fed)."""
+        for lst in (self.seq, self.tu, self.u, self.ty, self.y):
+            lst.clear()
+
+
+class Latency:
+    """Latency samples (ns) of the last ``size`` samples, percentiles on demand."""
+
+    def __init__(self, size: int = 8192) -> None:
+        self._d: deque[int] = deque(maxlen=size)
+        self.count = 0
+
+    def extend(self, values: Sequence[int]) -> None:
+        self._d.extend(values)
+        self.count += len(values)
+
+    def summary(self) -> dict[str, Any]:
+        vals = sorted(self._d)
+        if not vals:
+            return {"p50": None, "p99": None, "max": None, "window": 0}
+        n = len(vals)
+
+        def q(p: float) -> float:
+            return round(vals[min(n - 1, int(math.ceil(p * n)) - 1)] / 1e6, 4)
+
+        return {"p50": q(0.50), "p99": q(0.99), "max": round(vals[-1] / 1e6, 4), "window": n}
+
+
+class PlantState:
+    """Everything the service holds for one plant (worker-thread state)."""
+
+    def __init__(self, name: str, ident: Any, aligner: Aligner, now: float) -> None:
+        self.name = name
+        self.ident = ident
+        self.aligner = aligner
+        self.pub: Any = None
+        self.token: Any = None
+        self.messages = {"u": 0, "y": 0}
+        self.samples = {"u": 0, "y": 0}
+        self.rejected = 0
+        self.reasons: dict[str, int] = {}
+        self.fed = 0
+        self.since = 0  # pairs fed or pending since the last published estimate
+        self.estimates = 0
+        self.unrecorded = 0  # pairs not recorded (a restart waiting for the next rotation)
+        self.hold_recording = False
+        self.pending = PendingPairs()
+        self.lat_pending: list[int] = []  # y times of fed samples not yet in a published estimate
+        self.latency = Latency()
+        self.last_est: Any = None
+        self.last_seq: int | None = None
+        self.last_t: int | None = None
+        self.last_data: bytes | None = None
+        self.first_seen = time.time()
+        self.last_heard = now  # monotonic time of the last message
+        self.rate_hist: deque[tuple[float, int]] = deque(maxlen=64)
+        self.rate = 0.0
+
+    def reject(self, reason: str, n: int = 1) -> None:
+        self.rejected += n
+        self.reasons[reason] = self.reasons.get(reason, 0) + n
+
+    def tick(self, now: float) -> None:
+        """Update the sample rate over the last 5 s."""
+        h = self.rate_hist
+        h.append((now, self.fed + len(self.pending)))
+        old = next((x for x in h if now - x[0] <= 5.0), h[0])
+        self.rate = (h[-1][1] - old[1]) / (now - old[0]) if now > old[0] else 0.0
