@@ -17,9 +17,11 @@ import numpy as np
 
 from . import __version__
 from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, identify, min_samples
+from .comparison import DEFAULT_RTOL
 from .data import read_csv, write_csv
 from .errors import DataError, OnlineWienerError
 from .mcap_io import jsonable
+from .numeric_platform import describe
 from .systems import SYSTEMS, generate
 
 __all__ = ["main", "build_parser", "dumps"]
@@ -204,9 +206,20 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         print(f"online-wiener: warning: {line} (see the read policy in online_wiener.mcap_io)", file=sys.stderr)
     if ns.compare and not pdata.estimates:
         raise DataError(f"--compare: {ns.recording} holds no estimates of plant {pdata.plant!r}")
+    if (ns.exact or ns.tolerance is not None) and not ns.compare:
+        raise DataError("--exact and --tolerance go with --compare")
+    if ns.exact and ns.tolerance is not None:
+        raise DataError("--exact and --tolerance exclude each other")
+    if ns.tolerance is not None and not (0 < ns.tolerance < 1):
+        raise DataError("--tolerance must be a number between 0 and 1 (relative to each field's scale)")
+    info = sys.stderr if ns.json else sys.stdout
+    print(f"recorded on: {describe(rec.meta_json('platform'))}", file=info)
     with closing_on_signals():
         res = replay(rec, plant=pdata.plant, orders=orders, options=options, every=ns.every, output=ns.output,
-                     compare=ns.compare, progress=default_progress_stream())
+                     compare=ns.compare, exact=ns.exact, rtol=ns.tolerance, progress=default_progress_stream())
+    if res.rule is not None and not res.rule.exact:
+        print(f"online-wiener: comparing within {res.rule.rtol:g} of each field's scale, not byte for byte: "
+              f"{res.rule.reason}", file=sys.stderr)
     if ns.json:
         print(dumps({**res.final.to_dict(), "online": True}))
     else:
@@ -224,7 +237,8 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         if res.mismatch is not None:
             print(f"online-wiener: replay differs from the recording: {res.mismatch}", file=sys.stderr)
             return 1
-        print(f"compared {res.compared} recorded estimates: all equal", file=sys.stderr if ns.json else sys.stdout)
+        how = "all equal" if res.rule is None or res.rule.exact else f"all within the tolerance {res.rule.rtol:g}"
+        print(f"compared {res.compared} recorded estimates: {how}", file=info)
     return 0
 
 
@@ -255,7 +269,12 @@ def _add_recording_commands(sub: Any) -> None:
                     help="emit an estimate every K samples (default: as recorded, else 10)")
     rp.add_argument("--json", action="store_true", help="print the final estimate as JSON")
     rp.add_argument("--compare", action="store_true",
-                    help="compare every replayed estimate with the recorded one; exit 1 at the first difference")
+                    help="compare every replayed estimate with the recorded one; exit 1 at the first difference "
+                         "(byte for byte on the recording's numeric platform, else within a tolerance)")
+    rp.add_argument("--exact", action="store_true", help="with --compare: byte for byte on any platform")
+    rp.add_argument("--tolerance", type=float, default=None, metavar="RTOL",
+                    help="with --compare: within RTOL of each field's scale on any platform "
+                         f"(default on another platform: {DEFAULT_RTOL:g})")
     rp.add_argument("--start", type=float, default=None, help="start time, seconds from the first sample")
     rp.add_argument("--end", type=float, default=None, help="end time (exclusive), seconds from the first sample")
     rp.add_argument("--rate", type=float, default=None,

@@ -17,7 +17,9 @@ The contract (shared with the Zenoh service):
 * A metadata record named ``online-wiener`` (:data:`METADATA_NAME`) holds the
   package version, the prefix, the orders and every identifier option (JSON
   encoded; MCAP metadata maps strings to strings), so that a recording alone
-  is enough to replay it with the same configuration.
+  is enough to replay it with the same configuration, and the numeric platform
+  of the writer (``platform``, :func:`~online_wiener.numeric_platform.numeric_platform`),
+  which decides whether a replay can be compared byte for byte.
 * Chunked (small chunks), zstd compressed, with chunk, data-section and summary
   CRCs and a summary section.  :class:`Recorder` flushes complete chunks to the
   file at least every ``flush_interval`` seconds, so a writer killed with
@@ -74,6 +76,7 @@ from typing import IO, Any, Iterator, Mapping, Sequence
 import numpy as np
 
 from . import __version__
+from .numeric_platform import numeric_platform
 from .errors import DataError, RecordingError
 
 __all__ = [
@@ -300,6 +303,7 @@ def _metadata_strings(metadata: Mapping[str, Any], prefix: str) -> dict[str, str
     for k, v in metadata.items():
         out[str(k)] = v if isinstance(v, str) else json.dumps(jsonable(v), allow_nan=False, sort_keys=True)
     out["prefix"] = prefix
+    out["platform"] = json.dumps(numeric_platform(), sort_keys=True)  # the writer's, whatever was passed
     return out
 
 

@@ -1,4 +1,4 @@
-"""Replay of a recording through the online identifier, with exact comparison.
+"""Replay of a recording through the online identifier, with comparison.
 
 :func:`replay` reads the aligned ``u``/``y`` samples of one plant from an MCAP
 recording (:func:`~online_wiener.mcap_io.read_recording`), runs an
@@ -8,8 +8,9 @@ option; both can be overridden), and optionally
 
 * writes the estimates (and the samples) to a new MCAP file,
 * compares every replayed estimate with the recorded one at the same ``seq``:
-  the encoded messages must be equal byte for byte; the first difference is
-  reported with its ``seq`` and field.
+  byte for byte on the numeric platform that made the recording, within a
+  tolerance on each field's scale elsewhere (:mod:`online_wiener.comparison`);
+  the first difference is reported with its ``seq`` and field.
 
 A recording rotated by the service (metadata ``resume``) starts from the
 identifier state stored in it, unless orders, options or a start time are
@@ -32,6 +33,7 @@ from typing import IO, Any, Mapping, Sequence
 
 import numpy as np
 
+from .comparison import MISSING, Rule, choose_rule, field_scale, first_difference
 from .errors import ConfigError, RecordingError
 from .mcap_io import (
     DEFAULT_PREFIX,
@@ -42,11 +44,11 @@ from .mcap_io import (
     make_metadata,
     read_recording,
 )
+from .numeric_platform import numeric_platform
 
 __all__ = ["replay", "ReplayResult", "Mismatch", "first_difference", "DEFAULT_EVERY"]
 
 DEFAULT_EVERY = 10
-_MISSING = object()
 
 
 @dataclass(frozen=True)
@@ -57,47 +59,17 @@ class Mismatch:
     field: str
     recorded: Any
     replayed: Any
+    tolerance: float | None = None  # rtol * field scale, when compared within a tolerance
 
     def __str__(self) -> str:
         def show(v: Any) -> str:
-            return "(absent)" if v is _MISSING else json.dumps(v)
+            return "(absent)" if v is MISSING else json.dumps(v)
 
         if self.field == "":
             return f"seq {self.seq}: recorded estimate has no replayed counterpart ({self.replayed})"
-        return (f"seq {self.seq}: field {self.field!r} differs: recorded {show(self.recorded)}, "
+        beyond = "" if self.tolerance is None else f" by more than the tolerance {self.tolerance:.3g}"
+        return (f"seq {self.seq}: field {self.field!r} differs{beyond}: recorded {show(self.recorded)}, "
                 f"replayed {show(self.replayed)}")
-
-
-def first_difference(recorded: Mapping[str, Any], replayed: Mapping[str, Any]) -> tuple[str, Any, Any] | None:
-    """The first field (sorted key order, then array index) whose encoding differs, or ``None``.
-
-    Values are compared by their JSON encoding, so ``-0.0`` differs from
-    ``0.0`` and ``1`` from ``1.0``, as in a byte comparison of the messages.
-
-    Examples
-    --------
-    >>> first_difference({"a": [1.0, 2.0], "n": 3}, {"a": [1.0, 2.5], "n": 3})
-    ('a[1]', 2.0, 2.5)
-    >>> first_difference({"n": 3}, {"n": 3}) is None
-    True
-    """
-    def enc(v: Any) -> bytes:
-        return encode({"v": v})
-
-    for key in sorted(set(recorded) | set(replayed)):
-        rv = recorded.get(key, _MISSING)
-        pv = replayed.get(key, _MISSING)
-        if rv is _MISSING or pv is _MISSING:
-            return key, rv, pv
-        if isinstance(rv, list) and isinstance(pv, list):
-            for i in range(max(len(rv), len(pv))):
-                a = rv[i] if i < len(rv) else _MISSING
-                b = pv[i] if i < len(pv) else _MISSING
-                if a is _MISSING or b is _MISSING or enc(a) != enc(b):
-                    return f"{key}[{i}]", a, b
-        elif enc(rv) != enc(pv):
-            return key, rv, pv
-    return None
 
 
 @dataclass
@@ -115,6 +87,7 @@ class ReplayResult:
     mismatch: Mismatch | None
     recording: Recording
     seconds: float
+    rule: Rule | None = None  # the comparison rule, with compare=True
     output: str | None = None
     messages: list[dict[str, Any]] = field(default_factory=list)
 
@@ -191,6 +164,8 @@ def replay(
     output: str | os.PathLike[str] | None = None,
     output_samples: bool = True,
     compare: bool = False,
+    exact: bool = False,
+    rtol: float | None = None,
     start: float | None = None,
     end: float | None = None,
     progress: IO[str] | None = None,
@@ -216,8 +191,16 @@ def replay(
         Write the emitted estimates (and, with ``output_samples``, the u/y
         samples) to this MCAP file, with the configuration in its metadata.
     compare : bool
-        Also emit at every ``seq`` with a recorded estimate and compare the
-        encoded messages; stop at the first difference (``result.mismatch``).
+        Also emit at every ``seq`` with a recorded estimate and compare it with
+        the recorded one; stop at the first difference (``result.mismatch``).
+        The rule (``result.rule``, :func:`~online_wiener.comparison.choose_rule`):
+        byte-for-byte equality when the recording's numeric platform (metadata
+        ``platform``) is this one, else every number within ``rtol`` of its
+        field's scale (:mod:`online_wiener.comparison`).
+    exact : bool
+        Compare byte for byte whatever the platform.
+    rtol : float, optional
+        Compare within this tolerance whatever the platform.
     start, end : float, optional
         Time range in seconds from the first sample (see ``read_recording``).
     progress : text stream, optional
@@ -283,7 +266,9 @@ def replay(
 
     recorded: dict[int, dict[str, Any]] = {}
     missing_seq: int | None = None
+    rule: Rule | None = None
     if compare:
+        rule = choose_rule(rec.meta_json("platform"), numeric_platform(), exact=exact, rtol=rtol)
         for m in pdata.estimates:
             recorded.setdefault(m["seq"], m)
         if recorded:
@@ -339,9 +324,14 @@ def replay(
                     compared += 1
                     want = recorded[s]
                     if encode(want) != data:
-                        diff = first_difference(want, msg) or ("(encoding)", None, None)
-                        mismatch = Mismatch(s, diff[0], diff[1], diff[2])
-                        break
+                        assert rule is not None
+                        diff = rule.difference(want, msg)
+                        if rule.exact and diff is None:
+                            diff = ("(encoding)", None, None)
+                        if diff is not None:
+                            tol = None if rule.rtol is None else rule.rtol * field_scale(diff[0], want, msg)
+                            mismatch = Mismatch(s, diff[0], diff[1], diff[2], tol)
+                            break
             bar(pos)
     finally:
         seconds = time.perf_counter() - t_start
@@ -363,7 +353,7 @@ def replay(
     return ReplayResult(plant=name, orders=(na, nb, r), options=opts, samples=pos, final=final,
                         final_message=final_msg, emitted=emitted, compared=compared, mismatch=mismatch,
                         recording=rec, seconds=seconds, output=None if output is None else os.fspath(output),
-                        messages=messages)
+                        messages=messages, rule=rule)
 
 
 def default_progress_stream() -> IO[str] | None:

@@ -13,8 +13,10 @@
     every 20th sample.  The linear block keeps its state across the change.
 
 With ``--check`` the files are written to a temporary directory and their content
-(metadata, every sample and every encoded estimate) is compared with the committed
-ones.  The content depends only on the inputs (``log_time`` is the sample time);
+(metadata but the writer's numeric platform, every sample and every encoded estimate)
+is compared with the committed ones: byte for byte when the committed files were made
+on this numeric platform, else the estimates within the replay tolerance
+(:mod:`online_wiener.comparison`).  The content depends only on the inputs (``log_time`` is the sample time);
 the byte layout does not quite: the writer also closes a chunk once a second.
 """
 
@@ -26,7 +28,9 @@ import sys
 import tempfile
 
 
+from online_wiener.comparison import choose_rule
 from online_wiener.mcap_io import read_recording, write_simulation
+from online_wiener.numeric_platform import numeric_platform
 from online_wiener.systems import Dataset, generate, generate_with_change, paper_system
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -59,13 +63,31 @@ def make(outdir: str) -> list[str]:
 
 
 def _content(path: str) -> tuple:
-    """What a recording says: metadata, samples and encoded estimates per plant."""
+    """What a recording says: metadata (but the writer's platform), samples and encoded estimates per plant."""
     rec = read_recording(path)
     plants = tuple(
         (name, p.seq.tolist(), p.u.tolist(), p.y.tolist(), [repr(e) for e in p.estimates])
         for name, p in sorted(rec.plants.items())
     )
-    return tuple(sorted(rec.metadata.items())), plants
+    return tuple(sorted((k, v) for k, v in rec.metadata.items() if k != "platform")), plants
+
+
+def _same(made: str, committed: str) -> str:
+    """``identical``, ``within the tolerance ...`` (the committed file is from another platform) or ``DIFFERENT``."""
+    if _content(made) == _content(committed):
+        return "identical"
+    a, b = read_recording(made), read_recording(committed)
+    rule = choose_rule(b.meta_json("platform"), numeric_platform())
+    if rule.exact or _content(made)[0] != _content(committed)[0]:
+        return "DIFFERENT"
+    for name, p in a.plants.items():
+        q = b.plants.get(name)
+        if q is None or p.seq.tolist() != q.seq.tolist() or p.u.tolist() != q.u.tolist() or \
+                p.y.tolist() != q.y.tolist() or len(p.estimates) != len(q.estimates):
+            return "DIFFERENT"
+        if any(rule.difference(e, f) is not None for e, f in zip(q.estimates, p.estimates)):
+            return "DIFFERENT"
+    return f"within the tolerance {rule.rtol:g} ({rule.reason})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,9 +99,9 @@ def main(argv: list[str] | None = None) -> int:
             ok = True
             for path in make(tmp):
                 name = os.path.basename(path)
-                same = _content(path) == _content(os.path.join(HERE, name))
-                print(f"{name}: {'identical' if same else 'DIFFERENT'}")
-                ok &= same
+                verdict = _same(path, os.path.join(HERE, name))
+                print(f"{name}: {verdict}")
+                ok &= verdict != "DIFFERENT"
             return 0 if ok else 1
     for path in make(HERE):
         print(f"wrote {path} ({os.path.getsize(path) / 1e6:.2f} MB)")

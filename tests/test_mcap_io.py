@@ -37,7 +37,6 @@ from online_wiener.mcap_io import (
 from online_wiener.systems import generate, paper_system
 
 ROOT = Path(__file__).resolve().parents[1]
-VENV_BIN = Path(sys.executable).parent
 
 
 def fake_estimate(i: int) -> dict:
@@ -510,47 +509,59 @@ def test_invalid_metadata_is_an_error(tmp_path):
 
 
 # --------------------------------------------------------- killed writers
-def _start_simulate(path: Path, samples: int) -> subprocess.Popen:
-    return subprocess.Popen(
-        [str(VENV_BIN / "online-wiener"), "simulate", "--samples", str(samples), "--seed", "3",
-         "--output", str(path)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+CYCLE = 20_000  # the writer child repeats this many generated samples
 
 
-def _wait_for_size(proc: subprocess.Popen, path: Path, size: int, timeout: float = 60.0) -> None:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if path.exists() and path.stat().st_size >= size:
-            return
-        if proc.poll() is not None:
-            pytest.fail(f"writer exited early with {proc.returncode}: {proc.stderr.read().decode()}")
-        time.sleep(0.05)
-    pytest.fail("the writer did not write in time")
+def _start_writer(path: Path, samples: int, size: int) -> subprocess.Popen:
+    """A writer that runs until it is stopped (``tests/writer_child.py``), started and ready.
+
+    Returns once it has written ``samples`` samples and ``size`` bytes are on disk; it is then
+    certainly still writing, however fast the machine is.
+    """
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("writer_child.py")), str(path),
+                             str(samples), str(size), str(CYCLE)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()  # blocks until "ready", or "" when the writer died
+    if line.strip() != "ready":
+        proc.kill()
+        proc.wait()
+        pytest.fail(f"writer exited early with {proc.returncode}: {proc.stderr.read()}")
+    return proc
+
+
+def _stop(proc: subprocess.Popen, sig: int) -> str:
+    """Send ``sig``, wait for the exit, return stderr; the process is gone afterwards whatever happens."""
+    try:
+        proc.send_signal(sig)
+        proc.wait(timeout=20)
+        return proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def _expected(n: int) -> tuple[list[float], list[float]]:
+    """The values ``tests/writer_child.py`` writes for samples ``0..n-1``."""
+    truth = generate(paper_system(), CYCLE, 0.025, seed=3)
+    idx = np.arange(n) % CYCLE
+    return truth.u[idx].tolist(), truth.y[idx].tolist()
 
 
 @pytest.mark.integration
 def test_sigkill_leaves_the_complete_chunks_readable(tmp_path):
     path = tmp_path / "killed.mcap"
-    n = 150_000
-    proc = _start_simulate(path, n)
-    try:
-        _wait_for_size(proc, path, 200_000)
-        time.sleep(1.2)  # > flush_interval: the chunks written so far are on disk
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stderr.close()
+    proc = _start_writer(path, 30_000, 200_000)
+    _stop(proc, signal.SIGKILL)
     assert proc.returncode == -signal.SIGKILL
     rec = read_recording(path)
     assert rec.truncated and rec.stopped_at
     d = rec.plant("paper")
-    assert 0 < d.n < n
-    truth = generate(paper_system(), n, 0.025, seed=3)
+    assert d.n >= 1000
     assert d.seq.tolist() == list(range(d.n))
-    assert d.u.tolist() == truth.u[: d.n].tolist() and d.y.tolist() == truth.y[: d.n].tolist()
+    u, y = _expected(d.n)
+    assert d.u.tolist() == u and d.y.tolist() == y
     assert rec.orders == (2, 2, 5) and rec.metadata["system"] == "paper"
     # exactly the messages of the complete chunks, counted with the official stream reader
     size = path.stat().st_size
@@ -569,18 +580,8 @@ def test_sigkill_leaves_the_complete_chunks_readable(tmp_path):
 @pytest.mark.integration
 def test_sigterm_leaves_a_complete_file_with_a_summary(tmp_path):
     path = tmp_path / "term.mcap"
-    n = 150_000
-    proc = _start_simulate(path, n)
-    try:
-        _wait_for_size(proc, path, 100_000)
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=20)
-        err = proc.stderr.read().decode()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stderr.close()
+    proc = _start_writer(path, 30_000, 100_000)
+    err = _stop(proc, signal.SIGTERM)
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert "Traceback" not in err
     with open(path, "rb") as f:
@@ -589,9 +590,8 @@ def test_sigterm_leaves_a_complete_file_with_a_summary(tmp_path):
     rec = read_recording(path)
     assert not rec.truncated and rec.stopped_at is None
     d = rec.plant()
-    assert summary.statistics.message_count == 2 * d.n + d.counts["unpaired"] and 0 < d.n < n
-    truth = generate(paper_system(), n, 0.025, seed=3)
-    assert d.y.tolist() == truth.y[: d.n].tolist()
+    assert summary.statistics.message_count == 2 * d.n + d.counts["unpaired"] and d.n >= 30_000
+    assert d.y.tolist() == _expected(d.n)[1]
 
 
 def test_write_simulation_without_estimates_is_deterministic(tmp_path):

@@ -20,6 +20,7 @@ from online_wiener.mcap_io import (
     sample_payload,
     write_simulation,
 )
+from online_wiener.numeric_platform import numeric_platform, same_platform
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.replay import first_difference, replay
 from online_wiener.systems import generate, paper_system
@@ -46,7 +47,8 @@ def small(tmp_path_factory) -> Path:
 
 # ------------------------------------------------------- committed files
 @pytest.mark.parametrize("name", RECORDINGS)
-def test_committed_recording_replays_bit_for_bit(name, capsys):
+def test_committed_recording_replays(name, capsys):
+    """Byte for byte on the platform that made it, within the tolerance elsewhere (test_platform.py)."""
     path = ROOT / "recordings" / name
     assert path.stat().st_size < 2_000_000
     rec = read_recording(path)
@@ -55,7 +57,9 @@ def test_committed_recording_replays_bit_for_bit(name, capsys):
     assert d.n == 20000 and len(d.estimates) == 1000
     rc, out, err = run_cli(["replay", path, "--compare"], capsys)
     assert rc == 0, err
-    assert "compared 1000 recorded estimates: all equal" in out
+    same = same_platform(rec.meta_json("platform"), numeric_platform())
+    how = "all equal" if same else "all within the tolerance"
+    assert f"compared 1000 recorded estimates: {how}" in out
 
 
 def test_committed_parameter_change_recording_has_its_configuration():
