@@ -1,4 +1,4 @@
-"""Replay of a recording through the online identifier, with exact comparison.
+"""Replay of a recording through the online identifier, with comparison.
 
 :func:`replay` reads the aligned ``u``/``y`` samples of one plant from an MCAP
 recording (:func:`~online_wiener.mcap_io.read_recording`), runs an
@@ -8,8 +8,9 @@ option; both can be overridden), and optionally
 
 * writes the estimates (and the samples) to a new MCAP file,
 * compares every replayed estimate with the recorded one at the same ``seq``:
-  the encoded messages must be equal byte for byte; the first difference is
-  reported with its ``seq`` and field.
+  byte for byte on the numeric platform that made the recording, within a
+  tolerance on each field's scale elsewhere (:mod:`online_wiener.comparison`);
+  the first difference is reported with its ``seq`` and field.
 
 A recording rotated by the service (metadata ``resume``) starts from the
 identifier state stored in it, unless orders, options or a start time are
@@ -32,16 +33,17 @@ from typing import IO, Any, Mapping, Sequence
 
 import numpy as np
 
+from .comparison import MISSING, Rule, choose_rule, field_scale, first_difference
 from .contract import DEFAULT_PREFIX, check_orders, encode, estimate_message, shorten
 from .errors import ConfigError, DataError, OnlineWienerError, RecordingError
 from .mcap_io import Recorder, make_metadata
 from .mcap_reader import PlantData, Recording, read_recording
+from .numeric_platform import numeric_platform
 from .recursive import OnlineIdentifier
 
 __all__ = ["replay", "ReplayResult", "Mismatch", "first_difference", "DEFAULT_EVERY"]
 
 DEFAULT_EVERY = 10
-_MISSING = object()
 
 
 @dataclass(frozen=True)
@@ -52,47 +54,17 @@ class Mismatch:
     field: str
     recorded: Any
     replayed: Any
+    tolerance: float | None = None  # rtol * field scale, when compared within a tolerance
 
     def __str__(self) -> str:
         def show(v: Any) -> str:
-            return "(absent)" if v is _MISSING else json.dumps(v)
+            return "(absent)" if v is MISSING else json.dumps(v)
 
         if self.field == "":
             return f"seq {self.seq}: recorded estimate has no replayed counterpart ({self.replayed})"
-        return (f"seq {self.seq}: field {self.field!r} differs: recorded {show(self.recorded)}, "
+        beyond = "" if self.tolerance is None else f" by more than the tolerance {self.tolerance:.3g}"
+        return (f"seq {self.seq}: field {self.field!r} differs{beyond}: recorded {show(self.recorded)}, "
                 f"replayed {show(self.replayed)}")
-
-
-def first_difference(recorded: Mapping[str, Any], replayed: Mapping[str, Any]) -> tuple[str, Any, Any] | None:
-    """The first field (sorted key order, then array index) whose encoding differs, or ``None``.
-
-    Values are compared by their JSON encoding, so ``-0.0`` differs from
-    ``0.0`` and ``1`` from ``1.0``, as in a byte comparison of the messages.
-
-    Examples
-    --------
-    >>> first_difference({"a": [1.0, 2.0], "n": 3}, {"a": [1.0, 2.5], "n": 3})
-    ('a[1]', 2.0, 2.5)
-    >>> first_difference({"n": 3}, {"n": 3}) is None
-    True
-    """
-    def enc(v: Any) -> bytes:
-        return encode({"v": v})
-
-    for key in sorted(set(recorded) | set(replayed)):
-        rv = recorded.get(key, _MISSING)
-        pv = replayed.get(key, _MISSING)
-        if rv is _MISSING or pv is _MISSING:
-            return key, rv, pv
-        if isinstance(rv, list) and isinstance(pv, list):
-            for i in range(max(len(rv), len(pv))):
-                a = rv[i] if i < len(rv) else _MISSING
-                b = pv[i] if i < len(pv) else _MISSING
-                if a is _MISSING or b is _MISSING or enc(a) != enc(b):
-                    return f"{key}[{i}]", a, b
-        elif enc(rv) != enc(pv):
-            return key, rv, pv
-    return None
 
 
 @dataclass
@@ -110,6 +82,7 @@ class ReplayResult:
     mismatch: Mismatch | None
     recording: Recording
     seconds: float
+    rule: Rule | None = None  # the comparison rule, with compare=True
     output: str | None = None
     messages: list[dict[str, Any]] = field(default_factory=list)
 
@@ -220,9 +193,10 @@ class _Plan:
     seg_starts: set[int]  # sample indexes where the lag buffers restart
     recorded: dict[int, dict[str, Any]]  # recorded estimates by seq (compare)
     missing_seq: int | None  # the lowest recorded seq the replayed samples do not reach
+    rule: Rule | None  # how the estimates are compared (compare)
 
 
-def _plan(pdata: PlantData, every: int, since: int, next_seq: int | None, compare: bool) -> _Plan:
+def _plan(pdata: PlantData, every: int, since: int, next_seq: int | None, rule: Rule | None) -> _Plan:
     n = pdata.n
     seqs = pdata.seq
     emit = set(range(every - 1 - since, n, every))
@@ -230,7 +204,7 @@ def _plan(pdata: PlantData, every: int, since: int, next_seq: int | None, compar
     emit.add(n - 1)
     recorded: dict[int, dict[str, Any]] = {}
     missing_seq: int | None = None
-    if compare:
+    if rule is not None:
         for m in pdata.estimates:
             recorded.setdefault(m["seq"], m)
         if recorded:
@@ -244,7 +218,7 @@ def _plan(pdata: PlantData, every: int, since: int, next_seq: int | None, compar
     if isinstance(next_seq, int) and int(seqs[0]) != next_seq:
         seg_starts.add(0)  # a gap at the start of a rotated file
     bounds = sorted(emit | {s - 1 for s in seg_starts if s > 0})
-    return _Plan(emit, bounds, seg_starts, recorded, missing_seq)
+    return _Plan(emit, bounds, seg_starts, recorded, missing_seq, rule)
 
 
 def _writer(rec: Recording, output: str | os.PathLike[str] | None, orders: tuple[int, int, int],
@@ -277,6 +251,8 @@ def replay(
     output: str | os.PathLike[str] | None = None,
     output_samples: bool = True,
     compare: bool = False,
+    exact: bool = False,
+    rtol: float | None = None,
     start: float | None = None,
     end: float | None = None,
     progress: IO[str] | None = None,
@@ -302,8 +278,16 @@ def replay(
         Write the emitted estimates (and, with ``output_samples``, the u/y
         samples) to this MCAP file, with the configuration in its metadata.
     compare : bool
-        Also emit at every ``seq`` with a recorded estimate and compare the
-        encoded messages; stop at the first difference (``result.mismatch``).
+        Also emit at every ``seq`` with a recorded estimate and compare it with
+        the recorded one; stop at the first difference (``result.mismatch``).
+        The rule (``result.rule``, :func:`~online_wiener.comparison.choose_rule`):
+        byte-for-byte equality when the recording's numeric platform (metadata
+        ``platform``) is this one, else every number within ``rtol`` of its
+        field's scale (:mod:`online_wiener.comparison`).
+    exact : bool
+        Compare byte for byte whatever the platform.
+    rtol : float, optional
+        Compare within this tolerance whatever the platform.
     start, end : float, optional
         Time range in seconds from the first sample (see ``read_recording``).
     progress : text stream, optional
@@ -342,7 +326,8 @@ def replay(
     every = _every(rec, every)
     # A rotated recording of the service starts from the identifier state it holds.
     st = _start(rec, pdata.plant, orders3, opts, every, fresh=orders is not None or bool(options) or start is not None)
-    plan = _plan(pdata, every, st.since, st.next_seq, compare)
+    rule = choose_rule(rec.meta_json("platform"), numeric_platform(), exact=exact, rtol=rtol) if compare else None
+    plan = _plan(pdata, every, st.since, st.next_seq, rule)
     writer = _writer(rec, output, orders3, st.ident.options, pdata.plant, every)
     run = _Run(pdata, st.ident, plan, writer, output_samples, compare, collect, _Progress(pdata.n, progress))
     run.go()
@@ -410,8 +395,15 @@ class _Run:
         self.compared += 1
         if encode(want) == data:
             return False
-        diff = first_difference(want, msg) or ("(encoding)", None, None)
-        self.mismatch = Mismatch(s, diff[0], diff[1], diff[2])
+        rule = self.plan.rule
+        assert rule is not None
+        diff = rule.difference(want, msg)
+        if rule.exact and diff is None:
+            diff = ("(encoding)", None, None)
+        if diff is None:
+            return False
+        tol = None if rule.rtol is None else rule.rtol * field_scale(diff[0], want, msg)
+        self.mismatch = Mismatch(s, diff[0], diff[1], diff[2], tol)
         return True
 
     def result(self, rec: Recording, orders: tuple[int, int, int],
@@ -428,7 +420,8 @@ class _Run:
         return ReplayResult(plant=self.pdata.plant, orders=orders, options=self.ident.options, samples=pos,
                             final=final, final_message=final_msg, emitted=self.emitted, compared=self.compared,
                             mismatch=mismatch, recording=rec, seconds=self.seconds,
-                            output=None if output is None else os.fspath(output), messages=self.messages)
+                            output=None if output is None else os.fspath(output), messages=self.messages,
+                            rule=self.plan.rule)
 
 
 def default_progress_stream() -> IO[str] | None:
