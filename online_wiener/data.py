@@ -42,11 +42,13 @@ def read_csv(path: str | os.PathLike[str], *, min_samples: int = 1) -> tuple[np.
         except StopIteration:
             raise DataError(f"{path}: row 1: empty file (expected a header with columns u,y)") from None
         except (csv.Error, UnicodeDecodeError) as exc:
-            raise DataError(f"{path}: row 1: not a CSV header ({exc})") from None
+            raise DataError(f"{path}: row 1: not a CSV header ({str(exc)[:80]})") from None
         names = [h.strip() for h in header]
         missing = [c for c in ("u", "y") if c not in names]
         if missing:
-            raise DataError(f"{path}: row 1: missing column {missing[0]!r} (header is {','.join(names)})")
+            shown = ",".join(names)
+            shown = shown if len(shown) <= 80 else f"{shown[:80]}... ({len(names)} columns)"
+            raise DataError(f"{path}: row 1: missing column {missing[0]!r} (header is {shown})")
         iu, iy = names.index("u"), names.index("y")
         us: list[float] = []
         ys: list[float] = []
@@ -63,14 +65,15 @@ def read_csv(path: str | os.PathLike[str], *, min_samples: int = 1) -> tuple[np.
                     try:
                         val = float(text)
                     except ValueError:
-                        raise DataError(f"{path}: row {row_no}: column {col} is not a number: {text!r}") from None
+                        raise DataError(f"{path}: row {row_no}: column {col} is not a number: {text[:40]!r}"
+                                        + ("..." if len(text) > 40 else "")) from None
                     if not math.isfinite(val):
-                        raise DataError(f"{path}: row {row_no}: column {col} is not finite: {text!r}")
+                        raise DataError(f"{path}: row {row_no}: column {col} is not finite: {text[:40]!r}")
                     vals.append(val)
                 us.append(vals[0])
                 ys.append(vals[1])
         except (csv.Error, UnicodeDecodeError) as exc:
-            raise DataError(f"{path}: row {row_no + 1}: unreadable ({exc})") from None
+            raise DataError(f"{path}: row {row_no + 1}: unreadable ({str(exc)[:80]})") from None
     if not us:
         raise DataError(f"{path}: row {row_no + 1}: no samples after the header")
     if len(us) < min_samples:

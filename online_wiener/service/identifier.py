@@ -51,11 +51,12 @@ import signal
 import sys
 import threading
 import time
+from itertools import zip_longest
 from typing import Any, Callable
 
 from .. import __version__
 from ..alignment import COUNTERS, Aligner, Gap
-from ..contract import PayloadError, encode, estimate_message, jsonable, key, parse_payload, shorten
+from ..contract import Message, PayloadError, encode, estimate_message, jsonable, key, parse_payload, shorten
 from ..errors import ConfigError, OnlineWienerError
 from ..recursive import OnlineIdentifier
 from ..transport import Inbox, close_session, open_session
@@ -253,14 +254,18 @@ class IdentifierService:
         self._last_error = msg
 
     def _ingest(self, items: list[Any], recv: float) -> set[str]:
-        touched: set[str] = set()
+        """Parse the messages of a take and push their samples (u and y of a plant interleaved)."""
         maxb, plants = self.cfg.max_payload, self._plants
+        taken: dict[str, tuple[PlantState, list[Message], list[Message]]] = {}
         for plant, kind, data in items:
             try:
-                ps = plants.get(plant) or self._plant(plant, recv)
-                if ps is None:
-                    continue
-                touched.add(plant)
+                entry = taken.get(plant)
+                if entry is None:
+                    ps = plants.get(plant) or self._plant(plant, recv)
+                    if ps is None:
+                        continue
+                    entry = taken[plant] = (ps, [], [])
+                ps = entry[0]
                 ps.last_heard = recv
                 if data is None:  # larger than max_payload, not copied
                     ps.reject("oversized")
@@ -271,18 +276,42 @@ class IdentifierService:
                     ps.reject(exc.reason)
                     continue
                 ps.messages[kind] += 1
-                vals = msg.values
-                ps.samples[kind] += len(vals)
-                push = ps.aligner.push
-                if len(vals) == 1:
-                    push(kind, msg.seq, msg.t, vals[0], recv)
-                else:
-                    s, t, dt = msg.seq, msg.t, msg.dt
-                    for k, v in enumerate(vals):
-                        push(kind, s + k, t + k * dt, v, recv)
+                ps.samples[kind] += len(msg.values)
+                entry[1 if kind == "u" else 2].append(msg)
             except Exception as exc:  # counted; the other items go on
                 self._error(exc)
-        return touched
+        for ps, ums, yms in taken.values():
+            try:
+                self._push(ps, ums, yms, recv)
+            except Exception as exc:
+                self._error(exc)
+        return set(taken)
+
+    @staticmethod
+    def _push(ps: PlantState, ums: list[Message], yms: list[Message], recv: float) -> None:
+        """Push the samples of a take into the aligner, u and y alternately.
+
+        A batch of u and the batch of y with the same ``seq`` values taken
+        together then pair as they go, however long they are compared with the
+        reorder window.
+        """
+        push = ps.aligner.push
+        if not (ums and yms):
+            for kind, msgs in (("u", ums), ("y", yms)):
+                for m in msgs:
+                    if len(m.values) == 1:
+                        push(kind, m.seq, m.t, m.values[0], recv)
+                    else:
+                        for s, t, v in m.samples():
+                            push(kind, s, t, v, recv)
+            return
+        su = (x for m in ums for x in m.samples())
+        sy = (x for m in yms for x in m.samples())
+        for a, b in zip_longest(su, sy):
+            if a is not None:
+                push("u", a[0], a[1], a[2], recv)
+            if b is not None:
+                push("y", b[0], b[1], b[2], recv)
 
     def _process(self, ps: PlantState, now: float, force: bool = False) -> None:
         events = ps.aligner.pop(now, force=force)
