@@ -110,7 +110,9 @@ class ServiceConfig:
             check_prefix(self.prefix)
             if isinstance(self.plants, str):
                 self.plants = [self.plants]
-            if not isinstance(self.plants, list) or not self.plants:
+            if not isinstance(self.plants, list):
+                raise DataError(f"invalid plant (a {type(self.plants).__name__}): a name, a pattern or a list of them")
+            if not self.plants:
                 raise DataError("no plant given (use a name or '*')")
             for p in self.plants:
                 check_pattern(p)
@@ -172,6 +174,44 @@ class ServiceConfig:
         return zenoh_config(base, mode=self.mode, connect=self.connect or None, listen=self.listen or None)
 
 
+_MAX_NESTING = 64
+
+
+def _nesting(text: str) -> int:
+    """The deepest nesting of ``[`` and ``{`` outside strings and comments of a JSON5 text.
+
+    Examples
+    --------
+    >>> _nesting('{a: [1, {b: "[[["}], c: 2}')
+    3
+    """
+    depth = top = 0
+    quote = ""
+    i, n = 0, len(text)
+    while i < n:
+        c = text[i]
+        if quote:
+            if c == "\\":
+                i += 1
+            elif c == quote:
+                quote = ""
+        elif c in "\"'":
+            quote = c
+        elif c == "/" and text.startswith("//", i):
+            j = text.find("\n", i)
+            i = n if j < 0 else j
+        elif c == "/" and text.startswith("/*", i):
+            j = text.find("*/", i + 2)
+            i = n if j < 0 else j + 1
+        elif c in "[{":
+            depth += 1
+            top = max(top, depth)
+        elif c in "]}":
+            depth -= 1
+        i += 1
+    return top
+
+
 def load_config_file(path: str) -> dict[str, Any]:
     """Read a JSON5 service configuration file into ``{"zenoh", "service", "identifier"}`` dicts.
 
@@ -194,6 +234,8 @@ def load_config_file(path: str) -> dict[str, Any]:
         raise ConfigError(f"{path}: {exc.strerror or exc}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a UTF-8 text file") from None
+    if _nesting(text) > _MAX_NESTING:  # Zenoh's JSON5 parser overflows its stack on deep nesting
+        raise ConfigError(f"{path}: invalid JSON5 (nested more than {_MAX_NESTING} levels)")
     head = "{plugins: {online_wiener: "
     try:
         # Zenoh's parser keeps any JSON under "plugins": use it as the JSON5 reader.

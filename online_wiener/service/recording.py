@@ -143,7 +143,9 @@ class ServiceRecording:
         except Exception as exc:
             self.failed(exc)
             return
-        if self._want is not None and now - self._last_rotation >= self.cfg.rotate_min_s:
+        if now - self._last_rotation < self.cfg.rotate_min_s:
+            return
+        if self._want is not None:
             self.rotate(self._want, now, plants, feed)
             return
         if now - self._checked < 1.0:
