@@ -321,7 +321,7 @@ def test_malformed_payloads_are_counted_and_the_service_keeps_running(router, da
                b'{"seq": 1, "t": 0, "value": NaN}', b'{"seq": 1, "t": 0, "value": Infinity}',
                b'{"seq": -3, "t": 0, "value": 1.0}', b'{"seq": 0, "t": 0, "dt": 1, "values": [1, "a"]}',
                b'{"seq": 0, "t": 0, "value": ' + b"1" * 400 + b"}", b"\xff" * 10,
-               b'{"seq": 0, "t": 0, "value": 0.5' + b" " * (2 << 20) + b"}"]   # oversized (2 MiB)
+               b'{"seq": 0, "t": 0, "value": 0.5' + b" " * ((1 << 20) + 1000) + b"}"]   # oversized (1 MiB + 1 kB)
         for i, payload in enumerate(bad):
             (pu if i % 2 else py).put(payload)
         st = cl.wait_status("p3", lambda s: s["rejected"] == len(bad), "rejected count")

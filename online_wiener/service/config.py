@@ -53,9 +53,10 @@ class ServiceConfig:
     queue : int
         Capacity (messages) of each receive channel (one per stream and plant pattern).
     queue_mb : float
-        Memory budget (MiB) of all receive channels together (default
-        32768): each channel holds at most ``queue_mb / (channels * 4
-        max_payload)`` messages, and at least 4096 (see :attr:`queue_bytes`).
+        Memory budget (MiB) of the two receive channels (u and y) of each
+        plant pattern (default 8704: 4096 messages of the largest size in
+        each): a channel holds at most ``queue_mb / (2 max_message)``
+        messages (see :attr:`queue_bytes`).
     window : int
         Reorder window (samples) of the u/y alignment.
     max_wait : float
@@ -66,10 +67,11 @@ class ServiceConfig:
         Seconds without a message after which a plant is released (its
         identifier, buffers, publisher and token; default 3600).
     max_payload : int
-        Largest accepted message (bytes).  Messages up to ``4 max_payload``
-        reach the receive channels and are counted as ``oversized``; Zenoh
-        drops larger ones at the link (``transport/link/rx/max_message_size``)
-        before they take any memory of the service.
+        Largest accepted message (bytes).  Messages up to ``max_payload`` +
+        64 KiB (:attr:`max_message`) reach the receive channels (the larger of
+        them are counted as ``oversized``); Zenoh drops larger ones at the link
+        (``transport/link/rx/max_message_size``) before they take any memory
+        of the service.
     zenoh : dict
         Zenoh configuration passthrough (mode, endpoints, TLS, access control...).
     mode, connect, listen
@@ -88,7 +90,7 @@ class ServiceConfig:
     rotate_s: float = 3600.0
     rotate_min_s: float = 5.0
     queue: int = 65536
-    queue_mb: float = 32768.0
+    queue_mb: float = 8704.0
     window: int = 16384
     max_wait: float = 0.5
     max_plants: int = 1024
@@ -144,14 +146,13 @@ class ServiceConfig:
     @property
     def max_message(self) -> int:
         """The largest message the service's Zenoh session receives (bytes)."""
-        return 4 * self.max_payload
+        return self.max_payload + (64 << 10)
 
     @property
     def capacity(self) -> int:
-        """Messages each receive channel holds: ``queue``, within the ``queue_mb`` budget (at least 4096)."""
-        channels = 2 * len(self.plants)
-        fit = int(self.queue_mb * (1 << 20)) // (channels * self.max_message)
-        return min(self.queue, max(4096, fit))
+        """Messages each receive channel holds: ``queue``, within the ``queue_mb`` budget."""
+        fit = int(self.queue_mb * (1 << 20)) // (2 * self.max_message)
+        return max(1, min(self.queue, fit))
 
     @property
     def queue_bytes(self) -> int:
