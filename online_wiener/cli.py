@@ -311,7 +311,7 @@ def _cmd_serve(ns: argparse.Namespace) -> int:
         window=ns.window, max_wait=ns.max_wait, mode=ns.mode, connect=ns.connect, listen=ns.listen,
         queue_mb=ns.queue_mb, plant_idle=ns.plant_idle, max_plants=ns.max_plants, rotate_min_s=ns.rotate_min_s,
         options=opts or None)
-    return serve(cfg)
+    return serve(cfg, standby=ns.standby)
 
 
 def _cmd_plant(ns: argparse.Namespace) -> int:
@@ -372,6 +372,8 @@ def _add_service_commands(sub: Any) -> None:
     sv.add_argument("--rotate-mb", type=float, default=None, help="new recording file after this many MB (default 256)")
     sv.add_argument("--rotate-s", type=float, default=None, help="new recording file after this many seconds (default 3600)")
     sv.add_argument("--queue", type=int, default=None, help="capacity of each receive channel in messages (default 65536; when full the oldest message is dropped)")
+    sv.add_argument("--standby", action="store_true",
+                    help="hold no output while the primary's tokens exist; take its plants over when they vanish")
     sv.add_argument("--rotate-min-s", type=float, default=None,
                     help="shortest time between two rotations in seconds (default 5)")
     sv.add_argument("--queue-mb", type=float, default=None,

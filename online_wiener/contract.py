@@ -90,7 +90,7 @@ MAX_NAME = 128
 #: The streams of a plant.
 SAMPLE_KINDS = ("u", "y")
 #: Keys of a plant: samples, estimates, queryables and the liveliness token.
-KEY_KINDS = ("u", "y", "estimate", "model", "status", "alive")
+KEY_KINDS = ("u", "y", "estimate", "model", "status", "alive", "resume")
 
 _INT64 = 1 << 63
 
@@ -326,7 +326,7 @@ def key(prefix: str, plant: str, kind: str, *, pattern: bool = False) -> str:
     ``plant`` must be a plant name (:func:`check_plant`), or a pattern
     (:func:`check_pattern`) with ``pattern=True`` (subscriptions and
     queryables); ``kind`` one of ``u``, ``y``, ``estimate``, ``model``,
-    ``status``, ``alive``.
+    ``status``, ``alive``, ``resume``.
 
     Examples
     --------

@@ -639,3 +639,40 @@ def test_overlapping_patterns_count_each_message_once(router, tmp_path, data):
     finally:
         cl.close()
         svc.kill()
+
+
+# ------------------------------------------------------ faults: the standby
+def test_a_standby_takes_over_a_sigkilled_primary_without_losing_a_sample(router, tmp_path, data):
+    (tmp_path / "p").mkdir()
+    (tmp_path / "s").mkdir()
+    primary = Service(tmp_path / "p", "--connect", router, "--plant", "legit")
+    standby = Service(tmp_path / "s", "--connect", router, "--plant", "legit", "--standby")
+    cl = Client(router)
+    states = []
+    try:
+        cl.ents.append(cl.session.declare_subscriber("wiener/legit/resume", lambda s: states.append(
+            json.loads(s.payload.to_bytes()))))
+        cl.subscribe_estimates()
+        pu, py = cl.pubs("legit")
+        wait_until(lambda: "standby: no output" in standby.log(), what="the standby up")
+        cl.wait_status("legit", lambda s: True, "the primary up")  # its subscribers are declared
+        send(pu, py, data, range(N // 2))
+        cl.wait_status("legit", lambda s: s["fed"] == N // 2, "the primary fed the first half")
+        wait_until(lambda: any(st["fed"] == N // 2 for st in states), what="a resume state of the first half")
+        replies = cl.query("wiener/legit/status")
+        assert len(replies) == 1 and replies[0]["pid"] == primary.proc.pid  # the standby holds no output
+        primary.proc.kill()
+        primary.proc.wait(timeout=10)
+        st = cl.wait_status("legit", lambda s: s["pid"] == standby.proc.pid, "the standby's takeover")
+        assert "state of the primary" in standby.log()
+        send(pu, py, data, range(N // 2, N))
+        st = cl.wait_status("legit", lambda s: s["fed"] == N, "every sample fed by the standby")
+        assert st["gaps"] == 0
+        want = expected_final(data)
+        wait_until(lambda: want in cl.got().get("wiener/legit/estimate", []), what="the uninterrupted final estimate")
+        rc, _ = standby.terminate()
+        assert rc == 0, standby.log()
+    finally:
+        cl.close()
+        primary.kill()
+        standby.kill()

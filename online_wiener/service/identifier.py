@@ -44,10 +44,8 @@ tokens and publishers undeclared and the session closed.
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -59,15 +57,17 @@ from ..alignment import COUNTERS, Aligner, Gap
 from ..contract import Message, PayloadError, encode, estimate_message, jsonable, key, parse_payload, shorten
 from ..errors import ConfigError, OnlineWienerError
 from ..recursive import OnlineIdentifier
-from ..transport import Inbox, close_session, open_session
+from ..transport import Inbox, close_session, is_matched, open_session
 from .config import ServiceConfig
 from .plant import PlantState
 from .queries import QueryServer
 from .recording import ServiceRecording
 
-__all__ = ["IdentifierService", "serve"]
+__all__ = ["IdentifierService", "RESUME_S"]
 
 _DRAIN_MESSAGES = 16384  # messages taken from the channels at shutdown
+#: Seconds between two publications of the resume states (only while a standby listens).
+RESUME_S = 1.0
 
 
 class IdentifierService:
@@ -101,6 +101,8 @@ class IdentifierService:
         self._drain_deadline = math.inf
         self._started = 0.0
         self._last_tick = 0.0
+        self._resume_probe: Any = None  # matched when a standby listens for the resume states
+        self._resume_at = 0.0
         self.recording = ServiceRecording(config, self.log, self._error)
         self.queries = QueryServer(config.prefix, lambda: self._plants, self.status, self.model, self._error)
         self.final_estimates: dict[str, bytes] = {}
@@ -135,11 +137,7 @@ class IdentifierService:
             raise
         self._started = time.monotonic()
         try:
-            for p in cfg.plants:
-                if not any(c in p for c in "*$"):
-                    self._plant(p, self._started)  # declare its token and publisher now
-            self._inbox = Inbox(self._session, cfg.prefix, cfg.plants, cfg.capacity, cfg.max_payload)
-            self.queries.declare(self._session, cfg.plants)
+            self._declare()
         except OnlineWienerError:
             self._close_all()
             raise
@@ -149,6 +147,16 @@ class IdentifierService:
                 from None
         self._worker = threading.Thread(target=self._work, name="identifier-worker", daemon=True)
         self._worker.start()
+
+    def _declare(self) -> None:
+        """Declare the plants given by name (token and publisher), the inbox, the queryables."""
+        cfg = self.cfg
+        for p in cfg.plants:
+            if not any(c in p for c in "*$"):
+                self._plant(p, self._started)
+        self._inbox = Inbox(self._session, cfg.prefix, cfg.plants, cfg.capacity, cfg.max_payload)
+        self.queries.declare(self._session, cfg.plants)
+        self._resume_probe = self._session.declare_publisher(key(cfg.prefix, "*", "resume", pattern=True))
 
     def stop(self, drain_timeout: float = 0.5) -> None:
         """Stop taking samples, drain, publish the last estimates, finalise, undeclare, close."""
@@ -162,7 +170,7 @@ class IdentifierService:
         if self._inbox is not None:
             self._inbox.undeclare()
         self.queries.close()  # queryables first: no query outlives the session
-        ents: list[Any] = []
+        ents: list[Any] = [self._resume_probe]
         for p in list(self._plants.values()):
             ents += [p.token, p.pub]
         close_session(self._session, ents)
@@ -372,6 +380,8 @@ class IdentifierService:
         est, seq, t = ps.last_est, ps.last_seq, ps.last_t
         if est is None or seq is None or t is None:
             return
+        if ps.pub is None:  # a standby plant: no output
+            return
         data = self.recording.write_estimate(ps, est, seq, t)
         if data is None:
             data = encode(estimate_message(est, seq, t))
@@ -389,6 +399,18 @@ class IdentifierService:
             ps.tick(now)
         self.recording.tick(now, self._plants.values(), self._feed_quietly)
         self._release_idle(now)
+        if now - self._resume_at >= RESUME_S and self._resume_probe is not None and is_matched(self._resume_probe):
+            self._resume_at = now
+            self._publish_resume()
+
+    def _publish_resume(self) -> None:
+        """Put every plant's resume state on ``<prefix>/<plant>/resume`` (for a standby service)."""
+        for ps in list(self._plants.values()):
+            if ps.pub is None:
+                continue
+            self._feed(ps, publish=False)
+            self._session.put(key(self.cfg.prefix, ps.name, "resume"), encode(
+                {"state": ps.ident.state_dict(), "fed": ps.fed, "since": ps.since, "next_seq": ps.aligner.next_seq}))
 
     def _finish(self) -> None:
         """Feed what is pending, publish the last estimates, close the recording."""
@@ -397,7 +419,7 @@ class IdentifierService:
                 self._process(ps, time.monotonic(), force=True)
                 if len(ps.pending):
                     self._feed(ps, publish=True)
-                elif ps.last_data is not None:
+                elif ps.last_data is not None and ps.pub is not None:
                     ps.pub.put(ps.last_data)  # the last estimate again, for late subscribers
                 if ps.last_data is not None:
                     self.final_estimates[ps.name] = ps.last_data
@@ -463,46 +485,3 @@ class IdentifierService:
             "shutdown_dropped": self._shutdown_dropped,
         })
         return jsonable(d)
-
-
-# ----------------------------------------------------------------------- serve
-def serve(config: ServiceConfig, *, stop: threading.Event | None = None,
-          log: Callable[[str], None] | None = None) -> int:
-    """Run the service until SIGINT/SIGTERM (or ``stop`` is set); return the exit code 0.
-
-    Signal handlers are installed only when called from the main thread.
-    """
-    stop = stop or threading.Event()
-    svc = IdentifierService(config, log=log)
-    old: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        def on_signal(signum: int, frame: Any) -> None:
-            stop.set()
-
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, on_signal)
-    started = stopped = False
-    try:
-        svc.start()
-        started = True
-        eps = config.zenoh_config()
-        svc.log(f"ready: plants {', '.join(key(config.prefix, p, 'u', pattern=True)[:-1] + '{u,y}' for p in config.plants)}, "
-                f"orders {' '.join(map(str, config.orders))}, estimate every {config.every}; "
-                f"mode {json.loads(eps.get_json('mode'))}, connect {eps.get_json('connect/endpoints')}, "
-                f"listen {eps.get_json('listen/endpoints')}")
-        while not stop.wait(0.2):
-            pass
-        t0 = time.monotonic()
-        stopped = True
-        svc.stop()
-        total = sum(p.fed for p in svc._plants.values())
-        svc.log(f"stopped in {time.monotonic() - t0:.2f} s: {len(svc._plants)} plant(s), {total} samples"
-                + (f", {svc._shutdown_dropped} samples and {svc._shutdown_unread} received messages left "
-                   "unprocessed at the shutdown deadline" if svc._shutdown_dropped or svc._shutdown_unread else "")
-                + (f", recordings: {', '.join(svc.recordings)}" if svc.recordings else ""))
-    finally:
-        if started and not stopped:
-            svc.stop()
-        for sig, h in old.items():
-            signal.signal(sig, h)
-    return 0
