@@ -11,6 +11,13 @@
     poles 0.919 and 0.581 instead of 0.847 and 0.778), b and g unchanged, sigma 0.025,
     20 000 samples, seed 1; estimates with forgetting factor lambda = 0.999 after
     every 20th sample.  The linear block keeps its state across the change.
+``paper_ml.mcap``
+    the paper system, sigma 0.025, 20 000 samples, seed 2, with the estimates of
+    the exact-likelihood refinement (``refine="ml"``) after every 20th sample.
+``paper_kalman.mcap``
+    the paper system, sigma 0.025, 20 000 samples, seed 3, with the estimates of
+    the Kalman mode (``mode="kalman"``, ``drift=1e-10``, ``noise_var=1e-3``) after
+    every 20th sample.
 
 With ``--check`` the files are written to a temporary directory and their content
 (metadata, every sample and every encoded estimate) is compared with the committed
@@ -35,6 +42,8 @@ SIGMA = 0.025
 EVERY = 20
 CHANGE_AT = N // 2
 A_AFTER = (-1.5, 0.5339)
+ML_OPTIONS = {"refine": "ml"}
+KALMAN_OPTIONS = {"mode": "kalman", "drift": 1e-10, "noise_var": 1e-3}
 
 
 def parameter_change_dataset(seed: int = 1) -> Dataset:
@@ -43,7 +52,7 @@ def parameter_change_dataset(seed: int = 1) -> Dataset:
 
 
 def make(outdir: str) -> list[str]:
-    """Write both recordings into ``outdir``; return their paths."""
+    """Write the four recordings into ``outdir``; return their paths."""
     os.makedirs(outdir, exist_ok=True)
     paper = os.path.join(outdir, "paper_sigma0025.mcap")
     write_simulation(paper, generate(paper_system(), N, SIGMA, seed=0), with_estimates=True, seed=0,
@@ -55,7 +64,13 @@ def make(outdir: str) -> list[str]:
                      truth=[(0, paper_system()), (CHANGE_AT, data.model)],
                      extra_metadata={"change_at": CHANGE_AT,
                                      "generator": "recordings/make_recordings.py"})
-    return [paper, change]
+    ml = os.path.join(outdir, "paper_ml.mcap")
+    write_simulation(ml, generate(paper_system(), N, SIGMA, seed=2), with_estimates=True, seed=2,
+                     system="paper", every=EVERY, options=ML_OPTIONS)
+    kalman = os.path.join(outdir, "paper_kalman.mcap")
+    write_simulation(kalman, generate(paper_system(), N, SIGMA, seed=3), with_estimates=True, seed=3,
+                     system="paper", every=EVERY, options=KALMAN_OPTIONS)
+    return [paper, change, ml, kalman]
 
 
 def _content(path: str) -> tuple:

@@ -1,0 +1,77 @@
+"""Persistence across state formats, and the golden recordings of the refinement and Kalman modes.
+
+``tests/data/state_v1_*.json`` were written by ``OnlineIdentifier.state_dict`` in the first
+state format (no ``"version"`` key of the state itself, commit 5b9867b), after 1234 samples of
+``generate(paper_system(), 3000, 0.025, seed=21)`` with orders (2, 2, 3) and the options in
+``SETS``.  A restored identifier must continue exactly like a fresh one that saw every sample.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from online_wiener import cli
+from online_wiener.mcap_io import read_recording
+from online_wiener.recursive import OnlineIdentifier
+from online_wiener.systems import generate, paper_system
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(__file__).resolve().parent / "data"
+SETS = {
+    "default": {},
+    "ml": {"refine": "ml", "forgetting": 0.999},
+    "kalman": {"mode": "kalman", "drift": 1e-9, "noise_var": 1e-3},
+    "paper_instruments": {"instruments": "paper", "aux_every": 37},
+}
+CUT = 1234
+
+
+@pytest.fixture(scope="module")
+def data():
+    return generate(paper_system(), 3000, 0.025, seed=21)
+
+
+@pytest.mark.parametrize("name", sorted(SETS))
+def test_first_format_state_loads_and_continues_bit_identically(name, data):
+    state = json.loads((DATA / f"state_v1_{name}.json").read_text())
+    assert state["format"] == "online-wiener/OnlineIdentifier/1" and "state_version" not in state
+    restored = OnlineIdentifier.from_state_dict(state)
+    assert restored.options == OnlineIdentifier(2, 2, 3, **SETS[name]).options
+
+    fresh = OnlineIdentifier(2, 2, 3, **SETS[name])
+    fresh.update_many(data.u[:CUT], data.y[:CUT])
+    assert restored.estimate().to_dict() == fresh.estimate().to_dict()
+    stages = set()
+    for u, y in zip(data.u[CUT:], data.y[CUT:]):
+        a, b = restored.update(u, y), fresh.update(u, y)
+        assert a.to_dict() == b.to_dict()
+        assert a.theta.tolist() == b.theta.tolist()
+        stages.add(a.stage)
+    # the state is past warming, in the stage its options lead to
+    assert {"default": "iv", "ml": "ml", "kalman": "ls", "paper_instruments": "iv"}[name] in stages
+    assert "warming" not in stages
+
+
+@pytest.mark.parametrize("name", ["default", "ml"])
+def test_restored_first_format_state_saves_in_the_current_format_and_round_trips(name, data):
+    restored = OnlineIdentifier.from_state_dict(json.loads((DATA / f"state_v1_{name}.json").read_text()))
+    again = OnlineIdentifier.from_state_dict(json.loads(json.dumps(restored.state_dict(), allow_nan=False)))
+    for u, y in zip(data.u[CUT:CUT + 600], data.y[CUT:CUT + 600]):
+        assert restored.update(u, y).to_dict() == again.update(u, y).to_dict()
+
+
+@pytest.mark.parametrize("name,stage", [("paper_ml.mcap", "ml"), ("paper_kalman.mcap", "ls")])
+def test_golden_recording_of_a_mode_replays_bit_for_bit(name, stage, capsys):
+    path = ROOT / "recordings" / name
+    assert path.stat().st_size < 2_000_000
+    rec = read_recording(path)
+    d = rec.plant("paper")
+    assert d.n == 20000 and len(d.estimates) == 1000
+    assert d.estimates[-1]["stage"] == stage
+    rc = cli.main(["replay", str(path), "--compare"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "compared 1000 recorded estimates: all equal" in out
