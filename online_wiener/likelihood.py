@@ -8,7 +8,7 @@ The disturbance enters *before* the invertible nonlinearity (25)/(52),
     \\epsilon_i \\sim N(0, \\sigma^2) \\text{ white},
 
 so the density of ``y_i`` given the past follows from the change of variables
-``epsilon_i -> y_i`` (ERRATA, last note)::
+``epsilon_i -> y_i`` (``docs/paper-notes.md``, "The likelihood")::
 
     log p(y_i | past) = -e_i^2 / (2 sigma^2) - log sigma - log(2 pi) / 2 + log g'(y_i),
     e_i = A(q) g(y_i) - B(q) u_i                  (the equation error, i >= n0 = max(na, nb)).
@@ -105,17 +105,20 @@ import numpy as np
 from numpy.polynomial import polynomial as P
 
 from . import regressors as R
-from .batch import (
+from .errors import DataError, EstimationError, ModelError, OnlineWienerError
+from .instrumental import (
     DEFAULT_STAGE2_INSTRUMENTS,
-    MAX_CONDITION,
     BatchResult,
     _check_data,
     as_series,
     ls,
     two_stage_iv,
 )
-from .errors import DataError, EstimationError, ModelError, OnlineWienerError
+from .linalg import covariance as _covariance
+from .linalg import equilibrate as _equilibrate
+from .linalg import solve_psd as _solve_psd
 from .model import WienerModel, is_stable
+from .parametrisation import pack, parameter_names, unpack, w_jacobian, w_of
 
 __all__ = [
     "parameter_names",
@@ -125,6 +128,9 @@ __all__ = [
     "gradient",
     "scores",
     "information",
+    "stats_loglik",
+    "stats_scoring",
+    "stats_information",
     "ml",
 ]
 
@@ -137,45 +143,6 @@ ROUNDING = 1e3 * _EPS
 _TO_BOUNDARY = 0.9
 #: Most changes of the active face of the monotonicity constraint in one fit.
 _MAX_FACE_CHANGES = 50
-
-
-# ----------------------------------------------------------------- layout
-def parameter_names(na: int, nb: int, r: int) -> list[str]:
-    """Names of the free parameters ``p``, in order.
-
-    Examples
-    --------
-    >>> parameter_names(2, 1, 3)
-    ['a1', 'a2', 'b1', 'gamma0', 'gamma2', 'gamma3']
-    """
-    return ([f"a{m}" for m in range(1, na + 1)] + [f"b{m}" for m in range(1, nb + 1)]
-            + ["gamma0"] + [f"gamma{j}" for j in range(2, r + 1)])
-
-
-def pack(model: WienerModel) -> np.ndarray:
-    """The free parameter vector ``p = (a, b, gamma_0, gamma_2..gamma_r)`` of ``model``.
-
-    Examples
-    --------
-    >>> pack(WienerModel(a=[-0.5], b=[1.0], gamma=[0.1, 1.0, 0.3])).tolist()
-    [-0.5, 1.0, 0.1, 0.3]
-    """
-    return np.concatenate((model.a, model.b, model.gamma[:1], model.gamma[2:]))
-
-
-def unpack(p: np.ndarray, na: int, nb: int, r: int) -> WienerModel:
-    """Inverse of :func:`pack` (``gamma_1 = 1`` is put back).
-
-    Raises
-    ------
-    ModelError
-        If ``p`` has the wrong length or a non-finite entry.
-    """
-    p = np.asarray(p, dtype=float).reshape(-1)
-    if p.size != na + nb + r:
-        raise ModelError(f"parameter vector must have na + nb + r = {na + nb + r} entries, got {p.size}")
-    gamma = np.concatenate((p[na + nb : na + nb + 1], [1.0], p[na + nb + 1 :]))
-    return WienerModel(a=p[:na], b=p[na : na + nb], gamma=gamma)
 
 
 def _poly_min(c: np.ndarray, lo: float, hi: float) -> tuple[float, float]:
@@ -555,37 +522,58 @@ def information(model: WienerModel, u: Any, y: Any, sigma: float, *, sigma_known
     return prob.info(ev, prob.derivatives(ev), nuisance=not sigma_known)
 
 
-def _equilibrate(M: np.ndarray) -> tuple[np.ndarray, float]:
-    """Diagonal scaling ``D`` of ``M`` and the condition number of ``M / (D D^T)``."""
-    d = np.sqrt(np.abs(np.diag(M)))
-    if not np.all(np.isfinite(d)) or np.any(d == 0):
-        raise EstimationError("ml: singular information matrix (a parameter has no influence on the "
-                              "likelihood); is the input exciting and are the orders not too high?")
-    cond = float(np.linalg.cond(M / np.outer(d, d)))
-    if not math.isfinite(cond) or cond > MAX_CONDITION:
-        raise EstimationError(f"ml: singular information matrix (condition number {cond:.3g}); "
-                              "is the input exciting and are the orders not too high?")
-    return d, cond
+# ------------------------------------------------- sufficient statistics
+# The same likelihood on fixed-size statistics, for the online refinement
+# (:mod:`online_wiener.online.refiner`): ``sum e_i^2 = w(p)^T S w(p)`` with
+# ``S = sum v_i v_i^T`` (:mod:`online_wiener.parametrisation`) is exact for every ``p``;
+# ``sum log g'(y_i)`` is a weighted sum over points ``ybar`` with weights ``n`` (the
+# bins of an output histogram).  ``N`` is the (weighted) number of samples.
+
+def _gprime(gam: np.ndarray, ybar: np.ndarray) -> np.ndarray:
+    return P.polyval(ybar, P.polyder(gam))
 
 
-def _solve_psd(M: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Minimum-norm solution of ``M x = rhs`` for a positive semi-definite ``M`` (equilibrated eigen-solve).
-
-    Used on the monotonicity boundary, whose coordinates degenerate where the
-    touching point is a root of ``g'`` of order higher than two.
-    """
-    d = np.sqrt(np.abs(np.diag(M)))
-    d[d == 0] = 1.0
-    w, V = np.linalg.eigh(M / np.outer(d, d))
-    keep = w > 1e-13 * float(w.max())
-    x = V[:, keep] @ ((V[:, keep].T @ (rhs / d)) / w[keep])
-    return x / d
+def _kappa(ybar: np.ndarray, dg: np.ndarray, na: int, nb: int, r: int) -> np.ndarray:
+    """``d log g'(ybar) / dp`` per point (rows), nonzero for ``gamma_2..gamma_r`` only."""
+    kappa = np.zeros((ybar.size, na + nb + r))
+    for col, j in enumerate(range(2, r + 1), start=na + nb + 1):
+        kappa[:, col] = j * ybar ** (j - 1) / dg
+    return kappa
 
 
-def _covariance(M: np.ndarray) -> np.ndarray:
-    d = np.sqrt(np.abs(np.diag(M)))
-    d[d == 0] = 1.0
-    return np.linalg.inv(M / np.outer(d, d)) / np.outer(d, d)
+def stats_loglik(p: np.ndarray, S: np.ndarray, N: float, ybar: np.ndarray, n: np.ndarray,
+                 na: int, nb: int, r: int) -> float | None:
+    """Profile log-likelihood ``-N/2 log(w^T S w / N) + sum n log g'(ybar)`` (up to a constant);
+    ``None`` when ``w^T S w <= 0`` or ``g' <= 0`` at a point."""
+    wv, gam = w_of(p, na, nb, r)
+    Q = float(wv @ S @ wv)
+    dg = _gprime(gam, ybar)
+    if not (Q > 0 and np.all(dg > 0)):
+        return None
+    return -0.5 * N * math.log(Q / N) + float(n @ np.log(dg))
+
+
+def stats_scoring(p: np.ndarray, S: np.ndarray, N: float, ybar: np.ndarray, n: np.ndarray,
+                  na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gradient of :func:`stats_loglik` and its scoring metric (the information, module notes)."""
+    wv, J, gam = w_jacobian(p, na, nb, r)
+    Sw = S @ wv
+    Q = float(wv @ Sw)
+    dg = _gprime(gam, ybar)
+    kappa = _kappa(ybar, dg, na, nb, r)
+    grad = -(N / Q) * (J.T @ Sw) + kappa.T @ n
+    H = (N / Q) * (J.T @ S @ J) + (kappa * n[:, None]).T @ kappa
+    return grad, H
+
+
+def stats_information(p: np.ndarray, S: np.ndarray, N: float, ybar: np.ndarray, n: np.ndarray,
+                      na: int, nb: int, r: int) -> np.ndarray:
+    """The information on ``p`` carried by the statistics (standard errors of the refinement)."""
+    wv, J, gam = w_jacobian(p, na, nb, r)
+    Q = float(wv @ S @ wv)
+    dg = _gprime(gam, ybar)
+    kappa = _kappa(ybar, dg, na, nb, r)
+    return (N / Q) * (J.T @ S @ J) + (kappa * n[:, None]).T @ kappa
 
 
 # ------------------------------------------------------------------ start

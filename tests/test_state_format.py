@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from online_wiener import cli
+from online_wiener.errors import ConfigError
 from online_wiener.mcap_io import read_recording
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
@@ -37,7 +38,7 @@ def data():
 @pytest.mark.parametrize("name", sorted(SETS))
 def test_first_format_state_loads_and_continues_bit_identically(name, data):
     state = json.loads((DATA / f"state_v1_{name}.json").read_text())
-    assert state["format"] == "online-wiener/OnlineIdentifier/1" and "state_version" not in state
+    assert state["format"] == "online-wiener/OnlineIdentifier/1" and state["version"] == "0.1.0"
     restored = OnlineIdentifier.from_state_dict(state)
     assert restored.options == OnlineIdentifier(2, 2, 3, **SETS[name]).options
 
@@ -61,6 +62,25 @@ def test_restored_first_format_state_saves_in_the_current_format_and_round_trips
     again = OnlineIdentifier.from_state_dict(json.loads(json.dumps(restored.state_dict(), allow_nan=False)))
     for u, y in zip(data.u[CUT:CUT + 600], data.y[CUT:CUT + 600]):
         assert restored.update(u, y).to_dict() == again.update(u, y).to_dict()
+
+
+def test_current_format_is_version_2_with_one_entry_per_component(data):
+    ident = OnlineIdentifier(2, 2, 3, refine="ml")
+    ident.update_many(data.u[:700], data.y[:700])
+    state = ident.state_dict()
+    assert state["format"] == "online-wiener/OnlineIdentifier" and state["version"] == 2
+    assert {"counters", "lags", "aux", "rows", "stage1", "residual", "stage2", "refiner"} <= set(state)
+    assert OnlineIdentifier(2, 2, 3).state_dict()["refiner"] is None
+
+
+def test_unknown_version_and_damaged_first_format_are_config_errors():
+    state = json.loads((DATA / "state_v1_default.json").read_text())
+    current = OnlineIdentifier.from_state_dict(state).state_dict()
+    damaged = dict(state, lists={**state["lists"], "ul": [0.0]})
+    for bad in ({**current, "version": 3}, {**current, "version": "2"}, damaged,
+                {k: v for k, v in state.items() if k != "arrays"}):
+        with pytest.raises(ConfigError):
+            OnlineIdentifier.from_state_dict(json.loads(json.dumps(bad)))
 
 
 @pytest.mark.parametrize("name,stage", [("paper_ml.mcap", "ml"), ("paper_kalman.mcap", "ls")])

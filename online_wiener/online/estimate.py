@@ -1,0 +1,215 @@
+"""The immutable snapshot of the online identifier, built from named views of its components.
+
+:class:`Estimate` holds the counters and the views the identifier's components give
+(:class:`~online_wiener.online.stage1.InformationView` or
+:class:`~online_wiener.online.stage1.KalmanView`,
+:class:`~online_wiener.online.stage2.Stage2View`,
+:class:`~online_wiener.online.refiner.RefinedView`); the solves and standard errors are
+computed the first time they are read.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..model import WienerModel
+from ..parametrisation import gamma_direct
+from .refiner import RefinedView
+from .stage1 import Stage1View
+from .stage2 import Stage2View, std_errors
+
+__all__ = ["Estimate"]
+
+
+class _lazy:
+    """A computed-once attribute of an immutable snapshot (``functools.cached_property``
+    without its lock: a race only computes the same value twice)."""
+
+    def __init__(self, fn: Any) -> None:
+        self.fn = fn
+        self.name = fn.__name__
+        self.__doc__ = fn.__doc__
+
+    def __get__(self, obj: Any, cls: Any = None) -> Any:
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.fn(obj)
+        return value
+
+
+def _json_num(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _json_list(xs: list[float]) -> list[float | None]:
+    return xs if all(map(math.isfinite, xs)) else [v if math.isfinite(v) else None for v in xs]
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """Immutable snapshot of :class:`OnlineIdentifier` after a sample.
+
+    Attributes
+    ----------
+    n : int
+        Samples included in the estimate (accepted while not frozen).
+    stage : {"warming", "ls", "iv", "ml"}
+        ``"warming"`` before ``p`` regression updates, then Stage I LS, then IV
+        (Stage I IV with Stage II), then ``"ml"`` once the exact-likelihood
+        refinement (``refine="ml"``) has started.  An IV estimate whose ``A`` is unstable is
+        never reported: the output falls back to ``"ls"`` until IV is stable again.
+    theta : ndarray
+        Stage I transformed parameters (22) in use (LS or IV).
+    model : WienerModel
+        The current model (``a``, ``b`` from Stage I; ``gamma`` from Stage II
+        once it has settled, else from (20)/(38)).
+    error : float
+        Prediction error ``y_i - x_i^T theta`` of the last sample against the
+        estimate of the last completed block (0.0 while the lag buffers fill).
+    sigma2 : float
+        Weighted mean square of the Stage I residuals (a posteriori, per block).
+    rejected, projections, resets : int
+        Counters: rejected samples, auxiliary-model projections, resets of
+        non-finite sums.
+    frozen : bool
+        Whether the identifier was frozen (predicting without adapting).
+
+    Notes
+    -----
+    The snapshot holds references to the identifier's sums and views of its block
+    rows (neither is modified in place afterwards); the Stage I and Stage II
+    solves and the standard errors are computed the first time they are read.
+    """
+
+    n: int
+    stage: str
+    error: float
+    sigma2: float
+    rejected: int
+    projections: int
+    resets: int
+    frozen: bool
+    _orders: tuple[int, int, int] = field(repr=False)
+    _stage1: Stage1View = field(repr=False)
+    _stage2: Stage2View | None = field(repr=False)
+    _refined: RefinedView | None = field(repr=False, default=None)
+
+    @_lazy
+    def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(theta, d)``: Stage I parameters and ``diag(cov) / sigma2`` (inf when unsolvable)."""
+        return self._stage1.solve()
+
+    @_lazy
+    def theta(self) -> np.ndarray:  # type: ignore[override]
+        """Stage I parameters (22)."""
+        out = self._theta_cov[0].copy()
+        out.setflags(write=False)
+        return out
+
+    @_lazy
+    def _se1(self) -> list[float]:
+        """Standard errors of Stage I as a list (see :attr:`se_theta`)."""
+        return std_errors(self.sigma2, self._theta_cov[1])
+
+    @_lazy
+    def se_theta(self) -> np.ndarray:
+        """Standard errors of the Stage I parameters: ``sqrt(sigma2 diag(G^-1))`` for
+        LS, ``sqrt(sigma2 diag(G^-1 S_zz G^-T))`` for IV."""
+        out = np.array(self._se1)
+        out.setflags(write=False)
+        return out
+
+    @_lazy
+    def _solution(self) -> tuple[list[float], list[float]]:
+        """``(gamma, se_gamma)``: refined, Stage II (48) when settled, else (20)/(38)."""
+        na, nb, r = self._orders
+        if self._refined is not None:
+            k = na + nb
+            phi = self._refined.phi.tolist()
+            se = self._refined_se.tolist()
+            return [phi[k], 1.0] + phi[k + 1 :], [se[k], 0.0] + se[k + 1 :]
+        theta = self._theta_cov[0]
+        if self._stage2 is not None:
+            solved = self._stage2.solve(theta, self.sigma2, na, nb, r)
+            if solved is not None:
+                return solved
+        gamma, se = gamma_direct(theta, na, nb, r, self.se_theta)
+        return gamma.tolist(), se.tolist()
+
+    @_lazy
+    def _refined_se(self) -> np.ndarray:
+        """Standard errors of the refinement: ``sqrt(diag(R^-1))`` (``R`` is the information)."""
+        assert self._refined is not None
+        return self._refined.std_errors(*self._orders)
+
+    def _ab(self) -> tuple[list[float], list[float]]:
+        """``[a, b]`` and their standard errors as lists."""
+        k = self._orders[0] + self._orders[1]
+        if self._refined is not None:
+            return self._refined.phi[:k].tolist(), self._refined_se[:k].tolist()
+        return self._theta_cov[0][:k].tolist(), self._se1[:k]
+
+    @property
+    def a(self) -> np.ndarray:
+        """``a_1..a_na`` (of the refined model when stage is ``"ml"``)."""
+        return np.array(self._ab()[0][: self._orders[0]])
+
+    @property
+    def b(self) -> np.ndarray:
+        """``b_1..b_nb``."""
+        return np.array(self._ab()[0][self._orders[0] :])
+
+    @property
+    def gamma(self) -> np.ndarray:
+        """``gamma_0..gamma_r`` (``gamma_1 = 1``)."""
+        return np.array(self._solution[0])
+
+    @property
+    def se_a(self) -> np.ndarray:
+        """Standard errors of ``a``."""
+        return np.array(self._ab()[1][: self._orders[0]])
+
+    @property
+    def se_b(self) -> np.ndarray:
+        """Standard errors of ``b``."""
+        return np.array(self._ab()[1][self._orders[0] :])
+
+    @property
+    def se_gamma(self) -> np.ndarray:
+        """Standard errors of ``gamma`` (0 for the fixed ``gamma_1``)."""
+        return np.array(self._solution[1])
+
+    @_lazy
+    def model(self) -> WienerModel:
+        """The current :class:`~online_wiener.model.WienerModel`."""
+        return WienerModel._trusted(self.a, self.b, self.gamma)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Flat JSON-able dict: the estimate message of the MCAP/Zenoh contract.
+
+        Keys ``n, stage, a, b, gamma, sigma2, error, se_a, se_b, se_gamma,
+        rejected, projections, resets``; a non-finite number is written as ``None``.
+        """
+        na = self._orders[0]
+        ab, se_ab = self._ab()
+        gamma, se_gamma = self._solution
+        return {
+            "n": self.n,
+            "stage": self.stage,
+            "a": _json_list(ab[:na]),
+            "b": _json_list(ab[na:]),
+            "gamma": _json_list(gamma),
+            "sigma2": _json_num(self.sigma2),
+            "error": _json_num(self.error),
+            "se_a": _json_list(se_ab[:na]),
+            "se_b": _json_list(se_ab[na:]),
+            "se_gamma": _json_list(se_gamma),
+            "rejected": self.rejected,
+            "projections": self.projections,
+            "resets": self.resets,
+        }

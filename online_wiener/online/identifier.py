@@ -1,0 +1,495 @@
+"""Recursive two-stage identification: one sample in, updated Stage I and Stage II out.
+
+:class:`OnlineIdentifier` runs the batch method of :mod:`online_wiener.batch` as a
+per-sample recursion whose memory and work do not grow with the number of samples.
+
+Stage I
+    Least squares (24) on the transformed model (21)-(23) from the first complete
+    regressor, then instrumental variables (36) with the instruments (35) built
+    from an auxiliary linear model ``s^_i = B/A u_i`` (34) simulated sample by
+    sample.  Both are kept in *information form*: the (exponentially weighted)
+    sums ``G = G0 + sum w_i z_i x_i^T`` and ``h = sum w_i z_i y_i`` (``z = x`` for
+    LS, ``G0 = p0^{-1}``), and ``theta = G^{-1} h``.  With ``lambda = 1`` and the
+    instruments fixed this is the batch solution exactly, and unlike the
+    covariance-form recursion it does not drift on the badly conditioned
+    transformed model (condition numbers of 1e7 are common).
+    The IV sums start after ``iv_start`` regression updates (from the prior
+    ``G0`` alone: LS rows would bias them) and IV replaces LS in the output after
+    ``iv_settle`` IV updates.
+Auxiliary model
+    Refreshed every ``aux_every`` samples from the Stage I LS estimate, so the
+    instruments never depend on the IV estimate they produce (measured to be as
+    accurate as iterating, and free of that feedback loop).  It is never
+    unstable: an unstable ``A`` is projected inside radius ``rho``
+    (:func:`~online_wiener.model.stabilize`) and counted in ``projections``.
+Stage II
+    Recursive IV of ``theta_2`` (39)-(48).  The regressor (43) is linear in
+    ``c = [1, a_1..a_na]`` (``x-bar_i = W_i c``, ``W_i`` made of output powers only)
+    and ``y*_i = y_i - x~_i^T theta_1`` (41), (47) is linear in ``theta_1``, so the
+    recursion accumulates the instrument-weighted sums of ``W_i``, ``x~_i`` and
+    ``y_i`` and solves (48) with the *current* Stage I estimate when an estimate
+    is read: what the batch Stage II would give with the current linear part.
+
+Exact-likelihood refinement (``refine="ml"``)
+    Once Stage II has settled, the exact log-likelihood (``docs/paper-notes.md``, "The
+    likelihood") is maximised on fixed-size sufficient statistics after every block
+    (:class:`~online_wiener.online.refiner.LikelihoodRefiner`); the output then has stage ``"ml"``.
+
+Components (one module each, each owning its state and its ``state_dict``)
+    :mod:`~online_wiener.online.lags` (lag buffers, the auxiliary model, the block rows
+    and the one row builder), :mod:`~online_wiener.online.sums` (information sums of LS
+    and IV, residual variance), :mod:`~online_wiener.online.stage1` (the Stage I protocol:
+    RLS or Kalman), :mod:`~online_wiener.online.stage2` (Stage II sums and solve),
+    :mod:`~online_wiener.online.refiner` (the likelihood refinement),
+    :mod:`~online_wiener.online.estimate` (the snapshot).  :class:`OnlineIdentifier`
+    conducts them; :meth:`OnlineIdentifier._end_block` is the block step.
+
+Samples are accumulated in blocks of ``aux_every`` rows; at the end of a block the
+sums take the block as one matrix product, Stage I is solved (O(p^3) once per
+block) and the auxiliary model refreshed.  Every estimate includes every sample
+up to the current one.  Work per sample is O(p^2 + p^3 / aux_every), memory
+O(p^2 + aux_every p).
+
+Forgetting (``lambda < 1``) weights sample ``i`` by ``lambda^(n - i)`` in every
+sum and forgets *towards the prior*: ``G <- lambda^m G + (1 - lambda^m) G0 + ...``
+and ``h <- lambda^m h + (1 - lambda^m) G0 theta + ...`` (anchored at the current
+estimate).  So ``G >= G0`` always and the covariance stays bounded by ``p0``
+during poor excitation (anti-windup), while the estimate stays where it is.
+
+Bad samples (NaN, infinity, a non-number, ``|u|`` or ``|y|^r`` above 1e150, where
+the sums could overflow; ``|y|`` is compared with ``1e150^(1/r)``) are rejected and counted; the estimates are left exactly
+as they were and the lag buffers restart: the next ``max(na, nb)`` samples refill them and are used for nothing
+else (the auxiliary simulation restarts from rest).  :meth:`OnlineIdentifier.restart_lags`
+does the same for a gap in the sample sequence.
+
+Examples
+--------
+>>> from online_wiener import OnlineIdentifier
+>>> from online_wiener.systems import paper_system, generate
+>>> d = generate(paper_system(), 3000, 0.01, seed=0)
+>>> ident = OnlineIdentifier(2, 2, 5)
+>>> est = ident.update_many(d.u, d.y)
+>>> est.n, est.stage
+(3000, 'iv')
+>>> bool(abs(est.model.a[0] + 1.6253) < 0.05)
+True
+"""
+
+from __future__ import annotations
+
+from typing import Any, Iterable, Literal, Mapping
+
+import numpy as np
+
+from .. import __version__
+from ..errors import ConfigError, DataError
+from ..regressors import n_params, start_index
+from .estimate import Estimate
+from .lags import AuxiliaryModel, BlockRows, LagBuffers
+from .options import Options, matrix_option
+from .refiner import LikelihoodRefiner
+from .stage1 import KalmanStage1, RLSStage1, Stage1
+from .stage2 import Stage2Sums
+from .state import FORMAT, VERSION, upgrade
+from .sums import ResidualVariance, block_weights
+
+__all__ = ["OnlineIdentifier", "Stage"]
+
+Stage = Literal["warming", "ls", "iv", "ml"]
+
+#: Largest accepted magnitude of ``u`` and of ``y^r``: beyond it the sums could overflow.
+_MAX_ABS = 1e150
+
+_COUNTERS = {"n": int, "nreg": int, "niv": int, "rejected": int, "projections": int, "resets": int,
+             "frozen": bool, "iv_on": bool, "error": float}
+
+
+class OnlineIdentifier:
+    """Recursive two-stage IV identifier of a polynomial Wiener system.
+
+    Parameters
+    ----------
+    na, nb, r : int
+        Orders of ``A``, ``B`` and of the inverse polynomial ``g`` (all >= 1).
+    **options
+        See :class:`Options`; unknown names raise :class:`ConfigError`.
+
+    Notes
+    -----
+    The identifier does no I/O and starts no threads.  The same samples give
+    bit-identical estimates whether they arrive through :meth:`update`,
+    :meth:`update_many` (in any split) or after a :meth:`state_dict` round trip:
+    both go through one loop (:meth:`_take`) and one row builder
+    (:meth:`~online_wiener.online.lags.BlockRows.build`).
+
+    Examples
+    --------
+    >>> ident = OnlineIdentifier(1, 1, 2, forgetting=0.999)
+    >>> est = ident.update(0.5, 0.1)
+    >>> est.n, est.stage
+    (1, 'warming')
+    >>> ident.update(float("nan"), 0.2).rejected
+    1
+    """
+
+    def __init__(self, na: int, nb: int, r: int, **options: Any) -> None:
+        for name, v in (("na", na), ("nb", nb), ("r", r)):
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
+        self.na, self.nb, self.r = int(na), int(nb), int(r)
+        self._opts = Options.from_dict(options)
+        self.p = n_params(self.na, self.nb, self.r)
+        P0 = matrix_option(self._opts.p0, self.p, "p0")
+        if not np.allclose(P0, P0.T) or np.any(np.linalg.eigvalsh(0.5 * (P0 + P0.T)) <= 0):
+            raise ConfigError("p0 must be symmetric positive definite")
+        self._P0 = P0
+        self._G0 = np.linalg.inv(P0)
+        self._Q = matrix_option(self._opts.drift, self.p, "drift") if self._opts.mode == "kalman" else None
+        self._n0 = start_index(self.na, self.nb)
+        self._ylim = _MAX_ABS ** (1.0 / self.r)  # |y|^r <= _MAX_ABS
+        self._rows = BlockRows(self.na, self.nb, self.r, self._opts.aux_every)
+        self.reset()
+
+    # ---------------------------------------------------------------- options
+    @property
+    def options(self) -> dict[str, Any]:
+        """Every option (JSON-able): the constructor's plus the defaults."""
+        return self._opts.to_dict()
+
+    @property
+    def orders(self) -> tuple[int, int, int]:
+        """``(na, nb, r)``."""
+        return self.na, self.nb, self.r
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget everything: back to the state of a new identifier (options kept)."""
+        na, nb, r, opts = self.na, self.nb, self.r, self._opts
+        self._n = 0          # samples included
+        self._nreg = 0       # regression rows
+        self._niv = 0        # rows since the IV phase started
+        self._rejected = 0
+        self._projections = 0
+        self._resets = 0
+        self._frozen = False
+        self._iv_on = opts.iv_start == 0  # second phase: Stage I IV (rls) and Stage II
+        self._error = 0.0
+        self._lags = LagBuffers(na, nb)
+        self._aux = AuxiliaryModel(na, nb, opts.rho)
+        self._rows.m = 0
+        self._rows.renew()
+        self._stage1: Stage1
+        if opts.mode == "kalman":
+            assert self._Q is not None
+            self._stage1 = KalmanStage1(self._P0, self._Q, opts.noise_var)
+        else:
+            self._stage1 = RLSStage1(self._G0, na)
+        self._residual = ResidualVariance()
+        self._stage2 = Stage2Sums(na, nb, r)
+        self._refiner = LikelihoodRefiner(na, nb, r) if opts.refine == "ml" else None
+
+    def freeze(self) -> None:
+        """Stop adapting: :meth:`update` still computes the prediction error and
+        shifts the lag buffers, but no sum changes and ``n`` stays."""
+        self._end_block()
+        self._frozen = True
+
+    def unfreeze(self) -> None:
+        """Resume adapting after :meth:`freeze`."""
+        self._frozen = False
+
+    @property
+    def frozen(self) -> bool:
+        """Whether the identifier is frozen."""
+        return self._frozen
+
+    def restart_lags(self) -> None:
+        """Restart the lag buffers (after a gap or a rejected sample).
+
+        The estimates and sums are kept; the next ``max(na, nb)`` samples refill
+        the buffers; the auxiliary simulation restarts from rest.
+        """
+        self._lags.restart()
+
+    def set_auxiliary(self, a: Iterable[float], b: Iterable[float], *, hold: bool = True) -> None:
+        """Seed the auxiliary model ``B/A`` (34) that generates the instruments.
+
+        Use a known linear model (e.g. from a batch fit) to get good instruments
+        from the first sample.  With ``hold`` the model is never refreshed.
+
+        Raises
+        ------
+        ConfigError
+            Wrong lengths, non-finite values or an ``A`` outside radius ``rho``.
+        """
+        self._aux.seed(np.array(a, dtype=float).reshape(-1), np.array(b, dtype=float).reshape(-1), hold)
+
+    # ----------------------------------------------------------------- update
+    @property
+    def stage(self) -> Stage:
+        """Current stage."""
+        return self._stage(self._refined())
+
+    def _refined(self) -> bool:
+        return self._refiner is not None and self._refiner.on
+
+    def _stage(self, refined: bool) -> Stage:
+        if self._nreg < self.p:
+            return "warming"
+        if refined:
+            return "ml"
+        return "iv" if self._reports_iv() else "ls"
+
+    def _reports_iv(self, niv: int | None = None) -> bool:
+        """Whether the IV estimate is the one in use (with ``niv`` IV rows, default the current count)."""
+        niv = self._niv if niv is None else niv
+        return self._iv_on and niv >= self._opts.iv_settle and self._stage1.can_report_iv()
+
+    def _theta_cur(self) -> np.ndarray:
+        """Stage I estimate of the last completed block (per sample for Kalman), for the stage in use."""
+        return self._stage1.theta(self._reports_iv())
+
+    def update(self, u: float, y: float) -> Estimate:
+        """Take sample ``i`` (input ``u_i``, output ``y_i``); return the new estimate.
+
+        By (1) the update at ``i`` uses ``y_i`` and ``u_{i-1}, u_{i-2}, ...``; ``u_i``
+        enters the lag buffers for the next samples.  A non-finite sample is
+        rejected (counted in ``rejected``), leaves every estimate untouched and
+        restarts the lag buffers.
+        """
+        self._take_any(u, y)
+        return self.estimate()
+
+    def update_many(self, u: Iterable[float], y: Iterable[float]) -> Estimate | None:
+        """Take a sequence of samples; return the estimate after the last one.
+
+        Bit-identical to :meth:`update` on each pair; ``None`` for empty input.
+        """
+        ua, ya = np.asarray(u), np.asarray(y)
+        if ua.dtype.kind not in "fiu" or ya.dtype.kind not in "fiu":
+            ul = ua.reshape(-1).tolist() if isinstance(u, np.ndarray) else list(u)
+            yl = ya.reshape(-1).tolist() if isinstance(y, np.ndarray) else list(y)
+            if len(ul) != len(yl):
+                raise DataError(f"u and y differ in length ({len(ul)} vs {len(yl)})")
+            if not ul:
+                return None
+            for ui, yi in zip(ul, yl):
+                self._take_any(ui, yi)
+            return self.estimate()
+        us = np.asarray(ua, dtype=float).reshape(-1)
+        ys = np.asarray(ya, dtype=float).reshape(-1)
+        if us.size != ys.size:
+            raise DataError(f"u and y differ in length ({us.size} vs {ys.size})")
+        if us.size == 0:
+            return None
+        self._take(us.tolist(), ys.tolist())
+        return self.estimate()
+
+    def _take_any(self, u: Any, y: Any) -> None:
+        """One sample of any type: a string, a boolean or a non-number is rejected."""
+        if isinstance(u, (str, bytes, bool, np.bool_)) or isinstance(y, (str, bytes, bool, np.bool_)):
+            self._reject()
+            return
+        try:
+            u = float(u)
+            y = float(y)
+        except (TypeError, ValueError):
+            self._reject()
+            return
+        self._take([u], [y])
+
+    def _reject(self) -> None:
+        self._rejected += 1
+        self._lags.restart()
+
+    def _take(self, us: list[float], ys: list[float]) -> None:
+        """The sample loop (floats): validity and the auxiliary simulation per sample, rows
+        built in runs of consecutive samples (:meth:`_build`), a block step when a block fills.
+
+        Bad samples (NaN, infinity, ``|u|`` or ``|y|^r`` above 1e150) are rejected and
+        restart the lag buffers.
+        """
+        lags, aux, rows = self._lags, self._aux, self._rows
+        n0, K, ylim, frozen = self._n0, rows.size, self._ylim, self._frozen
+        pend_y: list[float] = []
+        pend_u: list[float] = []
+        pend_s: list[float] = []
+        lag: tuple[list[float], list[float], list[float]] | None = None
+        for u, y in zip(us, ys):
+            if not (abs(u) <= _MAX_ABS and abs(y) <= ylim):  # also false for NaN
+                lag = self._build(lag, pend_y, pend_u, pend_s)
+                self._reject()
+                continue
+            s = aux.output(lags)
+            if lags.fill >= n0:
+                if lag is None:
+                    lag = lags.oldest_first()
+                pend_y.append(y)
+                pend_u.append(u)
+                pend_s.append(s)
+                if frozen:
+                    lag = self._build(lag, pend_y, pend_u, pend_s)
+                else:
+                    self._nreg += 1
+                    if self._iv_on:
+                        self._niv += 1
+                    if rows.m + len(pend_y) == K:
+                        lag = self._build(lag, pend_y, pend_u, pend_s)
+                        self._end_block()
+            if not frozen:
+                self._n += 1
+            lags.push(y, u, s)
+        self._build(lag, pend_y, pend_u, pend_s)
+
+    def _build(self, lag: tuple[list[float], list[float], list[float]] | None, ys: list[float],
+               us: list[float], ss: list[float]) -> None:
+        """Rows of the pending samples (emptied); the per-row work of Stage I (Kalman) and of
+        the paper's Stage II instruments, which use the estimate at each row."""
+        if not ys:
+            return None
+        assert lag is not None
+        rows, stage1 = self._rows, self._stage1
+        if self._frozen:  # the prediction error only
+            rows.build(lag, ys, us, ss, "x", None, advance=False)
+            self._error = ys[-1] - float(rows.X[rows.m] @ self._theta_cur())
+        else:
+            iv = self._iv_on
+            paper = iv and self._opts.instruments != "simulated"
+            parts = "x" + ("z" if iv and stage1.uses_instruments else "") + ("q" if iv else "")
+            m0, k = rows.m, len(ys)
+            rows.build(lag, ys, us, ss, parts, self._aux.a if iv and not paper else None)
+            if paper or not isinstance(stage1, RLSStage1):
+                for t in range(k):
+                    if paper:
+                        # the estimate in use at row t: niv counted the rows t..k-1 already
+                        theta = stage1.theta(self._reports_iv(self._niv - (k - t)))
+                        rows.paper_instrument_row(m0 + t, self._lags, theta, self._aux.a)
+                    self._resets += stage1.observe(rows.X[m0 + t], ys[t])
+        ys.clear(), us.clear(), ss.clear()
+        return None
+
+    # ------------------------------------------------------------------ block
+    def _end_block(self) -> None:
+        """The block step: fold the block into the sums, solve Stage I, refine, refresh the
+        auxiliary model, start the IV phase when due."""
+        rows, m = self._rows, self._rows.m
+        if m == 0:
+            return
+        X, Y = rows.X[:m], rows.Y[:m]
+        self._error = float(Y[m - 1]) - float(X[m - 1] @ self._theta_cur())
+        decay, w = block_weights(self._opts.forgetting, m)
+        self._resets += self._stage1.add_block(X, rows.Z[:m] if self._iv_on else None, Y, decay, w)
+        if self._iv_on:
+            self._resets += self._stage2.add_block(rows.Z2[:m], rows.Q2[:m], decay, w)
+        self._residual.add_block(Y - X @ self._theta_cur(), decay, w)
+        rows.m = 0
+        if self._refiner is not None and self._iv_on and self._niv >= self._opts.iv_settle:
+            self._refiner.add_block(X, Y, decay, w, self._refiner_starts)
+        if self._nreg >= self.p and not self._aux.hold:
+            self._projections += self._aux.refresh(self._stage1.linear_theta())
+        if not self._iv_on and self._nreg >= self._opts.iv_start:
+            # start the IV sums (from the prior alone; see the module notes)
+            self._iv_on = True
+            self._stage1.start_iv()
+        rows.renew()  # snapshots keep views of the old buffers
+
+    def _refiner_starts(self) -> list[np.ndarray]:
+        """Starting points the refinement may take: the Stage II model (when reported) and
+        the LS-type linear part with ``g(y) = y``."""
+        na, nb, r = self.na, self.nb, self.r
+        cands = []
+        est = self._snapshot(refined=False)
+        if est.stage == "iv":
+            mod = est.model
+            cands.append(np.concatenate((mod.a, mod.b, [mod.gamma[0]], mod.gamma[2:])))
+        t = self._stage1.linear_theta()
+        cands.append(np.concatenate((t[:na], t[na : na + nb], np.zeros(r))))
+        return cands
+
+    # --------------------------------------------------------------- snapshot
+    def estimate(self) -> Estimate:
+        """The current estimate: an immutable snapshot including every sample so far.
+
+        Cheap to take: it holds references to the sums (replaced, never
+        modified in place) and views of the unfinished block's rows (rows
+        written once; a block step starts new buffers); solves happen when the
+        snapshot is read.
+        """
+        return self._snapshot(self._refined())
+
+    def _snapshot(self, refined: bool) -> Estimate:
+        """:meth:`estimate`, with or without the refinement (the Stage I/II estimate it starts from)."""
+        stage = self._stage(refined)
+        rows, lam = self._rows, self._opts.forgetting
+        X, Z, Y, Q2, Z2 = rows.views()
+        stage2 = None
+        if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
+            stage2 = self._stage2.view(Z2, Q2, lam)
+        error = self._error
+        if rows.m:
+            error = float(rows.Y[rows.m - 1]) - float(rows.X[rows.m - 1] @ self._theta_cur())
+        return Estimate(
+            n=self._n,
+            stage=stage,
+            error=error,
+            sigma2=float(self._residual.sigma2),
+            rejected=self._rejected,
+            projections=self._projections,
+            resets=self._resets,
+            frozen=self._frozen,
+            _orders=(self.na, self.nb, self.r),
+            _stage1=self._stage1.view(self._reports_iv(), X, Z, Y, lam),
+            _stage2=stage2,
+            _refined=self._refiner.view() if refined and self._refiner is not None else None,
+        )
+
+    # ------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-able state (format version 2, :mod:`online_wiener.online.state`);
+        :meth:`from_state_dict` resumes bit-identically.
+
+        Floats survive JSON exactly (``json`` writes the shortest repr that reads
+        back to the same double).
+        """
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "package_version": __version__,
+            "orders": [self.na, self.nb, self.r],
+            "options": self.options,
+            "counters": {k: getattr(self, "_" + k) for k in _COUNTERS},
+            "lags": self._lags.state_dict(),
+            "aux": self._aux.state_dict(),
+            "rows": self._rows.state_dict(),
+            "stage1": self._stage1.state_dict(),
+            "residual": self._residual.state_dict(),
+            "stage2": self._stage2.state_dict(),
+            "refiner": self._refiner.state_dict() if self._refiner is not None else None,
+        }
+
+    @classmethod
+    def from_state_dict(cls, d: Mapping[str, Any]) -> "OnlineIdentifier":
+        """Rebuild an identifier from :meth:`state_dict` output (this or the first format).
+
+        Raises
+        ------
+        ConfigError
+            If the dict is not a state of this class (missing keys, wrong shapes).
+        """
+        try:
+            d = upgrade(d)
+            na, nb, r = (int(v) for v in d["orders"])
+            ident = cls(na, nb, r, **d["options"])
+            for k, kind in _COUNTERS.items():
+                setattr(ident, "_" + k, kind(d["counters"][k]))
+            ident._lags.load(d["lags"])
+            ident._aux.load(d["aux"])
+            ident._rows.load(d["rows"])
+            ident._stage1.load(d["stage1"])
+            ident._residual = ResidualVariance.from_state_dict(d["residual"])
+            ident._stage2.load(d["stage2"])
+            if ident._refiner is not None:
+                ident._refiner = LikelihoodRefiner.from_state_dict(d["refiner"], na, nb, r)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise ConfigError(f"not an OnlineIdentifier state: {exc}") from None
+        return ident

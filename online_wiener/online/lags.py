@@ -1,0 +1,293 @@
+"""Lag buffers and the one row builder of the online identifier.
+
+:class:`LagBuffers` hold the past samples a row needs: ``y_{i-1}..y_{i-1-na}``,
+``u_{i-1}..u_{i-nb}``, the auxiliary output ``s^_{i-1}..`` (34) and, for the paper's Stage
+II instruments, ``s~_{i-1}..`` (41).  :class:`AuxiliaryModel` is the linear model ``B/A``
+simulated sample by sample for the instruments.  :class:`BlockRows` is the block of rows
+not yet folded into the sums, and :meth:`BlockRows.build` the only place rows are made:
+the Stage I regressors ``x_i`` (18)-(23), instruments ``z_i`` (35), Stage II rows
+``q_i = [W_i, x~_i, y_i]`` (43) and instruments ``z-bar_i`` (44).  It writes ``k``
+consecutive rows at once with one gather from the powers of the lagged and new values;
+the powers are made by repeated multiplication, the rows by copies and sign changes only,
+so a row is the same to the bit however the samples were split into calls.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..model import is_stable, stabilize
+from .stage2 import stage2_row_length
+from .sums import array_from
+
+__all__ = ["pows", "LagBuffers", "AuxiliaryModel", "BlockRows"]
+
+
+def pows(v: float, r: int) -> list[float]:
+    """``[v, v^2, .., v^r]`` by repeated multiplication, as :func:`~online_wiener.regressors.powers`."""
+    out = [v] * r
+    for j in range(1, r):
+        out[j] = out[j - 1] * v
+    return out
+
+
+def _floats(value: Any, n: int, what: str) -> list[float]:
+    out = [float(x) for x in value]
+    if len(out) != n:
+        raise ValueError(f"{what} has {len(out)} entries, expected {n}")
+    return out
+
+
+class LagBuffers:
+    """Past values, newest first; ``fill`` counts the samples since the last restart.
+
+    Plain lists: cheaper than small arrays for per-sample shifting.
+    """
+
+    def __init__(self, na: int, nb: int) -> None:
+        self.na, self.nb = na, nb
+        self.restart()
+
+    def restart(self) -> None:
+        """Forget the past (a gap or a rejected sample): the next ``max(na, nb)`` samples refill
+        the buffers; the auxiliary simulation restarts from rest."""
+        na = self.na
+        self.fill = 0
+        self.y = [0.0] * (na + 1)    # y_{i-1}..y_{i-1-na}
+        self.u = [0.0] * self.nb     # u_{i-1}..u_{i-nb}
+        self.s = [0.0] * (na + 1)    # s^_{i-1}..s^_{i-1-na}
+        self.st = [0.0] * (na + 1)   # s~_{i-1}..s~_{i-1-na} (Stage II "paper" instruments)
+
+    def push(self, y: float, u: float, s: float) -> None:
+        """Sample ``i`` (and its ``s^_i``) becomes the newest lag."""
+        self.y.pop()
+        self.y.insert(0, y)
+        self.s.pop()
+        self.s.insert(0, s)
+        self.u.pop()
+        self.u.insert(0, u)
+        self.fill += 1
+
+    def oldest_first(self) -> tuple[list[float], list[float], list[float]]:
+        """``(y_{i-na}..y_{i-1}, u_{i-nb}..u_{i-1}, s^_{i-na}..s^_{i-1})`` before sample ``i``."""
+        na = self.na
+        return self.y[na - 1 :: -1], self.u[::-1], self.s[na - 1 :: -1]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"fill": self.fill, "y": list(self.y), "u": list(self.u), "s": list(self.s), "st": list(self.st)}
+
+    def load(self, d: Mapping[str, Any]) -> None:
+        na = self.na
+        self.fill = int(d["fill"])
+        self.y, self.s, self.st = (_floats(d[k], na + 1, k) for k in ("y", "s", "st"))
+        self.u = _floats(d["u"], self.nb, "u")
+
+
+class AuxiliaryModel:
+    """The auxiliary linear model ``s^_i = B/A u_i`` (34) that generates the instruments.
+
+    Refreshed from the Stage I LS-type estimate after every block unless ``hold`` (a model
+    seeded by :meth:`seed`); never unstable: an unstable ``A`` is projected inside radius
+    ``rho`` (:func:`~online_wiener.model.stabilize`).
+    """
+
+    def __init__(self, na: int, nb: int, rho: float) -> None:
+        self.na, self.nb, self.rho = na, nb, rho
+        self.a = [0.0] * na
+        self.b = [0.0] * nb
+        self.hold = False
+
+    def output(self, lags: LagBuffers) -> float:
+        """``s^_i`` from ``u_{i-1}..`` and ``s^_{i-1}..``."""
+        s = 0.0
+        for bm, um in zip(self.b, lags.u):
+            s += bm * um
+        for am, sm in zip(self.a, lags.s):
+            s -= am * sm
+        return s
+
+    def seed(self, a: np.ndarray, b: np.ndarray, hold: bool) -> None:
+        if a.size != self.na or b.size != self.nb or not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            raise ConfigError(f"auxiliary model needs {self.na} + {self.nb} finite coefficients")
+        if not is_stable(a, self.rho):
+            raise ConfigError(f"auxiliary A must be stable within radius {self.rho}")
+        self.a, self.b, self.hold = a.tolist(), b.tolist(), bool(hold)
+
+    def refresh(self, theta: np.ndarray) -> int:
+        """Take the linear part of ``theta`` (22); 1 when ``A`` had to be projected, else 0.
+
+        The instruments always come from the LS linear part, as in the first IV iteration of
+        the paper's scheme: ``benchmarks/paper_tables.py`` measures one such pass to be as
+        accurate as iterating at the paper's noise levels, and it leaves no loop from the IV
+        estimate back into its own instruments.
+        """
+        na, nb = self.na, self.nb
+        a, b = theta[:na].copy(), theta[na : na + nb].copy()
+        projected = 0
+        if not is_stable(a, self.rho):
+            a, _ = stabilize(a, self.rho)
+            projected = 1
+        self.a, self.b = a.tolist(), b.tolist()
+        return projected
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"a": list(self.a), "b": list(self.b), "hold": self.hold}
+
+    def load(self, d: Mapping[str, Any]) -> None:
+        self.a, self.b = _floats(d["a"], self.na, "a"), _floats(d["b"], self.nb, "b")
+        self.hold = bool(d["hold"])
+
+
+class BlockRows:
+    """The rows of the unfinished block: ``X`` (x_i), ``Z`` (z_i), ``Y`` (y_i), ``Q2`` (q_i),
+    ``Z2`` (z-bar_i); ``m`` rows are filled.  A completed block is replaced by fresh buffers
+    (:meth:`renew`), so a snapshot may keep views of the old ones."""
+
+    def __init__(self, na: int, nb: int, r: int, size: int) -> None:
+        self.na, self.nb, self.r = na, nb, r
+        self.size = size
+        self.p = na + nb + 1 + (r - 1) * (na + 1)
+        self.m = 0
+        self._gathers: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+        self.renew()
+
+    def renew(self) -> None:
+        K, p = self.size, self.p
+        self.X = np.zeros((K, p))
+        self.Z = np.zeros((K, p))
+        self.Y = np.zeros(K)
+        self.Q2 = np.zeros((K, stage2_row_length(self.na, self.nb, self.r)))
+        self.Z2 = np.zeros((K, self.r))
+
+    def _gather(self, k: int, parts: str) -> tuple[np.ndarray, np.ndarray]:
+        """Index and sign arrays that build ``k`` rows of the ``parts`` (``x``, ``z``, ``q``,
+        side by side) with one gather.
+
+        The source vector of a segment is ``[P (r rows, row-major), u, 1]`` where ``P[j - 1]``
+        holds the ``j``-th powers of ``[y lags, y of the segment, s^ lags, s^ of the
+        segment]`` (see :meth:`build`); the result depends on ``k`` and ``parts`` only, so it
+        is cached.
+        """
+        cached = self._gathers.get((k, parts))
+        if cached is not None:
+            return cached
+        na, nb, r = self.na, self.nb, self.r
+        n2 = 2 * (na + k)  # values per power row
+        OU = r * n2  # u: lags oldest first, then the segment
+        OC = OU + nb + k  # the constant 1
+        t = np.arange(k)[:, None]
+
+        def rows(v_off: int, const_sign: float, *, q: bool = False) -> tuple[np.ndarray, np.ndarray]:
+            # v_off: first y (0) or s^ (na + k) value in a power row
+            base: list[int] = []
+            stride: list[int] = []
+            sign: list[float] = []
+            if not q:
+                for mm in range(1, na + 1):  # -y_{i-mm} (or -s^)
+                    base.append(v_off + na - mm), stride.append(1), sign.append(-1.0)
+                for mm in range(1, nb + 1):  # u_{i-mm}
+                    base.append(OU + nb - mm), stride.append(1), sign.append(1.0)
+                base.append(OC), stride.append(0), sign.append(const_sign)
+            else:
+                for _ in range(na + 1):
+                    base.append(OC), stride.append(0), sign.append(1.0)
+            for j in range(2, r + 1):
+                for mm in range(na + 1):
+                    base.append((j - 1) * n2 + v_off + na - mm), stride.append(1)
+                    sign.append(1.0 if q else -1.0)
+            if q:  # x~_i (the first na + nb regressors), then y_i
+                for mm in range(1, na + 1):
+                    base.append(na - mm), stride.append(1), sign.append(-1.0)
+                for mm in range(1, nb + 1):
+                    base.append(OU + nb - mm), stride.append(1), sign.append(1.0)
+                base.append(na), stride.append(1), sign.append(1.0)
+            return np.asarray(base) + t * np.asarray(stride), np.asarray(sign)
+
+        made = {"x": lambda: rows(0, -1.0), "z": lambda: rows(na + k, 1.0), "q": lambda: rows(0, 1.0, q=True)}
+        idx, sgn = zip(*(made[c]() for c in parts))
+        out = (np.hstack(idx), np.concatenate(sgn))
+        self._gathers[(k, parts)] = out
+        return out
+
+    def build(self, lag: tuple[list[float], list[float], list[float]], ys: list[float], us: list[float],
+              ss: list[float], parts: str, aux_a: list[float] | None, advance: bool = True) -> None:
+        """Write rows ``m, m+1, ...`` from consecutive samples (outputs ``ys``, inputs ``us``,
+        auxiliary outputs ``ss``) after the lags ``lag`` (:meth:`LagBuffers.oldest_first`).
+
+        ``parts`` names the rows made: ``x`` always, ``z`` for the Stage I instruments, ``q``
+        for the Stage II rows; with ``aux_a`` (the auxiliary ``A``) also the simulated Stage
+        II instruments ``z-bar``.  Without ``advance`` only ``x`` of one sample is written at
+        row ``m`` (a frozen identifier's prediction).
+        """
+        na, r, p = self.na, self.r, self.p
+        k = len(ys)
+        m0 = self.m
+        v = np.array(lag[0] + ys + lag[2] + ss)
+        P = np.empty((r, v.size))
+        P[0] = v
+        for j in range(1, r):
+            np.multiply(P[j - 1], v, out=P[j])
+        src = np.concatenate((P.ravel(), lag[1] + us + [1.0]))
+        idx, sgn = self._gather(k, parts)
+        rows = src[idx] * sgn
+        self.X[m0 : m0 + k] = rows[:, :p]
+        if not advance:
+            return
+        self.Y[m0 : m0 + k] = ys
+        col = p
+        if "z" in parts:
+            self.Z[m0 : m0 + k] = rows[:, col : col + p]
+            col += p
+        if "q" in parts:
+            self.Q2[m0 : m0 + k] = rows[:, col:]
+        if aux_a is not None:
+            c = [1.0] + aux_a
+            Z2 = self.Z2[m0 : m0 + k]
+            Z2[:, 0] = sum(c)
+            o = 2 * na + k  # s^_i in a power row
+            acc = c[0] * P[1:, o : o + k]
+            for mm in range(1, na + 1):
+                acc = acc + c[mm] * P[1:, o - mm : o - mm + k]
+            Z2[:, 1:] = acc.T
+        self.m = m0 + k
+
+    def paper_instrument_row(self, m: int, lags: LagBuffers, theta: np.ndarray, aux_a: list[float]) -> None:
+        """``z-bar`` (44) of row ``m`` from ``s~_i = x~_i^T theta_1`` (41) (the paper's Stage II
+        instruments): shifts ``s~_i`` into the lags and writes the row."""
+        na, nb, r = self.na, self.nb, self.r
+        st = 0.0
+        for xv, tv in zip(self.X[m, : na + nb].tolist(), theta[: na + nb].tolist()):
+            st += xv * tv
+        lags.st.pop()
+        lags.st.insert(0, st)
+        wp = [pows(v, r) for v in lags.st]
+        c = [1.0] + aux_a
+        zb = [0.0] * r
+        zb[0] = sum(c)
+        for j in range(1, r):
+            acc = 0.0
+            for kk in range(na + 1):
+                acc += c[kk] * wp[kk][j]
+            zb[j] = acc
+        self.Z2[m] = zb
+
+    def views(self) -> tuple[np.ndarray | None, ...]:
+        """``(X, Z, Y, Q2, Z2)`` of the filled rows (views; ``None`` when empty)."""
+        m = self.m
+        if not m:
+            return None, None, None, None, None
+        return self.X[:m], self.Z[:m], self.Y[:m], self.Q2[:m], self.Z2[:m]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"m": self.m, "X": self.X.tolist(), "Z": self.Z.tolist(), "Y": self.Y.tolist(),
+                "Q2": self.Q2.tolist(), "Z2": self.Z2.tolist()}
+
+    def load(self, d: Mapping[str, Any]) -> None:
+        self.m = int(d["m"])
+        if not 0 <= self.m < self.size:
+            raise ValueError(f"block row count {self.m} out of range")
+        for name in ("X", "Z", "Y", "Q2", "Z2"):
+            setattr(self, name, array_from(d[name], getattr(self, name).shape))

@@ -1,0 +1,274 @@
+"""Exact-likelihood refinement of the online estimate (``refine="ml"``).
+
+The exact log-likelihood (``docs/paper-notes.md``, "The likelihood"), with ``sigma``
+profiled out, is ``-N/2 log(sum e_i^2 / N) + sum log g'(y_i)`` with
+``e_i = A(q) g(y_i) - B(q) u_i``.  ``e_i = w(phi)^T v_i`` with ``v_i`` the lagged output
+powers ``y_{i-k}^j`` and inputs ``u_{i-m}``, and ``w`` bilinear in
+``phi = (a, b, gamma_0, gamma_2..r)`` (:mod:`online_wiener.parametrisation`), so
+``sum e_i^2 = w^T S w`` with the fixed-size sufficient statistic ``S = sum v_i v_i^T``:
+exact for every ``phi``.  ``sum log g'(y_i)`` is evaluated on a histogram of the outputs
+(:class:`OutputHistogram`).  The formulas are those of :mod:`online_wiener.likelihood`
+(``stats_loglik``, ``stats_scoring``, ``stats_information``).
+
+After every block a few damped Newton (scoring) steps maximise this likelihood from the
+current estimate (:meth:`LikelihoodRefiner.add_block`).  Work: O(m D^2) per block
+(``D = (na+1)(r+1) + nb``), nothing per sample.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from ..likelihood import stats_information, stats_loglik, stats_scoring
+from ..linalg import solve_or_none
+from ..model import is_stable
+from ..parametrisation import w_size
+
+__all__ = ["OutputHistogram", "LikelihoodRefiner", "RefinedView"]
+
+
+class OutputHistogram:
+    """Counts and sums of the outputs in ``BINS`` equal bins, for ``sum log g'(y_i)``.
+
+    The bins widen by merging pairs when the data leave their range (the old range is
+    kept in the half towards the data).  Arrays are replaced, never changed in place,
+    so a snapshot may hold them.
+    """
+
+    #: histogram bins of the output for the log-Jacobian term of the likelihood
+    BINS = 4096
+    #: points and weight of the barrier that keeps ``g' > 0`` between the data
+    GRID = 256
+    BARRIER = 1e-3
+
+    def __init__(self) -> None:
+        self.n = np.zeros(self.BINS)
+        self.s = np.zeros(self.BINS)
+        self.delta = 0.0
+        self.origin = 0.0
+        self._pts: tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None
+
+    def add(self, Y: np.ndarray, decay: float, w: np.ndarray | None) -> None:
+        """Fold the outputs ``Y`` (weights ``w``, ``None`` for ones) in after decaying by ``decay``."""
+        B = self.BINS
+        if self.delta == 0.0:
+            lo, hi = float(Y.min()), float(Y.max())
+            width = max(hi - lo, 1e-3 * max(1.0, abs(lo), abs(hi))) * 4.0
+            self.delta = width / B
+            self.origin = 0.5 * (lo + hi) - 0.5 * width
+        while True:
+            idx = np.floor((Y - self.origin) / self.delta)
+            lo_i, hi_i = float(idx.min()), float(idx.max())
+            if lo_i >= 0 and hi_i < B:
+                break
+            n, s1 = self.n, self.s
+            if lo_i < 0:
+                self.origin -= B * self.delta
+                n = np.concatenate((np.zeros(B), n))
+                s1 = np.concatenate((np.zeros(B), s1))
+            else:
+                n = np.concatenate((n, np.zeros(B)))
+                s1 = np.concatenate((s1, np.zeros(B)))
+            self.n = n.reshape(B, 2).sum(axis=1)
+            self.s = s1.reshape(B, 2).sum(axis=1)
+            self.delta *= 2.0
+        idx = idx.astype(np.intp)
+        wt = np.ones(Y.size) if w is None else w
+        self.n = decay * self.n + np.bincount(idx, weights=wt, minlength=B)
+        self.s = decay * self.s + np.bincount(idx, weights=wt * Y, minlength=B)
+
+    @staticmethod
+    def means(n_all: np.ndarray, s_all: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Means and counts of the occupied bins."""
+        mask = n_all > 0
+        n = n_all[mask]
+        return s_all[mask] / n, n
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where ``log g'`` is summed: the bin means (weights: their counts) and a grid over
+        their range with a tiny weight.
+
+        The grid is a log barrier: it keeps ``g`` monotone on the whole interval of the data,
+        also in gaps without data (the paper's ``g' = (y - 1)^4`` leaves one around ``y = 1``),
+        at a cost of ``GRID * BARRIER`` samples' worth of weight.  Computed once per histogram.
+        """
+        cached = self._pts
+        if cached is not None and cached[0] is self.n and cached[1] is self.s:
+            return cached[2]
+        ybar, n = self.means(self.n, self.s)
+        grid = np.linspace(ybar[0], ybar[-1], self.GRID)
+        pts = np.concatenate((ybar, grid)), np.concatenate((n, np.full(grid.size, self.BARRIER)))
+        self._pts = (self.n, self.s, pts)
+        return pts
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"n": self.n.tolist(), "s": self.s.tolist(), "delta": self.delta, "origin": self.origin}
+
+    @classmethod
+    def from_state_dict(cls, d: Mapping[str, Any]) -> "OutputHistogram":
+        h = cls()
+        h.n = np.array(d["n"], dtype=float).reshape(cls.BINS)
+        h.s = np.array(d["s"], dtype=float).reshape(cls.BINS)
+        h.delta, h.origin = float(d["delta"]), float(d["origin"])
+        return h
+
+
+@dataclass(frozen=True, slots=True)
+class RefinedView:
+    """What a snapshot needs of the refinement: the estimate and the statistics for its errors."""
+
+    phi: np.ndarray
+    S: np.ndarray
+    hn: np.ndarray
+    hs: np.ndarray
+    Nw: float
+
+    def std_errors(self, na: int, nb: int, r: int) -> np.ndarray:
+        """``sqrt(diag(R^-1))`` with ``R`` the information of the statistics."""
+        ybar, n = OutputHistogram.means(self.hn, self.hs)
+        R = stats_information(self.phi, self.S, self.Nw, ybar, n, na, nb, r)
+        try:
+            return np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
+        except np.linalg.LinAlgError:
+            return np.full(R.shape[0], np.inf)
+
+
+class LikelihoodRefiner:
+    """Maximises the exact likelihood on sufficient statistics after every block.
+
+    A step that lowers the likelihood, makes ``g' <= 0`` at a data point (bin mean) or
+    ``A`` unstable is halved, never accepted; the histogram's grid barrier keeps ``g' > 0``
+    also between the data.  When new data fall where the current ``g' <= 0``, the
+    coefficients ``gamma_2..r`` are scaled towards ``g(y) = y`` just enough to be monotone
+    on them again.  The first steps (and a restart every ``RESTART_EVERY`` blocks) start from
+    the best of the current estimate and the candidates the identifier offers (the Stage II
+    model, the LS linear part with ``g(y) = y``).
+    """
+
+    RESTART_EVERY = 20
+
+    def __init__(self, na: int, nb: int, r: int) -> None:
+        self.na, self.nb, self.r = na, nb, r
+        self.on = False
+        self.blocks = 0
+        self.phi = np.zeros(na + nb + r)
+        D = w_size(na, nb, r)
+        self.S = np.zeros((D, D))
+        self.Nw = 0.0
+        self.hist = OutputHistogram()
+
+    def view(self) -> RefinedView:
+        return RefinedView(self.phi.copy(), self.S, self.hist.n, self.hist.s, self.Nw)
+
+    def _statistic_rows(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """``v_i`` (module notes) from the Stage I rows (22) and outputs of a block."""
+        na, nb, r = self.na, self.nb, self.r
+        m = Y.size
+        k0 = na + nb + 1
+        V = np.empty((m, w_size(na, nb, r)))
+        Pw = V[:, : (na + 1) * (r + 1)].reshape(m, na + 1, r + 1)  # y_{i-k}^j
+        Pw[:, :, 0] = 1.0
+        Pw[:, 0, 1] = Y
+        Pw[:, 1:, 1] = -X[:, :na]
+        for j in range(2, r + 1):
+            Pw[:, :, j] = -X[:, k0 + (j - 2) * (na + 1) : k0 + (j - 1) * (na + 1)]
+        V[:, (na + 1) * (r + 1) :] = X[:, na : na + nb]
+        return V
+
+    def add_block(self, X: np.ndarray, Y: np.ndarray, decay: float, w: np.ndarray | None,
+                  starts: Callable[[], list[np.ndarray]]) -> None:
+        """Fold a completed block in and take the Newton steps; ``starts()`` gives the
+        candidate starting points other than the current estimate."""
+        V = self._statistic_rows(X, Y)
+        Vw = V if w is None else V * w[:, None]
+        self.S = decay * self.S + Vw.T @ V
+        self.Nw = decay * self.Nw + (float(Y.size) if w is None else float(w.sum()))
+        self.hist.add(Y, decay, w)
+        iters = 2
+        self.blocks += 1
+        if not self.on or self.blocks % self.RESTART_EVERY == 0:
+            cands = ([self.phi] if self.on else []) + starts()
+            start, best = None, -math.inf
+            for phi in cands:
+                ll = self.loglik(phi)
+                if ll is not None and ll > best:
+                    start, best = phi, ll
+            if start is None:
+                return
+            if not self.on or start is not self.phi:
+                iters = 20
+            self.phi = start
+            self.on = True
+        ll: float | None = None
+        for _ in range(iters):
+            ll = self.newton(ll)
+            if ll is None:
+                break
+
+    def loglik(self, phi: np.ndarray) -> float | None:
+        """Profile log-likelihood (up to a constant) on the statistics; ``None`` if invalid
+        (not finite, ``A`` unstable, ``g' <= 0`` at a point)."""
+        if not (bool(np.all(np.isfinite(phi))) and is_stable(phi[: self.na])):
+            return None
+        ybar, n = self.hist.points()
+        return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+
+    def _feasible_towards_identity(self, phi: np.ndarray) -> np.ndarray | None:
+        """``phi`` with ``gamma_2..r`` scaled towards ``g(y) = y`` just enough to be valid again."""
+        k = self.na + self.nb + 1
+        lo, hi = 0.0, 1.0
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            cand = phi.copy()
+            cand[k:] *= mid
+            if self.loglik(cand) is None:
+                hi = mid
+            else:
+                lo = mid
+        phi = phi.copy()
+        phi[k:] *= lo
+        return phi
+
+    def newton(self, base: float | None = None) -> float | None:
+        """One damped scoring step from ``phi`` (log-likelihood ``base``, computed when ``None``);
+        the log-likelihood it reached, ``None`` when no improving step exists."""
+        phi = self.phi
+        if base is None:
+            base = self.loglik(phi)
+        if base is None:
+            phi = self._feasible_towards_identity(phi)
+            base = self.loglik(phi)
+            if base is None:
+                return None
+            self.phi = phi
+        ybar, n = self.hist.points()
+        grad, H = stats_scoring(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        step = solve_or_none(H, grad)
+        if step is None:
+            return None
+        for _ in range(30):
+            cand = phi + step
+            ll = self.loglik(cand)
+            if ll is not None and ll >= base:
+                self.phi = cand
+                return ll if ll > base else None
+            step = 0.5 * step
+        return None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"on": self.on, "blocks": self.blocks, "phi": self.phi.tolist(), "S": self.S.tolist(),
+                "Nw": self.Nw, "hist": self.hist.state_dict()}
+
+    @classmethod
+    def from_state_dict(cls, d: Mapping[str, Any], na: int, nb: int, r: int) -> "LikelihoodRefiner":
+        ref = cls(na, nb, r)
+        ref.on, ref.blocks = bool(d["on"]), int(d["blocks"])
+        ref.phi = np.array(d["phi"], dtype=float).reshape(ref.phi.shape)
+        ref.S = np.array(d["S"], dtype=float).reshape(ref.S.shape)
+        ref.Nw = float(d["Nw"])
+        ref.hist = OutputHistogram.from_state_dict(d["hist"])
+        return ref

@@ -1,0 +1,226 @@
+"""Stage I estimators behind one protocol: recursive LS/IV (:class:`RLSStage1`) and the
+random-walk Kalman filter (:class:`KalmanStage1`).
+
+Stage I estimates the transformed linear-in-parameters model (21)-(23).  The identifier
+talks to either through :class:`Stage1`: per-row observation (the Kalman filter adapts per
+sample), a block step (the information sums adapt per block), the estimate in use, the
+linear part that drives the auxiliary model, and a view for snapshots.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, Protocol
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from .sums import IVSums, LSSums, add_rows, array_from
+
+__all__ = ["Stage1", "Stage1View", "InformationView", "KalmanView", "RLSStage1", "KalmanStage1"]
+
+
+class Stage1View(Protocol):
+    """What a snapshot keeps of Stage I; solved when the snapshot is read."""
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(theta, d)``: the parameters (22) and ``diag(cov) / sigma2`` (inf when unsolvable)."""
+
+
+@dataclass(frozen=True, slots=True)
+class InformationView:
+    """LS or IV sums at a snapshot plus the rows of the unfinished block (``X is None``: none).
+
+    ``Szz`` is ``None`` for LS (covariance ``G^-1``), the instrument moment for IV
+    (covariance ``G^-1 S_zz G^-T``); ``fallback`` is the estimate of the last block.
+    """
+
+    G: np.ndarray
+    h: np.ndarray
+    Szz: np.ndarray | None
+    fallback: np.ndarray
+    X: np.ndarray | None
+    Z: np.ndarray | None
+    Y: np.ndarray | None
+    lam: float
+    G0: np.ndarray
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray]:
+        G, h, Szz, fallback = self.G, self.h, self.Szz, self.fallback
+        X, Z, Y, lam = self.X, self.Z, self.Y, self.lam
+        if X is not None:
+            G, h = add_rows(G, Z, X, lam), add_rows(h, Z, Y, lam)
+            if lam != 1.0:
+                keep = 1.0 - lam ** X.shape[0]
+                G = G + keep * self.G0
+                h = h + keep * (self.G0 @ fallback)
+            if Szz is not None:
+                Szz = add_rows(Szz, Z, Z, lam)
+        try:
+            Ginv = np.linalg.inv(G)
+        except np.linalg.LinAlgError:
+            Ginv = None
+        if Ginv is not None and math.isfinite(Ginv.sum()):
+            theta = Ginv @ h
+            if math.isfinite(theta.sum()):
+                if Szz is None:
+                    return theta, np.diagonal(Ginv).copy()
+                return theta, ((Ginv @ Szz) * Ginv).sum(axis=1)  # diag(G^-1 Szz G^-T)
+        return fallback, np.full(fallback.size, np.inf)
+
+
+@dataclass(frozen=True, slots=True)
+class KalmanView:
+    """The Kalman state at a snapshot: ``x`` and ``diag(P) / R``."""
+
+    theta: np.ndarray
+    pdiag: np.ndarray
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.theta, self.pdiag
+
+
+class Stage1(Protocol):
+    """The Stage I estimator the identifier conducts."""
+
+    #: whether the instrument rows ``z_i`` (35) are needed
+    uses_instruments: bool
+
+    def can_report_iv(self) -> bool:
+        """Whether an IV estimate may be reported (never for the Kalman filter)."""
+
+    def theta(self, iv: bool) -> np.ndarray:
+        """The estimate of the last completed block (per sample for Kalman), IV when ``iv``."""
+
+    def linear_theta(self) -> np.ndarray:
+        """The LS-type estimate whose linear part drives the auxiliary model (34)."""
+
+    def observe(self, x: np.ndarray, y: float) -> int:
+        """One row; returns the resets it caused."""
+
+    def add_block(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, decay: float,
+                  w: np.ndarray | None) -> int:
+        """One completed block (``Z`` given once the IV phase runs); returns the resets."""
+
+    def start_iv(self) -> None:
+        """The IV phase starts."""
+
+    def view(self, iv: bool, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
+             lam: float) -> Stage1View: ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load(self, d: Mapping[str, Any]) -> None: ...
+
+
+class RLSStage1:
+    """LS (24) from the first complete regressor, IV (36) once the IV phase runs; both in
+    information form (:mod:`online_wiener.online.sums`), solved once per block."""
+
+    uses_instruments = True
+
+    def __init__(self, G0: np.ndarray, na: int) -> None:
+        self.G0 = G0
+        self.ls = LSSums(G0)
+        self.iv = IVSums(G0, na)
+
+    def can_report_iv(self) -> bool:
+        return self.iv.stable
+
+    def theta(self, iv: bool) -> np.ndarray:
+        return self.iv.theta if iv else self.ls.theta
+
+    def linear_theta(self) -> np.ndarray:
+        return self.ls.theta
+
+    def observe(self, x: np.ndarray, y: float) -> int:
+        return 0
+
+    def add_block(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, decay: float,
+                  w: np.ndarray | None) -> int:
+        resets = self.ls.add_block(self.G0, X, Y, decay, w)
+        if Z is not None:
+            resets += self.iv.add_block(self.G0, X, Z, Y, decay, w, self.ls)
+        return resets
+
+    def start_iv(self) -> None:
+        self.iv.start_from(self.ls.theta)
+
+    def view(self, iv: bool, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
+             lam: float) -> InformationView:
+        if iv:
+            return InformationView(self.iv.G, self.iv.h, self.iv.Szz, self.iv.theta, X, Z, Y, lam, self.G0)
+        return InformationView(self.ls.G, self.ls.h, None, self.ls.theta, X, X, Y, lam, self.G0)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"ls": self.ls.state_dict(), "iv": self.iv.state_dict()}
+
+    def load(self, d: Mapping[str, Any]) -> None:
+        self.ls.load(d["ls"])
+        self.iv.load(d["iv"])
+
+
+class KalmanStage1:
+    """Random-walk Kalman filter (``filterpy.kalman.KalmanFilter``, ``F = I``, ``Q = drift``,
+    ``R = noise_var``) per sample, for fast parameter drift (``mode="kalman"``).
+
+    An LS-type estimator: no IV stage.  The trace of ``P`` is bounded by that of ``P0``
+    (drift with poor excitation); a non-finite step restores the previous ``x`` and ``P0``.
+    """
+
+    uses_instruments = False
+
+    def __init__(self, P0: np.ndarray, Q: np.ndarray, noise_var: float) -> None:
+        p = P0.shape[0]
+        self.P0 = P0
+        self.noise_var = float(noise_var)
+        self.trace_max = float(np.trace(P0))
+        kf = KalmanFilter(dim_x=p, dim_z=1)
+        kf.x = np.zeros((p, 1))
+        kf.P = P0.copy()
+        kf.F = np.eye(p)
+        kf.Q = Q.copy()
+        kf.R = np.array([[self.noise_var]])
+        self.kf = kf
+
+    def can_report_iv(self) -> bool:
+        return False
+
+    def theta(self, iv: bool) -> np.ndarray:
+        return self.kf.x[:, 0]
+
+    def linear_theta(self) -> np.ndarray:
+        return self.kf.x[:, 0]
+
+    def observe(self, x: np.ndarray, y: float) -> int:
+        kf = self.kf
+        x_prev = kf.x.copy()
+        kf.predict()
+        kf.update(np.array([[y]]), H=x[None, :])
+        tr = float(np.trace(kf.P))
+        if tr > self.trace_max:
+            kf.P *= self.trace_max / tr
+        if not (np.all(np.isfinite(kf.x)) and np.all(np.isfinite(kf.P))):
+            kf.x, kf.P = x_prev, self.P0.copy()
+            return 1
+        return 0
+
+    def add_block(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, decay: float,
+                  w: np.ndarray | None) -> int:
+        return 0
+
+    def start_iv(self) -> None:
+        pass
+
+    def view(self, iv: bool, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
+             lam: float) -> KalmanView:
+        return KalmanView(self.kf.x[:, 0].copy(), np.diagonal(self.kf.P) / self.noise_var)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"x": self.kf.x[:, 0].tolist(), "P": self.kf.P.tolist()}
+
+    def load(self, d: Mapping[str, Any]) -> None:
+        p = self.P0.shape[0]
+        self.kf.x = array_from(d["x"], (p, 1))
+        self.kf.P = array_from(d["P"], (p, p))

@@ -1,0 +1,97 @@
+"""Stage II online: recursive IV of ``theta_2 = (gamma_0, gamma_2..gamma_r)`` (39)-(48).
+
+The regressor (43) is linear in ``c = [1, a_1..a_na]`` (``x-bar_i = W_i c``, ``W_i`` made of
+output powers only) and ``y*_i = y_i - x~_i^T theta_1`` (41), (47) is linear in
+``theta_1``, so the recursion accumulates the instrument-weighted sums of
+``q_i = [W_i, x~_i, y_i]`` (:class:`Stage2Sums`) and solves (48) with the *current* Stage I
+estimate when an estimate is read (:meth:`Stage2View.solve`): what the batch Stage II
+would give with the current linear part.  The sign of (45)-(48) is the corrected one
+(``docs/paper-notes.md``, "Stage II sign").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..linalg import STAGE2_MAX_COND, finite
+from .sums import add_rows, array_from
+
+__all__ = ["Stage2Sums", "Stage2View", "stage2_row_length", "std_errors"]
+
+
+def stage2_row_length(na: int, nb: int, r: int) -> int:
+    """Length of ``q_i = [W_i (r x (na + 1)), x~_i (na + nb), y_i]``."""
+    return r * (na + 1) + na + nb + 1
+
+
+def std_errors(sigma2: float, d: np.ndarray) -> list[float]:
+    """``sqrt(|sigma2 d|)`` element by element, on Python floats (no warnings: an
+    overflow gives inf, ``0 * inf`` gives nan)."""
+    return [math.sqrt(abs(sigma2 * v)) for v in d.tolist()]
+
+
+@dataclass(frozen=True, slots=True)
+class Stage2View:
+    """The Stage II sums at a snapshot and the rows of the unfinished block (``None``: none)."""
+
+    G2: np.ndarray
+    S2: np.ndarray
+    Z2: np.ndarray | None
+    Q2: np.ndarray | None
+    lam: float
+
+    def solve(self, theta: np.ndarray, sigma2: float, na: int, nb: int,
+              r: int) -> tuple[list[float], list[float]] | None:
+        """``(gamma, se_gamma)`` from (48) with the Stage I ``theta``; ``None`` when the system is
+        singular or too badly conditioned (:data:`~online_wiener.linalg.STAGE2_MAX_COND`)."""
+        G2, S2 = self.G2, self.S2
+        if self.Z2 is not None:
+            G2, S2 = add_rows(G2, self.Z2, self.Q2, self.lam), add_rows(S2, self.Z2, self.Z2, self.lam)
+        k = r * (na + 1)
+        c = np.array([1.0] + theta[:na].tolist())
+        M = G2[:, :k].reshape(r, r, na + 1) @ c
+        rhs = G2[:, -1] - G2[:, k : k + na + nb] @ theta[: na + nb]
+        try:
+            Minv = np.linalg.inv(M)
+        except np.linalg.LinAlgError:
+            return None
+        # max-norm condition estimate: cheap, within a factor r^2 of the 2-norm one
+        if float(np.abs(M).max()) * float(np.abs(Minv).max()) * r >= STAGE2_MAX_COND:
+            return None
+        theta2 = (-(Minv @ rhs)).tolist()
+        if not all(map(math.isfinite, theta2)):
+            return None
+        se2 = std_errors(sigma2, ((Minv @ S2) * Minv).sum(axis=1))
+        return [theta2[0], 1.0] + theta2[1:], [se2[0], 0.0] + se2[1:]
+
+
+class Stage2Sums:
+    """``G2 = sum w z-bar_i q_i^T`` and ``S2 = sum w z-bar_i z-bar_i^T`` (instruments (44))."""
+
+    def __init__(self, na: int, nb: int, r: int) -> None:
+        self.G2 = np.zeros((r, stage2_row_length(na, nb, r)))
+        self.S2 = np.zeros((r, r))
+
+    def add_block(self, Z2: np.ndarray, Q2: np.ndarray, decay: float, w: np.ndarray | None) -> int:
+        """Fold a block in; 1 (sums restarted from zero) when they are not finite, else 0."""
+        Z2w = Z2 if w is None else Z2 * w[:, None]
+        G2 = decay * self.G2 + Z2w.T @ Q2
+        S2 = decay * self.S2 + Z2w.T @ Z2
+        if finite(G2, S2):
+            self.G2, self.S2 = G2, S2
+            return 0
+        self.G2, self.S2 = np.zeros_like(G2), np.zeros_like(S2)
+        return 1
+
+    def view(self, Z2: np.ndarray | None, Q2: np.ndarray | None, lam: float) -> Stage2View:
+        return Stage2View(self.G2, self.S2, Z2, Q2, lam)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"G2": self.G2.tolist(), "S2": self.S2.tolist()}
+
+    def load(self, d: Mapping[str, Any]) -> None:
+        self.G2, self.S2 = array_from(d["G2"], self.G2.shape), array_from(d["S2"], self.S2.shape)
