@@ -44,7 +44,8 @@ from typing import Any
 import numpy as np
 
 from .errors import EstimationError
-from .likelihood import information, parameter_names
+from .likelihood import information
+from .parametrisation import parameter_names
 from .model import WienerModel
 
 __all__ = ["CRB", "crb"]
@@ -57,7 +58,7 @@ class CRB:
     Attributes
     ----------
     names : list of str
-        Parameter names, the order of every array (:func:`~online_wiener.likelihood.parameter_names`).
+        Parameter names, the order of every array (:func:`~online_wiener.parametrisation.parameter_names`).
     info : ndarray, shape (P, P)
         Fisher information on ``p`` (``sigma`` profiled unless ``sigma_known``).
     cov : ndarray, shape (P, P)

@@ -131,6 +131,7 @@ __all__ = [
     "stats_loglik",
     "stats_scoring",
     "stats_information",
+    "ScoringRun",
     "ml",
 ]
 
@@ -576,6 +577,186 @@ def stats_information(p: np.ndarray, S: np.ndarray, N: float, ybar: np.ndarray, 
     return (N / Q) * (J.T @ S @ J) + (kappa * n[:, None]).T @ kappa
 
 
+class ScoringRun:
+    """Constrained Fisher scoring from one start (the iterations of :func:`ml`).
+
+    ``step()`` takes one accepted step and returns ``None``, or the reason the iterations
+    stop (then ``converged`` says whether that is convergence); ``run(max_iter)`` steps until
+    then.  The state after each step: ``p`` and ``ev`` (the iterate and its evaluation),
+    ``touches`` (the touching points of the active face of the monotonicity constraint),
+    ``iterations``, ``halvings``, ``face_changes``, ``cond``, ``dec`` and ``min_gprime``.
+
+    Examples
+    --------
+    >>> from online_wiener.systems import paper_system, generate
+    >>> d = generate(paper_system(), 2000, 0.02, seed=1)
+    >>> prob = _Problem(d.u, d.y, 2, 2, 5)
+    >>> run = ScoringRun(prob, _start(d.u, d.y, prob, "ls", 3, 0.999, "simulated", 1e-12)[0], 1e-12, 1e-10, 40)
+    >>> while (stop := run.step()) is None:
+    ...     pass
+    >>> run.converged, run.iterations > 0
+    (True, True)
+    """
+
+    def __init__(self, prob: "_Problem", p: np.ndarray, margin: float, tol: float, max_halvings: int) -> None:
+        self.prob, self.margin, self.tol, self.max_halvings = prob, margin, tol, max_halvings
+        self.ev = prob.evaluate(p)
+        if not self.ev.feasible:  # cannot happen: every start is increasing on the data interval
+            raise EstimationError(f"ml: start is not valid (min g' = {self.ev.gp_min:.3g})")
+        self.p = p
+        self.touches = np.empty(0)
+        self.man = _Manifold(prob.r, prob.kg, margin, 0)
+        self.phi = p.copy()
+        self.min_gprime = [prob.interval_min(p)[0]]
+        self.iterations = self.halvings = self.face_changes = 0
+        self.converged = False
+        self.stop = "max_iter reached"
+        self.cond = float("nan")
+        self.dec = float("nan")
+
+    def run(self, max_iter: int) -> "ScoringRun":
+        """Step until a stop or ``max_iter`` accepted steps (``stop`` is then "max_iter reached")."""
+        while self.step(max_iter) is None:
+            pass
+        return self
+
+    def _lagrange(self, grad: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """Multipliers of the active touching points (negative: the free step leaves that face)."""
+        prob, r = self.prob, self.prob.r
+        W = np.zeros((self.touches.size, prob.P))
+        for i, si in enumerate(self.touches):
+            W[i, prob.kg :] = np.arange(2, r + 1) * si ** np.arange(1, r)  # d g'(s_i) / d gamma_j
+        Mi_g = _solve_psd(M, grad)
+        Mi_W = np.column_stack([_solve_psd(M, w) for w in W])
+        return -np.linalg.lstsq(W @ Mi_W, W @ Mi_g, rcond=None)[0]
+
+    def _finish(self, stop: str, converged: bool) -> str:
+        self.stop, self.converged = stop, converged
+        return stop
+
+    def _direction(self, grad: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """The scoring step in the face coordinates (a touching point released first if its
+        multiplier says the free step leaves the face)."""
+        prob, r, kg = self.prob, self.prob.r, self.prob.kg
+        if self.touches.size and self.face_changes < _MAX_FACE_CHANGES:
+            lam = self._lagrange(grad, M)
+            i = int(np.argmin(lam))
+            if lam[i] < 0:
+                self.touches = np.delete(self.touches, i)
+                self.man = _Manifold(r, kg, self.margin, self.touches.size)
+                self.phi = self.man.from_p(self.p, self.touches)
+                self.face_changes += 1
+        man, phi = self.man, self.phi
+        _, T = man.to_p(phi)
+        gphi = T.T @ grad
+        MB = T.T @ M @ T
+        if man.k:
+            # Newton matrix on the curved face; the plain metric if that is not definite
+            MC = MB - man.curvature(phi, grad)
+            d = np.sqrt(np.abs(np.diag(MB)))
+            d[d == 0] = 1.0
+            if float(np.linalg.eigvalsh(MC / np.outer(d, d)).min()) > 1e-10:
+                MB = MC
+        dphi = _solve_psd(MB, gphi)
+        self.dec = float(gphi @ dphi)
+        return dphi
+
+    def _onto_face(self, dphi: np.ndarray, t: float) -> tuple["_Eval", tuple[np.ndarray, np.ndarray]] | None:
+        """The step crosses the monotonicity boundary: stop where ``g'`` touches the margin and
+        take that point as a new touching point, if it improves the likelihood."""
+        prob, phi, man, kg = self.prob, self.phi, self.man, self.prob.kg
+        t_in, t_out = 0.0, t
+        for _ in range(60):
+            tm = 0.5 * (t_in + t_out)
+            if man.feasible(phi + tm * dphi, prob.lo, prob.hi)[0]:
+                t_in = tm
+            else:
+                t_out = tm
+        phi_b = phi + t_in * dphi
+        _, s_new = _poly_min(man.q(phi_b), prob.lo, prob.hi)
+        if not prob.lo < s_new < prob.hi:
+            return None
+        pb = man.to_p(phi_b)[0]
+        ss = np.append(phi_b[kg : kg + self.touches.size], s_new)
+        man_b = _Manifold(prob.r, kg, self.margin, ss.size)
+        phi_nb = man_b.from_p(pb, ss)
+        if man_b.feasible(phi_nb, prob.lo, prob.hi)[0]:
+            candb = prob.evaluate(man_b.to_p(phi_nb)[0])
+            if candb.feasible and candb.L > self.ev.L:
+                return candb, (ss, phi_nb)
+        return None
+
+    def _line_search(self, dphi: np.ndarray) -> tuple["_Eval | None", tuple[np.ndarray, np.ndarray] | None, float]:
+        """``t = 1, 1/2, ...`` (at most 9/10 of the way to the nearest sample where ``g'`` would
+        vanish): the accepted evaluation, a new face if the step went onto one, and ``t``."""
+        prob, man, r = self.prob, self.man, self.prob.r
+        t = 1.0
+        if man.k == 0:
+            t = min(1.0, _TO_BOUNDARY * prob.max_feasible_step(self.ev, dphi))
+        tried_face = False
+        for k in range(self.max_halvings + 1):
+            phi_t = self.phi + t * dphi
+            ok, qmin, _ = man.feasible(phi_t, prob.lo, prob.hi)
+            if ok:
+                cand = prob.evaluate(man.to_p(phi_t)[0])
+                if cand.feasible and cand.L > self.ev.L:
+                    self.halvings += k
+                    return cand, None, t
+            elif (not tried_face and math.isfinite(qmin) and r - 1 >= 2 * (self.touches.size + 1)
+                  and self.face_changes < _MAX_FACE_CHANGES):
+                tried_face = True
+                onto = self._onto_face(dphi, t)
+                if onto is not None:
+                    self.halvings += k
+                    return onto[0], onto[1], t
+            t *= 0.5
+        self.halvings += self.max_halvings
+        return None, None, t
+
+    def step(self, max_iter: int | None = None) -> str | None:
+        """One accepted scoring step; ``None``, or why the iterations stop."""
+        prob, ev = self.prob, self.ev
+        der = prob.derivatives(ev)
+        if ev.at_floor:
+            return self._finish("equation error at rounding level", True)
+        if max_iter is not None and self.iterations >= max_iter:
+            return self._finish("max_iter reached", False)
+        grad = prob.gradient(ev, der)
+        jtj = der[0] @ der[0].T
+        M = prob.info(ev, der, nuisance=False, jtj=jtj)
+        # identifiability is judged on J^T J: the sum h h^T only adds information, and
+        # a sample close to a touching point of the constraint makes it very large
+        self.cond = _equilibrate(jtj)[1]  # raises on a singular information
+        dphi = self._direction(grad, M)
+        dec = self.dec
+        if not math.isfinite(dec):
+            raise EstimationError("ml: non-finite scoring step")
+        if dec <= self.tol:
+            return self._finish("scoring decrement below tol"
+                                + (" (on the monotonicity boundary)" if self.touches.size else ""), True)
+        accepted, new_face, t = self._line_search(dphi)
+        if accepted is None:
+            # the likelihood is flat to rounding along the step: the rounding of its
+            # terms, and of e relative to its size (nearly noise-free data)
+            l_round = 1e3 * _EPS * (0.5 * prob.n * (abs(math.log(ev.s2)) + 3.0)
+                                    + float(np.sum(np.abs(np.log(ev.gp))))) \
+                + prob.n * 64.0 * _EPS * ev.scale / math.sqrt(ev.s2)
+            if 0.5 * dec <= max(l_round, 1e-6):
+                return self._finish("no increase beyond rounding", True)
+            return self._finish("line search failed", False)
+        if new_face is not None:
+            self.touches, self.phi = new_face
+            self.man = _Manifold(prob.r, prob.kg, self.margin, self.touches.size)
+            self.face_changes += 1
+        else:
+            self.phi = self.phi + t * dphi
+            self.touches = self.phi[prob.kg : prob.kg + self.touches.size].copy()  # the touching points move with phi
+        self.p, self.ev = accepted.p, accepted
+        self.iterations += 1
+        self.min_gprime.append(prob.interval_min(self.p)[0])
+        return None
+
+
 # ------------------------------------------------------------------ start
 def _start(u: np.ndarray, y: np.ndarray, prob: _Problem, start: Any, iv_iterations: int,
            rho: float, instruments: str, margin: float) -> tuple[np.ndarray, str, str, BatchResult | None]:
@@ -650,6 +831,9 @@ def ml(
     touching point is added the same way when ``r`` allows it; a touching point
     is released when its Lagrange multiplier says the free step leaves the
     face).  Since ``g'`` is linear in ``gamma`` the feasible set is convex.
+
+    The iterations are a :class:`ScoringRun`; this function checks the options, picks the
+    start and assembles the result (its length is this docstring).
 
     Iterations stop (``converged``) when the scoring decrement -- the squared
     step in units of standard errors -- falls below ``tol``; when the equation
@@ -740,152 +924,21 @@ def ml(
     prob = _Problem(u, y, na, nb, r)
     p, origin, reason, res2 = _start(u, y, prob, start, iv_iterations, rho, instruments, eps_m)
 
-    def run(p: np.ndarray) -> dict[str, Any]:
-        """Constrained scoring from ``p``."""
-        ev = prob.evaluate(p)
-        if not ev.feasible:  # cannot happen: every start is increasing on the data interval
-            raise EstimationError(f"ml: start is not valid (min g' = {ev.gp_min:.3g})")
-        kg = prob.kg
-        touches = np.empty(0)  # touching points of the active face
-        man = _Manifold(r, kg, eps_m, 0)
-        phi = p.copy()
-        min_gprime = [prob.interval_min(p)[0]]
-        iterations = halvings = face_changes = 0
-        converged = False
-        stop = "max_iter reached"
-        cond = float("nan")
-        dec = float("nan")
-
-        def lagrange(grad: np.ndarray, M: np.ndarray) -> np.ndarray:
-            """Multipliers of the active touching points (negative: the free step leaves that face)."""
-            W = np.zeros((touches.size, prob.P))
-            for i, si in enumerate(touches):
-                W[i, kg:] = np.arange(2, r + 1) * si ** np.arange(1, r)  # d g'(s_i) / d gamma_j
-            Mi_g = _solve_psd(M, grad)
-            Mi_W = np.column_stack([_solve_psd(M, w) for w in W])
-            return -np.linalg.lstsq(W @ Mi_W, W @ Mi_g, rcond=None)[0]
-
-        while True:
-            der = prob.derivatives(ev)
-            if ev.at_floor:
-                converged, stop = True, "equation error at rounding level"
-                break
-            if iterations >= max_iter:
-                break
-            grad = prob.gradient(ev, der)
-            jtj = der[0] @ der[0].T
-            M = prob.info(ev, der, nuisance=False, jtj=jtj)
-            # identifiability is judged on J^T J: the sum h h^T only adds information, and
-            # a sample close to a touching point of the constraint makes it very large
-            cond = _equilibrate(jtj)[1]  # raises on a singular information
-            if touches.size and face_changes < _MAX_FACE_CHANGES:
-                lam = lagrange(grad, M)
-                i = int(np.argmin(lam))
-                if lam[i] < 0:
-                    # release the touching point whose constraint pulls the wrong way
-                    touches = np.delete(touches, i)
-                    man = _Manifold(r, kg, eps_m, touches.size)
-                    phi = man.from_p(p, touches)
-                    face_changes += 1
-            _, T = man.to_p(phi)
-            gphi = T.T @ grad
-            MB = T.T @ M @ T
-            if man.k:
-                # Newton matrix on the curved face; the plain metric if that is not definite
-                MC = MB - man.curvature(phi, grad)
-                d = np.sqrt(np.abs(np.diag(MB)))
-                d[d == 0] = 1.0
-                if float(np.linalg.eigvalsh(MC / np.outer(d, d)).min()) > 1e-10:
-                    MB = MC
-            dphi = _solve_psd(MB, gphi)
-            dec = float(gphi @ dphi)
-            if not math.isfinite(dec):
-                raise EstimationError("ml: non-finite scoring step")
-            if dec <= tol:
-                converged = True
-                stop = "scoring decrement below tol" + (" (on the monotonicity boundary)" if touches.size else "")
-                break
-            t = 1.0
-            if man.k == 0:
-                t = min(1.0, _TO_BOUNDARY * prob.max_feasible_step(ev, dphi))
-            accepted: _Eval | None = None
-            new_face: tuple[np.ndarray, np.ndarray] | None = None
-            tried_face = False
-            for k in range(max_halvings + 1):
-                phi_t = phi + t * dphi
-                ok, qmin, _ = man.feasible(phi_t, prob.lo, prob.hi)
-                if ok:
-                    trial = man.to_p(phi_t)[0]
-                    cand = prob.evaluate(trial)
-                    if cand.feasible and cand.L > ev.L:
-                        accepted, halvings = cand, halvings + k
-                        break
-                elif (not tried_face and math.isfinite(qmin) and r - 1 >= 2 * (touches.size + 1)
-                      and face_changes < _MAX_FACE_CHANGES):
-                    # the step crosses the monotonicity boundary: stop where g' touches the margin
-                    tried_face = True
-                    t_in, t_out = 0.0, t
-                    for _ in range(60):
-                        tm = 0.5 * (t_in + t_out)
-                        if man.feasible(phi + tm * dphi, prob.lo, prob.hi)[0]:
-                            t_in = tm
-                        else:
-                            t_out = tm
-                    phi_b = phi + t_in * dphi
-                    qmin_b, s_new = _poly_min(man.q(phi_b), prob.lo, prob.hi)
-                    if prob.lo < s_new < prob.hi:
-                        pb = man.to_p(phi_b)[0]
-                        ss = np.append(phi_b[kg : kg + touches.size], s_new)
-                        man_b = _Manifold(r, kg, eps_m, ss.size)
-                        phi_nb = man_b.from_p(pb, ss)
-                        if man_b.feasible(phi_nb, prob.lo, prob.hi)[0]:
-                            candb = prob.evaluate(man_b.to_p(phi_nb)[0])
-                            if candb.feasible and candb.L > ev.L:
-                                accepted, halvings = candb, halvings + k
-                                new_face = (ss, phi_nb)
-                                break
-                t *= 0.5
-            if accepted is None:
-                halvings += max_halvings
-                # the likelihood is flat to rounding along the step: the rounding of its
-                # terms, and of e relative to its size (nearly noise-free data)
-                l_round = 1e3 * _EPS * (0.5 * prob.n * (abs(math.log(ev.s2)) + 3.0)
-                                        + float(np.sum(np.abs(np.log(ev.gp))))) \
-                    + prob.n * 64.0 * _EPS * ev.scale / math.sqrt(ev.s2)
-                if 0.5 * dec <= max(l_round, 1e-6):
-                    converged, stop = True, "no increase beyond rounding"
-                else:
-                    stop = "line search failed"
-                break
-            if new_face is not None:
-                touches, phi = new_face
-                man = _Manifold(r, kg, eps_m, touches.size)
-                face_changes += 1
-            else:
-                phi = phi + t * dphi
-                touches = phi[kg : kg + touches.size].copy()  # the touching points move with phi
-            p, ev = accepted.p, accepted
-            iterations += 1
-            min_gprime.append(prob.interval_min(p)[0])
-        return {"p": p, "ev": ev, "iterations": iterations, "halvings": halvings, "converged": converged,
-                "stop": stop, "cond": cond, "dec": dec, "min_gprime": min_gprime, "touches": touches,
-                "face_changes": face_changes}
-
-    fit = run(p)
-    if origin == "2siv" and not fit["converged"]:
+    fit = ScoringRun(prob, p, eps_m, tol, max_halvings).run(max_iter)
+    if origin == "2siv" and not fit.converged:
         # the likelihood can have poor local maxima: try the neutral start too, keep the better
         p_ls = _start(u, y, prob, "ls", iv_iterations, rho, instruments, eps_m)[0]
-        fit_ls = run(p_ls)
-        if fit_ls["converged"] or fit_ls["ev"].L > fit["ev"].L:
+        fit_ls = ScoringRun(prob, p_ls, eps_m, tol, max_halvings).run(max_iter)
+        if fit_ls.converged or fit_ls.ev.L > fit.ev.L:
             fit = fit_ls
             origin = "ls"
             reason = "the fit from 2SIV did not converge"
-    p, ev = fit["p"], fit["ev"]
-    iterations, halvings, converged, stop = fit["iterations"], fit["halvings"], fit["converged"], fit["stop"]
-    cond, dec, min_gprime, touches = fit["cond"], fit["dec"], fit["min_gprime"], fit["touches"]
-    face_changes = fit["face_changes"]
+    return _ml_result(prob, fit, origin, reason, res2)
 
-    # standard errors: sigma is a nuisance parameter (Schur complement)
+
+def _ml_standard_errors(prob: _Problem, ev: _Eval) -> np.ndarray:
+    """Standard errors of ``p`` at ``ev``: ``sigma`` a nuisance parameter (Schur complement),
+    or known if that information is not positive definite."""
     der = prob.derivatives(ev)
     Ip = prob.info(ev, der, nuisance=True)
     try:
@@ -896,27 +949,34 @@ def ml(
     except np.linalg.LinAlgError:
         cov = _covariance(prob.info(ev, der, nuisance=False))
         var = np.diag(cov)
-    se = np.sqrt(np.maximum(var, 0.0))
-    se_gamma = np.concatenate((se[na + nb : na + nb + 1], [0.0], se[na + nb + 1 :]))
+    return np.sqrt(np.maximum(var, 0.0))
 
+
+def _ml_result(prob: _Problem, fit: ScoringRun, origin: str, reason: str,
+               res2: BatchResult | None) -> BatchResult:
+    """The :class:`BatchResult` of :func:`ml` from its final run."""
+    na, nb, r = prob.na, prob.nb, prob.r
+    p, ev = fit.p, fit.ev
+    se = _ml_standard_errors(prob, ev)
+    se_gamma = np.concatenate((se[na + nb : na + nb + 1], [0.0], se[na + nb + 1 :]))
     model = unpack(p, na, nb, r)
     extra = {
         "loglik": ev.L,
-        "converged": converged,
-        "stop": stop,
+        "converged": fit.converged,
+        "stop": fit.stop,
         "se": {"a": se[:na], "b": se[na : na + nb], "gamma": se_gamma},
         "start": origin,
         "start_reason": reason,
-        "decrement": dec,
-        "halvings": halvings,
-        "min_gprime": min_gprime,
-        "touching_points": touches,
-        "face_changes": face_changes,
+        "decrement": fit.dec,
+        "halvings": fit.halvings,
+        "min_gprime": fit.min_gprime,
+        "touching_points": fit.touches,
+        "face_changes": fit.face_changes,
     }
     return BatchResult(
         model=model, method="ml", theta=R.theta_from_model(model.a, model.b, model.gamma),
-        sigma2=float(ev.S / prob.n), cond=cond,
+        sigma2=float(ev.S / prob.n), cond=fit.cond,
         aux_stable=res2.aux_stable if res2 is not None else True,
         stability_actions=res2.stability_actions if res2 is not None else 0,
-        iterations=iterations, stable=is_stable(model.a), extra=extra,
+        iterations=fit.iterations, stable=is_stable(model.a), extra=extra,
     )
