@@ -4,7 +4,7 @@
 Protocol (Janczak & Korbicz 2019, Section 5): the system (49)-(52), uniform input on
 [-1, 1], ``--runs`` data sets (50) of ``--samples`` samples (1e5) at every noise level
 ``sigma`` in ``--sigmas`` (0.01, 0.025, 0.05; ``sigma`` is the standard deviation of the
-white ``eps_i`` entering before the nonlinearity, see ERRATA), the MSE index (53).
+white ``eps_i`` entering before the nonlinearity, see docs/paper-notes.md), the MSE index (53).
 Estimators: LS (24), OVIV (37)-(38), 2SIV (39)-(48) with the paper's Stage II
 instruments (44) built from ``s~`` (41), and 2SIV with instruments built from the
 simulated linear output ``s^ = B/A u`` (34).
@@ -61,7 +61,7 @@ REFERENCE_MEDIAN = {
     0.025: {"LS": 2.3e-2, "OVIV": 6.4e-4, "2SIV(paper)": 2.8e-4, "2SIV(s^)": 1.3e-4},
 }
 
-#: The paper's Table 3 (noise level ambiguous, see ERRATA: not consistent with Table 2).
+#: The paper's Table 3 (noise level ambiguous; not consistent with Table 2: docs/paper-notes.md).
 PAPER_TABLE3 = {"LS": (1.21, 4.41e-5), "OVIV": (1.37e-3, 3.44e-6), "2SIV(paper)": (2.49e-4, 7.00e-8)}
 
 #: The paper's Table 1 (b_1 and alpha_00 are not printed; its "b_2 true 0.3168" is a misprint).
@@ -233,7 +233,7 @@ def single_run_tables(sigma: float, seed: int, n: int) -> dict[str, Any]:
     names = ["a1", "a2", "b1", "b2", "alpha0,0"] + [f"alpha{j},{m}" for j in range(2, R + 1) for m in range(NA + 1)]
 
     print(f"\n### Table 1: transformed model (18), one data set (seed {seed}, N = {n}, sigma = {sigma})\n")
-    print("The ERRATA notes that the paper's LS column is matched best by sigma about 0.045-0.05;")
+    print("docs/paper-notes.md notes that the paper's LS column is matched best by sigma about 0.045-0.05;")
     print(f"this table uses sigma = {sigma} for LS and IV (3 iterations) and adds LS at sigma = 0.05 (same seed).\n")
     rows = []
     for k, nm in enumerate(names):
@@ -242,7 +242,7 @@ def single_run_tables(sigma: float, seed: int, n: int) -> dict[str, Any]:
                      f"{ls05.theta[k]:.4f}", fmt(p[0], ".4f"), fmt(p[1], ".4f")])
     print(table(["parameter", "true", f"LS {sigma}", f"IV {sigma}", "LS 0.05", "paper LS", "paper IV"], rows))
     print("\nThe paper's row 'b2' (true value printed as 0.3168, estimates positive) is shown against b2;")
-    print("(49) gives b2 = -0.3160 (ERRATA).  The paper prints no b1 and no alpha0,0.")
+    print("(49) gives b2 = -0.3160 (docs/paper-notes.md).  The paper prints no b1 and no alpha0,0.")
     print(f"IV auxiliary projections: {res['IV'].stability_actions}; MSE index (53) of LS at sigma 0.05: "
           f"{mse_index(ls05.model, truth):.3g}")
 
@@ -387,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarise(results, ns.sigmas)
     print_summary(summary)
 
-    print("\nThe paper's Table 3 (mean, variance; ERRATA: not consistent with its Table 2): "
+    print("\nThe paper's Table 3 (mean, variance; docs/paper-notes.md: not consistent with its Table 2): "
           + "; ".join(f"{k} {m:.3g}, {v:.3g}" for k, (m, v) in PAPER_TABLE3.items()))
 
     print("\n### Stage II instruments\n")

@@ -5,8 +5,8 @@ Layout of the Stage I parameter vector (22), ``p = na + nb + 1 + (r - 1)(na + 1)
     theta = [a_1..a_na, b_1..b_nb, alpha_00, alpha_20..alpha_2na, ..., alpha_r0..alpha_rna]
 
 with (19) ``alpha_00 = (1 + sum a_m) gamma_0`` and (20) ``alpha_j0 = gamma_j``,
-``alpha_jm = a_m gamma_j``.  The regressor (23), with the ERRATA's constant ``-1``
-and the power ``j`` of (18)::
+``alpha_jm = a_m gamma_j``.  The regressor (23), with the constant ``-1`` missing from the paper
+and the power ``j`` of (18) (``docs/paper-notes.md``, "(18)" and "(23)")::
 
     x_i = [-y_{i-1}..-y_{i-na}, u_{i-1}..u_{i-nb}, -1, -y_i^2..-y_{i-na}^2, ..., -y_i^r..-y_{i-na}^r]
 

@@ -17,8 +17,8 @@ def paper_system() -> WienerModel:
 
     ``B0/A0 = (0.3631 q^-1 - 0.3160 q^-2) / (1 - 1.6253 q^-1 + 0.6592 q^-2)`` and
     ``g0(y) = -0.2 + y - 2 y^2 + 2 y^3 - y^4 + 0.2 y^5 = 0.2 (y - 1)^5``, strictly
-    increasing on the whole real line.  (ERRATA: Table 1's ``b_2 = 0.3168`` is a
-    misprint of (49).)
+    increasing on the whole real line.  (Table 1's ``b_2 = 0.3168`` is a
+    misprint of (49): ``docs/paper-notes.md``, "Table 1".)
 
     Examples
     --------
@@ -58,7 +58,7 @@ def generate(
     The disturbance follows (25)/(52): white Gaussian ``eps_i`` with standard
     deviation ``sigma`` enters *before* the nonlinearity, filtered by ``1/A0``, so
     ``A0(q) g0(y_i) = B0(q) u_i + eps_i``.  ``sigma`` is the standard deviation
-    (ERRATA: the paper's "N(0,0025)" is ambiguous).  The input is drawn first,
+    (the paper's "N(0,0025)" is ambiguous: ``docs/paper-notes.md``, "The noise").  The input is drawn first,
     then the noise, from one seeded :class:`numpy.random.Generator`.
 
     Examples

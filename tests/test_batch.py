@@ -50,7 +50,7 @@ def noise_free():
 # --------------------------------------------------------------- regressors
 @pytest.mark.parametrize("name", list(SYSTEMS))
 def test_true_theta_fits_noise_free_data_exactly(noise_free, name):
-    """(23) with the ERRATA's constant -1 and power j, and (27)-(29): y_i = x_i^T theta_0."""
+    """(23) with the constant -1 and power j of docs/paper-notes.md, and (27)-(29): y_i = x_i^T theta_0."""
     m, d = noise_free[name]
     X, t = R.stage1_regressors(d.u, d.y, m.na, m.nb, m.r)
     theta0 = R.theta_from_model(m.a, m.b, m.gamma)

@@ -83,6 +83,18 @@ def test_stage1_iv_with_held_instruments_equals_batch_iv():
     assert np.max(np.abs(est2.theta - theta2) / np.abs(theta2)) < 1e-6
 
 
+def test_online_stage2_on_noise_free_data_gives_the_true_gamma():
+    """The corrected sign of (45)-(48) (docs/paper-notes.md): with the printed sign the
+    online Stage II would return -theta_2, i.e. gamma_0 and gamma_2..r negated."""
+    d = generate(TRUE, 4000, 0.0, seed=3)
+    ident = OnlineIdentifier(NA, NB, NR, p0=1e12, iv_start=0, iv_settle=0)
+    ident.set_auxiliary(TRUE.a, TRUE.b, hold=True)
+    est = ident.update_many(d.u, d.y)
+    assert est.stage == "iv"
+    np.testing.assert_allclose(est.gamma, TRUE.gamma, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(est.a, TRUE.a, rtol=0, atol=1e-8)
+
+
 def test_recursive_ls_equals_batch_ls(data):
     n = 3000
     ident = OnlineIdentifier(NA, NB, NR, p0=1e12, iv_start=10**9)
