@@ -36,25 +36,11 @@ from .instrumental import (
     stage2,
     two_stage_iv,
 )
+from .instrumental import __all__ as _instrumental_names
 from .likelihood import ml
 from .linalg import MAX_CONDITION
 
-__all__ = [
-    "BatchResult",
-    "ls",
-    "iv",
-    "oviv",
-    "two_stage_iv",
-    "ml",
-    "stage2",
-    "identify",
-    "equation_error",
-    "min_samples",
-    "as_series",
-    "METHODS",
-    "MAX_CONDITION",
-    "DEFAULT_STAGE2_INSTRUMENTS",
-]
+__all__ = [*_instrumental_names, "ml", "stage2", "identify", "as_series", "METHODS", "MAX_CONDITION"]
 
 METHODS: dict[str, Callable[..., BatchResult]] = {
     "ls": ls,

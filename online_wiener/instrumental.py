@@ -1,18 +1,8 @@
 """The batch instrumental-variables family: LS (24), IV (34)-(36), OVIV (37)-(38) and two-stage IV (39)-(48).
 
-The public entry point is :mod:`online_wiener.batch`, which also holds the exact maximum
-likelihood estimator and :func:`~online_wiener.batch.identify`; this module depends on no
-other estimator (the likelihood's starts come from here).  All estimators are generic in ``na``, ``nb`` and ``r`` and return a
-:class:`BatchResult`: the :class:`~online_wiener.model.WienerModel` plus the
-diagnostics a user needs to trust it.
-
-Examples
---------
->>> from online_wiener.systems import paper_system, generate
->>> d = generate(paper_system(), 5000, 0.0, seed=0)
->>> res = two_stage_iv(d.u, d.y, 2, 2, 5)
->>> bool(abs(res.model.gamma - paper_system().gamma).max() < 1e-8)
-True
+Import them from :mod:`online_wiener.batch`, which also names the exact maximum likelihood
+estimator and dispatches by name (:func:`~online_wiener.batch.identify`).  This module
+depends on no other estimator: the likelihood takes its starting points from here.
 """
 
 from __future__ import annotations

@@ -64,14 +64,15 @@ does the same for a gap in the sample sequence.
 
 Examples
 --------
->>> from online_wiener import OnlineIdentifier
+A state saved mid-stream continues exactly where it stopped:
+
+>>> import json
 >>> from online_wiener.systems import paper_system, generate
->>> d = generate(paper_system(), 3000, 0.01, seed=0)
->>> ident = OnlineIdentifier(2, 2, 5)
->>> est = ident.update_many(d.u, d.y)
->>> est.n, est.stage
-(3000, 'iv')
->>> bool(abs(est.model.a[0] + 1.6253) < 0.05)
+>>> d = generate(paper_system(), 1500, 0.01, seed=0)
+>>> a = OnlineIdentifier(2, 2, 5)
+>>> _ = a.update_many(d.u[:777], d.y[:777])
+>>> b = OnlineIdentifier.from_state_dict(json.loads(json.dumps(a.state_dict())))
+>>> a.update_many(d.u[777:], d.y[777:]).to_dict() == b.update_many(d.u[777:], d.y[777:]).to_dict()
 True
 """
 
