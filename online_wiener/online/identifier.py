@@ -359,7 +359,7 @@ class OnlineIdentifier:
             parts = "x" + ("z" if iv and stage1.uses_instruments else "") + ("q" if iv else "")
             m0, k = rows.m, len(ys)
             rows.build(lag, ys, us, ss, parts, self._aux.a if iv and not paper else None)
-            if paper or not isinstance(stage1, RLSStage1):
+            if paper or stage1.adapts_per_row:
                 for t in range(k):
                     if paper:
                         # the estimate in use at row t: niv counted the rows t..k-1 already

@@ -86,6 +86,8 @@ class Stage1(Protocol):
 
     #: whether the instrument rows ``z_i`` (35) are needed
     uses_instruments: bool
+    #: whether :meth:`observe` must see every row (else it does nothing)
+    adapts_per_row: bool
 
     def can_report_iv(self) -> bool:
         """Whether an IV estimate may be reported (never for the Kalman filter)."""
@@ -119,6 +121,7 @@ class RLSStage1:
     information form (:mod:`online_wiener.online.sums`), solved once per block."""
 
     uses_instruments = True
+    adapts_per_row = False
 
     def __init__(self, G0: np.ndarray, na: int) -> None:
         self.G0 = G0
@@ -170,6 +173,7 @@ class KalmanStage1:
     """
 
     uses_instruments = False
+    adapts_per_row = True
 
     def __init__(self, P0: np.ndarray, Q: np.ndarray, noise_var: float) -> None:
         p = P0.shape[0]
