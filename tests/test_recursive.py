@@ -236,6 +236,34 @@ BAD_SAMPLES = [
 ]
 
 
+@pytest.mark.parametrize("opts", [{"instruments": "paper"}, {"mode": "kalman", "drift": 1e-8},
+                                  {"mode": "kalman", "instruments": "paper"}, {"refine": "ml", "aux_every": 23}],
+                         ids=["paper", "kalman", "kalman-paper", "ml"])
+def test_update_and_update_many_are_bit_identical_in_every_mode(data, opts):
+    """The per-row work (Kalman steps, the paper's Stage II instruments) sees the same rows
+    and estimates whether the samples come one by one or in runs; a frozen stretch, a
+    rejected sample and a lag restart included."""
+    n = 1400
+    u, y = data.u[:n].copy(), data.y[:n].copy()
+    u[600] = np.nan
+    one = OnlineIdentifier(NA, NB, NR, **opts)
+    many = OnlineIdentifier(NA, NB, NR, **opts)
+    cuts = [0, 1, 7, 250, 401, 599, 610, 900, 1000, 1111, n]
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        if a == 900:
+            one.freeze(), many.freeze()
+        if a == 1000:
+            one.unfreeze(), many.unfreeze()
+            one.restart_lags(), many.restart_lags()
+        for ui, yi in zip(u[a:b].tolist(), y[a:b].tolist()):
+            e1 = one.update(ui, yi)
+        e2 = many.update_many(u[a:b], y[a:b])
+        assert same(e1, e2), b
+    assert one.state_dict() == many.state_dict()
+    assert e2.rejected == 1 and e2.stage == ("ls" if opts.get("mode") == "kalman" else
+                                             "ml" if opts.get("refine") else "iv")
+
+
 def test_bad_samples_are_rejected_state_untouched_and_lags_restart(data):
     u, y = data.u.tolist(), data.y.tolist()
     ident = OnlineIdentifier(NA, NB, NR)
