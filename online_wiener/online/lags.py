@@ -152,6 +152,8 @@ class BlockRows:
         self.p = na + nb + 1 + (r - 1) * (na + 1)
         self.m = 0
         self._gathers: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+        self._coef_key: tuple[Any, ...] | None = None
+        self._coef = np.empty(0)
         self.renew()
 
     def renew(self) -> None:
@@ -163,8 +165,8 @@ class BlockRows:
         self.Z2 = np.zeros((K, self.r))
 
     def _gather(self, k: int, parts: str) -> tuple[np.ndarray, np.ndarray]:
-        """Index and sign arrays that build ``k`` rows of the ``parts`` (``x``, ``z``, ``q``,
-        side by side) with one gather.
+        """Index and sign arrays that build ``k`` rows of the ``parts`` (``x``, ``z``, ``q``, and
+        ``w``: the terms of ``z-bar`` (44)) side by side with one gather.
 
         The source vector of a segment is ``[P (r rows, row-major), u, 1]`` where ``P[j - 1]``
         holds the ``j``-th powers of ``[y lags, y of the segment, s^ lags, s^ of the
@@ -206,7 +208,14 @@ class BlockRows:
                 base.append(na), stride.append(1), sign.append(1.0)
             return np.asarray(base) + t * np.asarray(stride), np.asarray(sign)
 
-        made = {"x": lambda: rows(0, -1.0), "z": lambda: rows(na + k, 1.0), "q": lambda: rows(0, 1.0, q=True)}
+        def windows() -> tuple[np.ndarray, np.ndarray]:
+            # s^_{i-mm}^j (j = 2..r, mm = 0..na) for z-bar (44); the signs are replaced by c_mm
+            o = 2 * na + k  # s^_i in a power row
+            base = [jj * n2 + o - mm for mm in range(na + 1) for jj in range(1, r)]
+            return np.asarray(base, dtype=np.intp) + t, np.ones(len(base))
+
+        made = {"x": lambda: rows(0, -1.0), "z": lambda: rows(na + k, 1.0), "q": lambda: rows(0, 1.0, q=True),
+                "w": windows}
         idx, sgn = zip(*(made[c]() for c in parts))
         out = (np.hstack(idx), np.concatenate(sgn))
         self._gathers[(k, parts)] = out
@@ -225,14 +234,16 @@ class BlockRows:
         na, r, p = self.na, self.r, self.p
         k = len(ys)
         m0 = self.m
-        v = np.array(lag[0] + ys + lag[2] + ss)
-        P = np.empty((r, v.size))
-        P[0] = v
-        for j in range(1, r):
-            np.multiply(P[j - 1], v, out=P[j])
-        src = np.concatenate((P.ravel(), lag[1] + us + [1.0]))
-        idx, sgn = self._gather(k, parts)
-        rows = src[idx] * sgn
+        n2 = 2 * (na + k)
+        src = np.empty(r * n2 + self.nb + k + 1)
+        P = src[: r * n2].reshape(r, n2)
+        P[:] = lag[0] + ys + lag[2] + ss
+        np.multiply.accumulate(P, axis=0, out=P)  # P[j] = P[j - 1] * v: repeated multiplication
+        src[r * n2 :] = lag[1] + us + [1.0]
+        if aux_a is not None:
+            parts += "w"
+        idx, coef = self._coefficients(k, parts, aux_a)
+        rows = src[idx] * coef
         self.X[m0 : m0 + k] = rows[:, :p]
         if not advance:
             return
@@ -242,17 +253,28 @@ class BlockRows:
             self.Z[m0 : m0 + k] = rows[:, col : col + p]
             col += p
         if "q" in parts:
-            self.Q2[m0 : m0 + k] = rows[:, col:]
+            q2 = self.Q2.shape[1]
+            self.Q2[m0 : m0 + k] = rows[:, col : col + q2]
+            col += q2
         if aux_a is not None:
-            c = [1.0] + aux_a
+            # z-bar_i: (c_0 s^_i^j + c_1 s^_{i-1}^j) + ..., summed in that order
             Z2 = self.Z2[m0 : m0 + k]
-            Z2[:, 0] = sum(c)
-            o = 2 * na + k  # s^_i in a power row
-            acc = c[0] * P[1:, o : o + k]
-            for mm in range(1, na + 1):
-                acc = acc + c[mm] * P[1:, o - mm : o - mm + k]
-            Z2[:, 1:] = acc.T
+            Z2[:, 0] = sum([1.0] + aux_a)
+            Z2[:, 1:] = np.add.reduce(rows[:, col:].reshape(k, na + 1, r - 1), axis=1)
         self.m = m0 + k
+
+    def _coefficients(self, k: int, parts: str, aux_a: list[float] | None) -> tuple[np.ndarray, np.ndarray]:
+        """The gather of :meth:`_gather` with the signs of the ``w`` terms replaced by
+        ``c = [1, a_1..a_na]`` of the auxiliary model (the last one is kept)."""
+        idx, sgn = self._gather(k, parts)
+        if aux_a is None:
+            return idx, sgn
+        key = (k, parts, tuple(aux_a))
+        if self._coef_key != key:
+            nw = (self.na + 1) * (self.r - 1)
+            c = np.repeat([1.0] + aux_a, self.r - 1)
+            self._coef_key, self._coef = key, np.concatenate((sgn[: sgn.size - nw], c))
+        return idx, self._coef
 
     def paper_instrument_row(self, m: int, lags: LagBuffers, theta: np.ndarray, aux_a: list[float]) -> None:
         """``z-bar`` (44) of row ``m`` from ``s~_i = x~_i^T theta_1`` (41) (the paper's Stage II
