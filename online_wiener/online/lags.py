@@ -91,7 +91,8 @@ class AuxiliaryModel:
 
     Refreshed from the Stage I LS-type estimate after every block unless ``hold`` (a model
     seeded by :meth:`seed`); never unstable: an unstable ``A`` is projected inside radius
-    ``rho`` (:func:`~online_wiener.model.stabilize`).
+    ``rho`` (:func:`~online_wiener.model.stabilize`).  ``a`` and ``b`` are replaced by new
+    lists, never changed in place (the row builder caches coefficients by the list).
     """
 
     def __init__(self, na: int, nb: int, rho: float) -> None:
@@ -154,6 +155,7 @@ class BlockRows:
         self._gathers: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
         self._coef_key: tuple[Any, ...] | None = None
         self._coef = np.empty(0)
+        self._coef_of: list[float] | None = None
         self.renew()
 
     def renew(self) -> None:
@@ -269,11 +271,12 @@ class BlockRows:
         idx, sgn = self._gather(k, parts)
         if aux_a is None:
             return idx, sgn
-        key = (k, parts, tuple(aux_a))
-        if self._coef_key != key:
+        key = (k, parts, id(aux_a))  # the auxiliary model replaces its lists, never changes them
+        if self._coef_key != key or self._coef_of is not aux_a:
             nw = (self.na + 1) * (self.r - 1)
             c = np.repeat([1.0] + aux_a, self.r - 1)
-            self._coef_key, self._coef = key, np.concatenate((sgn[: sgn.size - nw], c))
+            self._coef_key, self._coef_of = key, aux_a
+            self._coef = np.concatenate((sgn[: sgn.size - nw], c))
         return idx, self._coef
 
     def paper_instrument_row(self, m: int, lags: LagBuffers, theta: np.ndarray, aux_a: list[float]) -> None:
