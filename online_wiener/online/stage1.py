@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Protocol
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from .sums import IVSums, LSSums, add_rows, array_from
 
@@ -170,12 +169,18 @@ class KalmanStage1:
 
     An LS-type estimator: no IV stage.  The trace of ``P`` is bounded by that of ``P0``
     (drift with poor excitation); a non-finite step restores the previous ``x`` and ``P0``.
+
+    filterpy is imported here, not at the top of the module: it imports scipy, which costs
+    0.6 s (measured with ``python -X importtime``: ``import online_wiener`` takes 0.09 s
+    without it), paid by every command and service that does not use the Kalman mode.
     """
 
     uses_instruments = False
     adapts_per_row = True
 
     def __init__(self, P0: np.ndarray, Q: np.ndarray, noise_var: float) -> None:
+        from filterpy.kalman import KalmanFilter  # 0.6 s of scipy imports: see the class notes
+
         p = P0.shape[0]
         self.P0 = P0
         self.noise_var = float(noise_var)
