@@ -46,7 +46,7 @@ def _json_num(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _json_list(xs: list[float]) -> list[float | None]:
+def _json_list(xs: list[float]) -> list[float] | list[float | None]:
     return xs if all(map(math.isfinite, xs)) else [v if math.isfinite(v) else None for v in xs]
 
 

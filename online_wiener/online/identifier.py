@@ -318,7 +318,8 @@ class OnlineIdentifier:
         lag: tuple[list[float], list[float], list[float]] | None = None
         for u, y in zip(us, ys):
             if not (abs(u) <= _MAX_ABS and abs(y) <= ylim):  # also false for NaN
-                lag = self._build(lag, pend_y, pend_u, pend_s)
+                self._build(lag, pend_y, pend_u, pend_s)
+                lag = None
                 self._reject()
                 continue
             s = aux.output(lags)
@@ -329,13 +330,15 @@ class OnlineIdentifier:
                 pend_u.append(u)
                 pend_s.append(s)
                 if frozen:
-                    lag = self._build(lag, pend_y, pend_u, pend_s)
+                    self._build(lag, pend_y, pend_u, pend_s)
+                    lag = None
                 else:
                     self._nreg += 1
                     if self._iv_on:
                         self._niv += 1
                     if rows.m + len(pend_y) == K:
-                        lag = self._build(lag, pend_y, pend_u, pend_s)
+                        self._build(lag, pend_y, pend_u, pend_s)
+                        lag = None
                         self._end_block()
             if not frozen:
                 self._n += 1
@@ -347,7 +350,7 @@ class OnlineIdentifier:
         """Rows of the pending samples (emptied); the per-row work of Stage I (Kalman) and of
         the paper's Stage II instruments, which use the estimate at each row."""
         if not ys:
-            return None
+            return
         assert lag is not None
         rows, stage1 = self._rows, self._stage1
         if self._frozen:  # the prediction error only
@@ -366,8 +369,9 @@ class OnlineIdentifier:
                         theta = stage1.theta(self._reports_iv(self._niv - (k - t)))
                         rows.paper_instrument_row(m0 + t, self._lags, theta, self._aux.a)
                     self._resets += stage1.observe(rows.X[m0 + t], ys[t])
-        ys.clear(), us.clear(), ss.clear()
-        return None
+        ys.clear()
+        us.clear()
+        ss.clear()
 
     # ------------------------------------------------------------------ block
     def _end_block(self) -> None:

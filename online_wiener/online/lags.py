@@ -185,30 +185,22 @@ class BlockRows:
         t = np.arange(k)[:, None]
 
         def rows(v_off: int, const_sign: float, *, q: bool = False) -> tuple[np.ndarray, np.ndarray]:
-            # v_off: first y (0) or s^ (na + k) value in a power row
-            base: list[int] = []
-            stride: list[int] = []
-            sign: list[float] = []
+            # v_off: first y (0) or s^ (na + k) value in a power row; entries (base, stride, sign)
+            ent: list[tuple[int, int, float]] = []
             if not q:
-                for mm in range(1, na + 1):  # -y_{i-mm} (or -s^)
-                    base.append(v_off + na - mm), stride.append(1), sign.append(-1.0)
-                for mm in range(1, nb + 1):  # u_{i-mm}
-                    base.append(OU + nb - mm), stride.append(1), sign.append(1.0)
-                base.append(OC), stride.append(0), sign.append(const_sign)
+                ent += [(v_off + na - mm, 1, -1.0) for mm in range(1, na + 1)]  # -y_{i-mm} (or -s^)
+                ent += [(OU + nb - mm, 1, 1.0) for mm in range(1, nb + 1)]     # u_{i-mm}
+                ent.append((OC, 0, const_sign))
             else:
-                for _ in range(na + 1):
-                    base.append(OC), stride.append(0), sign.append(1.0)
-            for j in range(2, r + 1):
-                for mm in range(na + 1):
-                    base.append((j - 1) * n2 + v_off + na - mm), stride.append(1)
-                    sign.append(1.0 if q else -1.0)
+                ent += [(OC, 0, 1.0)] * (na + 1)
+            ent += [((j - 1) * n2 + v_off + na - mm, 1, 1.0 if q else -1.0)
+                    for j in range(2, r + 1) for mm in range(na + 1)]
             if q:  # x~_i (the first na + nb regressors), then y_i
-                for mm in range(1, na + 1):
-                    base.append(na - mm), stride.append(1), sign.append(-1.0)
-                for mm in range(1, nb + 1):
-                    base.append(OU + nb - mm), stride.append(1), sign.append(1.0)
-                base.append(na), stride.append(1), sign.append(1.0)
-            return np.asarray(base) + t * np.asarray(stride), np.asarray(sign)
+                ent += [(na - mm, 1, -1.0) for mm in range(1, na + 1)]
+                ent += [(OU + nb - mm, 1, 1.0) for mm in range(1, nb + 1)]
+                ent.append((na, 1, 1.0))
+            base, stride, sign = (np.asarray(col) for col in zip(*ent))
+            return base + t * stride, sign.astype(float)
 
         def windows() -> tuple[np.ndarray, np.ndarray]:
             # s^_{i-mm}^j (j = 2..r, mm = 0..na) for z-bar (44); the signs are replaced by c_mm

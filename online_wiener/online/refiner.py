@@ -203,10 +203,10 @@ class LikelihoodRefiner:
                 iters = 20
             self.phi = start
             self.on = True
-        ll: float | None = None
+        reached: float | None = None
         for _ in range(iters):
-            ll = self.newton(ll)
-            if ll is None:
+            reached = self.newton(reached)
+            if reached is None:
                 break
 
     def loglik(self, phi: np.ndarray) -> float | None:
@@ -217,7 +217,7 @@ class LikelihoodRefiner:
         ybar, n = self.hist.points()
         return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
 
-    def _feasible_towards_identity(self, phi: np.ndarray) -> np.ndarray | None:
+    def _feasible_towards_identity(self, phi: np.ndarray) -> np.ndarray:
         """``phi`` with ``gamma_2..r`` scaled towards ``g(y) = y`` just enough to be valid again."""
         k = self.na + self.nb + 1
         lo, hi = 0.0, 1.0
@@ -240,6 +240,7 @@ class LikelihoodRefiner:
         if base is None:
             base = self.loglik(phi)
         if base is None:
+            # new data where g' <= 0: pull the nonlinearity towards g(y) = y just far enough
             phi = self._feasible_towards_identity(phi)
             base = self.loglik(phi)
             if base is None:

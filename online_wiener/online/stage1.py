@@ -49,6 +49,7 @@ class InformationView:
         G, h, Szz, fallback = self.G, self.h, self.Szz, self.fallback
         X, Z, Y, lam = self.X, self.Z, self.Y, self.lam
         if X is not None:
+            assert Z is not None and Y is not None
             G, h = add_rows(G, Z, X, lam), add_rows(h, Z, Y, lam)
             if lam != 1.0:
                 keep = 1.0 - lam ** X.shape[0]

@@ -50,6 +50,7 @@ class Stage2View:
         singular or too badly conditioned (:data:`~online_wiener.linalg.STAGE2_MAX_COND`)."""
         G2, S2 = self.G2, self.S2
         if self.Z2 is not None:
+            assert self.Q2 is not None
             G2, S2 = add_rows(G2, self.Z2, self.Q2, self.lam), add_rows(S2, self.Z2, self.Z2, self.lam)
         k = r * (na + 1)
         c = np.array([1.0] + theta[:na].tolist())
