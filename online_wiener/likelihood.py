@@ -118,7 +118,7 @@ from .linalg import covariance as _covariance
 from .linalg import equilibrate as _equilibrate
 from .linalg import solve_psd as _solve_psd
 from .model import WienerModel, is_stable
-from .parametrisation import pack, parameter_names, unpack, w_jacobian, w_of
+from .parametrisation import gamma_of, pack, parameter_names, unpack, w_jacobian, w_of
 
 __all__ = [
     "parameter_names",
@@ -304,8 +304,7 @@ class _Problem:
 
     def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         na, nb = self.na, self.nb
-        gamma = np.concatenate((p[na + nb : na + nb + 1], [1.0], p[na + nb + 1 :]))
-        return p[:na], p[na : na + nb], gamma
+        return p[:na], p[na : na + nb], gamma_of(p, na, nb)
 
     def gprime_coef(self, p: np.ndarray) -> np.ndarray:
         """Coefficients of ``g'`` (lowest power first)."""
@@ -958,7 +957,7 @@ def _ml_result(prob: _Problem, fit: ScoringRun, origin: str, reason: str,
     na, nb, r = prob.na, prob.nb, prob.r
     p, ev = fit.p, fit.ev
     se = _ml_standard_errors(prob, ev)
-    se_gamma = np.concatenate((se[na + nb : na + nb + 1], [0.0], se[na + nb + 1 :]))
+    se_gamma = gamma_of(se, na, nb, fixed=0.0)
     model = unpack(p, na, nb, r)
     extra = {
         "loglik": ev.L,

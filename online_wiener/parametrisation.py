@@ -26,7 +26,7 @@ from .errors import ModelError
 from .model import WienerModel
 
 __all__ = [
-    "parameter_names", "pack", "unpack", "split_theta", "gamma_direct", "w_size", "w_of", "w_jacobian",
+    "parameter_names", "pack", "unpack", "gamma_of", "split_theta", "gamma_direct", "w_size", "w_of", "w_jacobian",
 ]
 
 
@@ -53,6 +53,18 @@ def pack(model: WienerModel) -> np.ndarray:
     return np.concatenate((model.a, model.b, model.gamma[:1], model.gamma[2:]))
 
 
+def gamma_of(p: np.ndarray, na: int, nb: int, fixed: float = 1.0) -> np.ndarray:
+    """``gamma = (gamma_0, 1, gamma_2..gamma_r)`` from ``p`` (or, with ``fixed = 0``, the
+    standard errors of ``gamma`` from those of ``p``).
+
+    Examples
+    --------
+    >>> gamma_of(np.array([-0.5, 1.0, 0.1, 0.3]), 1, 1).tolist()
+    [0.1, 1.0, 0.3]
+    """
+    return np.concatenate((p[na + nb : na + nb + 1], [fixed], p[na + nb + 1 :]))
+
+
 def unpack(p: np.ndarray, na: int, nb: int, r: int) -> WienerModel:
     """Inverse of :func:`pack` (``gamma_1 = 1`` is put back).
 
@@ -64,8 +76,7 @@ def unpack(p: np.ndarray, na: int, nb: int, r: int) -> WienerModel:
     p = np.asarray(p, dtype=float).reshape(-1)
     if p.size != na + nb + r:
         raise ModelError(f"parameter vector must have na + nb + r = {na + nb + r} entries, got {p.size}")
-    gamma = np.concatenate((p[na + nb : na + nb + 1], [1.0], p[na + nb + 1 :]))
-    return WienerModel(a=p[:na], b=p[na : na + nb], gamma=gamma)
+    return WienerModel(a=p[:na], b=p[na : na + nb], gamma=gamma_of(p, na, nb))
 
 
 def split_theta(theta: np.ndarray, na: int, nb: int) -> tuple[np.ndarray, np.ndarray]:
