@@ -84,6 +84,8 @@ __all__ = [
     "ESTIMATE_SCHEMA",
     "SAMPLE_SCHEMA_NAME",
     "ESTIMATE_SCHEMA_NAME",
+    "MODEL_SCHEMA",
+    "MODEL_SCHEMA_NAME",
     "METADATA_NAME",
     "DEFAULT_PREFIX",
     "estimate_message",
@@ -104,6 +106,7 @@ DEFAULT_PREFIX = "wiener"
 METADATA_NAME = "online-wiener"
 SAMPLE_SCHEMA_NAME = "online_wiener.Sample"
 ESTIMATE_SCHEMA_NAME = "online_wiener.Estimate"
+MODEL_SCHEMA_NAME = "online_wiener.Model"
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 KINDS = ("u", "y", "estimate")
@@ -153,6 +156,30 @@ ESTIMATE_SCHEMA: dict[str, Any] = {
         "resets": {"type": "integer", "minimum": 0, "description": "estimator resets so far"},
     },
     "required": ["seq", "t", "n", "stage", "a", "b", "gamma"],
+}
+
+#: The latest model of a plant, as the service answers ``<prefix>/<plant>/model`` queries.
+MODEL_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": MODEL_SCHEMA_NAME,
+    "description": "The latest polynomial Wiener model of a plant (WienerModel.to_dict() with the estimate's n, "
+    "stage, seq and t). " + _NULLABLE + ".",
+    "type": "object",
+    "properties": {
+        "plant": {"type": "string", "description": "plant name"},
+        "na": {"type": "integer", "minimum": 0, "description": "order of A(q^-1)"},
+        "nb": {"type": "integer", "minimum": 0, "description": "order of B(q^-1)"},
+        "r": {"type": "integer", "minimum": 1, "description": "degree of g(y)"},
+        "a": _num_array("a_1..a_na of A(q^-1), eq. (9)"),
+        "b": _num_array("b_1..b_nb of B(q^-1), eq. (10)"),
+        "gamma": _num_array("gamma_0..gamma_r of g(y), eq. (12), gamma_1 = 1"),
+        "y_range": _num_array("interval [lo, hi] on which g is inverted, when set"),
+        "n": {"type": "integer", "minimum": 0, "description": "number of samples the estimate includes"},
+        "stage": {"type": "string", "enum": ["warming", "ls", "iv", "ml"], "description": "estimator stage"},
+        "seq": {"type": ["integer", "null"], "description": "seq of the last sample included"},
+        "t": {"type": ["integer", "null"], "description": "sample time of that sample, ns"},
+    },
+    "required": ["na", "nb", "r", "a", "b", "gamma"],
 }
 
 _SCHEMAS = {"u": (SAMPLE_SCHEMA_NAME, SAMPLE_SCHEMA), "y": (SAMPLE_SCHEMA_NAME, SAMPLE_SCHEMA),
