@@ -56,6 +56,7 @@ __all__ = [
     "WIENER_ESTIMATE_MSG",
     "WIENER_ESTIMATE_DEFINITIONS",
     "WIENER_ESTIMATE_HASH",
+    "estimate_topic",
     "estimate_cdr",
 ]
 
@@ -335,6 +336,26 @@ WIENER_ESTIMATE_DEFINITIONS: dict[str, tuple[Field, ...]] = {
 WIENER_ESTIMATE_HASH = type_hash(WIENER_ESTIMATE, WIENER_ESTIMATE_DEFINITIONS)
 
 _NS = 1_000_000_000
+_ROS_TOKEN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def estimate_topic(plant: str) -> str:
+    """The ROS 2 topic of a plant's estimates: ``/<plant>/wiener_estimate``.
+
+    Raises
+    ------
+    DataError
+        When ``plant`` is not a ROS 2 name token (letters, digits and ``_``, not
+        starting with a digit): a plant ``line-1`` has no ROS 2 topic.
+
+    Examples
+    --------
+    >>> estimate_topic("line1")
+    '/line1/wiener_estimate'
+    """
+    if not isinstance(plant, str) or not _ROS_TOKEN.match(plant):
+        raise DataError(f"plant name {plant!r} is not a ROS 2 name (letters, digits, _; not starting with a digit)")
+    return f"/{plant}/wiener_estimate"
 
 
 def _float(v: Any) -> float:

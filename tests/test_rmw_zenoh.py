@@ -7,9 +7,13 @@ import time
 import pytest
 import zenoh
 import zenoh.ext as zext
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from online_wiener import OnlineIdentifier
 from online_wiener.errors import ConfigError, OnlineWienerError
+from online_wiener.mcap_io import estimate_message
+from online_wiener.ros2_msg import WIENER_ESTIMATE, WIENER_ESTIMATE_HASH, WIENER_ESTIMATE_MSG, estimate_cdr, estimate_topic
+from online_wiener.systems import generate, paper_system
 from online_wiener.rmw_zenoh import (
     ATTACHMENT_SIZE,
     DEFAULT_QOS,
@@ -46,6 +50,7 @@ FLOAT64_HASH = "RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe
 POINT_STAMPED = "geometry_msgs/msg/PointStamped"
 POINT_STAMPED_HASH = "RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897"
 STORE = get_typestore(Stores.ROS2_JAZZY)
+STORE.register(get_types_from_msg(WIENER_ESTIMATE_MSG, WIENER_ESTIMATE))
 
 
 # ------------------------------------------------------------------- keys
@@ -150,13 +155,13 @@ def test_entity_gid_is_xxh3_128_low_half_first():
 # ------------------------------------------------------- real Zenoh sessions
 @pytest.fixture
 def net():
-    """A loopback router and two client sessions (publisher side, subscriber side)."""
+    """A loopback router, two client sessions (publisher side, subscriber side) and the router's endpoint."""
     ep = loopback_endpoint(free_port())
     router = open_router(ep)
     pub = open_session(zenoh_config(connect=[ep]))
     sub = open_session(zenoh_config(connect=[ep]))
     try:
-        yield pub, sub
+        yield pub, sub, ep
     finally:
         close_session(sub)
         close_session(pub)
@@ -187,7 +192,7 @@ def _point_stamped(sec, nanosec, x, y, z):
 
 @pytest.mark.integration
 def test_float64_command_reaches_an_unpinned_subscriber_with_attachments(net):
-    pub_s, sub_s = net
+    pub_s, sub_s, ep = net
     sub = sub_s.declare_subscriber(subscription_key(0, "/plant/cmd"), zenoh.handlers.FifoChannel(100))
     try:
         with Ros2Publisher(pub_s, 0, "/plant/cmd", FLOAT64, FLOAT64_HASH) as pub:
@@ -210,7 +215,7 @@ def test_float64_command_reaches_an_unpinned_subscriber_with_attachments(net):
 
 @pytest.mark.integration
 def test_point_stamped_keeps_its_stamp_and_default_timestamps_are_wall_clock(net):
-    pub_s, sub_s = net
+    pub_s, sub_s, ep = net
     sub = sub_s.declare_subscriber(subscription_key(0, "/plant/y", POINT_STAMPED), zenoh.handlers.FifoChannel(100))
     try:
         with Ros2Publisher(pub_s, 0, "/plant/y", POINT_STAMPED, POINT_STAMPED_HASH, node="sensor") as pub:
@@ -227,25 +232,68 @@ def test_point_stamped_keeps_its_stamp_and_default_timestamps_are_wall_clock(net
         sub.undeclare()
 
 
+def _tokens(session, timeout=10.0, until=lambda keys: True):
+    """Liveliness tokens under @ros2_lv/0 that ``session`` gets, asked again until ``until`` holds or timeout."""
+    end = time.monotonic() + timeout
+    while True:
+        keys = {str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/0/**", timeout=5.0)
+                if r.ok is not None}
+        if until(keys) or time.monotonic() > end:
+            return keys
+        time.sleep(0.01)
+
+
 @pytest.mark.integration
 def test_liveliness_tokens_are_visible_and_gone_after_close(net):
-    pub_s, sub_s = net
+    pub_s, sub_s, ep = net
+    # A third client asks: a client's liveliness get can miss tokens when the same session
+    # also has a liveliness subscriber (zenoh 1.10, seen on this machine).
+    observer = open_session(zenoh_config(connect=[ep]))
     events = sub_s.liveliness().declare_subscriber("@ros2_lv/0/**", zenoh.handlers.FifoChannel(100), history=True)
     try:
         pub = Ros2Publisher(pub_s, 0, "/plant/wiener_estimate", FLOAT64, FLOAT64_HASH)
         put = {str(s.key_expr) for s in _take(events.handler, 2) if s.kind == zenoh.SampleKind.PUT}
         assert put == {pub.liveliness_key, pub.node_liveliness_key}
-        replies = [r.ok for r in sub_s.liveliness().get("@ros2_lv/0/**", timeout=5.0)]
-        keys = {str(r.key_expr) for r in replies if r is not None}
-        assert pub.liveliness_key in keys and pub.node_liveliness_key in keys
+        both = {pub.liveliness_key, pub.node_liveliness_key}
+        assert _tokens(observer, until=lambda keys: both <= keys) >= both
         chunks = pub.liveliness_key.split("/")
         assert chunks[2] == str(pub_s.info.zid()) and chunks[5] == "MP"
         assert demangle(chunks[9]) == "/plant/wiener_estimate" and chunks[11] == FLOAT64_HASH
         pub.close()
         pub.close()  # idempotent
         gone = {str(s.key_expr) for s in _take(events.handler, 2) if s.kind == zenoh.SampleKind.DELETE}
-        assert gone == {pub.liveliness_key, pub.node_liveliness_key}
-        replies = [r.ok for r in sub_s.liveliness().get("@ros2_lv/0/**", timeout=5.0)]
-        assert not {str(r.key_expr) for r in replies if r is not None} & gone
+        assert gone == both
+        assert not _tokens(observer, until=lambda keys: not keys & both) & both
     finally:
         events.undeclare()
+        close_session(observer)
+
+
+@pytest.mark.integration
+def test_estimates_published_as_wiener_estimate_decode_with_rosbags(net):
+    pub_s, sub_s, ep = net
+    topic = estimate_topic("line1")
+    sub = sub_s.declare_subscriber(subscription_key(0, topic, WIENER_ESTIMATE), zenoh.handlers.FifoChannel(100))
+    data = generate(paper_system(), 600, sigma=0.025, seed=2)
+    ident = OnlineIdentifier(2, 2, 5)
+    sent = []
+    try:
+        with Ros2Publisher(pub_s, 0, topic, WIENER_ESTIMATE, WIENER_ESTIMATE_HASH) as pub:
+            assert wait_matching([pub.publisher], 10.0)
+            for i, (u, y) in enumerate(zip(data.u, data.y)):
+                est = ident.update(u, y)
+                if i % 100 == 99:
+                    msg = estimate_message(est, seq=i, t=1_765_000_000_000_000_000 + i * 1_000_000)
+                    sent.append(msg)
+                    pub.put(estimate_cdr(msg), msg["t"])
+            got = [received(s) for s in _take(sub.handler, len(sent))]
+    finally:
+        sub.undeclare()
+    assert len(got) == len(sent) == 6
+    for k, (r, msg) in enumerate(zip(got, sent)):
+        assert r.key == TopicKey(0, "/line1/wiener_estimate", WIENER_ESTIMATE, WIENER_ESTIMATE_HASH)
+        assert r.attachment.sequence_number == k + 1 and r.attachment.source_timestamp == msg["t"]
+        dec = STORE.deserialize_cdr(r.payload, WIENER_ESTIMATE)
+        assert dec.stamp.sec * 1_000_000_000 + dec.stamp.nanosec == msg["t"]
+        assert (dec.seq, dec.n, dec.stage) == (msg["seq"], msg["n"], msg["stage"])
+        assert list(dec.gamma) == msg["gamma"] and list(dec.se_a) == msg["se_a"]

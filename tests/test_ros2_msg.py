@@ -23,6 +23,7 @@ from online_wiener.ros2_msg import (
     MsgDefinitionError,
     encode_cdr,
     estimate_cdr,
+    estimate_topic,
     parse_msg,
     type_hash,
 )
@@ -168,3 +169,10 @@ def test_definitions_hold_the_estimate_schema_fields():
 
     names = {f.name for f in WIENER_ESTIMATE_DEFINITIONS[WIENER_ESTIMATE]}
     assert set(ESTIMATE_SCHEMA["properties"]) - {"t"} <= names and "stamp" in names
+
+
+def test_estimate_topic_needs_a_ros2_name():
+    assert estimate_topic("line_1") == "/line_1/wiener_estimate"
+    for bad in ("line-1", "1line", "", "a/b", "a.b"):
+        with pytest.raises(DataError):
+            estimate_topic(bad)
