@@ -65,6 +65,7 @@ import time
 from typing import Any, Mapping, NamedTuple
 
 import xxhash
+import zenoh
 
 from .errors import ConfigError, DataError
 
@@ -403,8 +404,6 @@ class Ros2Publisher:
 
     def __init__(self, session: Any, domain: int, topic: str, type_name: str, type_hash: str, *,
                  node: str = "online_wiener", namespace: str = "/") -> None:
-        import zenoh
-
         self.key = topic_key(domain, topic, type_name, type_hash)
         zid = str(session.info.zid())
         node_id, entity_id = next(_ids), next(_ids)
