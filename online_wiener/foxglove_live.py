@@ -167,7 +167,8 @@ class FoxgloveLive:
         """Send one message of ``kind`` (u, y, estimate, model) of ``plant``.
 
         ``msg`` is the contract's message (sample, estimate or model JSON); its
-        log time is ``t`` if given, else ``msg["t"]`` (the sample time, ns).
+        log time is ``t`` if given, else ``msg["t"]`` (the sample time, ns).  The
+        message is encoded only while a client subscribes to the channel.
 
         Raises
         ------
@@ -180,7 +181,8 @@ class FoxgloveLive:
         log_time = msg.get("t") if t is None else t
         if type(log_time) is not int or log_time < 0:
             raise DataError(f"a {kind} message for Foxglove needs its sample time t (ns), got {log_time!r}")
-        ch.log(encode(msg), log_time=log_time)
+        if ch.has_sinks():  # nobody subscribed: nothing to encode
+            ch.log(encode(msg), log_time=log_time)
 
     def log_sample(self, plant: str, kind: str, seq: int, t: int, value: float) -> None:
         """Send the sample ``{"seq", "t", "value"}`` of u or y (resampled) at log time ``t``."""

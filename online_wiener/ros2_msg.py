@@ -238,13 +238,16 @@ class _Writer:
         self.buf = bytearray()
 
     def align(self, size: int) -> None:
-        pad = -len(self.buf) % min(size, 8)
+        pad = -len(self.buf) % (size if size < 8 else 8)
         if pad:
-            self.buf += b"\x00" * pad
+            self.buf += bytes(pad)
 
     def pack(self, code: str, size: int, *values: Any) -> None:
-        self.align(size)
-        self.buf += struct.pack(f"<{len(values)}{code}", *values)
+        buf = self.buf
+        pad = -len(buf) % (size if size < 8 else 8)
+        if pad:
+            buf += bytes(pad)
+        buf += struct.pack("<%d%s" % (len(values), code), *values)
 
     def string(self, s: Any, bound: int, where: str) -> None:
         if not isinstance(s, str):
@@ -275,7 +278,7 @@ def _struct(w: _Writer, type_name: str, value: Mapping[str, Any], defs: Mapping[
             where: str) -> None:
     if type_name not in defs:
         raise MsgDefinitionError(f"no definition of {type_name}")
-    if not isinstance(value, Mapping):
+    if type(value) is not dict and not isinstance(value, Mapping):
         raise DataError(f"{where or type_name} must be a mapping of fields, got {type(value).__name__}")
     for f in defs[type_name]:
         at = f"{where}.{f.name}" if where else f.name
@@ -288,7 +291,7 @@ def _struct(w: _Writer, type_name: str, value: Mapping[str, Any], defs: Mapping[
         if f.array is None:
             _value(w, f.base, f, v, defs, at)
             continue
-        if isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__len__"):
+        if type(v) is not list and (isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__len__")):
             raise DataError(f"{at} must be a sequence")
         n = len(v)
         if f.array == "fixed" and n != f.capacity:
