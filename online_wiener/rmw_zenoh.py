@@ -374,6 +374,11 @@ def entity_gid(liveliness_key: str) -> bytes:
 
 
 # ---------------------------------------------------------------- publisher
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 class Ros2Publisher:
     """A publisher that ROS 2 nodes on rmw_zenoh see as one of theirs.
 
@@ -400,6 +405,13 @@ class Ros2Publisher:
         The publisher's gid (:func:`entity_gid` of its token), sent in every attachment.
     publisher
         The Zenoh publisher (e.g. for :func:`online_wiener.transport.wait_matching`).
+
+    Raises
+    ------
+    Ros2KeyError
+        For an invalid topic, type or hash (nothing is declared).
+    ConfigError
+        When Zenoh refuses a declaration (a closed session); what was declared is undeclared.
     """
 
     def __init__(self, session: Any, domain: int, topic: str, type_name: str, type_hash: str, *,
@@ -420,6 +432,9 @@ class Ros2Publisher:
                 self.key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
             self._entities.append(self.publisher)
             self._entities.append(session.liveliness().declare_token(self.liveliness_key))
+        except Exception as exc:
+            self.close()
+            raise ConfigError(f"cannot declare the ROS 2 publisher on {self.key}: {_first_line(exc)}") from None
         except BaseException:
             self.close()
             raise
@@ -437,14 +452,19 @@ class Ros2Publisher:
         Raises
         ------
         ConfigError
-            After :meth:`close`.
+            After :meth:`close`, or when Zenoh refuses (a closed session).
+        AttachmentError
+            For a timestamp outside int64.
         """
         with self._lock:
             if not self._entities:
                 raise ConfigError(f"publisher on {self.key} is closed")
             ts = time.time_ns() if source_timestamp_ns is None else int(source_timestamp_ns)
             att = Attachment(self._seq, ts, self.gid)
-            self.publisher.put(bytes(cdr), attachment=encode_attachment(*att))
+            try:
+                self.publisher.put(bytes(cdr), attachment=encode_attachment(*att))
+            except zenoh.ZError as exc:
+                raise ConfigError(f"cannot publish on {self.key}: {_first_line(exc)}") from None
             self._seq += 1
             return att
 

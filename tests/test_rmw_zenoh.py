@@ -209,6 +209,13 @@ def test_float64_command_reaches_an_unpinned_subscriber_with_attachments(net):
         assert pub.gid == entity_gid(pub.liveliness_key)
         with pytest.raises(ConfigError):
             pub.put(_float64(1.0))
+        # a sample without an attachment (not rmw_zenoh's, but readable), one with a foreign attachment
+        pub_s.put(pub.key, _float64(2.0))
+        pub_s.put(pub.key, _float64(3.0), attachment=b"seq=1")
+        plain, foreign = _take(sub.handler, 2)
+        assert received(plain).attachment is None and received(plain).key.topic == "/plant/cmd"
+        with pytest.raises(AttachmentError):
+            received(foreign)
     finally:
         sub.undeclare()
 
@@ -297,3 +304,20 @@ def test_estimates_published_as_wiener_estimate_decode_with_rosbags(net):
         assert dec.stamp.sec * 1_000_000_000 + dec.stamp.nanosec == msg["t"]
         assert (dec.seq, dec.n, dec.stage) == (msg["seq"], msg["n"], msg["stage"])
         assert list(dec.gamma) == msg["gamma"] and list(dec.se_a) == msg["se_a"]
+
+
+@pytest.mark.integration
+def test_a_closed_session_is_a_config_error_and_bad_names_declare_nothing(net):
+    pub_s, sub_s, ep = net
+    with pytest.raises(Ros2KeyError):
+        Ros2Publisher(pub_s, 0, "/bad topic", FLOAT64, FLOAT64_HASH)
+    pub = Ros2Publisher(pub_s, 0, "/x", FLOAT64, FLOAT64_HASH)
+    with pytest.raises(AttachmentError):
+        pub.put(_float64(1.0), 1 << 63)
+    assert pub.sequence_number == 1  # nothing sent, nothing counted
+    pub_s.close()
+    with pytest.raises(ConfigError, match="cannot publish"):
+        pub.put(_float64(1.0))
+    pub.close()
+    with pytest.raises(ConfigError, match="cannot declare"):
+        Ros2Publisher(pub_s, 0, "/x", FLOAT64, FLOAT64_HASH)
