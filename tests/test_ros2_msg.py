@@ -35,6 +35,7 @@ STD = {
     **parse_msg("std_msgs/msg/Float64", "float64 data"),
     **parse_msg("std_msgs/msg/String", "string data"),
     **parse_msg("std_msgs/msg/Empty", ""),
+    **parse_msg("std_msgs/msg/Char", "char data"),
     **parse_msg("std_msgs/msg/Header", "builtin_interfaces/Time stamp\nstring frame_id"),
     **parse_msg("geometry_msgs/msg/Point", "float64 x\nfloat64 y\nfloat64 z"),
     **parse_msg("geometry_msgs/msg/PointStamped", "std_msgs/Header header\nPoint point"),
@@ -44,6 +45,8 @@ ROS2_HASHES = {
     "std_msgs/msg/Float64": "RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a",
     "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",
     "std_msgs/msg/Empty": "RIHS01_20b625256f32d5dbc0d04fee44f43c41e51c70d3502f84b4a08e7a9c26a96312",
+    # .msg char is uint8 in ROS 2's IDL (rosbags hashes it as IDL char: a different hash)
+    "std_msgs/msg/Char": "RIHS01_3ad2d04dd29ba19d04b16659afa3ccaedd691914b02a64e82e252f2fa6a586a9",
     "geometry_msgs/msg/PointStamped": "RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897",
     TIME: "RIHS01_b106235e25a4c5ed35098aa0a61a3ee9c9b18d197f398b0e4206cea9acf9c197",
 }
@@ -59,6 +62,30 @@ def store():
 @pytest.mark.parametrize("name", sorted(ROS2_HASHES))
 def test_type_hash_of_standard_types_is_ros2s(name):
     assert type_hash(name, STD) == ROS2_HASHES[name]
+
+
+def _rosbags_definitions(store, name):
+    """Our definitions of ``name`` and its dependencies, parsed from the .msg text rosbags writes."""
+    text, _ = store.generate_msgdef(name, ros_version=2)
+    first, *rest = text.split("=" * 80 + "\n")
+    defs = parse_msg(name, first)
+    for section in rest:
+        head, _, body = section.partition("\n")
+        pkg, typ = head.removeprefix("MSG: ").split("/")
+        defs.update(parse_msg(f"{pkg}/msg/{typ}", body))
+    return defs
+
+
+def test_every_jazzy_type_hashes_like_rosbags_except_char_fields(store):
+    names = sorted(n for n in store.types if n != WIENER_ESTIMATE)
+    assert len(names) > 150
+    differ = []
+    for name in names:
+        defs = _rosbags_definitions(store, name)
+        if type_hash(name, defs) != store.hash_rihs01(name):
+            differ.append(name)
+            assert any(f.base == "char" for fields in defs.values() for f in fields), name
+    assert "std_msgs/msg/Char" in differ and len(differ) < 10
 
 
 def test_wiener_estimate_hash_equals_rosbags(store):
