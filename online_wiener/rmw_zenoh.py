@@ -35,7 +35,12 @@ Read from rmw_zenoh_cpp's ``liveliness_utils.cpp`` (``TopicInfo``, ``Entity``,
 (``AttachmentData::serialize_to_zbytes``), ``rmw_publisher_data.cpp`` (sequence
 numbers from 1, ``get_system_time_in_ns``, congestion control ``DROP``),
 ``rmw_node_data.cpp``, ``type_support_common.cpp`` (``_create_type_name``) and
-``qos.cpp`` (the default profile).
+``qos.cpp`` (the default profile); the attachment's byte layout from zenoh-cpp's
+``ext::Serializer`` (an ``int64`` as 8 little-endian bytes, a ``std::array`` as a
+sequence: LEB128 length, then the elements), which zenoh-python's
+``zenoh.ext.z_serialize`` writes identically.  rmw_zenoh releases built on Zenoh
+before 1.0 sent a key/value attachment map instead; :func:`decode_attachment`
+refuses it (:class:`AttachmentError`).
 
 :class:`Ros2Publisher` publishes like an rmw_zenoh publisher (node and publisher
 tokens, attachments, sequence numbers) on any Zenoh session; the project opens
