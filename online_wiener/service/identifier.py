@@ -53,7 +53,7 @@ from itertools import zip_longest
 from typing import Any, Callable
 
 from .. import __version__
-from ..alignment import COUNTERS, Aligner, Gap
+from ..alignment import Aligner, Gap
 from ..contract import Message, PayloadError, encode, estimate_message, jsonable, key, parse_payload, shorten
 from ..errors import ConfigError, OnlineWienerError
 from ..recursive import OnlineIdentifier
@@ -441,39 +441,16 @@ class IdentifierService:
     def status(self, plant: str) -> dict[str, Any]:
         """The counters of ``plant`` (see the README's status table)."""
         ps = self._plants[plant]
-        al = ps.aligner
-        est = ps.last_est
         inbox = self._inbox
         refused = dict(self._refused)
         refused["invalid_names"] = inbox.invalid_names if inbox is not None else 0
         refused["queries_dropped"] = self.queries.dropped
         refused["rotations_deferred"] = self.recording.deferred
-        d: dict[str, Any] = {
-            "plant": plant,
-            "version": __version__,
-            "pid": os.getpid(),
-            "uptime_s": round(time.monotonic() - self._started, 3),
-            "orders": list(self.cfg.orders),
-            "every": self.cfg.every,
-            "n": int(est.n) if est is not None else 0,
-            "stage": est.stage if est is not None else "warming",
-            "seq": ps.last_seq,
-            "messages": dict(ps.messages),
-            "samples": dict(ps.samples),
-            "rejected": ps.rejected,
-            "rejected_reasons": dict(ps.reasons),
-        }
-        d.update({c: getattr(al, c) for c in COUNTERS})
+        d: dict[str, Any] = {"plant": plant, "version": __version__, "pid": os.getpid(),
+                             "uptime_s": round(time.monotonic() - self._started, 3), "orders": list(self.cfg.orders),
+                             "every": self.cfg.every}
+        d.update(ps.counters())
         d.update({
-            "pending": al.pending + len(ps.pending),
-            "pairs": al.pairs,
-            "fed": ps.fed,
-            "unrecorded": ps.unrecorded,
-            "estimates": ps.estimates,
-            "rate_hz": round(ps.rate, 3),
-            "latency_ms": ps.latency.summary(),
-            "identifier": ({"rejected": est.rejected, "projections": est.projections, "resets": est.resets}
-                           if est is not None else None),
             "queue": {"capacity": self.cfg.capacity},
             "queue_bytes": self.cfg.queue_bytes,
             "plants": len(self._plants),

@@ -7,7 +7,7 @@ import time
 from collections import deque
 from typing import Any, Sequence
 
-from ..alignment import Aligner
+from ..alignment import COUNTERS, Aligner
 
 __all__ = ["PendingPairs", "Latency", "PlantState"]
 
@@ -115,3 +115,29 @@ class PlantState:
         h.append((now, self.fed + len(self.pending)))
         old = next((x for x in h if now - x[0] <= 5.0), h[0])
         self.rate = (h[-1][1] - old[1]) / (now - old[0]) if now > old[0] else 0.0
+
+    def counters(self) -> dict[str, Any]:
+        """The plant's part of the status: the latest estimate, the stream, alignment and feed counters."""
+        al, est = self.aligner, self.last_est
+        d: dict[str, Any] = {
+            "n": int(est.n) if est is not None else 0,
+            "stage": est.stage if est is not None else "warming",
+            "seq": self.last_seq,
+            "messages": dict(self.messages),
+            "samples": dict(self.samples),
+            "rejected": self.rejected,
+            "rejected_reasons": dict(self.reasons),
+        }
+        d.update({c: getattr(al, c) for c in COUNTERS})
+        d.update({
+            "pending": al.pending + len(self.pending),
+            "pairs": al.pairs,
+            "fed": self.fed,
+            "unrecorded": self.unrecorded,
+            "estimates": self.estimates,
+            "rate_hz": round(self.rate, 3),
+            "latency_ms": self.latency.summary(),
+            "identifier": ({"rejected": est.rejected, "projections": est.projections, "resets": est.resets}
+                           if est is not None else None),
+        })
+        return d
