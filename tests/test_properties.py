@@ -236,3 +236,48 @@ def test_reader_counts_follow_from_the_file(tmp_path, samples):
     lowest = min(seen["u"] | seen["y"], default=None)
     assert d.counts["gaps"] == breaks + (1 if both and lowest < both[0] else 0)
     assert d.segment_starts == [k + 1 for k, (a, b) in enumerate(zip(both, both[1:])) if b != a + 1]
+
+
+# --------------------------------------------------------- cost per sample
+class _CountingInt(int):
+    """An int that counts its order comparisons (what a scan of the buffer would do per key)."""
+
+    calls = 0
+
+    def __lt__(self, other):
+        _CountingInt.calls += 1
+        return int.__lt__(self, other)
+
+    def __le__(self, other):
+        _CountingInt.calls += 1
+        return int.__le__(self, other)
+
+    def __gt__(self, other):
+        _CountingInt.calls += 1
+        return int.__gt__(self, other)
+
+    def __ge__(self, other):
+        _CountingInt.calls += 1
+        return int.__ge__(self, other)
+
+
+def test_aligner_cost_per_sample_does_not_grow_with_the_buffer():
+    # a stream far ahead of the other (a one-sided batch), then a stalled pop loop over a full buffer
+    al = Aligner(window=4096, max_wait=1.0)
+    _CountingInt.calls = 0
+    m = 40_000
+    for s in range(m):
+        al.push("u", _CountingInt(s), 0, 0.0, now=0.0)
+    per_sample = _CountingInt.calls / m
+    assert al.pending == 4096 and al.unpaired == m - 4096
+    assert per_sample < 60, per_sample  # a scan of the buffer would cost ~4096 per sample
+    al = Aligner(window=1 << 20, max_wait=1.0)
+    for s in range(1, 20_001):  # seq 0 missing on y: every later pair waits for max_wait
+        al.push("u", _CountingInt(s), 0, 0.0, now=0.0)
+        al.push("y", _CountingInt(s), 0, 0.0, now=0.0)
+    al.push("u", _CountingInt(0), 0, 0.0, now=0.0)
+    _CountingInt.calls = 0
+    for k in range(1000):
+        assert al.pop(now=0.5) == []
+    assert _CountingInt.calls / 1000 < 20, _CountingInt.calls
+    assert len(al.pop(now=2.0)) == 1 + 20_000  # the gap at 0, then every pair
