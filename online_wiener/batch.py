@@ -22,6 +22,7 @@ from typing import Any, Callable, Literal
 import numpy as np
 
 from . import regressors as R
+from .delay import accepts_delay
 from .errors import DataError, EstimationError
 from .model import WienerModel, is_stable, stabilize
 
@@ -196,16 +197,30 @@ def _gamma_direct(theta: np.ndarray, na: int, nb: int, r: int) -> np.ndarray:
     return g
 
 
-def equation_error(model: WienerModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``e_i = A(q) g(y_i) - B(q) u_i`` for ``i >= n0`` (white ``eps_i`` at the truth)."""
+def equation_error(model: WienerModel, u: np.ndarray, y: np.ndarray, start: int | None = None) -> np.ndarray:
+    """``e_i = A(q) g(y_i) - B(q) u_i`` for ``i >= n0`` (white ``eps_i`` at the truth).
+
+    ``B(q) u_i = sum_m b_m u_{i-nk-m+1}`` with the model's delay ``nk``;
+    ``n0 = max(na, nb, nb + nk - 1)`` (the first sample with a complete past, and
+    ``max(na, nb)`` for the paper's ``nk = 1``) unless ``start`` (not before the
+    first sample with a complete past) is given.
+
+    Examples
+    --------
+    >>> m = WienerModel(a=[-0.5], b=[1.0], gamma=[0.0, 1.0], delay=0)
+    >>> equation_error(m, np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.5, 4.25])).tolist()
+    [0.0, 0.0]
+    """
     na, nb = model.na, model.nb
-    n0 = R.start_index(na, nb)
+    n0 = max(R.start_index(na, nb), model.n_start) if start is None else int(start)
+    if n0 < model.n_start:
+        raise DataError(f"equation_error: start {n0} is before the first complete sample {model.n_start}")
     gy = model.g(y)
     n = y.size - n0
     e = gy[n0:].copy()
     for m, am in enumerate(model.a, start=1):
         e += am * gy[n0 - m : n0 - m + n]
-    for m, bm in enumerate(model.b, start=1):
+    for m, bm in enumerate(model.b, start=model.delay):
         e -= bm * u[n0 - m : n0 - m + n]
     return e
 
@@ -237,6 +252,7 @@ def _ls_theta(u: np.ndarray, y: np.ndarray, na: int, nb: int, r: int) -> tuple[n
     return sol / scale, X, t, cond
 
 
+@accepts_delay
 def ls(u: Any, y: Any, na: int, nb: int, r: int) -> BatchResult:
     """Least squares on the transformed model, eq. (24); inconsistent (Section 3.2).
 
@@ -270,6 +286,7 @@ def _iv_theta(u, y, na, nb, r, iterations: int, rho: float):
     return theta, cond, actions, it
 
 
+@accepts_delay
 def iv(u: Any, y: Any, na: int, nb: int, r: int, *, iterations: int = 3, rho: float = 0.999) -> BatchResult:
     """Instrumental variables, eqs. (34)-(36), iterated ``iterations`` times from LS.
 
@@ -299,6 +316,7 @@ def _gamma_overdetermined(theta: np.ndarray, na: int, nb: int, r: int) -> np.nda
     return g
 
 
+@accepts_delay
 def oviv(u: Any, y: Any, na: int, nb: int, r: int, *, iterations: int = 3, rho: float = 0.999) -> BatchResult:
     """IV followed by the overdetermined equations (37)-(38) for ``gamma`` (OVIV)."""
     u, y = _check_data(u, y, na, nb, r)
@@ -338,6 +356,7 @@ def stage2(
     return theta2, cond, projected
 
 
+@accepts_delay
 def two_stage_iv(
     u: Any, y: Any, na: int, nb: int, r: int, *, iterations: int = 3, rho: float = 0.999,
     instruments: Literal["simulated", "paper"] = DEFAULT_STAGE2_INSTRUMENTS,

@@ -114,6 +114,7 @@ from .batch import (
     ls,
     two_stage_iv,
 )
+from .delay import accepts_delay, shift
 from .errors import DataError, EstimationError, ModelError, OnlineWienerError
 from .model import WienerModel, is_stable
 
@@ -431,8 +432,9 @@ class _Eval:
 
 
 def _problem(model: WienerModel, u: Any, y: Any) -> tuple[_Problem, np.ndarray]:
+    """The likelihood of ``model`` on ``(u, y)``: of the paper's ``nk = 1`` model on the data shifted by its delay."""
     na, nb, r = model.orders
-    u, y = as_series(u, y)
+    u, y = shift(*as_series(u, y), model.delay)
     if u.size < R.start_index(na, nb) + na + nb + r + 1:
         raise DataError(f"orders ({na}, {nb}, {r}) need at least {R.start_index(na, nb) + na + nb + r + 1} "
                         f"samples, got {u.size}")
@@ -630,6 +632,7 @@ def _start(u: np.ndarray, y: np.ndarray, prob: _Problem, start: Any, iv_iteratio
 
 
 # -------------------------------------------------------------------- ML
+@accepts_delay
 def ml(
     u: Any, y: Any, na: int, nb: int, r: int, *,
     start: Any = "auto",

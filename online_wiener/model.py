@@ -11,6 +11,10 @@ with ``A(q^-1) = 1 + a_1 q^-1 + ... + a_na q^-na`` (3), ``B(q^-1) = b_1 q^-1 + .
 + b_nb q^-nb`` (4) and white ``epsilon_i``: the linear block output
 ``v_i = B/A u_i + epsilon_i / A`` drives the static element ``y_i = f(v_i)`` (2).
 ``gamma_1 = 1`` by assumption (A4).
+
+Input delay ``nk >= 0`` (MATLAB's convention): ``B(q^-1) = b_1 q^-nk + ... +
+b_nb q^-(nk+nb-1)``.  ``nk = 1`` is the paper's (4) and the default; ``nk = 0`` is
+direct feed-through (``y_i`` depends on ``u_i``).  See :mod:`online_wiener.delay`.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from numpy.polynomial import polynomial as P
 
 from .errors import ModelError, NotMonotoneError, OutOfRangeError
 
-__all__ = ["WienerModel", "mse_index", "is_stable", "stabilize"]
+__all__ = ["WienerModel", "mse_index", "is_stable", "stabilize", "check_delay"]
 
 ArrayLike = Sequence[float] | np.ndarray
 
@@ -38,6 +42,20 @@ def _frozen(x: ArrayLike, name: str) -> np.ndarray:
         raise ModelError(f"{name} contains a non-finite value: {arr.tolist()}")
     arr.setflags(write=False)
     return arr
+
+
+def check_delay(delay: Any, error: type[Exception] = ModelError) -> int:
+    """``delay`` as an ``int >= 0`` (a bool or a non-integer raises ``error``).
+
+    Examples
+    --------
+    >>> check_delay(2.0)
+    2
+    """
+    if isinstance(delay, bool) or not isinstance(delay, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(delay) or int(delay) != delay or delay < 0:
+        raise error(f"delay must be an integer >= 0, got {delay!r}")
+    return int(delay)
 
 
 def is_stable(a: ArrayLike, rho: float = 1.0) -> bool:
@@ -110,19 +128,23 @@ class WienerModel:
     a : array_like, shape (na,)
         Denominator coefficients ``a_1 .. a_na`` of ``A(q^-1)`` (eq. (9)); ``na >= 1``.
     b : array_like, shape (nb,)
-        Numerator coefficients ``b_1 .. b_nb`` of ``B(q^-1)`` (eq. (10)); no direct
-        feed-through, ``nb >= 1``.
+        Numerator coefficients ``b_1 .. b_nb`` of ``B(q^-1)`` (eq. (10)), ``nb >= 1``;
+        ``b_m`` multiplies ``u_{i-nk-m+1}``.
     gamma : array_like, shape (r + 1,)
         Coefficients ``gamma_0 .. gamma_r`` of the inverse nonlinearity (12), lowest
         power first, with ``gamma[1] == 1`` (assumption (A4)); ``r >= 1``.
     y_range : (float, float), optional
         The output interval on which ``g`` is to be inverted.  When omitted,
         :meth:`f` searches a bracket (see there).
+    delay : int, default 1
+        Input delay ``nk >= 0``: ``B(q^-1) = b_1 q^-nk + ... + b_nb q^-(nk+nb-1)``
+        (``1``: the paper's (4); ``0``: direct feed-through).
 
     Raises
     ------
     ModelError
-        For orders below 1, non-finite values or ``gamma[1] != 1``.
+        For orders below 1, a delay that is not an integer >= 0, non-finite values
+        or ``gamma[1] != 1``.
 
     Examples
     --------
@@ -132,12 +154,15 @@ class WienerModel:
     (2, 2, 5)
     >>> round(float(m.f(m.g(1.7))), 12)
     1.7
+    >>> WienerModel(a=[-0.5], b=[1.0], gamma=[0.0, 1.0], delay=3).delay
+    3
     """
 
     a: np.ndarray
     b: np.ndarray
     gamma: np.ndarray
     y_range: tuple[float, float] | None = field(default=None)
+    delay: int = 1
 
     def __post_init__(self) -> None:
         a = _frozen(self.a, "a")
@@ -154,6 +179,7 @@ class WienerModel:
         object.__setattr__(self, "a", a)
         object.__setattr__(self, "b", b)
         object.__setattr__(self, "gamma", gamma)
+        object.__setattr__(self, "delay", check_delay(self.delay, ModelError))
         if self.y_range is not None:
             lo, hi = (float(v) for v in self.y_range)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
@@ -161,7 +187,7 @@ class WienerModel:
             object.__setattr__(self, "y_range", (lo, hi))
 
     @classmethod
-    def _trusted(cls, a: np.ndarray, b: np.ndarray, gamma: np.ndarray) -> "WienerModel":
+    def _trusted(cls, a: np.ndarray, b: np.ndarray, gamma: np.ndarray, delay: int = 1) -> "WienerModel":
         """Fast constructor for estimators: finite float arrays of valid sizes, ``gamma[1] == 1``,
         that the caller never modifies afterwards (the model keeps read-only views of them).
 
@@ -169,14 +195,25 @@ class WienerModel:
         non-finite values still raise :class:`ModelError`.
         """
         if not math.isfinite(float(a.sum() + b.sum() + gamma.sum())) or gamma[1] != 1.0:
-            return cls(a=a, b=b, gamma=gamma)  # raises the proper error
+            return cls(a=a, b=b, gamma=gamma, delay=delay)  # raises the proper error
         obj = object.__new__(cls)
         for name, arr in (("a", a), ("b", b), ("gamma", gamma)):
             view = np.asarray(arr, dtype=float).view()  # read-only view: the caller owns the data
             view.setflags(write=False)
             object.__setattr__(obj, name, view)
         object.__setattr__(obj, "y_range", None)
+        object.__setattr__(obj, "delay", delay)
         return obj
+
+    def with_delay(self, delay: int) -> "WienerModel":
+        """The same model with input delay ``delay``.
+
+        Examples
+        --------
+        >>> WienerModel(a=[-0.5], b=[1.0], gamma=[0.0, 1.0]).with_delay(0).delay
+        0
+        """
+        return WienerModel(a=self.a, b=self.b, gamma=self.gamma, y_range=self.y_range, delay=delay)
 
     # ------------------------------------------------------------------ orders
     @property
@@ -193,6 +230,11 @@ class WienerModel:
     def r(self) -> int:
         """Degree of the inverse polynomial ``g``."""
         return int(self.gamma.size - 1)
+
+    @property
+    def n_start(self) -> int:
+        """First sample with a complete past, ``max(na, nb + nk - 1)`` (all lags at index >= 0)."""
+        return max(self.na, self.nb + self.delay - 1)
 
     @property
     def orders(self) -> tuple[int, int, int]:
@@ -315,7 +357,7 @@ class WienerModel:
 
     # ---------------------------------------------------------------- dynamics
     def linear_output(self, u: ArrayLike, eps: ArrayLike | None = None) -> np.ndarray:
-        """``v_i = B/A u_i + eps_i/A`` from rest (eq. (1) with (25)).
+        """``v_i = B/A u_i + eps_i/A`` from rest (eq. (1) with (25)), ``B u_i = sum_m b_m u_{i-nk-m+1}``.
 
         Raises
         ------
@@ -327,8 +369,9 @@ class WienerModel:
         u = np.asarray(u, dtype=float)
         n = u.size
         drive = np.zeros(n)
-        for m, bm in enumerate(self.b, start=1):
-            drive[m:] += bm * u[: n - m]
+        for m, bm in enumerate(self.b, start=self.delay):
+            if m < n:
+                drive[m:] += bm * u[: n - m]
         if eps is not None:
             drive += np.asarray(eps, dtype=float)
         return _ar_filter(self.a, drive)
@@ -340,9 +383,10 @@ class WienerModel:
     def predict(self, u: ArrayLike, y: ArrayLike) -> np.ndarray:
         """One-step-ahead prediction ``y^_i = f(-sum a_m g(y_{i-m}) + B u_i)``.
 
-        Uses measured outputs up to ``i-1`` and inputs up to ``i-1`` (eq. (16) in the
-        ``v`` domain); samples before the start are taken as zero input and
-        ``g(y) = 0``.  The value is the conditional median of ``y_i``.
+        Uses measured outputs up to ``i-1`` and inputs up to ``i-nk`` (eq. (16) in the
+        ``v`` domain; with ``nk = 0`` the current input ``u_i``); samples before
+        the start are taken as zero input and ``g(y) = 0``.  The value is the
+        conditional median of ``y_i``.
         """
         u = np.asarray(u, dtype=float)
         y = np.asarray(y, dtype=float)
@@ -353,17 +397,19 @@ class WienerModel:
         vhat = np.zeros(n)
         for m, am in enumerate(self.a, start=1):
             vhat[m:] -= am * gy[: n - m]
-        for m, bm in enumerate(self.b, start=1):
-            vhat[m:] += bm * u[: n - m]
+        for m, bm in enumerate(self.b, start=self.delay):
+            if m < n:
+                vhat[m:] += bm * u[: n - m]
         return self.f(vhat, clip=self.y_range is not None)
 
     # -------------------------------------------------------------- transport
     def to_dict(self) -> dict[str, Any]:
-        """JSON-able dict ``{"na", "nb", "r", "a", "b", "gamma"}`` (+ ``y_range``)."""
+        """JSON-able dict ``{"na", "nb", "r", "delay", "a", "b", "gamma"}`` (+ ``y_range``)."""
         d: dict[str, Any] = {
             "na": self.na,
             "nb": self.nb,
             "r": self.r,
+            "delay": self.delay,
             "a": self.a.tolist(),
             "b": self.b.tolist(),
             "gamma": self.gamma.tolist(),
@@ -376,6 +422,8 @@ class WienerModel:
     def from_dict(cls, d: Mapping[str, Any]) -> "WienerModel":
         """Inverse of :meth:`to_dict`; extra keys are ignored, orders are checked.
 
+        A dict without ``delay`` (written before delays existed) has ``delay = 1``.
+
         Examples
         --------
         >>> m = WienerModel(a=[-0.5], b=[1.0], gamma=[0.1, 1.0])
@@ -383,7 +431,7 @@ class WienerModel:
         True
         """
         try:
-            model = cls(a=d["a"], b=d["b"], gamma=d["gamma"], y_range=d.get("y_range"))
+            model = cls(a=d["a"], b=d["b"], gamma=d["gamma"], y_range=d.get("y_range"), delay=d.get("delay", 1))
         except KeyError as exc:
             raise ModelError(f"model JSON lacks the key {exc.args[0]!r}") from exc
         for key, val in (("na", model.na), ("nb", model.nb), ("r", model.r)):
@@ -399,16 +447,18 @@ class WienerModel:
             and np.array_equal(self.b, other.b)
             and np.array_equal(self.gamma, other.gamma)
             and self.y_range == other.y_range
+            and self.delay == other.delay
         )
 
     def __hash__(self) -> int:
-        return hash((self.a.tobytes(), self.b.tobytes(), self.gamma.tobytes(), self.y_range))
+        return hash((self.a.tobytes(), self.b.tobytes(), self.gamma.tobytes(), self.y_range, self.delay))
 
     def __repr__(self) -> str:
         def fmt(x: np.ndarray) -> str:
             return "[" + ", ".join(f"{v:.6g}" for v in x) + "]"
 
-        return f"WienerModel(a={fmt(self.a)}, b={fmt(self.b)}, gamma={fmt(self.gamma)})"
+        nk = "" if self.delay == 1 else f", delay={self.delay}"
+        return f"WienerModel(a={fmt(self.a)}, b={fmt(self.b)}, gamma={fmt(self.gamma)}{nk})"
 
 
 def _ar_filter(a: np.ndarray, drive: np.ndarray) -> np.ndarray:

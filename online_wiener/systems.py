@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ModelError
-from .model import WienerModel
+from .model import WienerModel, check_delay
 
 __all__ = ["paper_system", "Dataset", "generate", "generate_with_change", "SYSTEMS"]
 
@@ -52,6 +52,8 @@ def generate(
     n_samples: int,
     sigma: float,
     seed: int | np.random.Generator | None = None,
+    *,
+    delay: int | None = None,
 ) -> Dataset:
     """Simulate ``model`` with uniform input on [-1, 1] and noise of std ``sigma``.
 
@@ -61,12 +63,20 @@ def generate(
     (ERRATA: the paper's "N(0,0025)" is ambiguous).  The input is drawn first,
     then the noise, from one seeded :class:`numpy.random.Generator`.
 
+    ``delay`` (an integer >= 0) simulates ``model.with_delay(delay)`` instead of
+    ``model`` (whose own delay is used when it is omitted): ``A0(q) g0(y_i) =
+    sum_m b_m u_{i-nk-m+1} + eps_i`` from rest; the returned ``model`` has that delay.
+
     Examples
     --------
     >>> d = generate(paper_system(), 1000, 0.025, seed=1)
     >>> d.u.shape, bool(abs(d.u).max() <= 1)
     ((1000,), True)
+    >>> generate(paper_system(), 100, 0.0, seed=1, delay=3).model.delay
+    3
     """
+    if delay is not None:
+        model = model.with_delay(check_delay(delay, ModelError))
     u, eps = _draw(n_samples, sigma, seed)
     v = model.linear_output(u, eps)
     y = model.f(v)
@@ -106,7 +116,7 @@ def generate_with_change(
     >>> d.model.a.tolist(), d.y.shape
     ([-1.5, 0.5339], (200,))
     """
-    after = WienerModel(a=np.asarray(a_after, dtype=float), b=model.b, gamma=model.gamma)
+    after = WienerModel(a=np.asarray(a_after, dtype=float), b=model.b, gamma=model.gamma, delay=model.delay)
     if after.a.size != model.a.size:
         raise ModelError(f"a_after must have {model.a.size} entries, got {after.a.size}")
     u, eps = _draw(n_samples, sigma, seed)
@@ -116,7 +126,7 @@ def generate_with_change(
     for i in range(n_samples):
         a = a0 if i < at else a1
         acc = el[i]
-        for k, bk in enumerate(b, start=1):
+        for k, bk in enumerate(b, start=model.delay):
             if i - k >= 0:
                 acc += bk * ul[i - k]
         for k, ak in enumerate(a, start=1):

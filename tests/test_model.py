@@ -105,7 +105,8 @@ def test_json_round_trip_is_exact(model):
 
 def test_json_shape_of_the_paper_system():
     d = paper_system().to_dict()
-    assert d == {"na": 2, "nb": 2, "r": 5, "a": PAPER_A, "b": PAPER_B, "gamma": [-0.2, 1.0, -2.0, 2.0, -1.0, 0.2]}
+    assert d == {"na": 2, "nb": 2, "r": 5, "delay": 1, "a": PAPER_A, "b": PAPER_B,
+                 "gamma": [-0.2, 1.0, -2.0, 2.0, -1.0, 0.2]}
 
 
 def test_from_dict_accepts_extra_keys_and_checks_orders():
