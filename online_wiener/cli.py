@@ -56,8 +56,10 @@ def _cmd_simulate(ns: argparse.Namespace) -> int:
         raise DataError("--samples must be >= 1")
     if not (ns.sigma >= 0 and np.isfinite(ns.sigma)):
         raise DataError("--sigma must be a finite number >= 0")
-    d = generate(model, ns.samples, ns.sigma, seed=ns.seed)
+    d = generate(model, ns.samples, ns.sigma, seed=ns.seed, delay=_delay(ns))
     if str(ns.output).endswith(".mcap"):
+        if ns.with_estimates and d.model.delay != 1:
+            raise DataError("--with-estimates: the online identifier runs with delay 1 only; drop --delay or use .csv")
         from .mcap_io import closing_on_signals, write_simulation
 
         with closing_on_signals():  # SIGTERM/SIGINT close the writer: a complete file with a summary
@@ -66,17 +68,34 @@ def _cmd_simulate(ns: argparse.Namespace) -> int:
         if ns.with_estimates:
             raise DataError("--with-estimates needs an .mcap output")
         write_csv(ns.output, d.u, d.y)
-    print(f"wrote {ns.samples} samples of system {ns.system!r} (sigma {ns.sigma}) to {ns.output}")
+    print(f"wrote {ns.samples} samples of system {ns.system!r} (sigma {ns.sigma}, delay {d.model.delay}) "
+          f"to {ns.output}")
     return 0
+
+
+def _delay(ns: argparse.Namespace) -> int:
+    if ns.delay < 0:
+        raise DataError(f"--delay must be >= 0, got {ns.delay}")
+    return int(ns.delay)
+
+
+def _write_model(path: str | None, model: Any) -> None:
+    """``--output``: the model JSON (:meth:`~online_wiener.model.WienerModel.to_dict`, with ``delay``)."""
+    if path is not None:
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(dumps(model.to_dict()) + "\n")
 
 
 # ----------------------------------------------------------------- identify
 def _cmd_identify(ns: argparse.Namespace) -> int:
     na, nb, r = _orders(ns)
+    nk = _delay(ns)
     u, y = read_csv(ns.file, min_samples=1 if ns.online else min_samples(na, nb, r))
     if ns.online:
+        if nk != 1:
+            raise DataError("--online: the online identifier runs with delay 1 only")
         return _identify_online(ns, u, y, (na, nb, r))
-    opts: dict[str, Any] = {}
+    opts: dict[str, Any] = {"delay": nk}
     if ns.method in ("iv", "oviv", "2siv"):
         opts["iterations"] = ns.iterations
     if ns.method == "2siv":
@@ -85,11 +104,12 @@ def _cmd_identify(ns: argparse.Namespace) -> int:
         opts["iv_iterations"] = ns.iterations
         opts["instruments"] = ns.instruments
     res = identify(u, y, na, nb, r, method=ns.method, **opts)
+    _write_model(ns.output, res.model)
     if ns.json:
         print(dumps({**res.model.to_dict(), "method": res.method, **res.diagnostics()}))
     else:
         m = res.model
-        print(f"method {res.method}  orders na={na} nb={nb} r={r}  samples {u.size}")
+        print(f"method {res.method}  orders na={na} nb={nb} r={r}  delay {nk}  samples {u.size}")
         print("a     = " + " ".join(f"{v: .6f}" for v in m.a))
         print("b     = " + " ".join(f"{v: .6f}" for v in m.b))
         print("gamma = " + " ".join(f"{v: .6f}" for v in m.gamma))
@@ -121,6 +141,7 @@ def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, order
         if trace is not None:
             trace.close()
     assert est is not None
+    _write_model(ns.output, est.model)
     if ns.json:
         print(dumps({**est.to_dict(), "online": True}))
     else:
@@ -155,6 +176,57 @@ def _trace_row(est: Any) -> str:
     vals = [str(est.n), est.stage] + [repr(float(v)) for v in (*m.a, *m.b, *m.gamma)]
     vals += [repr(float(est.error)), repr(float(est.sigma2)), str(est.rejected)]
     return ",".join(vals) + "\n"
+
+
+# ----------------------------------------------------------------- validate
+def _read_model(path: str) -> Any:
+    """A model JSON file (``identify --output``, ``identify --json`` or a ``model`` query reply)."""
+    from .model import WienerModel
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except OSError as exc:
+        raise DataError(f"{path}: cannot open ({exc.strerror})") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise DataError(f"{path}: expected a JSON object with a, b, gamma")
+    try:
+        return WienerModel.from_dict(doc)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{path}: not a model: {exc}") from None
+
+
+def _cmd_validate(ns: argparse.Namespace) -> int:
+    from .validation import validate
+
+    model = _read_model(ns.model)
+    u, y = read_csv(ns.data)
+    v = validate(model, u, y)
+    plot = v.plot(ns.plot) if ns.plot is not None else None
+    if ns.json:
+        print(dumps({**v.to_dict(), "plot": plot}))
+        return 0
+
+    def pct(x: float | None) -> str:
+        return "   n/a" if x is None else f"{x:6.2f}"
+
+    m = model
+    print(f"model na={m.na} nb={m.nb} r={m.r} delay {m.delay}  data {v.n} samples ({ns.data})")
+    print(f"fit        {pct(v.fit)} %  (free-run simulation)")
+    print(f"fit_1step  {pct(v.fit_1step)} %  (one-step prediction)")
+    if v.simulation_error:
+        print(f"simulation not possible: {v.simulation_error}")
+    d = v.to_dict()
+    w, c = d["whiteness"], d["crosscorr"]
+    print(f"residual autocorrelation, lags 1..{w['lags']}, 99 % band +-{v.band:.4f}: outside at {w['outside'] or 'none'}; "
+          f"Q = {w['q']:.1f} (99 % limit {w['q_limit']:.1f}): {'white' if v.white else 'NOT white'}")
+    print(f"cross-correlation with u, lags {c['lags'][0]}..{c['lags'][-1]}: outside at {c['outside'] or 'none'}; "
+          f"Q = {c['q']:.1f} (99 % limit {c['q_limit']:.1f}): {'independent' if v.independent else 'NOT independent'}")
+    if plot:
+        print(plot)
+    return 0
 
 
 # ------------------------------------------------------------ replay/report
@@ -412,6 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sigma", type=float, default=0.025, help="std of the white noise before the nonlinearity (default 0.025)")
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     s.add_argument("--output", required=True, help="output file: .csv (header u,y) or .mcap")
+    s.add_argument("--delay", type=int, default=1, metavar="NK",
+                   help="input delay nk: B = b1 q^-nk + ... + b_nb q^-(nk+nb-1) (default 1, the paper's)")
     s.add_argument("--with-estimates", action="store_true", help="MCAP only: also record the online estimates")
     s.set_defaults(func=_cmd_simulate)
 
@@ -421,6 +495,10 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--orders", nargs=3, type=int, metavar=("NA", "NB", "R"), required=True,
                    help="orders of A, B and of the inverse polynomial g")
     i.add_argument("--method", choices=sorted(METHODS), default="2siv", help="batch method (default 2siv)")
+    i.add_argument("--delay", type=int, default=1, metavar="NK",
+                   help="input delay nk: B = b1 q^-nk + ... + b_nb q^-(nk+nb-1); 0 = direct feed-through (default 1)")
+    i.add_argument("--output", default=None, metavar="MODEL.json",
+                   help="write the model JSON (na, nb, r, delay, a, b, gamma) to this file")
     i.add_argument("--iterations", type=int, default=3, help="IV iterations (default 3)")
     i.add_argument("--instruments", choices=["simulated", "paper"], default=DEFAULT_STAGE2_INSTRUMENTS,
                    help=f"Stage II instruments for 2siv (default {DEFAULT_STAGE2_INSTRUMENTS})")
@@ -431,6 +509,16 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--trace", default=None, help="online: write per-sample estimates to this CSV")
     i.add_argument("--json", action="store_true", help="print the model JSON with diagnostics")
     i.set_defaults(func=_cmd_identify)
+
+    v = sub.add_parser("validate", help="fit and residual tests of a model JSON on u,y data",
+                       description="Free-run simulation fit, one-step prediction fit (percent, "
+                                   "100 (1 - |y - yhat| / |y - mean y|)), residual whiteness (lags 1..25, 99 %% band) "
+                                   "and cross-correlation of the residuals with u.")
+    v.add_argument("model", help="model JSON (identify --output), with na, nb, r, delay, a, b, gamma")
+    v.add_argument("data", help="CSV file with a header containing u and y")
+    v.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    v.add_argument("--plot", default=None, metavar="DIR", help="write DIR/validation.png")
+    v.set_defaults(func=_cmd_validate)
     _add_recording_commands(sub)
     _add_service_commands(sub)
     return p
