@@ -229,6 +229,24 @@ def _cmd_validate(ns: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------- select
+def _cmd_select(ns: argparse.Namespace) -> int:
+    from .selection import select
+
+    u, y = read_csv(ns.data)
+    s = select(u, y, na=ns.na, nb=ns.nb, r=ns.r, delay=ns.delay, criterion=ns.criterion, workers=ns.workers)
+    if ns.json:
+        print(dumps(s.to_dict()))
+        return 0
+    b = s.best
+    print(f"{len(s.candidates)} candidates fitted by ML on the first {s.n_estimation} samples "
+          f"(log-likelihood on samples {s.window[0]}..{s.window[1] - 1}), validated on the last {s.n_validation}; "
+          f"{s.workers} worker(s), {s.seconds:.1f} s")
+    print(s.table())
+    print(f"best by {s.criterion.upper()}: na={b.na} nb={b.nb} r={b.r} delay={b.delay}")
+    return 0
+
+
 # ------------------------------------------------------------ replay/report
 def _option_pairs(pairs: Sequence[str] | None) -> dict[str, Any]:
     out: dict[str, Any] = {}
@@ -519,6 +537,19 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true", help="print the numbers as JSON")
     v.add_argument("--plot", default=None, metavar="DIR", help="write DIR/validation.png")
     v.set_defaults(func=_cmd_validate)
+
+    se = sub.add_parser("select", help="choose orders and delay by batch ML over a grid",
+                        description="Fit every (na, nb, r, delay) of the grid by exact-likelihood ML on the first "
+                                    "2/3 of the data, rank by BIC (or AIC, or the validation fit), report the "
+                                    "simulation and one-step fits on the last 1/3.")
+    for name, low in (("na", 1), ("nb", 1), ("r", 1), ("delay", 0)):
+        se.add_argument(f"--{name}", nargs=2, type=int, required=True, metavar=("LO", "HI"),
+                        help=f"inclusive range of {name} (LO >= {low})")
+    se.add_argument("data", help="CSV file with a header containing u and y")
+    se.add_argument("--criterion", choices=["bic", "aic", "fit"], default="bic", help="ranking (default bic)")
+    se.add_argument("--workers", type=int, default=None, help="processes (default: the available cores)")
+    se.add_argument("--json", action="store_true", help='print {"best": {...}, "candidates": [...]} as JSON')
+    se.set_defaults(func=_cmd_select)
     _add_recording_commands(sub)
     _add_service_commands(sub)
     return p

@@ -299,7 +299,7 @@ class WienerModel:
             f"[{vmin:.6g}, {vmax:.6g}]; give the model a y_range"
         )
 
-    def f(self, v: ArrayLike | float, *, clip: bool = False) -> np.ndarray:
+    def f(self, v: ArrayLike | float, *, clip: bool = False, iterations: int | None = None) -> np.ndarray:
         """Forward nonlinearity ``f = g^{-1}`` (eq. (2)), by vectorised bisection.
 
         The inversion works on an output interval ``[lo, hi]``: ``y_range`` when the
@@ -314,6 +314,10 @@ class WienerModel:
         clip : bool, default False
             With a ``y_range``: map values beyond ``g(lo)``/``g(hi)`` to the end
             of the interval instead of raising.
+        iterations : int, optional
+            At most this many halvings of the interval (64 leave ``2^-64`` of its
+            width, far below any noise).  By default the bisection runs to the
+            last bit, which takes up to about 1100 halvings for outputs near 0.
 
         Raises
         ------
@@ -343,7 +347,7 @@ class WienerModel:
         target = sign * v
         low = np.full(v.shape, lo)
         high = np.full(v.shape, hi)
-        for _ in range(1100):  # ends long before: stops when no interval can shrink
+        for _ in range(1100 if iterations is None else int(iterations)):  # stops when no interval can shrink
             mid = 0.5 * (low + high)
             below = sign * self.g(mid) < target
             new_low = np.where(below, mid, low)

@@ -9,7 +9,7 @@ import numpy as np
 from .errors import ModelError
 from .model import WienerModel, check_delay
 
-__all__ = ["paper_system", "Dataset", "generate", "generate_with_change", "SYSTEMS"]
+__all__ = ["paper_system", "selection_systems", "Dataset", "generate", "generate_with_change", "SYSTEMS"]
 
 
 def paper_system() -> WienerModel:
@@ -33,6 +33,36 @@ def paper_system() -> WienerModel:
 
 
 SYSTEMS = {"paper": paper_system}
+
+
+def selection_systems() -> dict[str, WienerModel]:
+    """Four systems with different orders and delays, for the order and delay selection checks.
+
+    All stable, with ``g`` strictly increasing on the outputs that :func:`generate`
+    produces (uniform input on [-1, 1]); an even ``r`` has a ``y_range`` on which
+    ``g`` is monotone.  None of them is the paper's.
+
+    ==== ==== ==== === ==== ==================================================
+    name  na   nb   r   nk
+    ==== ==== ==== === ==== ==================================================
+    S1    1    2    3   0   direct feed-through, ``g = y + 0.2 y^3``
+    S2    2    1    2   3   complex poles (radius 0.71), quadratic ``g``
+    S3    2    3    4   5   the longest delay, quartic ``g``
+    S4    3    2    3   2   a slow pole (0.82), offset ``gamma_0 = -0.1``
+    ==== ==== ==== === ==== ==================================================
+
+    Examples
+    --------
+    >>> sorted((k, m.orders, m.delay) for k, m in selection_systems().items())[0]
+    ('S1', (1, 2, 3), 0)
+    """
+    return {
+        "S1": WienerModel(a=[-0.6], b=[1.0, 0.4], gamma=[0.0, 1.0, 0.0, 0.2], delay=0),
+        "S2": WienerModel(a=[-1.2, 0.5], b=[0.6], gamma=[0.05, 1.0, 0.08], y_range=(-6.0, 8.0), delay=3),
+        "S3": WienerModel(a=[-0.5, 0.2], b=[0.8, -0.4, 0.3], gamma=[0.0, 1.0, 0.1, 0.15, 0.1],
+                          y_range=(-1.5, 3.0), delay=5),
+        "S4": WienerModel(a=[-1.5, 0.8, -0.2], b=[0.4, 0.3], gamma=[-0.1, 1.0, 0.0, 0.1], delay=2),
+    }
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,8 @@ delay) with measured ``(u, y)``:
     ``fit = 100 (1 - |y - y_sim| / |y - mean y|)`` percent (:func:`fit_percent`;
     100 is perfect, 0 is no better than the mean, negative is worse).
 ``fit_1step``
-    the same for the one-step prediction of
-    :meth:`~online_wiener.model.WienerModel.predict` (the series-parallel model
+    the same for the one-step prediction (the value of
+    :meth:`~online_wiener.model.WienerModel.predict`: the series-parallel model
     (16) in the ``v`` domain), over the samples ``i >= n_start`` with a complete
     past.
 residuals
@@ -60,7 +60,7 @@ from .batch import as_series, equation_error
 from .errors import DataError, ModelError, NotMonotoneError, OutOfRangeError
 from .model import WienerModel
 
-__all__ = ["Validation", "validate", "fit_percent", "LAGS"]
+__all__ = ["Validation", "validate", "responses", "fit_percent", "chi2_99", "LAGS"]
 
 #: Largest lag of the correlation tests.
 LAGS = 25
@@ -205,8 +205,26 @@ class Validation:
         return path
 
 
-def _simulate(model: WienerModel, u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Free-run simulation and one-step prediction, ``g`` inverted as the module notes say."""
+#: Halvings of the bisection that inverts ``g`` (see :meth:`~online_wiener.model.WienerModel.f`).
+_HALVINGS = 64
+
+
+def responses(model: WienerModel, u: Any, y: Any, start: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Free-run simulation ``y_sim`` and one-step prediction ``y_pred`` of the samples ``i >= start``.
+
+    The simulation runs from rest at sample 0; samples before ``start`` (and
+    before ``n_start`` for the prediction) are ``nan``.
+
+    ``y_pred_i = f(v^_i)`` with ``v^_i = -sum_m a_m g(y_{i-m}) + B(q) u_i = g(y_i) - e_i``
+    (the equation error, (16) in the ``v`` domain); ``g`` is inverted as the module
+    notes say.
+
+    Raises
+    ------
+    ModelError
+        ``A`` unstable, or ``g`` not monotone on the data interval.
+    """
+    u, y = as_series(u, y)
     tries = [model]
     lo, hi = float(np.min(y)), float(np.max(y))
     if model.y_range is None and lo < hi:
@@ -214,11 +232,18 @@ def _simulate(model: WienerModel, u: np.ndarray, y: np.ndarray) -> tuple[np.ndar
         tries += [WienerModel(a=model.a, b=model.b, gamma=model.gamma, y_range=iv, delay=model.delay)
                   for iv in ((lo - pad, hi + pad), (lo, hi)) if model.is_monotone(*iv)]
     err: ModelError = NotMonotoneError(f"g is not monotone on the data interval [{lo:.6g}, {hi:.6g}]")
-    v = model.linear_output(u)  # raises for an unstable A
+    start = max(int(start), 0)
+    v_sim = model.linear_output(u)[start:]  # raises for an unstable A
+    n0 = max(model.n_start, start)
+    v_pred = model.g(y[n0:]) - equation_error(model, u, y, start=n0)
     for m in tries:
         try:
-            return (np.asarray(m.f(v, clip=m.y_range is not None), dtype=float),
-                    np.asarray(m.predict(u, y), dtype=float))
+            clip = m.y_range is not None
+            y_sim = np.full(y.size, np.nan)
+            y_sim[start:] = m.f(v_sim, clip=clip, iterations=_HALVINGS)
+            y_pred = np.full(y.size, np.nan)
+            y_pred[n0:] = m.f(v_pred, clip=clip, iterations=_HALVINGS)
+            return y_sim, y_pred
         except (NotMonotoneError, OutOfRangeError) as exc:
             err = exc
     raise err
@@ -277,7 +302,7 @@ def validate(model: WienerModel, u: Any, y: Any, *, lags: int = LAGS) -> Validat
     fit = fit1 = None
     reason = None
     try:
-        y_sim, y_pred = _simulate(model, u, y)
+        y_sim, y_pred = responses(model, u, y)
         fit = fit_percent(y, y_sim)
         fit1 = fit_percent(y[n0:], y_pred[n0:])
     except ModelError as exc:
