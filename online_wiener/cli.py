@@ -58,8 +58,8 @@ def _cmd_simulate(ns: argparse.Namespace) -> int:
         raise DataError("--sigma must be a finite number >= 0")
     d = generate(model, ns.samples, ns.sigma, seed=ns.seed, delay=_delay(ns))
     if str(ns.output).endswith(".mcap"):
-        if ns.with_estimates and d.model.delay != 1:
-            raise DataError("--with-estimates: the online identifier runs with delay 1 only; drop --delay or use .csv")
+        if d.model.delay != 1:  # the recording contract and the online identifier have delay 1 only
+            raise DataError("--delay other than 1: write a .csv (MCAP recordings carry delay 1 only)")
         from .mcap_io import closing_on_signals, write_simulation
 
         with closing_on_signals():  # SIGTERM/SIGINT close the writer: a complete file with a summary

@@ -509,7 +509,8 @@ def gradient(model: WienerModel, u: Any, y: Any, sigma: float | None = None) -> 
 def scores(model: WienerModel, u: Any, y: Any, sigma: float, *, with_sigma: bool = False) -> np.ndarray:
     """Per-sample scores ``d log p(y_i | past) / dp`` for ``i >= n0``.
 
-    Row ``k`` belongs to sample ``i = n0 + k``:
+    Row ``k`` belongs to sample ``i = n0 + k`` (of the data shifted by the model's
+    delay, :mod:`online_wiener.delay`; the data themselves for the paper's delay 1):
     ``s_i = -e_i psi_i / sigma^2 + h_i``.  With ``with_sigma`` a last column
     ``d/dsigma = e_i^2 / sigma^3 - 1 / sigma`` is appended.  The rows sum to
     :func:`gradient` with the same ``sigma``.

@@ -232,3 +232,48 @@ def test_ml_with_delay_three_is_near_the_crb_on_small_data():
     ratio = np.mean(err2, axis=0) / np.mean(bound, axis=0)
     assert np.all(ratio < 2.5), ratio  # 40 samples of a variance: loose per parameter
     assert np.mean(ratio) < 1.5, ratio
+
+
+# ---------------------------------------------------------------------- CLI
+def test_cli_simulate_and_identify_with_delay(tmp_path, capsys):
+    from online_wiener import cli
+    from online_wiener.data import read_csv
+
+    path = tmp_path / "d.csv"
+    assert cli.main(["simulate", "--samples", "3000", "--sigma", "0", "--seed", "3", "--delay", "5",
+                     "--output", str(path)]) == 0
+    u, y = read_csv(path)
+    d = generate(paper_system(), 3000, 0.0, seed=3, delay=5)
+    np.testing.assert_array_equal(u, d.u)
+    np.testing.assert_array_equal(y, d.y)
+    capsys.readouterr()
+    for method in sorted(METHODS):
+        out = tmp_path / f"{method}.json"
+        assert cli.main(["identify", str(path), "--orders", "2", "2", "5", "--method", method, "--delay", "5",
+                         "--json", "--output", str(out)]) == 0
+        printed = json.loads(capsys.readouterr().out)
+        written = json.loads(out.read_text())
+        assert printed["delay"] == 5 and written["delay"] == 5 and printed["method"] == method
+        np.testing.assert_allclose(written["b"], paper_system().b, atol=1e-7)
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--delay", "-1", "--output", "OUT.csv"],
+    ["simulate", "--delay", "2", "--output", "OUT.mcap"],
+    ["identify", "DATA", "--orders", "2", "2", "5", "--delay", "-3"],
+    ["identify", "DATA", "--orders", "2", "2", "5", "--delay", "2", "--online"],
+    ["identify", "DATA", "--orders", "2", "2", "5", "--delay", "2.5"],
+    ["identify", "DATA", "--orders", "2", "2", "5", "--delay", "900"],
+])
+def test_cli_bad_delay_is_one_line(tmp_path, capsys, argv):
+    from online_wiener import cli
+    from online_wiener.data import write_csv
+
+    d = generate(paper_system(), 300, 0.02, seed=1)
+    data = tmp_path / "d.csv"
+    write_csv(data, d.u, d.y)
+    argv = [str(data) if a == "DATA" else str(tmp_path / a) if a.startswith("OUT") else a for a in argv]
+    rc = cli.main(argv)
+    out, err = capsys.readouterr()
+    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "OUT.mcap").exists()
