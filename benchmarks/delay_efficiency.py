@@ -4,7 +4,7 @@
 Protocol: two systems with delay ``nk = 3``: the paper's (49)-(51) (noise std
 0.025) and ``S4`` of :func:`online_wiener.systems.selection_systems` (``na = 3,
 nb = 2, r = 3``, noise std 0.05); uniform input on [-1, 1], ``--samples``
-samples (40,000) per data set, ``--seeds`` data sets (10), data set ``k`` with
+samples (40,000) per data set, ``--seeds`` data sets (40), data set ``k`` with
 seed ``--seed + k``.  Per data set: :func:`online_wiener.likelihood.ml` with
 ``delay=3`` (default options) and the bound :func:`online_wiener.bounds.crb` of
 the true model (with its delay) on the same data, ``sigma`` unknown.
@@ -15,7 +15,7 @@ index (53).  Target (issue 13): ratios within 1.5.  The paper's ``g'`` vanishes
 at ``y = 1``: the monotonicity constraint is active at the truth and the
 constrained estimate can go below the bound (see ``online_wiener.bounds``).
 
-``python benchmarks/delay_efficiency.py --seeds 10``.
+``python benchmarks/delay_efficiency.py`` (about 10 s on 2 cores).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def one(job: tuple[str, int, int]) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", type=int, default=10, help="data sets per system (default 10)")
+    ap.add_argument("--seeds", type=int, default=40, help="data sets per system (default 40)")
     ap.add_argument("--seed", type=int, default=0, help="seed of data set 0 (default 0)")
     ap.add_argument("--samples", type=int, default=40000, help="N per data set (default 40000)")
     ap.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
