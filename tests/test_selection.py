@@ -146,3 +146,18 @@ def test_cli_select_odd_ranges_are_one_line(csv, capsys, ranges):
     rc = cli.main(["select", str(csv), *flat])
     out, err = capsys.readouterr()
     assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_main_script_not_a_file_runs_in_this_process(monkeypatch):
+    """A main script read from stdin cannot be re-imported by spawned workers: select fits here instead."""
+    import sys
+
+    from online_wiener import selection
+
+    monkeypatch.setattr(sys.modules["__main__"], "__file__", "<stdin>", raising=False)
+    assert not selection._spawnable()
+    d = generate(SYSTEMS["S1"], 1500, 0.05, seed=4)
+    grid = dict(na=(1, 1), nb=(2, 2), r=(3, 3), delay=(0, 1))
+    two = select(d.u, d.y, workers=2, **grid)
+    one = select(d.u, d.y, workers=1, **grid)
+    assert [c.model for c in two.candidates] == [c.model for c in one.candidates]

@@ -162,3 +162,12 @@ def test_cli_validate_bad_model_is_one_line(tmp_path, data, capsys, content):
     rc = cli.main(["validate", str(model), str(csv)])
     out, err = capsys.readouterr()
     assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_constant_input_and_exact_model_have_stated_results():
+    m = WienerModel(a=[-0.5], b=[1.0], gamma=[0.0, 1.0], delay=1)
+    u = np.ones(200)
+    y = m.simulate(u)  # noise-free: the residuals vanish
+    v = validate(m, u, y)
+    assert v.q_cross == 0.0 and np.all(v.crosscorr == 0.0)  # nothing to correlate with a constant
+    assert np.all(np.abs(v.autocorr) <= 1.0) and v.fit == pytest.approx(100.0)
