@@ -105,6 +105,7 @@ import numpy as np
 from numpy.polynomial import polynomial as P
 
 from . import regressors as R
+from .delay import accepts_delay, shift
 from .errors import DataError, EstimationError, ModelError, OnlineWienerError
 from .instrumental import (
     DEFAULT_STAGE2_INSTRUMENTS,
@@ -398,8 +399,9 @@ class _Eval:
 
 
 def _problem(model: WienerModel, u: Any, y: Any) -> tuple[_Problem, np.ndarray]:
+    """The likelihood of ``model`` on ``(u, y)``: of the paper's ``nk = 1`` model on the data shifted by its delay."""
     na, nb, r = model.orders
-    u, y = as_series(u, y)
+    u, y = shift(*as_series(u, y), model.delay)
     if u.size < R.start_index(na, nb) + na + nb + r + 1:
         raise DataError(f"orders ({na}, {nb}, {r}) need at least {R.start_index(na, nb) + na + nb + r + 1} "
                         f"samples, got {u.size}")
@@ -474,7 +476,8 @@ def gradient(model: WienerModel, u: Any, y: Any, sigma: float | None = None) -> 
 def scores(model: WienerModel, u: Any, y: Any, sigma: float, *, with_sigma: bool = False) -> np.ndarray:
     """Per-sample scores ``d log p(y_i | past) / dp`` for ``i >= n0``.
 
-    Row ``k`` belongs to sample ``i = n0 + k``:
+    Row ``k`` belongs to sample ``i = n0 + k`` (of the data shifted by the model's
+    delay, :mod:`online_wiener.delay`; the data themselves for the paper's delay 1):
     ``s_i = -e_i psi_i / sigma^2 + h_i``.  With ``with_sigma`` a last column
     ``d/dsigma = e_i^2 / sigma^3 - 1 / sigma`` is appended.  The rows sum to
     :func:`gradient` with the same ``sigma``.
@@ -798,6 +801,7 @@ def _start(u: np.ndarray, y: np.ndarray, prob: _Problem, start: Any, iv_iteratio
 
 
 # -------------------------------------------------------------------- ML
+@accepts_delay
 def ml(
     u: Any, y: Any, na: int, nb: int, r: int, *,
     start: Any = "auto",

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ModelError
-from .model import WienerModel
+from .model import WienerModel, check_delay
 
-__all__ = ["paper_system", "Dataset", "generate", "generate_with_change", "SYSTEMS"]
+__all__ = ["paper_system", "selection_systems", "Dataset", "generate", "generate_with_change", "SYSTEMS"]
 
 
 def paper_system() -> WienerModel:
@@ -35,6 +35,36 @@ def paper_system() -> WienerModel:
 SYSTEMS = {"paper": paper_system}
 
 
+def selection_systems() -> dict[str, WienerModel]:
+    """Four systems with different orders and delays, for the order and delay selection checks.
+
+    All stable, with ``g`` strictly increasing on the outputs that :func:`generate`
+    produces (uniform input on [-1, 1]); an even ``r`` has a ``y_range`` on which
+    ``g`` is monotone.  None of them is the paper's.
+
+    ==== ==== ==== === ==== ==================================================
+    name  na   nb   r   nk
+    ==== ==== ==== === ==== ==================================================
+    S1    1    2    3   0   direct feed-through, ``g = y + 0.2 y^3``
+    S2    2    1    2   3   complex poles (radius 0.71), quadratic ``g``
+    S3    2    3    4   5   the longest delay, quartic ``g``
+    S4    3    2    3   2   a slow pole (0.82), offset ``gamma_0 = -0.1``
+    ==== ==== ==== === ==== ==================================================
+
+    Examples
+    --------
+    >>> sorted((k, m.orders, m.delay) for k, m in selection_systems().items())[0]
+    ('S1', (1, 2, 3), 0)
+    """
+    return {
+        "S1": WienerModel(a=[-0.6], b=[1.0, 0.4], gamma=[0.0, 1.0, 0.0, 0.2], delay=0),
+        "S2": WienerModel(a=[-1.2, 0.5], b=[0.6], gamma=[0.05, 1.0, 0.08], y_range=(-6.0, 8.0), delay=3),
+        "S3": WienerModel(a=[-0.5, 0.2], b=[0.8, -0.4, 0.3], gamma=[0.0, 1.0, 0.1, 0.15, 0.1],
+                          y_range=(-1.5, 3.0), delay=5),
+        "S4": WienerModel(a=[-1.5, 0.8, -0.2], b=[0.4, 0.3], gamma=[-0.1, 1.0, 0.0, 0.1], delay=2),
+    }
+
+
 @dataclass(frozen=True)
 class Dataset:
     """A simulated experiment: input ``u``, output ``y``, linear output ``v``, noise ``eps``."""
@@ -52,6 +82,8 @@ def generate(
     n_samples: int,
     sigma: float,
     seed: int | np.random.Generator | None = None,
+    *,
+    delay: int | None = None,
 ) -> Dataset:
     """Simulate ``model`` with uniform input on [-1, 1] and noise of std ``sigma``.
 
@@ -61,12 +93,20 @@ def generate(
     (the paper's "N(0,0025)" is ambiguous: ``docs/paper-notes.md``, "The noise").  The input is drawn first,
     then the noise, from one seeded :class:`numpy.random.Generator`.
 
+    ``delay`` (an integer >= 0) simulates ``model.with_delay(delay)`` instead of
+    ``model`` (whose own delay is used when it is omitted): ``A0(q) g0(y_i) =
+    sum_m b_m u_{i-nk-m+1} + eps_i`` from rest; the returned ``model`` has that delay.
+
     Examples
     --------
     >>> d = generate(paper_system(), 1000, 0.025, seed=1)
     >>> d.u.shape, bool(abs(d.u).max() <= 1)
     ((1000,), True)
+    >>> generate(paper_system(), 100, 0.0, seed=1, delay=3).model.delay
+    3
     """
+    if delay is not None:
+        model = model.with_delay(check_delay(delay, ModelError))
     u, eps = _draw(n_samples, sigma, seed)
     v = model.linear_output(u, eps)
     y = model.f(v)
@@ -106,7 +146,7 @@ def generate_with_change(
     >>> d.model.a.tolist(), d.y.shape
     ([-1.5, 0.5339], (200,))
     """
-    after = WienerModel(a=np.asarray(a_after, dtype=float), b=model.b, gamma=model.gamma)
+    after = WienerModel(a=np.asarray(a_after, dtype=float), b=model.b, gamma=model.gamma, delay=model.delay)
     if after.a.size != model.a.size:
         raise ModelError(f"a_after must have {model.a.size} entries, got {after.a.size}")
     u, eps = _draw(n_samples, sigma, seed)
@@ -116,7 +156,7 @@ def generate_with_change(
     for i in range(n_samples):
         a = a0 if i < at else a1
         acc = el[i]
-        for k, bk in enumerate(b, start=1):
+        for k, bk in enumerate(b, start=model.delay):
             if i - k >= 0:
                 acc += bk * ul[i - k]
         for k, ak in enumerate(a, start=1):
