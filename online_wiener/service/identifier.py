@@ -164,6 +164,9 @@ class IdentifierService:
         self._stop_worker.set()
         if self._worker is not None:
             self._worker.join(timeout=drain_timeout + 1.0)
+            if self._worker.is_alive():  # inside a long step (a rotation): a complete file beats a fast exit
+                self.log("the worker is still busy; waiting for it before closing the recording")
+                self._worker.join(timeout=10.0)
         self._close_all()
 
     def _close_all(self) -> None:
