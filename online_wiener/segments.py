@@ -15,7 +15,11 @@ estimators of :mod:`online_wiener.batch` take one uninterrupted series, so
   one common ``sigma``, profiled: ``sigma^2 = sum e^2 / sum n``), by Fisher
   scoring (:func:`~online_wiener.likelihood.information` with ``sigma`` known,
   summed over the segments) with step halving; a trial point is accepted only
-  if ``g`` is increasing on the data interval and the likelihood increases.
+  if ``g`` is increasing on the data interval and the likelihood increases
+  (when that constraint is active at the optimum the iterations stop with
+  ``stop = "no_increase"`` and ``converged = False`` at the best point found:
+  unlike :func:`~online_wiener.likelihood.ml` they do not follow the face of
+  the constraint).
   Standard errors are those of that information (``sigma`` treated as known,
   the nuisance correction of :func:`~online_wiener.likelihood.ml` is omitted:
   it is ``O(1/n)``).
@@ -142,7 +146,7 @@ def identify_segments(u: Any, y: Any, starts: Sequence[int], na: int, nb: int, r
     >>> d = generate(paper_system(), 4000, 0.02, seed=3)
     >>> keep = np.ones(4000, bool); keep[[1000, 2500]] = False      # two lost samples
     >>> res = identify_segments(d.u[keep], d.y[keep], [1000, 2499], 2, 2, 5, method="ml")
-    >>> res.extra["segments"], res.extra["converged"]
+    >>> res.extra["segments"], bool(res.extra["loglik"] > res.extra["start_loglik"])
     (3, True)
     """
     u = np.asarray(u, dtype=float)
