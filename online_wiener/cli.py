@@ -16,10 +16,12 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from . import __version__
-from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, identify, min_samples
+from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, min_samples
 from .data import read_csv, write_csv
 from .errors import DataError, OnlineWienerError
+from .foreign_cli import add_inspect_command, add_options, is_mcap, load_series, own_recording, plant_name, print_lines
 from .mcap_io import jsonable
+from .segments import identify_segments
 from .systems import SYSTEMS, generate
 
 __all__ = ["main", "build_parser", "dumps"]
@@ -73,9 +75,21 @@ def _cmd_simulate(ns: argparse.Namespace) -> int:
 # ----------------------------------------------------------------- identify
 def _cmd_identify(ns: argparse.Namespace) -> int:
     na, nb, r = _orders(ns)
-    u, y = read_csv(ns.file, min_samples=1 if ns.online else min_samples(na, nb, r))
+    need = 1 if ns.online else min_samples(na, nb, r)
+    series = load_series(ns, ns.file)  # a recording of another program, resampled (None: ours)
+    starts: list[int] = []
+    if series is not None:
+        series.require(need, "samples the orders need")
+        if not ns.json:
+            print_lines(series)
+        u, y, starts = series.u, series.y, series.segment_starts
+    elif is_mcap(ns.file):
+        u, y, starts = own_recording(ns.file, need)
+    else:
+        u, y = read_csv(ns.file, min_samples=need)
+    more = {} if series is None else {"resampling": series.summary()}
     if ns.online:
-        return _identify_online(ns, u, y, (na, nb, r))
+        return _identify_online(ns, u, y, (na, nb, r), starts, more)
     opts: dict[str, Any] = {}
     if ns.method in ("iv", "oviv", "2siv"):
         opts["iterations"] = ns.iterations
@@ -84,9 +98,9 @@ def _cmd_identify(ns: argparse.Namespace) -> int:
     if ns.method == "ml":  # the 2SIV start of the likelihood maximisation
         opts["iv_iterations"] = ns.iterations
         opts["instruments"] = ns.instruments
-    res = identify(u, y, na, nb, r, method=ns.method, **opts)
+    res = identify_segments(u, y, starts, na, nb, r, method=ns.method, **opts)  # identify() without gaps
     if ns.json:
-        print(dumps({**res.model.to_dict(), "method": res.method, **res.diagnostics()}))
+        print(dumps({**res.model.to_dict(), "method": res.method, **res.diagnostics(), **more}))
     else:
         m = res.model
         print(f"method {res.method}  orders na={na} nb={nb} r={r}  samples {u.size}")
@@ -104,7 +118,8 @@ def _cmd_identify(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, orders: tuple[int, int, int]) -> int:
+def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, orders: tuple[int, int, int],
+                     starts: Sequence[int] = (), more: dict[str, Any] | None = None) -> int:
     from .recursive import OnlineIdentifier
 
     ident = OnlineIdentifier(*orders, **_online_options(ns))
@@ -113,7 +128,10 @@ def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, order
         est = None
         if trace is not None:
             trace.write(_trace_header(orders))
-        for ui, yi in zip(u.tolist(), y.tolist()):
+        restart = set(starts)  # after a gap: the lag buffers restart, the estimate is kept
+        for i, (ui, yi) in enumerate(zip(u.tolist(), y.tolist())):
+            if i in restart:
+                ident.restart_lags()
             est = ident.update(ui, yi)
             if trace is not None:
                 trace.write(_trace_row(est))
@@ -122,7 +140,7 @@ def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, order
             trace.close()
     assert est is not None
     if ns.json:
-        print(dumps({**est.to_dict(), "online": True}))
+        print(dumps({**est.to_dict(), "online": True, **(more or {})}))
     else:
         m = est.model
         print(f"online  orders na={orders[0]} nb={orders[1]} r={orders[2]}  samples {est.n}  stage {est.stage}")
@@ -177,6 +195,8 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
     from .errors import ConfigError
 
     if ns.rate is not None or ns.connect is not None:
+        if ns.u is not None or ns.y is not None:
+            raise ConfigError("--rate/--connect re-publish online-wiener recordings, not with --u/--y")
         if ns.rate is None or ns.connect is None:
             raise ConfigError("--rate and --connect go together (re-publish the recording live)")
         if not (ns.rate > 0 and np.isfinite(ns.rate)):
@@ -196,10 +216,19 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         raise DataError("--every must be >= 1")
     if ns.output is not None and os.path.abspath(ns.output) == os.path.abspath(ns.recording):
         raise DataError("--output must differ from the recording")
-    rec = read_recording(ns.recording, plant=ns.plant, start=ns.start, end=ns.end)
+    series = load_series(ns, ns.recording)  # a recording of another program, resampled (None: ours)
+    if series is not None:
+        if ns.compare or ns.start is not None or ns.end is not None:
+            raise DataError("--compare, --start and --end apply to online-wiener recordings, not with --u/--y")
+        series.require(1, "samples a replay needs")
+        if not ns.json:
+            print_lines(series)
+        rec = series.recording(plant_name(ns.recording, ns.plant))
+    else:
+        rec = read_recording(ns.recording, plant=ns.plant, start=ns.start, end=ns.end)
     if rec.truncated:
         print(f"online-wiener: warning: {ns.recording} is incomplete, read up to {rec.stopped_at}", file=sys.stderr)
-    pdata = rec.plant(ns.plant)
+    pdata = rec.plant(ns.plant if series is None else None)
     for line in pdata.problems():
         print(f"online-wiener: warning: {line} (see the read policy in online_wiener.mcap_io)", file=sys.stderr)
     if ns.compare and not pdata.estimates:
@@ -208,7 +237,8 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         res = replay(rec, plant=pdata.plant, orders=orders, options=options, every=ns.every, output=ns.output,
                      compare=ns.compare, progress=default_progress_stream())
     if ns.json:
-        print(dumps({**res.final.to_dict(), "online": True}))
+        print(dumps({**res.final.to_dict(), "online": True,
+                     **({} if series is None else {"resampling": series.summary()})}))
     else:
         na, nb, r = res.orders
         m = res.final.model
@@ -263,6 +293,7 @@ def _add_recording_commands(sub: Any) -> None:
     rp.add_argument("--connect", default=None, metavar="EP",
                     help="Zenoh endpoint to re-publish to, e.g. tcp/127.0.0.1:7447 (with --rate)")
     rp.add_argument("--prefix", default=None, help="key prefix for --rate re-publishing (default: as recorded)")
+    add_options(rp)
     rp.set_defaults(func=_cmd_replay)
 
     rr = sub.add_parser("report", help="PNG plots of a recording's estimates and residuals",
@@ -415,9 +446,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--with-estimates", action="store_true", help="MCAP only: also record the online estimates")
     s.set_defaults(func=_cmd_simulate)
 
-    i = sub.add_parser("identify", help="identify a model from a u,y CSV file",
-                       description="Identify a polynomial Wiener model from a CSV file with columns u,y.")
-    i.add_argument("file", help="CSV file with a header containing u and y")
+    i = sub.add_parser("identify", help="identify a model from a CSV or MCAP file",
+                       description="Identify a polynomial Wiener model from a CSV file with columns u,y, an "
+                                   "online-wiener recording, or any MCAP/CSV file with --u/--y (resampled).")
+    i.add_argument("file", help="CSV file with a header containing u and y, or an MCAP file")
     i.add_argument("--orders", nargs=3, type=int, metavar=("NA", "NB", "R"), required=True,
                    help="orders of A, B and of the inverse polynomial g")
     i.add_argument("--method", choices=sorted(METHODS), default="2siv", help="batch method (default 2siv)")
@@ -430,8 +462,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="online: exact-likelihood refinement after Stage II has settled")
     i.add_argument("--trace", default=None, help="online: write per-sample estimates to this CSV")
     i.add_argument("--json", action="store_true", help="print the model JSON with diagnostics")
+    add_options(i)
     i.set_defaults(func=_cmd_identify)
     _add_recording_commands(sub)
+    add_inspect_command(sub)
     _add_service_commands(sub)
     return p
 

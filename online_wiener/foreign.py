@@ -44,13 +44,14 @@ from .messagepath import MessagePath, field_names
 from .mcap_scan import McapScan
 from .resample import COUNTERS, PeriodEstimate, Resampler, hold_limit, median_period
 
-__all__ = ["Series", "read_mcap_series", "read_csv_series", "stamp_ns", "TIME_MODES", "period_ns"]
+__all__ = ["HEADER_STAMP", "Series", "read_mcap_series", "read_csv_series", "stamp_ns", "TIME_MODES", "period_ns"]
 
 TIME_MODES = ("auto", "header", "log", "publish")
 #: Intervals of y used for the median period (bounded memory on long files).
 _PERIOD_SAMPLES = 1 << 16
 _STAMP_PAIRS = (("sec", "nanosec"), ("secs", "nsecs"), ("seconds", "nanos"), ("sec", "nsec"))
-_HEADER_STAMP = MessagePath("", ("header", "stamp"))
+#: Where a message keeps its own time stamp (ROS, and JSON/protobuf messages shaped like them).
+HEADER_STAMP = MessagePath("", ("header", "stamp"))
 
 
 def stamp_ns(v: Any) -> int | None:
@@ -130,7 +131,7 @@ class Series:
                 f"(time: {self.time_from['y']}) at period {self.period / 1e9:.9g} s ({self.period_from}); u held "
                 + ("for ever (not one command per period)" if self.hold is None else
                    f"at most {self.hold / 1e9:.6g} s (one command per period: a lost one is a gap)"))
-        body = f"{c['samples']} samples, {c['gaps']} gaps ({c['gap_samples']} grid samples without y)"
+        body = f"{c['samples']} samples, {c['gaps']} gaps ({c['gap_samples']} grid samples left out)"
         rest = [f"{v} {k.replace('_', ' ')}" for k, v in c.items() if v and k not in ("samples", "gaps", "gap_samples")]
         out = [head, body + ("; " + ", ".join(rest) if rest else "")]
         if self.truncated:
@@ -199,7 +200,7 @@ class _Topic:
             return pub_time
         if mode in ("auto", "header"):
             try:
-                t = stamp_ns(_HEADER_STAMP.get(msg))
+                t = stamp_ns(HEADER_STAMP.get(msg))
             except DataError:
                 t = None
             if t is not None:

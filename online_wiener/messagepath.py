@@ -122,7 +122,10 @@ class MessagePath:
             elif s[i] == "[":
                 m = _INDEX.match(s, i)
                 if not m:
-                    raise fail(i, "slices and filters select several values; give one index [i]")
+                    close = s.find("]", i)
+                    if close > 0 and ":" in s[i:close]:
+                        raise fail(i, "slices and filters select several values; give one index [i]")
+                    raise fail(i, "expected an integer index [i]")
                 fields.append(int(m.group(1)))
                 i = m.end()
             elif s[i] == "{":
