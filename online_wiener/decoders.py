@@ -84,10 +84,29 @@ def ros_types(store: Any, schema_name: str, text: str) -> str:
         try:
             store.register(get_types_from_msg(body, name))
         except TypesysError as exc:
-            raise DataError(f"schema {schema_name!r}: cannot parse the message definition of {name} ({exc})") from None
+            raise DataError(f"schema {schema_name!r}: cannot parse the message definition of {name} "
+                            f"({_one_line(exc)})") from None
     if main not in store.fielddefs:
         raise DataError(f"schema {schema_name!r}: the message definition does not define {main}")
+    todo, seen = [main], set()
+    while todo:  # every referenced type must be defined (rosbags would fail on the first message)
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        if name not in store.fielddefs:
+            raise DataError(f"schema {schema_name!r}: the message definition uses {name} without defining it")
+        for _, (node, desc) in store.fielddefs[name][1]:
+            if node == _NAME:
+                todo.append(desc)
+            elif node in (_ARRAY, _SEQUENCE) and desc[0][0] == _NAME:
+                todo.append(desc[0][1])
     return main
+
+
+def _one_line(exc: BaseException, limit: int = 200) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class _Ros:
@@ -147,7 +166,7 @@ class DecoderSet:
             raise DataError(f"{where}{exc}") from None
         except Exception as exc:  # a third-party parser failing on a malformed schema
             raise DataError(f"{where}schema {getattr(schema, 'name', '')!r} ({senc}) cannot be parsed: "
-                            f"{type(exc).__name__}: {exc}") from None
+                            f"{type(exc).__name__}: {_one_line(exc)}") from None
         raise DataError(f"{where}unsupported encoding (schema encoding {senc or 'none'}, message encoding "
                         f"{enc or 'none'}); supported: json, ros2msg/cdr, ros1msg/ros1, protobuf")
 

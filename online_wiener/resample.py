@@ -14,9 +14,12 @@ Convention (times are integer nanoseconds; ``T`` is the period):
 * **grid**: ``t_k = t_0 + k T``; ``t_0`` is the time of the first measurement at
   or after the first command (a measurement before any command is counted in
   ``y_before_u`` and dropped);
-* **u** is a zero-order hold: the command in force at ``t_k``, i.e. the last one
-  with time ``<= t_k`` (a command replaced before any grid instant saw it is
-  counted in ``u_superseded``);
+* **u** is a zero-order hold: the command in force when the measurement used
+  for ``t_k`` was taken, i.e. the last command with a time at or before that
+  measurement's (a measurement on the grid: at or before ``t_k``; with
+  ``interpolate``: at or before ``t_k``).  So u and y written in one message
+  with one time stay paired whatever the jitter.  A command replaced before any
+  grid sample used it is counted in ``u_superseded``;
 * **y** is the measurement nearest to ``t_k`` within half a period: the window
   ``[t_k - T/2, t_k + T/2)`` (the windows tile the time axis, so a measurement
   is used at most once); further measurements in the same window are counted in
@@ -24,7 +27,7 @@ Convention (times are integer nanoseconds; ``T`` is the period):
   linearly between the last measurement at or before ``t_k`` and the first after
   it, when both lie within one period of ``t_k``;
 * **lost commands**: with ``max_hold``, a command older than ``max_hold`` at
-  ``t_k`` is not the input in force any more (a command of a periodic stream was
+  that instant is not the input in force any more (a command of a periodic stream was
   lost): the grid instant is a gap, counted in ``u_stale`` (see
   :func:`hold_limit` for the default of the readers: periodic commands only);
 * **gaps**: a grid instant without a measurement (or without a command in force) is not emitted; it is counted
@@ -41,8 +44,8 @@ Convention (times are integer nanoseconds; ``T`` is the period):
 The classic off-by-one: by (1), ``y_i`` depends on ``u`` up to ``i - 1``.  A
 controller that reads ``y_i`` and then publishes ``u_i`` a little later stamps
 the command just *after* the measurement of the same instant; the zero-order
-hold then gives ``u_i`` to the grid instant ``i + 1`` (it was not yet in force at
-``t_i``).  The data are still right for (1), with one more sample of delay: the
+hold then gives ``u_i`` to the grid instant ``i + 1`` (it was not yet in force
+when ``y_i`` was measured).  The data are still right for (1), with one more sample of delay: the
 identified ``B`` has ``b_1 ~ 0`` (use ``nb`` one larger).  ``online-wiener
 inspect`` prints the typical lag between the streams (median of "time since the
 latest message of the other topic"); a command that follows the measurement by
@@ -57,7 +60,7 @@ Examples
 ...     r.push_y(t, v)
 >>> r.close()
 >>> [(s.t, s.u, s.y, s.restart) for s in r.drain()]
-[(1, 1.0, 0.1, False), (11, 2.0, 0.2, False), (21, 3.0, 0.3, False), (41, 3.0, 0.5, True)]
+[(1, 1.0, 0.1, False), (11, 1.0, 0.2, False), (21, 3.0, 0.3, False), (41, 3.0, 0.5, True)]
 >>> r.counts["gap_samples"], r.counts["gaps"]
 (1, 1)
 """
@@ -215,23 +218,29 @@ class Resampler:
         u, y, counts, out = self._u, self._y, self.counts, self._out
         ahead = T if self.interpolate else hi
         after = 0 if self.interpolate else lo  # the last grid instant is within this of the last y
+        u_ahead = 1 if self.interpolate else hi  # u must be known past the instant it is taken at
         while True:
             tk = self._tk
             assert tk is not None
             if self._closed:
                 if self._y_last is None or tk > self._y_last + after:
                     return
-            elif self._u_last is None or self._u_last <= tk or self._y_last is None or self._y_last < tk + ahead:
+            elif (self._u_last is None or self._u_last < tk + u_ahead or self._y_last is None
+                  or self._y_last < tk + ahead):
                 return
-            while u and u[0][0] <= tk:           # zero-order hold
+            if self.interpolate:
+                value, at = self._interpolated(tk), tk
+            else:
+                best = self._nearest(tk, lo, hi)
+                value, at = (None, tk) if best is None else (best[1], best[0])
+            while u and u[0][0] <= at:           # zero-order hold: the command in force at the measurement
                 if not self._u_seen:
                     counts["u_superseded"] += 1
                 self._u_cur = u.popleft()
                 self._u_seen = False
-            assert self._u_cur is not None
-            self._u_seen = True
-            value = self._interpolated(tk) if self.interpolate else self._nearest(tk, lo, hi)
-            if value is not None and self.max_hold is not None and tk - self._u_cur[0] > self.max_hold:
+            if self._u_cur is None:  # the measurement nearest t_0 came before the first command
+                value = None
+            elif value is not None and self.max_hold is not None and at - self._u_cur[0] > self.max_hold:
                 counts["u_stale"] += 1
                 value = None
             if value is None:
@@ -240,13 +249,15 @@ class Resampler:
                     counts["gaps"] += 1
                 self._restart = counts["samples"] > 0
             else:
+                assert self._u_cur is not None
+                self._u_seen = True
                 out.append(GridSample(self._k, tk, self._u_cur[1], value, self._restart))
                 counts["samples"] += 1
                 self._restart = False
             self._k += 1
             self._tk = tk + T
 
-    def _nearest(self, tk: int, lo: int, hi: int) -> float | None:
+    def _nearest(self, tk: int, lo: int, hi: int) -> tuple[int, float] | None:
         y = self._y
         start, end = tk - lo, tk + hi
         while y and y[0][0] < start:  # only before t_0 or after a jump of the grid (none: windows tile)
@@ -261,7 +272,7 @@ class Resampler:
                 self.counts["y_extra"] += 1
                 if abs(s[0] - tk) < abs(best[0] - tk):
                     best = s
-        return None if best is None else best[1]
+        return best
 
     def _interpolated(self, tk: int) -> float | None:
         y, T = self._y, self.period

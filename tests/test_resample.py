@@ -21,11 +21,12 @@ def _reference(ut, uv, yt, yv, period, max_hold=None):
     out, k, restart, emitted = [], 0, False, 0
     while t0 + k * period - lo <= yt[-1]:
         tk = t0 + k * period
-        j = max(i for i, t in enumerate(ut) if t <= tk)
         cand = [i for i, t in enumerate(yt) if tk - lo <= t < tk + hi]
-        ok = bool(cand) and (max_hold is None or tk - ut[j] <= max_hold)
+        best = min(cand, key=lambda i: (abs(yt[i] - tk), i)) if cand else None
+        at = tk if best is None else yt[best]  # u: the command in force when the measurement was taken
+        j = max((i for i, t in enumerate(ut) if t <= at), default=None)
+        ok = best is not None and j is not None and (max_hold is None or at - ut[j] <= max_hold)
         if ok:
-            best = min(cand, key=lambda i: (abs(yt[i] - tk), i))
             out.append((k, tk, uv[j], yv[best], restart and emitted > 0))
             emitted += 1
             restart = False
@@ -99,7 +100,7 @@ def test_counters_duplicates_order_nonfinite_extra_and_gaps():
     assert (c["u_duplicates"], c["u_out_of_order"], c["u_nonfinite"]) == (1, 1, 1)
     assert (c["y_duplicates"], c["y_nonfinite"], c["y_before_u"], c["y_extra"]) == (1, 1, 1, 1)
     assert (c["gaps"], c["gap_samples"], c["samples"]) == (1, 2, 3)
-    assert c["u_superseded"] == 1  # 12 was replaced by 13 before a grid instant saw it
+    assert c["u_superseded"] == 2  # 12 (replaced by 13) and 13 (by 30) were never used: gaps at 20, 30
 
 
 def test_the_off_by_one_command_just_after_the_measurement():
