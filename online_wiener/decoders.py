@@ -203,15 +203,23 @@ class _Gen:
         if self.const is not None:
             self.const += (4 - self.const) % a
         else:
-            self.lines.append(f"p += (4 - p) % {a}")
+            self.lines.append(f"p += (o + 4 - p) % {a}")
 
     def pos(self) -> str:
-        return str(self.const) if self.const is not None else "p"
+        """The position (absolute: the message starts at ``o`` in ``b``)."""
+        return f"o + {self.const}" if self.const is not None else "p"
+
+    def read(self, fmt: str, size: int, at: str) -> str:
+        """A variable holding the number of format ``fmt`` at ``at``; the extent read so far in ``x``."""
+        v = self.var()
+        self.lines.append(f"{v} = _S['{fmt}'](b, {at})[0]")
+        self.lines.append(f"x = {at} + {size}")
+        return v
 
     def dynamic(self) -> None:
         """From here on the position is in the variable ``p``."""
         if self.const is not None:
-            self.lines.append(f"p = {self.const}")
+            self.lines.append(f"p = o + {self.const}")
             self.const = None
 
     def advance(self, expr: str | int) -> None:
@@ -236,7 +244,7 @@ class _Gen:
             cnt = str(length)
         self.dynamic()
         self.lines.append(f"for _ in range({cnt}):")
-        self.lines.append("    p += (4 - p) % 4")
+        self.lines.append("    p += (o + 4 - p) % 4")
         self.lines.append("    p += 4 + _u32(b, p)[0]")
 
     def struct(self, typename: str, need: dict, prefix: tuple, finish: bool) -> None:
@@ -270,9 +278,7 @@ class _Gen:
             if need is not None:
                 if need is not True:
                     raise _Unsupported("a field inside a number")
-                v = self.var()
-                self.lines.append(f"{v} = _S['{fmt}'](b, {self.pos()})[0]")
-                self.outs[path] = v
+                self.outs[path] = self.read(fmt, size, self.pos())
             self.advance(size)
         elif node == _NAME:
             if need is True:
@@ -295,9 +301,7 @@ class _Gen:
                     j = i + length if i < 0 else i
                     if not 0 <= j < length:
                         raise _Unsupported("index out of range")
-                    v = self.var()
-                    self.lines.append(f"{v} = _S['{fmt}'](b, {self.pos()} + {j * size})[0]")
-                    self.outs[path + (i,)] = v
+                    self.outs[path + (i,)] = self.read(fmt, size, f"{self.pos()} + {j * size}")
                 self.advance(length * size)
             else:
                 self.align(4)
@@ -306,13 +310,12 @@ class _Gen:
                 self.advance(4)
                 self.dynamic()
                 if size > 1:  # CDR aligns the elements only when there are some
-                    self.lines.append(f"if {cnt}: p += (4 - p) % {size}")
+                    self.lines.append(f"if {cnt}: p += (o + 4 - p) % {size}")
                 for i in idx:
-                    v, j = self.var(), self.var()
+                    j = self.var()
                     self.lines.append(f"{j} = {i} + {cnt} if {i} < 0 else {i}")
                     self.lines.append(f"if not 0 <= {j} < {cnt}: raise FastPathMiss")
-                    self.lines.append(f"{v} = _S['{fmt}'](b, p + {j} * {size})[0]")
-                    self.outs[path + (i,)] = v
+                    self.outs[path + (i,)] = self.read(fmt, size, f"p + {j} * {size}")
                 if more:
                     self.advance(f"{cnt} * {size}")
         else:  # pragma: no cover - rosbags has no other node types
@@ -320,10 +323,12 @@ class _Gen:
 
 
 def cdr_fast_reader(store: Any, typename: str, leaves: Sequence[tuple[str | int, ...]]) -> Callable[[bytes], tuple] | None:
-    """A function ``bytes -> tuple`` of the numeric ``leaves`` of a CDR message of ``typename``, or None.
+    """A function ``read(b, o=0, e=len(b)) -> tuple`` of the numeric ``leaves`` of a CDR message, or None.
 
+    The message is ``b[o:e]`` (read in place: no copy of the message is made).
     ``store`` is a rosbags typestore holding ``typename`` (see :func:`ros_types`).
-    The function raises :class:`FastPathMiss` for a message it cannot read.
+    The function raises :class:`FastPathMiss` for a message it cannot read
+    (big-endian, a read beyond ``e``, an index beyond a sequence).
 
     Examples
     --------
@@ -352,8 +357,10 @@ def cdr_fast_reader(store: Any, typename: str, leaves: Sequence[tuple[str | int,
         gen.struct(typename, need, (), False)
     except (_Unsupported, KeyError):
         return None
-    body = ["def read(b):", "    if b[1] != 1: raise FastPathMiss", "    try:"]
+    body = ["def read(b, o=0, e=-1):", "    if e < 0: e = len(b)", "    if b[o + 1] != 1: raise FastPathMiss",
+            "    try:"]
     body += [f"        {ln}" for ln in gen.lines]
+    body.append("        if x > e: raise FastPathMiss")
     body.append(f"        return ({', '.join(gen.outs[tuple(l)] for l in leaves)},)")
     body.append("    except (struct.error, IndexError):")
     body.append("        raise FastPathMiss from None")

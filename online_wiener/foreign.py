@@ -34,7 +34,7 @@ import os
 import re
 from array import array
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -219,17 +219,18 @@ class _Topic:
         self.time_from = f"field {self.mode}"
         return t
 
-    def general(self, decode: Callable[[bytes], Any]) -> Callable[[bytes, int, int], tuple[int, list[float]]]:
+    def general(self, decode: Callable[[bytes], Any]) -> Callable[..., tuple[int, list[float]]]:
+        """``read(buf, start, end, log_time, pub_time) -> (t, values)`` through the decoder."""
         roles = self.roles
 
-        def read(data: bytes, log_time: int, pub_time: int) -> tuple[int, list[float]]:
-            msg = decode(data)
+        def read(buf: bytes, start: int, end: int, log_time: int, pub_time: int) -> tuple[int, list[float]]:
+            msg = decode(buf[start:end])
             t = self._time(msg, log_time, pub_time)
             return t, [p.extract(msg) for _, p in roles]
         return read
 
     def fast(self, store: Any, typename: str, general: Callable) -> Callable | None:
-        """The CDR fast path (values and, for header time, the stamp) or None."""
+        """The CDR fast path (values and, for header time, the stamp), same signature as :meth:`general`, or None."""
         if self.mode not in ("header", "log", "publish"):
             return None  # auto: the first message decides, through the general decoder
         leaves = [p.fields for _, p in self.roles]
@@ -242,11 +243,11 @@ class _Topic:
         nv = len(self.roles)
         log = self.mode == "log"
 
-        def read(data: bytes, log_time: int, pub_time: int) -> tuple[int, list[float]]:
+        def read(buf: bytes, start: int, end: int, log_time: int, pub_time: int) -> tuple[int, list[float]]:
             try:
-                vals = fn(data)
+                vals = fn(buf, start, end)
             except FastPathMiss:
-                return general(data, log_time, pub_time)
+                return general(buf, start, end, log_time, pub_time)
             if header:
                 return vals[nv] * 1_000_000_000 + vals[nv + 1], [float(v) for v in vals[:nv]]
             return (log_time if log else pub_time), [float(v) for v in vals[:nv]]
@@ -296,8 +297,14 @@ class _McapReader:
         self.time_from: dict[str, str] = {}
         self.unreadable = {"u": 0, "y": 0}
 
-    def samples(self, roles: tuple[str, ...] = ("u", "y")) -> Iterator[tuple[int, int, float]]:
-        """``(stream, t, value)`` with stream 0 for u and 1 for y, in file order."""
+    def run(self, push: dict[str, Callable[[int, float], Any]], after: Callable[[], Any] | None = None,
+            stop: Callable[[], bool] | None = None) -> None:
+        """Read the streams of ``push`` (``"u"``, ``"y"``): ``push[role](t, value)`` per value in file order.
+
+        ``after()`` is called after each message, ``stop()`` ends the read early
+        when it returns true (then the end-of-file checks are skipped).
+        """
+        roles = tuple(r for r in ("u", "y") if r in push)
         paths = {"u": self.u, "y": self.y}
         by_topic: dict[str, _Topic] = {}
         for role in roles:
@@ -305,34 +312,44 @@ class _McapReader:
             by_topic.setdefault(p.topic, _Topic(p.topic, [], self.time)).roles.append((role, p))
         decoders = DecoderSet()
         scan = McapScan(self.path, select=lambda ch: ch.topic in by_topic)
-        stream_of = [[0 if r == "u" else 1 for r, _ in tp.roles] for tp in by_topic.values()]
-        streams = dict(zip(by_topic, stream_of))
-        unreadable = {0: 0, 1: 0}
-        for ch, log_time, pub_time, data in scan.messages():
-            tp = by_topic[ch.topic]
-            ids = streams[ch.topic]
-            read = tp.readers.get(ch.id)
-            if read is None and tp.first:
-                try:
-                    t, vals = tp.general(self._decode(ch, scan, decoders))(data, log_time, pub_time)
-                except DataError:
-                    raise
-                except Exception as exc:  # the decoder's own error types
-                    raise DataError(f"{tp.roles[0][1]}: the first message of topic {tp.topic!r} cannot be "
-                                    f"decoded ({type(exc).__name__}: {exc})") from None
-                tp.first = False
-                self._reader(tp, ch, scan, decoders)
-            else:
-                if read is None:
-                    read = self._reader(tp, ch, scan, decoders)
-                try:
-                    t, vals = read(data, log_time, pub_time)
-                except Exception:  # a malformed message after good ones: counted, skipped
-                    for s in ids:
-                        unreadable[s] += 1
+        pushes = {topic: [push[r] for r, _ in tp.roles] for topic, tp in by_topic.items()}
+        unreadable = {"u": 0, "y": 0}
+        ready: dict[int, tuple[Callable, Callable, Callable | None]] = {}  # channel -> read, push u/y
+        for ch, log_time, pub_time, buf, start, end in scan.in_place():
+            c = ready.get(ch.id)
+            if c is None:
+                tp = by_topic[ch.topic]
+                fns = pushes[ch.topic]
+                if tp.first:
+                    try:
+                        t, vals = tp.general(self._decode(ch, scan, decoders))(buf, start, end, log_time, pub_time)
+                    except DataError:
+                        raise
+                    except Exception as exc:  # the decoder's own error types
+                        raise DataError(f"{tp.roles[0][1]}: the first message of topic {tp.topic!r} cannot be "
+                                        f"decoded ({type(exc).__name__}: {exc})") from None
+                    tp.first = False
+                    ready[ch.id] = (self._reader(tp, ch, scan, decoders), fns[0], fns[1] if len(fns) > 1 else None)
+                    for fn, v in zip(fns, vals):
+                        fn(t, v)
+                    if after is not None:
+                        after()
                     continue
-            for s, v in zip(ids, vals):
-                yield s, t, v
+                c = ready[ch.id] = (self._reader(tp, ch, scan, decoders), fns[0], fns[1] if len(fns) > 1 else None)
+            read, f0, f1 = c
+            try:
+                t, vals = read(buf, start, end, log_time, pub_time)
+            except Exception:  # a malformed message after good ones: counted, skipped
+                for r, _ in by_topic[ch.topic].roles:
+                    unreadable[r] += 1
+                continue
+            f0(t, vals[0])
+            if f1 is not None:
+                f1(t, vals[1])
+            if after is not None:
+                after()
+            if stop is not None and stop():
+                return
         seen = {ch.topic for ch in scan.channels.values()}
         for role in roles:
             p = paths[role]
@@ -347,7 +364,7 @@ class _McapReader:
             if ch.topic in by_topic:
                 for role, _ in by_topic[ch.topic].roles:
                     self.messages[role] += scan.counts[ch_id]
-        self.unreadable = {"u": unreadable[0], "y": unreadable[1]}
+        self.unreadable = unreadable
         self.truncated = scan.stopped_at
 
     def _decode(self, ch: Any, scan: McapScan, decoders: DecoderSet) -> Callable[[bytes], Any]:
@@ -414,18 +431,18 @@ def read_mcap_series(
     up, yp = _check_paths(u, y)
     if time not in TIME_MODES and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*|\[-?[0-9]+\])*", time):
         raise DataError(f"--time {time!r}: expected header, log, publish or a field such as time or meta.t")
+    period, period_from, max_hold = _first_pass(lambda push, stop: _McapReader(path, up, yp, time).run(push, stop=stop),
+                                                period, hold)
     reader = _McapReader(path, up, yp, time)
-    period, period_from, max_hold = _first_pass(reader.samples(), period, hold)
-    if period_from != "given" or hold == "auto":
-        reader = _McapReader(path, up, yp, time)
     res = Resampler(period, interpolate=interpolate, max_hold=max_hold)
     col = _Collector(res)
-    push = (res.push_u, res.push_y)
+    out = res._out
     take = col.take if sink is None else (lambda: sink(res))
-    for s, t, v in reader.samples():
-        push[s](t, v)
-        if res._out:
+
+    def after() -> None:
+        if out:
             take()
+    reader.run({"u": res.push_u, "y": res.push_y}, after)
     res.close()
     take()
     return _series(path, str(up), str(yp), col, res, period_from, reader.time_from,
@@ -434,24 +451,35 @@ def read_mcap_series(
                    reader.truncated)
 
 
-def _first_pass(samples: Iterable[tuple[int, int, float]], period: int | None, hold: int | str | None
-                ) -> tuple[int, str, int | None]:
+def _first_pass(run: Callable[..., None], period: int | None, hold: int | str | None) -> tuple[int, str, int | None]:
     """The period (given, or :class:`PeriodEstimate` of y) and the command hold limit (:func:`hold_limit`).
 
-    Memory: the first ``_PERIOD_SAMPLES`` times of each stream.  With a given
-    period, it stops when those are read.
+    ``run(push, stop)`` reads the streams (see :meth:`_McapReader.run`).  Memory:
+    the first ``_PERIOD_SAMPLES`` times of each stream.  A given period needs
+    only those: the read stops there (and y alone when the hold is not auto).
     """
     if period is not None and hold != "auto":
         return period, "given", None if hold is None else int(hold)
     est = PeriodEstimate(_PERIOD_SAMPLES)
     heads: tuple[list[int], list[int]] = ([], [])
-    for s, t, _ in samples:
-        if s == 1 and period is None:
+    cap = _PERIOD_SAMPLES
+
+    def push_u(t: int, _v: float) -> None:
+        if len(heads[0]) < cap:
+            heads[0].append(t)
+
+    def push_y(t: int, _v: float) -> None:
+        if period is None:
             est.push(t)
-        if len(heads[s]) < _PERIOD_SAMPLES:
-            heads[s].append(t)
-        elif period is not None and len(heads[1 - s]) >= _PERIOD_SAMPLES:
-            break
+        if len(heads[1]) < cap:
+            heads[1].append(t)
+
+    if period is None:
+        run({"y": push_y}, None)  # every y: the period over the whole span
+    elif hold == "auto":
+        run({"y": push_y}, lambda: len(heads[1]) >= cap)
+    if hold == "auto":
+        run({"u": push_u}, lambda: len(heads[0]) >= cap)
     if period is None:
         period, period_from = est.result(), "median interval of y"
     else:
@@ -542,7 +570,15 @@ def read_csv_series(
     ordered = [(1, t, 0.0) for t, _, yv in rows if yv is not None] + [(0, t, 0.0) for t, uv, _ in rows if uv is not None]
     if not any(s == 1 for s, _, _ in ordered):
         raise DataError(f"{path}: column {y} holds no values")
-    period, period_from, max_hold = _first_pass(ordered, period, hold)
+    def run(push: dict[str, Callable[[int, float], Any]], stop: Callable[[], bool] | None) -> None:
+        for st, t, v in ordered:
+            fn = push.get("y" if st else "u")
+            if fn is not None:
+                fn(t, v)
+                if stop is not None and stop():
+                    return
+
+    period, period_from, max_hold = _first_pass(run, period, hold)
     res = Resampler(period, interpolate=interpolate, max_hold=max_hold, max_pending=max(1 << 16, len(rows) + 1))
     col = _Collector(res)
     nu = ny = 0

@@ -30,6 +30,7 @@ _MSG = struct.Struct("<HIQQ")
 _CHUNK = struct.Struct("<QQQII")
 
 RawMessage = tuple[Any, int, int, bytes]  # channel, log_time, publish_time, data
+InPlace = tuple[Any, int, int, bytes, int, int]  # channel, log_time, publish_time, buffer, start, end
 
 
 @dataclass
@@ -71,7 +72,7 @@ class McapScan:
                 if self.select is None or self.select(ch):
                     self._wanted[ch.id] = ch
 
-    def _records(self, data: bytes | memoryview, off: int, end: int) -> Iterator[RawMessage]:
+    def _records(self, data: bytes, off: int, end: int) -> Iterator[InPlace]:
         """Messages (of wanted channels) among the records in ``data[off:end]``."""
         rec, msg = _REC.unpack_from, _MSG.unpack_from
         wanted, counts = self._wanted, self.counts
@@ -87,12 +88,17 @@ class McapScan:
                     counts[cid] += 1
                 ch = wanted.get(cid)
                 if ch is not None:
-                    yield ch, log_time, pub_time, bytes(data[body + 22 : off])
+                    yield ch, log_time, pub_time, data, body + 22, off
             elif op in (_OP_SCHEMA, _OP_CHANNEL):
                 self._on_record(op, bytes(data[body:off]))
 
     def messages(self) -> Iterator[RawMessage]:
         """The messages of the selected channels in file order: ``(channel, log_time, publish_time, data)``."""
+        for ch, log_time, pub_time, buf, start, end in self.in_place():
+            yield ch, log_time, pub_time, buf[start:end]
+
+    def in_place(self) -> Iterator[InPlace]:
+        """As :meth:`messages`, each message as ``buffer[start:end]`` without the copy."""
         try:
             f = open(self.path, "rb")
         except OSError as exc:

@@ -73,6 +73,8 @@ from typing import Any, Iterator, NamedTuple
 
 from .errors import DataError
 
+_ALWAYS = -(1 << 63)
+
 __all__ = ["Resampler", "GridSample", "COUNTERS", "PeriodEstimate", "median_period", "hold_limit"]
 
 #: The counters of :attr:`Resampler.counts`, in print order.
@@ -135,6 +137,8 @@ class Resampler:
         self._closed = False
         self._out: deque[GridSample] = deque()
         self.counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        # the next grid instant is decidable once u and y reach these times (before t_0: at once)
+        self._need_u = self._need_y = _ALWAYS
 
     # ------------------------------------------------------------ input
     def push_u(self, t: int, value: float) -> None:
@@ -152,7 +156,8 @@ class Resampler:
         self._u.append((t, value))
         if len(self._u) > self.max_pending:
             raise DataError(f"u runs more than {self.max_pending} samples ahead of y (a recording not in time order?)")
-        self._advance()
+        if t >= self._need_u and self._y_last is not None and self._y_last >= self._need_y:
+            self._advance()
 
     def push_y(self, t: int, value: float) -> None:
         """Add a measurement at time ``t`` (ns)."""
@@ -167,7 +172,8 @@ class Resampler:
         self._y.append((t, value))
         if len(self._y) > self.max_pending:
             raise DataError(f"y runs more than {self.max_pending} samples ahead of u (a recording not in time order?)")
-        self._advance()
+        if t >= self._need_y and self._u_last is not None and self._u_last >= self._need_u:
+            self._advance()
 
     def close(self) -> None:
         """End of both streams: decide every remaining grid instant up to the last measurement."""
@@ -227,6 +233,7 @@ class Resampler:
                     return
             elif (self._u_last is None or self._u_last < tk + u_ahead or self._y_last is None
                   or self._y_last < tk + ahead):
+                self._need_u, self._need_y = tk + u_ahead, tk + ahead
                 return
             if self.interpolate:
                 value, at = self._interpolated(tk), tk
