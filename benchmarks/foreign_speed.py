@@ -11,7 +11,8 @@
    checks that they equal what mcap-ros2-support's serialiser writes.
 2. Decoder comparison on the first 100,000 messages: mcap-ros2-support and
    rosbags (the general decoder), and the fast path (:func:`online_wiener.decoders.cdr_fast_reader`).
-3. In a fresh process per case (peak RSS, ``ru_maxrss``, is per process):
+3. In a fresh process per case (peak RSS: ``VmHWM`` of ``/proc/self/status``,
+   which starts afresh at ``exec``; ``ru_maxrss`` would carry the parent's):
    ``read_mcap_series`` on each file, streaming (a sink that consumes the grid
    samples; memory bounded), collecting (the arrays ``identify`` uses), with
    the fast path and with the general decoder only (``cdr_fast_reader``
@@ -162,7 +163,7 @@ def _case(path: str, mode: str, fast: bool, period: bool) -> dict[str, float]:
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     msgs = s.messages["u"] + s.messages["y"]
     return {"wall": wall, "cpu": cpu, "messages": msgs, "samples": s.counts["samples"],
-            "taken": taken[0] if mode == "stream" else s.n, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "taken": taken[0] if mode == "stream" else s.n, "rss_mb": peak_rss_mb(),
             "gaps": s.counts["gaps"], "period_ns": s.period}
 
 
@@ -173,9 +174,18 @@ def run_case(path: str, mode: str, fast: bool, period: bool) -> dict[str, float]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident set (MB)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def baseline_rss() -> float:
-    code = (f"import sys, resource; sys.path.insert(0, {ROOT!r}); import online_wiener.foreign, rosbags.typesys, "
-            "numpy; print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+    code = (f"import sys; sys.path.insert(0, {ROOT!r}); sys.path.insert(0, {HERE!r}); import online_wiener.foreign, "
+            "rosbags.typesys, foreign_speed as b; print(b.peak_rss_mb())")
     return float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
 
 

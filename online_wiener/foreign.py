@@ -502,8 +502,8 @@ def _series(source: str, u_name: str, y_name: str, col: _Collector, res: Resampl
     counts = {k: res.counts[k] for k in COUNTERS}
     counts.update(extra)
     return Series(source=source, u_name=u_name, y_name=y_name,
-                  k=np.frombuffer(col.k, dtype=np.int64).copy(), t=np.frombuffer(col.t, dtype=np.int64).copy(),
-                  u=np.frombuffer(col.u, dtype=float).copy(), y=np.frombuffer(col.y, dtype=float).copy(),
+                  k=np.frombuffer(col.k, dtype=np.int64), t=np.frombuffer(col.t, dtype=np.int64),
+                  u=np.frombuffer(col.u, dtype=float), y=np.frombuffer(col.y, dtype=float),  # views, no copy
                   segment_starts=col.starts, period=res.period, period_from=period_from, time_from=time_from,
                   counts=counts, truncated=truncated, messages=messages, hold=res.max_hold)
 

@@ -49,6 +49,7 @@ from .errors import DataError
 
 __all__ = ["MessagePath", "field_names", "numeric_leaves", "format_fields"]
 
+_MISSING = object()
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _INDEX = re.compile(r"\[\s*(-?[0-9]+)\s*\]")
 
@@ -141,8 +142,8 @@ class MessagePath:
         """The value at the path inside ``msg`` (any type); DataError when a field or index is missing."""
         cur = msg
         for depth, f in enumerate(self.fields):
-            where = format_fields(self.fields[:depth]) or "the message"
             if isinstance(f, int):
+                where = format_fields(self.fields[:depth]) or "the message"
                 if isinstance(cur, (str, bytes, dict)) or not hasattr(cur, "__len__") or not hasattr(cur, "__getitem__"):
                     raise DataError(f"{self}: {where} is not a list (cannot index [{f}])")
                 n = len(cur)
@@ -151,14 +152,19 @@ class MessagePath:
                 cur = cur[f]
             elif isinstance(cur, dict):
                 if f not in cur:
+                    where = format_fields(self.fields[:depth]) or "the message"
                     raise DataError(f"{self}: no field {f!r} in {where} (fields: {', '.join(map(str, cur)) or 'none'})")
                 cur = cur[f]
             else:
-                names = field_names(cur)
-                if names is None or f not in names:
-                    have = ", ".join(names) if names else "none"
-                    raise DataError(f"{self}: no field {f!r} in {where} (fields: {have})")
-                cur = getattr(cur, f)
+                nxt = getattr(cur, f, _MISSING)  # the common case first: a field of a message object
+                if nxt is _MISSING or callable(nxt) or isinstance(cur, (numbers.Number, str, bytes)):
+                    where = format_fields(self.fields[:depth]) or "the message"
+                    names = field_names(cur)
+                    if names is None or f not in names:
+                        have = ", ".join(names) if names else "none"
+                        raise DataError(f"{self}: no field {f!r} in {where} (fields: {have})")
+                    nxt = getattr(cur, f)
+                cur = nxt
         return cur
 
     def extract(self, msg: Any) -> float:
