@@ -35,6 +35,10 @@ import json
 import struct
 from typing import Any, Callable, Sequence
 
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.base import TypesysError
+
 from .errors import DataError
 
 __all__ = ["DecoderSet", "decoder_for", "cdr_fast_reader", "FastPathMiss", "ros_types", "ros_name"]
@@ -73,9 +77,6 @@ def ros_name(name: str) -> str:
 
 def ros_types(store: Any, schema_name: str, text: str) -> str:
     """Register the types of a ``ros2msg``/``ros1msg`` schema in a rosbags typestore; the main type's name."""
-    from rosbags.typesys import get_types_from_msg
-    from rosbags.typesys.base import TypesysError
-
     main = ros_name(schema_name)
     for name, body in reversed(_split_definitions(main, text)):
         name = ros_name(name)
@@ -113,8 +114,6 @@ class _Ros:
     """One rosbags typestore per file (schemas of one file never conflict)."""
 
     def __init__(self) -> None:
-        from rosbags.typesys import Stores, get_typestore
-
         self.store = get_typestore(Stores.EMPTY)
 
     def decoder(self, schema: Any, ros1: bool) -> Decoder:
@@ -154,10 +153,8 @@ class DecoderSet:
             if enc == "ros1" and senc == "ros1msg":
                 return self.ros().decoder(schema, ros1=True)
             if enc == "protobuf" and senc == "protobuf":
-                from mcap_protobuf.decoder import DecoderFactory
-
                 if self._protobuf is None:
-                    self._protobuf = DecoderFactory()
+                    self._protobuf = ProtobufDecoderFactory()
                 fn = self._protobuf.decoder_for(message_encoding, schema)
                 if fn is None:
                     raise DataError(f"{where}protobuf schema {schema.name!r} cannot be decoded")

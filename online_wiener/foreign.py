@@ -37,12 +37,14 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
 import numpy as np
+from mcap.reader import make_reader
 
 from .decoders import DecoderSet, FastPathMiss, cdr_fast_reader, ros_name
-from .errors import DataError, RecordingError
+from .errors import DataError
+from .mcap_io import PlantData, Recording
 from .messagepath import MessagePath, field_names
 from .mcap_scan import McapScan
-from .resample import COUNTERS, PeriodEstimate, Resampler, hold_limit, median_period
+from .resample import COUNTERS, PeriodEstimate, Resampler, hold_limit
 
 __all__ = ["HEADER_STAMP", "Series", "read_mcap_series", "read_csv_series", "stamp_ns", "TIME_MODES", "period_ns"]
 
@@ -146,8 +148,6 @@ class Series:
 
     def recording(self, plant: str) -> Any:
         """The series as a :class:`~online_wiener.mcap_io.Recording` of one plant (seq = grid index), for replay."""
-        from .mcap_io import PlantData, Recording
-
         pd = PlantData(plant=plant, seq=self.k.astype(np.int64), t=self.t.astype(np.int64), u=self.u, y=self.y,
                        estimates=[], counts={}, segment_starts=list(self.segment_starts))
         return Recording(path=self.source, plants={plant: pd}, metadata=None, orders=None, options=None,
@@ -263,8 +263,6 @@ def _check_paths(u: str | MessagePath, y: str | MessagePath) -> tuple[MessagePat
 def _summary_topics(path: str) -> dict[str, Any] | None:
     """Topic -> channel from the summary section (None when the file has none)."""
     try:
-        from mcap.reader import make_reader
-
         with open(path, "rb") as f:
             summ = make_reader(f).get_summary()
     except Exception:  # no or unreadable summary: the scan finds the channels
@@ -406,7 +404,7 @@ def read_mcap_series(
     period : int, optional
         Grid period in ns; default: the median interval of y (a first pass
         over the y topic, refined over its span, see
-        :func:`~online_wiener.resample.median_period`).
+        :func:`~online_wiener.resample.PeriodEstimate`).
     interpolate : bool
         y by linear interpolation (:class:`~online_wiener.resample.Resampler`).
     hold : "auto", int or None

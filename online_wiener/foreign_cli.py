@@ -18,7 +18,7 @@ from typing import Any
 from .errors import DataError
 from .foreign import Series, period_ns, read_csv_series, read_mcap_series
 from .inspection import format_inspection, inspect_mcap
-from .mcap_io import jsonable
+from .mcap_io import jsonable, read_recording
 
 __all__ = ["add_options", "load_series", "is_mcap", "own_recording", "add_inspect_command", "plant_name", "print_lines"]
 
@@ -92,8 +92,6 @@ def load_series(ns: argparse.Namespace, path: str) -> Series | None:
 
 def own_recording(path: str, need: int) -> tuple[Any, Any, list[int]]:
     """u, y and the segment starts (gaps in ``seq``) of the only plant of an online-wiener recording."""
-    from .mcap_io import read_recording
-
     rec = read_recording(path)
     pdata = rec.plant(None)
     for line in pdata.problems():

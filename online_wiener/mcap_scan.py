@@ -19,6 +19,10 @@ from dataclasses import dataclass, field
 from io import BytesIO
 from typing import Any, Callable, Iterator
 
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.records import Channel, Schema
+
 from .errors import RecordingError
 
 __all__ = ["McapScan", "RawMessage"]
@@ -58,9 +62,6 @@ class McapScan:
         self._wanted: dict[int, Any] = {}
 
     def _on_record(self, op: int, body: bytes) -> None:
-        from mcap.data_stream import ReadDataStream
-        from mcap.records import Channel, Schema
-
         if op == _OP_SCHEMA:
             s = Schema.read(ReadDataStream(BytesIO(body)))
             self.schemas[s.id] = s
@@ -148,8 +149,6 @@ def _chunk_records(body: bytes) -> bytes:
     (rlen,) = struct.unpack_from("<Q", body, off)
     raw = body[off + 8 : off + 8 + rlen]
     if comp == "zstd":
-        import zstandard
-
         try:
             data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=size)
         except zstandard.ZstdError as exc:

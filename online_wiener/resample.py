@@ -71,6 +71,8 @@ import math
 from collections import deque
 from typing import Any, Iterator, NamedTuple
 
+import numpy as np
+
 from .errors import DataError
 
 _ALWAYS = -(1 << 63)
@@ -221,7 +223,7 @@ class Resampler:
         if self._tk is None and not self._start():
             return
         T, lo, hi = self.period, self._lo, self._hi
-        u, y, counts, out = self._u, self._y, self.counts, self._out
+        u, counts, out = self._u, self.counts, self._out
         ahead = T if self.interpolate else hi
         after = 0 if self.interpolate else lo  # the last grid instant is within this of the last y
         u_ahead = 1 if self.interpolate else hi  # u must be known past the instant it is taken at
@@ -366,8 +368,6 @@ class PeriodEstimate:
         self._last = t
 
     def _settle(self) -> None:
-        import numpy as np
-
         head = np.asarray(self._head, dtype=np.int64)
         dt = np.diff(head)
         self._median = float(np.median(dt))
@@ -392,8 +392,6 @@ def median_period(times: Any) -> int:
     >>> median_period([0, 10, 20, 31, 40, 60])
     10
     """
-    import numpy as np
-
     est = PeriodEstimate(first=1 << 62)
     for t in np.unique(np.asarray(times, dtype=np.int64)).tolist():
         est.push(t)
@@ -417,8 +415,6 @@ def hold_limit(u_times: Any, t0: int, period: int) -> int | None:
     >>> hold_limit([3, 50, 51, 90], 10, 10) is None
     True
     """
-    import numpy as np
-
     t = np.unique(np.asarray(u_times, dtype=np.int64))
     if t.size < 3:
         return None

@@ -117,3 +117,15 @@ def test_ros1_messages_decode_through_rosbags():
     assert MessagePath.parse("/p.point.y").extract(out) == 2.0
     assert (out.header.stamp.sec, out.header.stamp.nanosec) == (5, 6)
     assert json.dumps(struct.unpack("<d", data[-16:-8])) == "[2.0]"  # the bytes hold what was written
+
+
+def test_fast_path_reads_in_place_and_never_past_the_record():
+    store = get_typestore(Stores.EMPTY)
+    name = ros_types(store, "geometry_msgs/msg/PointStamped", POINT_STAMPED)
+    read = cdr_fast_reader(store, name, [("point", "z")])
+    data = serialize_dynamic(name, POINT_STAMPED)[name](
+        {"header": {"stamp": {"sec": 1, "nanosec": 2}, "frame_id": "abc"}, "point": {"x": 1.0, "y": 2.0, "z": 3.0}})
+    buf = b"\x07" * 13 + data + b"\x00" * 64  # the message inside a chunk, other records after it
+    assert read(buf, 13, 13 + len(data)) == (3.0,)
+    with pytest.raises(FastPathMiss):
+        read(buf, 13, 13 + len(data) - 8)  # a record cut short: z would be read from the next record

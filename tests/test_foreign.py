@@ -348,3 +348,64 @@ def test_own_recordings_without_u_y_work_as_before(tmp_path, capsys):
                         "--orders", "2", "2", "5", "--json")
     assert rc == 0, err  # our own topics read as a foreign recording: the same samples (t is the sample time)
     assert json.loads(out)["n"] == d.u.size
+
+
+def test_identify_online_restarts_the_lags_at_the_gaps(bag, capsys):
+    from online_wiener.recursive import OnlineIdentifier
+
+    path, _, _ = bag
+    s = read_mcap_series(path, "/plant/cmd.data", "/plant/state.point.x")
+    ident = OnlineIdentifier(2, 2, 5)
+    pos = 0
+    for b in s.segment_starts + [s.n]:
+        if pos:
+            ident.restart_lags()
+        ident.update_many(s.u[pos:b], s.y[pos:b])
+        pos = b
+    rc, out, err = _cli(capsys, "identify", path, "--u", "/plant/cmd.data", "--y", "/plant/state.point.x",
+                        "--orders", "2", "2", "5", "--online", "--json")
+    assert rc == 0, err
+    doc = json.loads(out)
+    assert doc["n"] == s.n and doc["a"] == ident.estimate().model.a.tolist()
+
+
+def test_unreadable_messages_after_the_first_are_counted_and_a_cut_file_reads_what_is_complete(tmp_path, capsys):
+    path = str(tmp_path / "log.mcap")
+    with open(path, "wb") as f:
+        w = McapWriter(f, chunk_size=2048)
+        w.start()
+        c = w.register_channel("/io", "json", 0)
+        for i in range(400):
+            data = json.dumps({"t": i * 0.01, "u": (i % 7) / 7.0, "y": np.sin(i / 5.0)}).encode()
+            if i == 50:
+                data = b"{not json"
+            if i == 60:
+                data = b'{"t": 0.6, "u": 1.0}'  # no y
+            w.add_message(c, log_time=T0 + i * T, publish_time=T0 + i * T, data=data)
+        w.finish()
+    s = read_mcap_series(path, "/io.u", "/io.y", time="t")
+    assert s.counts["u_unreadable"] == 2 and s.counts["y_unreadable"] == 2  # one topic: both streams skip them
+    assert s.n == 398 and s.counts["gaps"] == 2
+    cut = str(tmp_path / "cut.mcap")
+    with open(path, "rb") as f:
+        data = f.read()
+    with open(cut, "wb") as f:
+        f.write(data[: len(data) // 2])
+    s2 = read_mcap_series(cut, "/io.u", "/io.y", time="t", period=T)
+    assert s2.truncated is not None and 0 < s2.n < s.n
+    assert np.array_equal(s2.y, s.y[: s2.n])
+    rc, out, err = _cli(capsys, "identify", cut, "--u", "/io.u", "--y", "/io.y", "--time", "t", "--period", "0.01",
+                        "--orders", "1", "1", "2", "--method", "ls")
+    assert rc == 0 and "is incomplete" in out
+    rc, out, err = _cli(capsys, "identify", path, "--u", "/io.u", "--y", "/io.y", "--time", "t", "--interpolate",
+                        "--orders", "1", "1", "2", "--method", "ls", "--json")
+    assert rc == 0, err
+    r = json.loads(out)["resampling"]
+    # y interpolated where it was lost, but the command of those messages is lost too: gaps (u_stale)
+    assert (r["interpolated"], r["u_stale"], r["gaps"], r["samples"]) == (2, 2, 2, 398)
+
+
+def test_interpolation_fills_between_jittered_measurements(bag):
+    path, _, _ = bag
+    s = read_mcap_series(path, "/plant/cmd.data", "/plant/state.point.x", interpolate=True)
+    assert s.counts["interpolated"] > 0.9 * s.n
