@@ -42,7 +42,7 @@ from mcap.reader import make_reader
 from .decoders import DecoderSet, FastPathMiss, cdr_fast_reader, ros_name
 from .errors import DataError
 from .mcap_io import PlantData, Recording
-from .messagepath import MessagePath, field_names
+from .messagepath import MessagePath
 from .mcap_scan import McapScan
 from .resample import COUNTERS, PeriodEstimate, Resampler, hold_limit
 
@@ -71,10 +71,9 @@ def stamp_ns(v: Any) -> int | None:
         return round(f * 1e9) if math.isfinite(f) else None
     if isinstance(v, dict):
         get: Callable[[str], Any] = v.get
-    else:
-        names = field_names(v)
-        if not names:
-            return None
+    elif v is None or isinstance(v, (str, bytes, list, tuple)):
+        return None
+    else:  # a message object (rosbags/mcap-ros2 dataclass, protobuf Timestamp)
         get = lambda k: getattr(v, k, None)  # noqa: E731
     for s, n in _STAMP_PAIRS:
         sv, nv = get(s), get(n)
@@ -497,6 +496,9 @@ def _series(source: str, u_name: str, y_name: str, col: _Collector, res: Resampl
             truncated: str | None) -> Series:
     if not res.started:
         raise DataError(f"{source}: no overlap in time: no {y_name} at or after the first {u_name}")
+    if not res.counts["samples"]:
+        raise DataError(f"{source}: no overlap in time: no {y_name} with a {u_name} in force "
+                        f"({res.counts['gap_samples']} grid instants, {res.counts['u_stale']} with a stale command)")
     counts = {k: res.counts[k] for k in COUNTERS}
     counts.update(extra)
     return Series(source=source, u_name=u_name, y_name=y_name,
