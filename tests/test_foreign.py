@@ -409,3 +409,22 @@ def test_interpolation_fills_between_jittered_measurements(bag):
     path, _, _ = bag
     s = read_mcap_series(path, "/plant/cmd.data", "/plant/state.point.x", interpolate=True)
     assert s.counts["interpolated"] > 0.9 * s.n
+
+
+def test_unchunked_file(tmp_path):
+    """Messages outside chunks (a writer without chunking) are read like chunked ones."""
+    d = generate(paper_system(), 500, 0.02, seed=9)
+    path = str(tmp_path / "flat.mcap")
+    with open(path, "wb") as f:
+        w = McapWriter(f, use_chunking=False)
+        w.start()
+        cu = w.register_channel("/a/cmd", "json", 0)
+        cy = w.register_channel("/a/meas", "json", 0)
+        for i in range(d.u.size):
+            t = T0 + i * T
+            w.add_message(cu, log_time=t - T // 3, publish_time=t, data=json.dumps({"v": float(d.u[i])}).encode())
+            w.add_message(cy, log_time=t, publish_time=t, data=json.dumps({"v": float(d.y[i])}).encode())
+        w.finish()
+    s = read_mcap_series(path, "/a/cmd.v", "/a/meas.v")
+    assert np.array_equal(s.u, d.u) and np.array_equal(s.y, d.y)
+    assert inspect_mcap(path)["messages"] == 1000
