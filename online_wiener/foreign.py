@@ -64,20 +64,24 @@ def stamp_ns(v: Any) -> int | None:
     >>> stamp_ns({"sec": 2, "nanosec": 5}), stamp_ns(1.5), stamp_ns("x")
     (2000000005, 1500000000, None)
     """
-    if isinstance(v, bool):
+    t = type(v)
+    if t is float or t is int:
+        return round(v * 1e9) if math.isfinite(v) else None
+    if t is dict:
+        get: Callable[[str], Any] = v.get
+    elif v is None or isinstance(v, (bool, str, bytes, list, tuple)):
         return None
-    if isinstance(v, numbers.Real):
+    elif isinstance(v, numbers.Real):  # numpy and other number types
         f = float(v)
         return round(f * 1e9) if math.isfinite(f) else None
-    if isinstance(v, dict):
-        get: Callable[[str], Any] = v.get
-    elif v is None or isinstance(v, (str, bytes, list, tuple)):
-        return None
     else:  # a message object (rosbags/mcap-ros2 dataclass, protobuf Timestamp)
         get = lambda k: getattr(v, k, None)  # noqa: E731
     for s, n in _STAMP_PAIRS:
         sv, nv = get(s), get(n)
-        if isinstance(sv, numbers.Integral) and isinstance(nv, numbers.Integral) and not isinstance(sv, bool):
+        if sv is None or nv is None:
+            continue
+        if (type(sv) is int and type(nv) is int) or (
+                isinstance(sv, numbers.Integral) and isinstance(nv, numbers.Integral) and not isinstance(sv, bool)):
             return int(sv) * 1_000_000_000 + int(nv)
     return None
 

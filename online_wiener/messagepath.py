@@ -45,11 +45,14 @@ import re
 from dataclasses import dataclass
 from typing import Any, Iterator
 
+import numpy as np
+
 from .errors import DataError
 
 __all__ = ["MessagePath", "field_names", "numeric_leaves", "format_fields"]
 
 _MISSING = object()
+_SCALARS = (int, float, complex, str, bytes, np.generic)  # concrete types: a cheap isinstance
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _INDEX = re.compile(r"\[\s*(-?[0-9]+)\s*\]")
 
@@ -142,30 +145,31 @@ class MessagePath:
         """The value at the path inside ``msg`` (any type); DataError when a field or index is missing."""
         cur = msg
         for depth, f in enumerate(self.fields):
-            if isinstance(f, int):
-                where = format_fields(self.fields[:depth]) or "the message"
+            if type(f) is int:
                 if isinstance(cur, (str, bytes, dict)) or not hasattr(cur, "__len__") or not hasattr(cur, "__getitem__"):
-                    raise DataError(f"{self}: {where} is not a list (cannot index [{f}])")
+                    raise DataError(f"{self}: {self._where(depth)} is not a list (cannot index [{f}])")
                 n = len(cur)
                 if not -n <= f < n:
-                    raise DataError(f"{self}: index [{f}] out of range ({where} has {n} elements)")
+                    raise DataError(f"{self}: index [{f}] out of range ({self._where(depth)} has {n} elements)")
                 cur = cur[f]
-            elif isinstance(cur, dict):
+            elif type(cur) is dict:
                 if f not in cur:
-                    where = format_fields(self.fields[:depth]) or "the message"
-                    raise DataError(f"{self}: no field {f!r} in {where} (fields: {', '.join(map(str, cur)) or 'none'})")
+                    raise DataError(f"{self}: no field {f!r} in {self._where(depth)} "
+                                    f"(fields: {', '.join(map(str, cur)) or 'none'})")
                 cur = cur[f]
             else:
                 nxt = getattr(cur, f, _MISSING)  # the common case first: a field of a message object
-                if nxt is _MISSING or callable(nxt) or isinstance(cur, (numbers.Number, str, bytes)):
-                    where = format_fields(self.fields[:depth]) or "the message"
+                if nxt is _MISSING or callable(nxt) or isinstance(cur, _SCALARS):
                     names = field_names(cur)
                     if names is None or f not in names:
                         have = ", ".join(names) if names else "none"
-                        raise DataError(f"{self}: no field {f!r} in {where} (fields: {have})")
+                        raise DataError(f"{self}: no field {f!r} in {self._where(depth)} (fields: {have})")
                     nxt = getattr(cur, f)
                 cur = nxt
         return cur
+
+    def _where(self, depth: int) -> str:
+        return format_fields(self.fields[:depth]) or "the message"
 
     def extract(self, msg: Any) -> float:
         """The number at the path as a float (it may be NaN or infinite; the caller counts those).
@@ -173,6 +177,11 @@ class MessagePath:
         A ``bool``, a string, a list or a structure at the path is a DataError.
         """
         v = self.get(msg)
+        t = type(v)
+        if t is float:
+            return v
+        if t is int:
+            return float(v)
         if isinstance(v, bool) or not isinstance(v, numbers.Real):
             raise DataError(f"{self}: not a number ({_describe(v)})")
         return float(v)
