@@ -374,6 +374,19 @@ class PeriodEstimate:
         self._steps = int(np.maximum(1, np.rint(dt / self._median)).sum())
         self._head = []
 
+    def state_dict(self) -> dict[str, Any]:
+        """The estimate's state as JSON-able values."""
+        return {"first": self.first, "head": list(self._head), "median": self._median, "t0": self._t0,
+                "last": self._last, "steps": self._steps}
+
+    @classmethod
+    def from_state_dict(cls, d: dict[str, Any]) -> "PeriodEstimate":
+        """An estimate that continues where the one of :meth:`state_dict` was."""
+        est = cls(d["first"])
+        est._head, est._median, est._t0 = [int(t) for t in d["head"]], d["median"], d["t0"]
+        est._last, est._steps = d["last"], int(d["steps"])
+        return est
+
     def result(self) -> int:
         """The period in ns; DataError with fewer than two distinct times."""
         if self._median is None:

@@ -161,7 +161,10 @@ def test_period_estimate_with_loss_and_jitter_over_a_long_span():
     t = 5 * 10**15 + np.arange(n) * 1_000_003 + rng.normal(0, 60_000, n).astype(np.int64)
     t = t[rng.random(n) > 0.01]
     est = PeriodEstimate(first=4096)
-    for v in t.tolist():
+    for v in t[: n // 2].tolist():
+        est.push(v)
+    est = PeriodEstimate.from_state_dict(json.loads(json.dumps(est.state_dict())))
+    for v in t[n // 2 :].tolist():
         est.push(v)
     assert abs(est.result() - 1_000_003) <= 2
     assert median_period(t[:5000]) == pytest.approx(1_000_003, abs=100)
