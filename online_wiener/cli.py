@@ -103,6 +103,9 @@ def _cmd_identify(ns: argparse.Namespace) -> int:
         print(dumps({**res.model.to_dict(), "method": res.method, **res.diagnostics(), **more}))
     else:
         m = res.model
+        if res.method != "ml" and res.extra.get("joined_segments"):
+            print(f"note: {res.method} runs on the {res.extra['joined_segments']} gap-free segments joined (rows "
+                  "across a gap mix lags); --method ml and --online respect the gaps")
         print(f"method {res.method}  orders na={na} nb={nb} r={r}  samples {u.size}")
         print("a     = " + " ".join(f"{v: .6f}" for v in m.a))
         print("b     = " + " ".join(f"{v: .6f}" for v in m.b))

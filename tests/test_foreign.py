@@ -136,6 +136,7 @@ def test_cli_identify_and_replay_a_ros2_bag(bag, capsys, tmp_path):
                         "--orders", "2", "2", "5", "--period", "0.01")
     assert rc == 0, err
     assert "at period 0.01 s (given)" in out and f"{s.n} samples, {s.counts['gaps']} gaps" in out
+    assert f"note: 2siv runs on the {len(s.segment_starts) + 1} gap-free segments joined" in out
 
     est = str(tmp_path / "est.mcap")
     rc, out, err = _cli(capsys, "replay", path, "--u", "/plant/cmd.data", "--y", "/plant/state.point.x",
