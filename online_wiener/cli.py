@@ -19,7 +19,7 @@ from . import __version__
 from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, min_samples
 from .data import read_csv, write_csv
 from .errors import DataError, OnlineWienerError
-from .foreign_cli import add_inspect_command, add_options, is_mcap, load_series, own_recording, plant_name, print_lines
+from .foreign_cli import add_inspect_command, add_options, foreign_recording, load_samples
 from .mcap_io import jsonable
 from .segments import identify_segments
 from .systems import SYSTEMS, generate
@@ -75,19 +75,8 @@ def _cmd_simulate(ns: argparse.Namespace) -> int:
 # ----------------------------------------------------------------- identify
 def _cmd_identify(ns: argparse.Namespace) -> int:
     na, nb, r = _orders(ns)
-    need = 1 if ns.online else min_samples(na, nb, r)
-    series = load_series(ns, ns.file)  # a recording of another program, resampled (None: ours)
-    starts: list[int] = []
-    if series is not None:
-        series.require(need, "samples the orders need")
-        if not ns.json:
-            print_lines(series)
-        u, y, starts = series.u, series.y, series.segment_starts
-    elif is_mcap(ns.file):
-        u, y, starts = own_recording(ns.file, need)
-    else:
-        u, y = read_csv(ns.file, min_samples=need)
-    more = {} if series is None else {"resampling": series.summary()}
+    # u, y and where the lag buffers restart (gaps): CSV, an online-wiener recording, or --u/--y resampled
+    u, y, starts, more = load_samples(ns, ns.file, 1 if ns.online else min_samples(na, nb, r), read_csv)
     if ns.online:
         return _identify_online(ns, u, y, (na, nb, r), starts, more)
     opts: dict[str, Any] = {}
@@ -219,19 +208,12 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         raise DataError("--every must be >= 1")
     if ns.output is not None and os.path.abspath(ns.output) == os.path.abspath(ns.recording):
         raise DataError("--output must differ from the recording")
-    series = load_series(ns, ns.recording)  # a recording of another program, resampled (None: ours)
-    if series is not None:
-        if ns.compare or ns.start is not None or ns.end is not None:
-            raise DataError("--compare, --start and --end apply to online-wiener recordings, not with --u/--y")
-        series.require(1, "samples a replay needs")
-        if not ns.json:
-            print_lines(series)
-        rec = series.recording(plant_name(ns.recording, ns.plant))
-    else:
+    rec, more = foreign_recording(ns)  # --u/--y: the file resampled into one plant (None: ours)
+    if rec is None:
         rec = read_recording(ns.recording, plant=ns.plant, start=ns.start, end=ns.end)
     if rec.truncated:
         print(f"online-wiener: warning: {ns.recording} is incomplete, read up to {rec.stopped_at}", file=sys.stderr)
-    pdata = rec.plant(ns.plant if series is None else None)
+    pdata = rec.plant(ns.plant)
     for line in pdata.problems():
         print(f"online-wiener: warning: {line} (see the read policy in online_wiener.mcap_io)", file=sys.stderr)
     if ns.compare and not pdata.estimates:
@@ -240,8 +222,7 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         res = replay(rec, plant=pdata.plant, orders=orders, options=options, every=ns.every, output=ns.output,
                      compare=ns.compare, progress=default_progress_stream())
     if ns.json:
-        print(dumps({**res.final.to_dict(), "online": True,
-                     **({} if series is None else {"resampling": series.summary()})}))
+        print(dumps({**res.final.to_dict(), "online": True, **more}))
     else:
         na, nb, r = res.orders
         m = res.final.model

@@ -13,14 +13,15 @@ import math
 import os
 import re
 import sys
-from typing import Any
+from typing import Any, Callable
 
 from .errors import DataError
 from .foreign import Series, period_ns, read_csv_series, read_mcap_series
 from .inspection import format_inspection, inspect_mcap
 from .mcap_io import jsonable, read_recording
 
-__all__ = ["add_options", "load_series", "is_mcap", "own_recording", "add_inspect_command", "plant_name", "print_lines"]
+__all__ = ["add_options", "load_series", "load_samples", "foreign_recording", "is_mcap", "own_recording",
+           "add_inspect_command", "plant_name", "print_lines"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -99,6 +100,37 @@ def own_recording(path: str, need: int) -> tuple[Any, Any, list[int]]:
     if pdata.n < need:
         raise DataError(f"{path}: {pdata.n} samples of plant {pdata.plant!r}, fewer than the {need} the orders need")
     return pdata.u, pdata.y, list(pdata.segment_starts)
+
+
+def load_samples(ns: argparse.Namespace, path: str, need: int,
+                 read_csv: Callable[..., tuple[Any, Any]]) -> tuple[Any, Any, list[int], dict[str, Any]]:
+    """``identify``'s data: ``(u, y, segment starts, extra JSON)`` from ``--u/--y`` (resampled, the decisions
+    printed unless ``--json``), an online-wiener recording, or a u,y CSV file (``read_csv``)."""
+    series = load_series(ns, path)
+    if series is not None:
+        series.require(need, "samples the orders need")
+        if not ns.json:
+            print_lines(series)
+        return series.u, series.y, series.segment_starts, {"resampling": series.summary()}
+    if is_mcap(path):
+        u, y, starts = own_recording(path, need)
+        return u, y, starts, {}
+    u, y = read_csv(path, min_samples=need)
+    return u, y, [], {}
+
+
+def foreign_recording(ns: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """``replay``'s recording from ``--u/--y``: the file resampled into one plant (``--plant`` or the file
+    name) and the extra JSON; ``(None, {})`` for an online-wiener recording."""
+    series = load_series(ns, ns.recording)
+    if series is None:
+        return None, {}
+    if ns.compare or ns.start is not None or ns.end is not None:
+        raise DataError("--compare, --start and --end apply to online-wiener recordings, not with --u/--y")
+    series.require(1, "samples a replay needs")
+    if not ns.json:
+        print_lines(series)
+    return series.recording(plant_name(ns.recording, ns.plant)), {"resampling": series.summary()}
 
 
 def print_lines(series: Series, stream: Any = None) -> None:

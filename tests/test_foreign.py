@@ -429,3 +429,17 @@ def test_unchunked_file(tmp_path):
     s = read_mcap_series(path, "/a/cmd.v", "/a/meas.v")
     assert np.array_equal(s.u, d.u) and np.array_equal(s.y, d.y)
     assert inspect_mcap(path)["messages"] == 1000
+
+
+def test_replay_and_inspect_errors(small_bag, tmp_path, capsys):
+    rc, _, err = _cli(capsys, "replay", small_bag, "--u", "/plant/cmd.data", "--y", "/plant/state.point.x")
+    assert rc == 2 and "give the orders (--orders NA NB R)" in err
+    rc, _, err = _cli(capsys, "replay", small_bag, "--u", "/plant/cmd.data", "--y", "/plant/state.point.x",
+                      "--orders", "2", "2", "5", "--compare")
+    assert rc == 2 and "--compare, --start and --end apply to online-wiener recordings" in err
+    rc, _, err = _cli(capsys, "replay", small_bag, "--u", "/plant/cmd.data", "--orders", "2", "2", "5")
+    assert rc == 2 and "give both --u and --y" in err
+    bad = tmp_path / "x.mcap"
+    bad.write_text("t,u,y\n")
+    rc, _, err = _cli(capsys, "inspect", str(bad))
+    assert rc == 2 and "not an MCAP file" in err and err.count("\n") == 1
