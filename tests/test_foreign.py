@@ -443,3 +443,22 @@ def test_replay_and_inspect_errors(small_bag, tmp_path, capsys):
     bad.write_text("t,u,y\n")
     rc, _, err = _cli(capsys, "inspect", str(bad))
     assert rc == 2 and "not an MCAP file" in err and err.count("\n") == 1
+
+
+def test_time_publish_and_log(tmp_path):
+    d = generate(paper_system(), 400, 0.02, seed=10)
+    path = str(tmp_path / "pub.mcap")
+    with open(path, "wb") as f:
+        w = McapWriter(f)
+        w.start()
+        c = w.register_channel("/io", "json", 0)
+        for i in range(d.u.size):
+            t = T0 + i * T
+            w.add_message(c, log_time=t + 4_000_000 + (i % 3) * 1_000_000, publish_time=t,
+                          data=json.dumps({"u": float(d.u[i]), "y": float(d.y[i])}).encode())
+        w.finish()
+    pub = read_mcap_series(path, "/io.u", "/io.y", time="publish")
+    log = read_mcap_series(path, "/io.u", "/io.y")  # auto: no header, so the log time
+    assert pub.period == T and pub.t[0] == T0 and pub.time_from["y"] == "publish"
+    assert log.time_from["y"] == "log time" and log.t[0] == T0 + 4_000_000
+    assert np.array_equal(pub.y, d.y) and np.array_equal(log.y, d.y)
