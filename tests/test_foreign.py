@@ -104,8 +104,13 @@ def test_ros2_bag_resampled_to_the_samples_it_was_written_from(bag):
                           "y": int((~info["lost_y"]).sum()) + info["dup_y"]}
 
 
-def test_ml_from_the_bag_is_within_2x_of_ml_on_the_clean_arrays(bag):
+@pytest.mark.parametrize("seed", [None, 20, 23])
+def test_ml_from_the_bag_is_within_2x_of_ml_on_the_clean_arrays(bag, tmp_path, seed):
     path, d, _ = bag
+    if seed is not None:  # more bags: the estimate on the boundary of g' >= 0 (the paper's g' has a double root)
+        d = generate(paper_system(), 20000, 0.025, seed=seed)
+        path = str(tmp_path / "seed.mcap")
+        write_ros2_bag(path, d, seed=seed)
     truth = paper_system()
     s = read_mcap_series(path, "/plant/cmd.data", "/plant/state.point.x")
 
@@ -114,7 +119,7 @@ def test_ml_from_the_bag_is_within_2x_of_ml_on_the_clean_arrays(bag):
 
     clean = identify(d.u, d.y, 2, 2, 5, method="ml")
     from_bag = identify_segments(s.u, s.y, s.segment_starts, 2, 2, 5, method="ml")
-    assert len(s.segment_starts) > 10
+    assert len(s.segment_starts) > 10 and from_bag.extra["converged"]
     assert error(from_bag.model) <= 2 * error(clean.model)
     joined = identify(s.u, s.y, 2, 2, 5, method="ml")  # what ignoring the gaps would give
     assert error(from_bag.model) < error(joined.model)
