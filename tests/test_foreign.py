@@ -467,3 +467,39 @@ def test_time_publish_and_log(tmp_path):
     assert pub.period == T and pub.t[0] == T0 and pub.time_from["y"] == "publish"
     assert log.time_from["y"] == "log time" and log.t[0] == T0 + 4_000_000
     assert np.array_equal(pub.y, d.y) and np.array_equal(log.y, d.y)
+
+
+def test_ros1_recording(tmp_path):
+    """ros1msg/ros1 channels (as mcap's ROS 1 bag conversion writes them), serialised by rosbags."""
+    from rosbags.typesys import Stores, get_typestore
+
+    ros1 = get_typestore(Stores.ROS1_NOETIC)
+    Ty = ros1.types
+    d = generate(paper_system(), 600, 0.02, seed=12)
+    header = "MSG: std_msgs/Header\nuint32 seq\ntime stamp\nstring frame_id"
+    point = "\n".join(["Header header\nPoint point", SEP, header, SEP, "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n"])
+    path = str(tmp_path / "ros1.mcap")
+    with open(path, "wb") as f:
+        w = McapWriter(f)
+        w.start(profile="ros1")
+        s_cmd = w.register_schema("std_msgs/Float64", "ros1msg", b"float64 data\n")
+        s_pt = w.register_schema("geometry_msgs/PointStamped", "ros1msg", point.encode())
+        c_cmd = w.register_channel("/cmd", "ros1", s_cmd)
+        c_pt = w.register_channel("/state", "ros1", s_pt)
+        for i in range(d.u.size):
+            t = T0 + i * T
+            cmd = Ty["std_msgs/msg/Float64"](data=float(d.u[i]))
+            w.add_message(c_cmd, log_time=t - T // 4, publish_time=t - T // 4,
+                          data=bytes(ros1.serialize_ros1(cmd, "std_msgs/msg/Float64")))
+            msg = Ty["geometry_msgs/msg/PointStamped"](
+                header=Ty["std_msgs/msg/Header"](seq=i, stamp=Ty["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9),
+                                                 frame_id="f"),
+                point=Ty["geometry_msgs/msg/Point"](x=float(d.y[i]), y=0.0, z=0.0))
+            w.add_message(c_pt, log_time=t + 3_000_000, publish_time=t + 3_000_000,
+                          data=bytes(ros1.serialize_ros1(msg, "geometry_msgs/msg/PointStamped")))
+        w.finish()
+    s = read_mcap_series(path, "/cmd.data", "/state.point.x")
+    assert s.time_from == {"u": "log time", "y": "header.stamp"} and s.t[0] == T0
+    assert np.array_equal(s.u, d.u) and np.array_equal(s.y, d.y)
+    topics = {t["topic"]: t for t in inspect_mcap(path)["topics"]}
+    assert topics["/state"]["time"] == "header.stamp" and "/state.point.x" in topics["/state"]["fields"]
