@@ -392,6 +392,7 @@ def read_mcap_series(
     period: int | None = None,
     interpolate: bool = False,
     hold: int | str | None = "auto",
+    u_offset: int = 0,
     sink: Callable[[Resampler], None] | None = None,
 ) -> Series:
     """Read message paths ``u`` and ``y`` from an MCAP file and resample them (see the module docstring).
@@ -414,6 +415,10 @@ def read_mcap_series(
         Oldest command in force (ns, the resampler's ``max_hold``); ``"auto"``:
         :func:`~online_wiener.resample.hold_limit` (a lost command of a
         periodic command stream is a gap); None: hold for ever.
+    u_offset : int
+        Added to every command time (ns) before resampling: a negative offset
+        puts a command published just after the measurement it answers in
+        force at that measurement (the off-by-one of :mod:`online_wiener.resample`).
     sink : callable, optional
         Called with the resampler after each message instead of collecting
         the samples into arrays (the series then holds no samples): streaming
@@ -432,8 +437,13 @@ def read_mcap_series(
     up, yp = _check_paths(u, y)
     if time not in TIME_MODES and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*|\[-?[0-9]+\])*", time):
         raise DataError(f"--time {time!r}: expected header, log, publish or a field such as time or meta.t")
-    period, period_from, max_hold = _first_pass(lambda push, stop: _McapReader(path, up, yp, time).run(push, stop=stop),
-                                                period, hold)
+    def shifted(push: Callable[[int, float], Any]) -> Callable[[int, float], Any]:
+        return push if not u_offset else (lambda t, v: push(t + u_offset, v))
+
+    def run(push: dict[str, Callable[[int, float], Any]], stop: Callable[[], bool] | None) -> None:
+        _McapReader(path, up, yp, time).run({k: shifted(f) if k == "u" else f for k, f in push.items()}, stop=stop)
+
+    period, period_from, max_hold = _first_pass(run, period, hold)
     reader = _McapReader(path, up, yp, time)
     res = Resampler(period, interpolate=interpolate, max_hold=max_hold)
     col = _Collector(res)
@@ -443,7 +453,7 @@ def read_mcap_series(
     def after() -> None:
         if out:
             take()
-    reader.run({"u": res.push_u, "y": res.push_y}, after)
+    reader.run({"u": shifted(res.push_u), "y": res.push_y}, after)
     res.close()
     take()
     return _series(path, str(up), str(yp), col, res, period_from, reader.time_from,
@@ -522,6 +532,7 @@ def read_csv_series(
     period: int | None = None,
     interpolate: bool = False,
     hold: int | str | None = "auto",
+    u_offset: int = 0,
 ) -> Series:
     """Columns ``u`` and ``y`` of a CSV file with a time column (seconds), resampled like an MCAP file.
 
@@ -571,7 +582,8 @@ def read_csv_series(
     if not rows:
         raise DataError(f"{path}: no samples after the header")
     rows.sort(key=lambda r: r[0])  # a CSV is one table: its rows in time order
-    ordered = [(1, t, 0.0) for t, _, yv in rows if yv is not None] + [(0, t, 0.0) for t, uv, _ in rows if uv is not None]
+    ordered = ([(1, t, 0.0) for t, _, yv in rows if yv is not None]
+               + [(0, t + u_offset, 0.0) for t, uv, _ in rows if uv is not None])
     if not any(s == 1 for s, _, _ in ordered):
         raise DataError(f"{path}: column {y} holds no values")
     def run(push: dict[str, Callable[[int, float], Any]], stop: Callable[[], bool] | None) -> None:
@@ -589,7 +601,7 @@ def read_csv_series(
     for t, uv, yv in rows:
         if uv is not None:
             nu += 1
-            res.push_u(t, uv)
+            res.push_u(t + u_offset, uv)
         if yv is not None:
             ny += 1
             res.push_y(t, yv)

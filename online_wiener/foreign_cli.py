@@ -40,6 +40,9 @@ def add_options(p: argparse.ArgumentParser) -> None:
                    help="grid period in seconds (default: the median interval of y, printed)")
     g.add_argument("--interpolate", action="store_true",
                    help="y interpolated linearly at the grid instants (default: the nearest within half a period)")
+    g.add_argument("--u-offset", type=float, default=0.0, metavar="S",
+                   help="seconds added to every command time (negative: a command published just after the "
+                        "measurement it answers is in force at it; see inspect's lags)")
     g.add_argument("--hold", default="auto", metavar="auto|S|inf",
                    help="oldest command still in force, seconds (default auto: a lost command of a periodic "
                         "command stream is a gap; inf: hold for ever)")
@@ -74,8 +77,8 @@ def load_series(ns: argparse.Namespace, path: str) -> Series | None:
     foreign = ns.u is not None or ns.y is not None
     mcap = is_mcap(path)
     if not foreign:
-        if ns.period is not None or ns.interpolate or (ns.time is not None and mcap):
-            raise DataError("--period, --interpolate and --time need --u and --y")
+        if ns.period is not None or ns.interpolate or ns.u_offset or (ns.time is not None and mcap):
+            raise DataError("--period, --interpolate, --u-offset and --time need --u and --y")
         if ns.time is None:
             return None
         ns.u, ns.y = "u", "y"  # a CSV with columns u, y and a time column
@@ -83,12 +86,16 @@ def load_series(ns: argparse.Namespace, path: str) -> Series | None:
         raise DataError("give both --u and --y")
     period = None if ns.period is None else period_ns(ns.period)
     hold = _hold(ns.hold)
+    if not math.isfinite(ns.u_offset):
+        raise DataError(f"--u-offset must be a finite number of seconds, got {ns.u_offset}")
+    offset = round(ns.u_offset * 1e9)
     if mcap:
         return read_mcap_series(path, ns.u, ns.y, time=ns.time or "auto", period=period,
-                                interpolate=ns.interpolate, hold=hold)
+                                interpolate=ns.interpolate, hold=hold, u_offset=offset)
     if ns.time is None:
         raise DataError(f"{path}: a CSV with --u/--y needs its time column (--time COLUMN)")
-    return read_csv_series(path, ns.u, ns.y, ns.time, period=period, interpolate=ns.interpolate, hold=hold)
+    return read_csv_series(path, ns.u, ns.y, ns.time, period=period, interpolate=ns.interpolate, hold=hold,
+                           u_offset=offset)
 
 
 def own_recording(path: str, need: int) -> tuple[Any, Any, list[int]]:

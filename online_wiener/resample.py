@@ -41,15 +41,19 @@ Convention (times are integer nanoseconds; ``T`` is the period):
   dropped (``u_nonfinite``, ``y_nonfinite``);
 * the grid ends at the last measurement (its window), at :meth:`~Resampler.close`.
 
-The classic off-by-one: by (1), ``y_i`` depends on ``u`` up to ``i - 1``.  A
-controller that reads ``y_i`` and then publishes ``u_i`` a little later stamps
-the command just *after* the measurement of the same instant; the zero-order
-hold then gives ``u_i`` to the grid instant ``i + 1`` (it was not yet in force
-when ``y_i`` was measured).  The data are still right for (1), with one more sample of delay: the
-identified ``B`` has ``b_1 ~ 0`` (use ``nb`` one larger).  ``online-wiener
-inspect`` prints the typical lag between the streams (median of "time since the
-latest message of the other topic"); a command that follows the measurement by
-a small fraction of the period is this case.
+The classic off-by-one: by (1), ``y_i`` depends on ``u`` up to ``i - 1``, and
+the command ``u_i`` of sample ``i`` is the one a controller computes from
+``y_i``: it reads ``y_i``, then publishes ``u_i`` a little later, so the command
+is stamped just *after* the measurement of the same instant.  By the
+convention above it is not yet in force when ``y_i`` was measured: grid sample
+``i`` gets ``u_{i-1}``.  The grid input then lags by one sample, and ``y_i``
+seems to depend on the input of its own sample, which (1) has no term for (a
+poor fit).  ``online-wiener inspect`` prints the typical lag between the
+streams (median of "time since the latest message of the other topic"): a
+command topic that follows the measurement topic by a small fraction of the
+period is this case; shift the commands back by about half a period
+(``--u-offset``, added to the command times before they are pushed) so that
+each is in force at the measurement it answers.
 
 Examples
 --------

@@ -503,3 +503,28 @@ def test_ros1_recording(tmp_path):
     assert np.array_equal(s.u, d.u) and np.array_equal(s.y, d.y)
     topics = {t["topic"]: t for t in inspect_mcap(path)["topics"]}
     assert topics["/state"]["time"] == "header.stamp" and "/state.point.x" in topics["/state"]["fields"]
+
+
+def test_the_off_by_one_seen_by_inspect_and_fixed_by_u_offset(tmp_path, capsys):
+    """Commands published 0.05 T after the measurement they answer: grid sample i gets u_{i-1} unless shifted."""
+    d = generate(paper_system(), 4000, 0.02, seed=13)
+    path = str(tmp_path / "loop.mcap")
+    with open(path, "wb") as f:
+        w = Ros2Writer(f)
+        s_cmd = w.register_msgdef("std_msgs/msg/Float64", "float64 data\n")
+        s_state = w.register_msgdef("geometry_msgs/msg/PointStamped", POINT_STAMPED)
+        for i in range(d.u.size):
+            t = T0 + i * T
+            w.write_message("/plant/state", s_state, {
+                "header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": ""},
+                "point": {"x": float(d.y[i]), "y": 0.0, "z": 0.0}}, log_time=t)
+            w.write_message("/plant/cmd", s_cmd, {"data": float(d.u[i])}, log_time=t + T // 20)
+        w.finish()
+    lag = {(g["after"], g["topic"]): g for g in inspect_mcap(path)["lags"]}
+    assert lag[("/plant/state", "/plant/cmd")]["periods"] == pytest.approx(0.05, abs=0.005)
+    s = read_mcap_series(path, "/plant/cmd.data", "/plant/state.point.x")
+    assert np.array_equal(s.u, d.u[s.k]) and np.array_equal(s.y, d.y[s.k + 1])  # (u_{i-1}, y_i)
+    rc, out, err = _cli(capsys, "identify", path, "--u", "/plant/cmd.data", "--y", "/plant/state.point.x",
+                        "--u-offset", "-0.005", "--orders", "2", "2", "5", "--json")
+    assert rc == 0, err
+    assert json.loads(out)["b"] == identify(d.u, d.y, 2, 2, 5).model.b.tolist()  # (u_i, y_i): the clean pairs
