@@ -263,8 +263,9 @@ def _check_paths(u: str | MessagePath, y: str | MessagePath) -> tuple[MessagePat
     return up, yp
 
 
-def _summary_topics(path: str) -> dict[str, Any] | None:
-    """Topic -> channel from the summary section (None when the file has none)."""
+def _summary_topics(path: str) -> tuple[set[str], dict[str, int]] | None:
+    """The topics of the summary section and the message count per topic (when the statistics give them);
+    None when the file has no summary."""
     try:
         with open(path, "rb") as f:
             summ = make_reader(f).get_summary()
@@ -272,7 +273,13 @@ def _summary_topics(path: str) -> dict[str, Any] | None:
         return None
     if summ is None or not summ.channels:
         return None
-    return {ch.topic: ch for ch in summ.channels.values()}
+    topics = {ch.topic for ch in summ.channels.values()}
+    counts: dict[str, int] = {}
+    stats = summ.statistics
+    if stats is not None and stats.channel_message_counts:
+        for cid, ch in summ.channels.items():
+            counts[ch.topic] = counts.get(ch.topic, 0) + int(stats.channel_message_counts.get(cid, 0))
+    return topics, counts
 
 
 def _no_topic(path: str, p: MessagePath, topics: Iterable[str]) -> DataError:
@@ -289,21 +296,27 @@ class _McapReader:
         self.u, self.y = u, y
         self.time = time
         known = _summary_topics(path)
+        self.expected: dict[str, int] = {}  # messages per topic, from the summary's statistics
         if known is not None:
             for p in (u, y):
-                if p.topic not in known:
-                    raise _no_topic(path, p, known)
+                if p.topic not in known[0]:
+                    raise _no_topic(path, p, known[0])
+            self.expected = known[1]
         self.messages = {"u": 0, "y": 0}
+        self._pending_end: str | None = None
         self.truncated: str | None = None
         self.time_from: dict[str, str] = {}
         self.unreadable = {"u": 0, "y": 0}
 
     def run(self, push: dict[str, Callable[[int, float], Any]], after: Callable[[], Any] | None = None,
-            stop: Callable[[], bool] | None = None) -> None:
+            stop: Callable[[], bool] | None = None, ends: dict[str, Callable[[], Any]] | None = None) -> None:
         """Read the streams of ``push`` (``"u"``, ``"y"``): ``push[role](t, value)`` per value in file order.
 
         ``after()`` is called after each message, ``stop()`` ends the read early
-        when it returns true (then the end-of-file checks are skipped).
+        when it returns true (then the end-of-file checks are skipped);
+        ``ends[role]()`` as soon as the last message of the role's topic was
+        read (known from the summary's statistics; a stream that ends early
+        then no longer holds the other one back in the resampler).
         """
         roles = tuple(r for r in ("u", "y") if r in push)
         paths = {"u": self.u, "y": self.y}
@@ -316,7 +329,13 @@ class _McapReader:
         pushes = {topic: [push[r] for r, _ in tp.roles] for topic, tp in by_topic.items()}
         unreadable = {"u": 0, "y": 0}
         ready: dict[int, tuple[Callable, Callable, Callable | None]] = {}  # channel -> read, push u/y
+        left = {topic: self.expected[topic] for topic in by_topic if ends and topic in self.expected}
         for ch, log_time, pub_time, buf, start, end in scan.in_place():
+            if left and ch.topic in left:
+                left[ch.topic] -= 1
+                if left[ch.topic] == 0:  # handled after this message: its value is pushed first
+                    del left[ch.topic]
+                    self._pending_end = ch.topic
             c = ready.get(ch.id)
             if c is None:
                 tp = by_topic[ch.topic]
@@ -333,6 +352,8 @@ class _McapReader:
                     ready[ch.id] = (self._reader(tp, ch, scan, decoders), fns[0], fns[1] if len(fns) > 1 else None)
                     for fn, v in zip(fns, vals):
                         fn(t, v)
+                    if self._pending_end is not None:
+                        self._end(by_topic, ends)
                     if after is not None:
                         after()
                     continue
@@ -343,10 +364,14 @@ class _McapReader:
             except Exception:  # a malformed message after good ones: counted, skipped
                 for r, _ in by_topic[ch.topic].roles:
                     unreadable[r] += 1
+                if self._pending_end is not None:
+                    self._end(by_topic, ends)
                 continue
             f0(t, vals[0])
             if f1 is not None:
                 f1(t, vals[1])
+            if self._pending_end is not None:
+                self._end(by_topic, ends)
             if after is not None:
                 after()
             if stop is not None and stop():
@@ -367,6 +392,12 @@ class _McapReader:
                     self.messages[role] += scan.counts[ch_id]
         self.unreadable = unreadable
         self.truncated = scan.stopped_at
+
+    def _end(self, by_topic: dict[str, "_Topic"], ends: dict[str, Callable[[], Any]] | None) -> None:
+        topic, self._pending_end = self._pending_end, None
+        for role, _ in by_topic[topic].roles:
+            if ends and role in ends:
+                ends[role]()
 
     def _decode(self, ch: Any, scan: McapScan, decoders: DecoderSet) -> Callable[[bytes], Any]:
         return decoders.decoder_for(scan.schemas.get(ch.schema_id), ch.message_encoding, ch.topic)
@@ -453,7 +484,7 @@ def read_mcap_series(
     def after() -> None:
         if out:
             take()
-    reader.run({"u": shifted(res.push_u), "y": res.push_y}, after)
+    reader.run({"u": shifted(res.push_u), "y": res.push_y}, after, ends={"u": res.end_u, "y": res.end_y})
     res.close()
     take()
     return _series(path, str(up), str(yp), col, res, period_from, reader.time_from,

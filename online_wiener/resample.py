@@ -39,7 +39,10 @@ Convention (times are integer nanoseconds; ``T`` is the period):
   is dropped (``u_duplicates``, ``y_duplicates``); an older one is dropped as
   out of order (``u_out_of_order``, ``y_out_of_order``); a non-finite value is
   dropped (``u_nonfinite``, ``y_nonfinite``);
-* the grid ends at the last measurement (its window), at :meth:`~Resampler.close`.
+* the grid ends at the last measurement (its window), at :meth:`~Resampler.close`;
+  a stream that ends earlier (:meth:`~Resampler.end_u`, :meth:`~Resampler.end_y`,
+  e.g. a command topic whose last message was read) no longer holds the other
+  one back.
 
 The classic off-by-one: by (1), ``y_i`` depends on ``u`` up to ``i - 1``, and
 the command ``u_i`` of sample ``i`` is the one a controller computes from
@@ -140,7 +143,7 @@ class Resampler:
         self._k = 0
         self._tk: int | None = None
         self._restart = False
-        self._closed = False
+        self._u_done = self._y_done = False  # the stream has ended (end_u, end_y, close)
         self._out: deque[GridSample] = deque()
         self.counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         # the next grid instant is decidable once u and y reach these times (before t_0: at once)
@@ -162,7 +165,7 @@ class Resampler:
         self._u.append((t, value))
         if len(self._u) > self.max_pending:
             raise DataError(f"u runs more than {self.max_pending} samples ahead of y (a recording not in time order?)")
-        if t >= self._need_u and self._y_last is not None and self._y_last >= self._need_y:
+        if t >= self._need_u and (self._y_done or (self._y_last is not None and self._y_last >= self._need_y)):
             self._advance()
 
     def push_y(self, t: int, value: float) -> None:
@@ -178,12 +181,22 @@ class Resampler:
         self._y.append((t, value))
         if len(self._y) > self.max_pending:
             raise DataError(f"y runs more than {self.max_pending} samples ahead of u (a recording not in time order?)")
-        if t >= self._need_y and self._u_last is not None and self._u_last >= self._need_u:
+        if t >= self._need_y and (self._u_done or (self._u_last is not None and self._u_last >= self._need_u)):
             self._advance()
+
+    def end_u(self) -> None:
+        """No more commands will come: the one in force is held from now on (the y stream goes on deciding)."""
+        self._u_done = True
+        self._advance()
+
+    def end_y(self) -> None:
+        """No more measurements will come: the grid ends at the last one."""
+        self._y_done = True
+        self._advance()
 
     def close(self) -> None:
         """End of both streams: decide every remaining grid instant up to the last measurement."""
-        self._closed = True
+        self._u_done = self._y_done = True
         self._advance()
 
     # ----------------------------------------------------------- output
@@ -210,7 +223,7 @@ class Resampler:
     # ---------------------------------------------------------- deciding
     def _start(self) -> bool:
         if self._u_first is None:
-            if self._closed:
+            if self._u_done:
                 self.counts["y_before_u"] += len(self._y)
                 self._y.clear()
             return False
@@ -234,11 +247,10 @@ class Resampler:
         while True:
             tk = self._tk
             assert tk is not None
-            if self._closed:
-                if self._y_last is None or tk > self._y_last + after:
-                    return
-            elif (self._u_last is None or self._u_last < tk + u_ahead or self._y_last is None
-                  or self._y_last < tk + ahead):
+            if self._y_done and (self._y_last is None or tk > self._y_last + after):
+                return  # the grid ends at the last measurement
+            if not ((self._u_done or (self._u_last is not None and self._u_last >= tk + u_ahead))
+                    and (self._y_done or (self._y_last is not None and self._y_last >= tk + ahead))):
                 self._need_u, self._need_y = tk + u_ahead, tk + ahead
                 return
             if self.interpolate:
@@ -310,7 +322,7 @@ class Resampler:
             "u_last": self._u_last, "y_last": self._y_last, "u_first": self._u_first,
             "u_cur": None if self._u_cur is None else list(self._u_cur), "u_seen": self._u_seen,
             "y_prev": None if self._y_prev is None else list(self._y_prev),
-            "k": self._k, "tk": self._tk, "restart": self._restart, "closed": self._closed,
+            "k": self._k, "tk": self._tk, "restart": self._restart, "u_done": self._u_done, "y_done": self._y_done,
             "out": [list(s) for s in self._out], "counts": dict(self.counts),
         }
 
@@ -324,7 +336,8 @@ class Resampler:
         r._u_cur = None if d["u_cur"] is None else (int(d["u_cur"][0]), float(d["u_cur"][1]))
         r._u_seen = bool(d["u_seen"])
         r._y_prev = None if d["y_prev"] is None else (int(d["y_prev"][0]), float(d["y_prev"][1]))
-        r._k, r._tk, r._restart, r._closed = int(d["k"]), d["tk"], bool(d["restart"]), bool(d["closed"])
+        r._k, r._tk, r._restart = int(d["k"]), d["tk"], bool(d["restart"])
+        r._u_done, r._y_done = bool(d["u_done"]), bool(d["y_done"])
         r._out = deque(GridSample(int(k), int(t), float(u), float(y), bool(s)) for k, t, u, y, s in d["out"])
         r.counts = {**dict.fromkeys(COUNTERS, 0), **d["counts"]}
         return r

@@ -528,3 +528,25 @@ def test_the_off_by_one_seen_by_inspect_and_fixed_by_u_offset(tmp_path, capsys):
                         "--u-offset", "-0.005", "--orders", "2", "2", "5", "--json")
     assert rc == 0, err
     assert json.loads(out)["b"] == identify(d.u, d.y, 2, 2, 5).model.b.tolist()  # (u_i, y_i): the clean pairs
+
+
+def test_a_command_topic_that_ends_early_does_not_hold_the_measurements_back(tmp_path):
+    """70,000 measurements after the last command: more than the resampler may keep pending, so the
+    reader must tell it (from the summary's message counts) that the commands have ended."""
+    path = str(tmp_path / "long.mcap")
+    with open(path, "wb") as f:
+        w = McapWriter(f)
+        w.start()
+        cu = w.register_channel("/cmd", "json", 0)
+        cy = w.register_channel("/meas", "json", 0)
+        for i in range(72_000):
+            t = T0 + i * 1_000_000
+            if i < 2000:
+                w.add_message(cu, log_time=t - 300_000, publish_time=t, data=b'{"v": %d}' % (i % 5))
+            w.add_message(cy, log_time=t, publish_time=t, data=b'{"v": 0.5}')
+        w.finish()
+    s = read_mcap_series(path, "/cmd.v", "/meas.v")
+    assert s.n == 2000 and s.counts["u_stale"] == 70_000  # a periodic command stream that stopped: gaps
+    held = read_mcap_series(path, "/cmd.v", "/meas.v", hold=None)
+    assert held.n == 72_000 and np.all(held.u[2000:] == 1999 % 5)  # held for ever
+

@@ -175,3 +175,14 @@ def test_period_estimate_with_loss_and_jitter_over_a_long_span():
 def test_bad_period():
     with pytest.raises(DataError, match="at least 2 ns"):
         Resampler(1)
+
+
+def test_resampler_end_u_lets_y_go_on():
+    res = Resampler(10, max_pending=50)
+    res.push_u(0, 1.0)
+    res.end_u()
+    for i in range(200):  # would exceed max_pending if u were still awaited
+        res.push_y(i * 10, float(i))
+    res.close()
+    got = list(res.drain())
+    assert len(got) == 200 and all(s.u == 1.0 for s in got)
