@@ -20,12 +20,13 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from . import __version__
-from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, identify, min_samples
+from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, min_samples
 from .comparison import DEFAULT_RTOL
 from .contract import jsonable
 from .data import read_csv, write_csv
 from .demo import run_demo
 from .errors import ConfigError, DataError, OnlineWienerError
+from .foreign_cli import add_inspect_command, add_options, foreign_recording, load_samples
 from .mcap_io import closing_on_signals, read_recording, write_simulation
 from .model import WienerModel
 from .numeric_platform import describe
@@ -33,6 +34,7 @@ from .recursive import OnlineIdentifier
 from .replay import default_progress_stream, replay
 from .report import make_report
 from .republish import republish
+from .segments import identify_segments
 from .selection import select
 from .service import PlantPublisher, config_from_file, serve
 from .systems import SYSTEMS, generate
@@ -114,11 +116,15 @@ def _write_model(path: str | None, model: Any) -> None:
 def _cmd_identify(ns: argparse.Namespace) -> int:
     na, nb, r = _orders(ns)
     nk = _delay(ns)
-    u, y = read_csv(ns.file, min_samples=1 if ns.online else min_samples(na, nb, r))
+    # u, y and where the lag buffers restart (gaps): CSV, an online-wiener recording, or --u/--y resampled
+    u, y, starts, more = load_samples(ns, ns.file, 1 if ns.online else min_samples(na, nb, r), read_csv)
     if ns.online:
         if nk != 1:
             raise DataError("--online: the online identifier runs with delay 1 only")
-        return _identify_online(ns, u, y, (na, nb, r))
+        return _identify_online(ns, u, y, (na, nb, r), starts, more)
+    if nk != 1 and len(starts) > 0:
+        raise DataError(f"--delay {nk}: the resampled data have {len(starts)} gaps; a delay other than 1 "
+                        "is estimated on gap-free data only")
     opts: dict[str, Any] = {"delay": nk}
     if ns.method in ("iv", "oviv", "2siv"):
         opts["iterations"] = ns.iterations
@@ -127,12 +133,15 @@ def _cmd_identify(ns: argparse.Namespace) -> int:
     if ns.method == "ml":  # the 2SIV start of the likelihood maximisation
         opts["iv_iterations"] = ns.iterations
         opts["instruments"] = ns.instruments
-    res = identify(u, y, na, nb, r, method=ns.method, **opts)
+    res = identify_segments(u, y, starts, na, nb, r, method=ns.method, **opts)  # identify() without gaps
     _write_model(ns.output, res.model)
     if ns.json:
-        print(dumps({**res.model.to_dict(), "method": res.method, **res.diagnostics()}))
+        print(dumps({**res.model.to_dict(), "method": res.method, **res.diagnostics(), **more}))
     else:
         m = res.model
+        if res.method != "ml" and res.extra.get("joined_segments"):
+            print(f"note: {res.method} runs on the {res.extra['joined_segments']} gap-free segments joined (rows "
+                  "across a gap mix lags); --method ml and --online respect the gaps")
         print(f"method {res.method}  orders na={na} nb={nb} r={r}  delay {nk}  samples {u.size}")
         print("a     = " + " ".join(f"{v: .6f}" for v in m.a))
         print("b     = " + " ".join(f"{v: .6f}" for v in m.b))
@@ -148,14 +157,18 @@ def _cmd_identify(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, orders: tuple[int, int, int]) -> int:
+def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, orders: tuple[int, int, int],
+                     starts: Sequence[int] = (), more: dict[str, Any] | None = None) -> int:
     ident = OnlineIdentifier(*orders, **_online_options(ns))
     trace = open(ns.trace, "w", encoding="utf-8") if ns.trace else None
     try:
         est = None
         if trace is not None:
             trace.write(_trace_header(orders))
-        for ui, yi in zip(u.tolist(), y.tolist()):
+        restart = set(starts)  # after a gap: the lag buffers restart, the estimate is kept
+        for i, (ui, yi) in enumerate(zip(u.tolist(), y.tolist())):
+            if i in restart:
+                ident.restart_lags()
             est = ident.update(ui, yi)
             if trace is not None:
                 trace.write(_trace_row(est))
@@ -165,7 +178,7 @@ def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, order
     assert est is not None
     _write_model(ns.output, est.model)
     if ns.json:
-        print(dumps({**est.to_dict(), "online": True}))
+        print(dumps({**est.to_dict(), "online": True, **(more or {})}))
     else:
         m = est.model
         print(f"online  orders na={orders[0]} nb={orders[1]} r={orders[2]}  samples {est.n}  stage {est.stage}")
@@ -279,6 +292,8 @@ def _option_pairs(pairs: Sequence[str] | None) -> dict[str, Any]:
 
 def _cmd_replay(ns: argparse.Namespace) -> int:
     if ns.rate is not None or ns.connect is not None:
+        if ns.u is not None or ns.y is not None:
+            raise ConfigError("--rate/--connect re-publish online-wiener recordings, not with --u/--y")
         if ns.rate is None or ns.connect is None:
             raise ConfigError("--rate and --connect go together (re-publish the recording live)")
         if not (ns.rate > 0 and np.isfinite(ns.rate)):
@@ -294,7 +309,9 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         raise DataError("--every must be >= 1")
     if ns.output is not None and _same_file(ns.output, ns.recording):
         raise DataError("--output must differ from the recording (it names the same file)")
-    rec = read_recording(ns.recording, plant=ns.plant, start=ns.start, end=ns.end)
+    rec, more = foreign_recording(ns)  # --u/--y: the file resampled into one plant (None: ours)
+    if rec is None:
+        rec = read_recording(ns.recording, plant=ns.plant, start=ns.start, end=ns.end)
     if rec.truncated:
         print(f"online-wiener: warning: {ns.recording} is incomplete, read up to {rec.stopped_at}", file=sys.stderr)
     pdata = rec.plant(ns.plant)
@@ -317,7 +334,7 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         print(f"online-wiener: comparing within {res.rule.rtol:g} of each field's scale, not byte for byte: "
               f"{res.rule.reason}", file=sys.stderr)
     if ns.json:
-        print(dumps({**res.final.to_dict(), "online": True}))
+        print(dumps({**res.final.to_dict(), "online": True, **more}))
     else:
         na, nb, r = res.orders
         m = res.final.model
@@ -376,6 +393,7 @@ def _add_recording_commands(sub: Any) -> None:
     rp.add_argument("--connect", default=None, metavar="EP",
                     help="Zenoh endpoint to re-publish to, e.g. tcp/127.0.0.1:7447 (with --rate)")
     rp.add_argument("--prefix", default=None, help="key prefix for --rate re-publishing (default: as recorded)")
+    add_options(rp)
     rp.set_defaults(func=_cmd_replay)
 
     rr = sub.add_parser("report", help="PNG plots of a recording's estimates and residuals",
@@ -531,9 +549,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--with-estimates", action="store_true", help="MCAP only: also record the online estimates")
     s.set_defaults(func=_cmd_simulate)
 
-    i = sub.add_parser("identify", help="identify a model from a u,y CSV file",
-                       description="Identify a polynomial Wiener model from a CSV file with columns u,y.")
-    i.add_argument("file", help="CSV file with a header containing u and y")
+    i = sub.add_parser("identify", help="identify a model from a CSV or MCAP file",
+                       description="Identify a polynomial Wiener model from a CSV file with columns u,y, an "
+                                   "online-wiener recording, or any MCAP/CSV file with --u/--y (resampled).")
+    i.add_argument("file", help="CSV file with a header containing u and y, or an MCAP file")
     i.add_argument("--orders", nargs=3, type=int, metavar=("NA", "NB", "R"), required=True,
                    help="orders of A, B and of the inverse polynomial g")
     i.add_argument("--method", choices=sorted(METHODS), default="2siv", help="batch method (default 2siv)")
@@ -550,6 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="online: exact-likelihood refinement after Stage II has settled")
     i.add_argument("--trace", default=None, help="online: write per-sample estimates to this CSV")
     i.add_argument("--json", action="store_true", help="print the model JSON with diagnostics")
+    add_options(i)
     i.set_defaults(func=_cmd_identify)
 
     v = sub.add_parser("validate", help="fit and residual tests of a model JSON on u,y data",
@@ -575,6 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--json", action="store_true", help='print {"best": {...}, "candidates": [...]} as JSON')
     se.set_defaults(func=_cmd_select)
     _add_recording_commands(sub)
+    add_inspect_command(sub)
     _add_service_commands(sub)
     return p
 
