@@ -28,7 +28,6 @@ import subprocess
 import sys
 from typing import Any
 
-import numpy as np
 
 from online_wiener.comparison import field_scale
 from online_wiener.mcap_io import read_recording

@@ -40,7 +40,8 @@ from .instrumental import __all__ as _instrumental_names
 from .likelihood import ml
 from .linalg import MAX_CONDITION
 
-__all__ = [*_instrumental_names, "ml", "stage2", "identify", "as_series", "METHODS", "MAX_CONDITION"]
+__all__ = [*_instrumental_names, "ml", "stage2", "identify", "as_series", "METHODS", "MAX_CONDITION",
+           "DEFAULT_STAGE2_INSTRUMENTS", "equation_error", "min_samples"]
 
 METHODS: dict[str, Callable[..., BatchResult]] = {
     "ls": ls,

@@ -505,7 +505,7 @@ def parse_payload(data: bytes | bytearray | memoryview | str, *, max_bytes: int 
     except (ValueError, UnicodeDecodeError, RecursionError, MemoryError, OverflowError) as exc:
         raise PayloadError("not-json", f"not JSON: {str(exc)[:60]}") from None
     if type(d) is dict and "values" not in d:  # fast path of a valid single-sample message
-        seq, t, v = d.get("seq"), d.get("t"), d.get("value")
+        seq, t, v = d.get("seq"), d.get("t"), d.get("value")  # type: ignore[assignment]  # checked next
         if (type(seq) is int and type(t) is int and type(v) is float and 0 <= seq < _INT64
                 and 0 <= t < _INT64 and v - v == 0.0):
             return Message(seq, t, 0, (v,))

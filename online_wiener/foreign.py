@@ -595,7 +595,7 @@ def read_csv_series(
                 if not row or all(not c.strip() for c in row):
                     continue
 
-                def cell(i: int, name: str) -> float | None:
+                def cell(i: int, name: str, row: list[str] = row, row_no: int = row_no) -> float | None:
                     text = row[i].strip() if i < len(row) else ""
                     if not text:
                         return None

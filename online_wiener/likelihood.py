@@ -639,7 +639,7 @@ class ScoringRun:
     def _direction(self, grad: np.ndarray, M: np.ndarray) -> np.ndarray:
         """The scoring step in the face coordinates (a touching point released first if its
         multiplier says the free step leaves the face)."""
-        prob, r, kg = self.prob, self.prob.r, self.prob.kg
+        _prob, r, kg = self.prob, self.prob.r, self.prob.kg
         if self.touches.size and self.face_changes < _MAX_FACE_CHANGES:
             lam = self._lagrange(grad, M)
             i = int(np.argmin(lam))

@@ -30,7 +30,6 @@ validator rejects), ``nonfinite`` (its value is ``null``, NaN or infinite),
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re

@@ -155,7 +155,7 @@ def _chunk_records(body: bytes) -> bytes:
             raise RecordingError(f"corrupt zstd chunk ({exc})") from None
     elif comp == "lz4":
         try:
-            import lz4.frame  # type: ignore[import-not-found]
+            import lz4.frame  # type: ignore[import-not-found]  # noqa: PLC0415 - imported for lz4 files only
         except ImportError:
             raise RecordingError("the recording uses lz4 chunks: install the lz4 package") from None
         data = lz4.frame.decompress(raw)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 from numpy.polynomial import polynomial as P
@@ -163,6 +163,11 @@ class WienerModel:
     gamma: np.ndarray
     y_range: tuple[float, float] | None = field(default=None)
     delay: int = 1
+
+    if TYPE_CHECKING:  # the generated __init__ takes any sequence of numbers and stores read-only arrays
+        def __init__(self, a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray,
+                     gamma: Sequence[float] | np.ndarray, y_range: tuple[float, float] | None = None,
+                     delay: int = 1) -> None: ...
 
     def __post_init__(self) -> None:
         a = _frozen(self.a, "a")

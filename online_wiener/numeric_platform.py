@@ -31,7 +31,7 @@ import threadpoolctl
 try:  # numpy >= 2
     from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 except ImportError:  # pragma: no cover - numpy 1.26
-    from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__  # type: ignore[no-redef]
 
 __all__ = ["numeric_platform", "same_platform", "describe", "differences", "KEYS"]
 
@@ -58,7 +58,7 @@ def _blas() -> str:
 def _build_dependency(name: str) -> str:
     """``<name> <version>`` of a library numpy was built with (numpy's own build record)."""
     try:
-        deps = np.show_config(mode="dicts")["Build Dependencies"]  # type: ignore[func-returns-value]
+        deps: Any = np.show_config(mode="dicts")["Build Dependencies"]
         lib = deps.get(name, {})
         return f"{lib.get('name', '?')} {lib.get('version', '?')}"
     except Exception:  # noqa: BLE001 - numpy builds without a build record: say so, never fail

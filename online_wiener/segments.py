@@ -154,7 +154,7 @@ def _scoring(segs: _Segments, model: WienerModel, na: int, nb: int, r: int, *, m
     p = pack(model)
     kg = na + nb + 1  # gamma_2.. in p
     stop, it, dec, halvings, on_face = "max_iter", 0, math.inf, 0, 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported after the loop
         s, _ = segs.sigma(model)
         g = sum(gradient(model, uu, yy, s) for uu, yy in segs.parts)
         M = sum(information(model, uu, yy, s, sigma_known=True) for uu, yy in segs.parts)

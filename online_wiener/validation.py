@@ -161,14 +161,13 @@ class Validation:
         300 samples; the residual autocorrelation and the cross-correlation with
         ``u``, each with its 99 % band.
         """
-        import matplotlib
-
-        matplotlib.use("Agg", force=True)
-        import matplotlib.pyplot as plt
+        # matplotlib (about 0.3 s) only when a plot is asked for: select's worker processes import this module
+        from matplotlib.figure import Figure  # noqa: PLC0415
 
         os.makedirs(directory, exist_ok=True)
         path = os.path.join(os.fspath(directory), "validation.png")
-        fig, axes = plt.subplots(3, 1, figsize=(8, 7.5))
+        fig = Figure(figsize=(8, 7.5))
+        axes = fig.subplots(3, 1)
         k = min(self.y.size, 300)
         t = np.arange(k)
         ax = axes[0]
@@ -201,7 +200,6 @@ class Validation:
             ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(path, dpi=80)
-        plt.close(fig)
         return path
 
 

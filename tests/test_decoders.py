@@ -32,7 +32,7 @@ def _schema(name, text, sid=1):
 
 
 def _cases(rng):
-    for i in range(200):
+    for _i in range(200):
         fid = "x" * int(rng.integers(0, 9))
         stamp = {"sec": int(rng.integers(0, 2**31 - 1)), "nanosec": int(rng.integers(0, 10**9))}
         yield ("geometry_msgs/msg/PointStamped", POINT_STAMPED,

@@ -13,7 +13,6 @@ from online_wiener.bounds import crb
 from online_wiener.delay import shift
 from online_wiener.errors import DataError, ModelError
 from online_wiener.likelihood import loglik, ml
-from online_wiener.model import _ar_filter
 from online_wiener.systems import generate, paper_system
 
 #: A second system: na = 1, nb = 3, r = 3, g' = 1 + 0.3 y + 0.6 y^2 > 0 everywhere.

@@ -15,17 +15,14 @@ from __future__ import annotations
 import io
 import json
 import os
-import resource
 import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
-import zlib
 
 import lz4.frame
-import numpy as np
 import pytest
 import zenoh
 import zstandard
@@ -450,7 +447,7 @@ def test_sigterm_with_many_plants_and_wildcard_queries_in_flight(router, tmp_pat
         pu, py = cl.pubs("legit")
         pubs = [(cl.publisher(f"wiener/a{i}/u"), cl.publisher(f"wiener/a{i}/y")) for i in range(300)]
         assert wait_matching([p for pair in pubs for p in pair], DEADLINE)
-        for i, (a, b) in enumerate(pubs):
+        for _i, (a, b) in enumerate(pubs):
             a.put(sample_payload(0, 0, 0.5))
             b.put(sample_payload(0, 0, 0.5))
         cl.wait_status("a299", lambda s: s["plants"] >= 300, "300 attacker plants")
@@ -561,7 +558,7 @@ def test_quiet_plants_are_released_and_the_limit_counts_plants(router, tmp_path,
         pubs = [(cl.publisher(f"wiener/x{i}/u"), cl.publisher(f"wiener/x{i}/y")) for i in range(30)]
         assert wait_matching([p for pair in pubs for p in pair], DEADLINE)
         for _ in range(3):
-            for a, b in pubs:
+            for a, _b in pubs:
                 a.put(sample_payload(0, 0, 0.5))
         st = cl.wait_status("*", lambda s: s["plants_over_limit"] == 10, "10 plants over the limit")
         assert st["refused"]["messages_over_limit"] == 30 and st["plants"] == 20

@@ -150,7 +150,7 @@ def test_files_read_by_the_official_python_reader_with_crc_validation(tmp_path):
                           "wiener/p2/estimate", "wiener/p2/u", "wiener/p2/y"]
         assert all(c.message_encoding == "json" for c in summary.channels.values())
         got: dict = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
             m = json.loads(message.data)
             assert message.publish_time == m["t"]
             assert message.sequence == m["seq"]
@@ -215,7 +215,7 @@ def test_typescript_reader_reads_our_files(tmp_path):
     ours = read_recording(path)
     for mode in ("indexed", "stream"):
         topics = res[mode]["topics"]
-        for p, pdata in ours.plants.items():
+        for p, _pdata in ours.plants.items():
             for kind, n, first, last in (("u", 2500, 0, 2499), ("y", 2500, 0, 2499), ("estimate", 250, 9, 2499)):
                 t = topics[f"wiener/{p}/{kind}"]
                 assert (t["count"], t["firstSeq"], t["lastSeq"], t["nonIncreasing"]) == (n, first, last, 0)

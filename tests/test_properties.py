@@ -130,7 +130,7 @@ pushes = st.lists(st.tuples(st.sampled_from("uy"), st.integers(0, 60)), max_size
 def run_aligner(events, window, max_wait=0.0, chunk=7):
     al = Aligner(window=window, max_wait=max_wait)
     out = []
-    kept = dupl = 0
+    kept = 0
     for k, (kind, seq) in enumerate(events):
         if al.push(kind, seq, seq * 10 + (kind == "y"), float(seq) + (0.5 if kind == "y" else 0.0), now=k * 0.01):
             kept += 1
@@ -277,7 +277,7 @@ def test_aligner_cost_per_sample_does_not_grow_with_the_buffer():
         al.push("y", _CountingInt(s), 0, 0.0, now=0.0)
     al.push("u", _CountingInt(0), 0, 0.0, now=0.0)
     _CountingInt.calls = 0
-    for k in range(1000):
+    for _k in range(1000):
         assert al.pop(now=0.5) == []
     assert _CountingInt.calls / 1000 < 20, _CountingInt.calls
     assert len(al.pop(now=2.0)) == 1 + 20_000  # the gap at 0, then every pair

@@ -463,7 +463,7 @@ def test_two_plants_at_once_with_wildcard(router, tmp_path):
                 pu.put(batch_payload(k, k * 1000, 1000, d.u[k:k + 50]))
                 py.put(batch_payload(k, k * 1000, 1000, d.y[k:k + 50]))
         for name in ds:
-            wait_until(lambda: any(json.loads(m)["n"] == n for m in cl.got(name)), what=f"estimates of {name}")
+            wait_until(lambda name=name: any(json.loads(m)["n"] == n for m in cl.got(name)), what=f"estimates of {name}")
         statuses = {s["plant"]: s for s in cl.query("*", "status")}
         assert set(statuses) == {"alpha", "beta"}
         assert all(s["pairs"] == n and s["samples"] == {"u": n, "y": n} for s in statuses.values())

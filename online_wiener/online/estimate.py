@@ -105,7 +105,7 @@ class Estimate:
         return self._stage1.solve()
 
     @_lazy
-    def theta(self) -> np.ndarray:  # type: ignore[override]
+    def theta(self) -> np.ndarray:
         """Stage I parameters (22)."""
         out = self._theta_cov[0].copy()
         out.setflags(write=False)

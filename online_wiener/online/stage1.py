@@ -180,7 +180,7 @@ class KalmanStage1:
     adapts_per_row = True
 
     def __init__(self, P0: np.ndarray, Q: np.ndarray, noise_var: float) -> None:
-        from filterpy.kalman import KalmanFilter  # 0.6 s of scipy imports: see the class notes
+        from filterpy.kalman import KalmanFilter  # noqa: PLC0415 - 0.6 s of scipy imports: see the class notes
 
         p = P0.shape[0]
         self.P0 = P0
