@@ -351,7 +351,6 @@ def test_a_full_receive_queue_drops_oldest_and_counts_the_samples_as_gaps(router
         cl.wait_status("p9", lambda s: s["pairs"] == 1, "the first pair")
         n = 2000
         send(pu, py, data, range(1, n))  # as fast as the publisher goes
-        time.sleep(0.5)
         send(pu, py, data, range(n, n + 1))  # a complete last pair: everything before it is decided
         st = cl.wait_status("p9", lambda s: s["pairs"] + s["gap_samples"] == n + 1, "pairs + gap samples")
         assert st["gap_samples"] > 0 and st["gaps"] > 0, st

@@ -297,6 +297,21 @@ def sessions():
         close_session(a)
 
 
+def _delivered(a, b, ents, timeout=10.0):
+    """Return once everything ``b`` published before this call has reached ``a``'s subscribers.
+
+    A marker put after the samples on the same link (same priority, FIFO) is seen last, so the
+    samples are in the receive channels by then, however slow the machine.
+    """
+    seen = threading.Event()
+    sub = a.declare_subscriber("marker/done", lambda _s: seen.set())
+    pub = b.declare_publisher("marker/done")
+    ents += [pub, sub]
+    assert wait_matching([pub], timeout)
+    pub.put(b"1")
+    assert seen.wait(timeout), "the marker did not arrive"
+
+
 def _take_all(inbox, n, timeout=10.0):
     out, end = [], time.monotonic() + timeout
     while len(out) < n and time.monotonic() < end:
@@ -319,7 +334,7 @@ def test_inbox_takes_both_streams_in_turns_names_plants_and_skips_oversized(sess
         pubs["w/fixed/y"].put(sample_payload(i, i, 0.25))
     pubs["w/p7/y"].put(b"x" * 65)  # larger than max_payload: not copied
     pubs["w/p7/u"].put(sample_payload(0, 0, 1.0))
-    time.sleep(0.5)  # everything in the channels (loopback) before the first take
+    _delivered(a, b, ents)  # everything in the channels before the first take
     got = _take_all(inbox, 82)
     assert len(got) == 82
     fixed = [(kind, data) for plant, kind, data in got if plant == "fixed"]
@@ -342,7 +357,7 @@ def test_inbox_full_channel_drops_the_oldest(sessions):
     assert wait_matching([pu], 10.0)
     for i in range(50):
         pu.put(sample_payload(i, i, 0.0))
-    time.sleep(0.5)  # all delivered to the channel meanwhile (loopback)
+    _delivered(a, b, ents)
     got = [d for _, _, d in inbox.take()]
     assert got == [sample_payload(i, i, 0.0) for i in range(45, 50)]
     inbox.undeclare()
