@@ -141,7 +141,7 @@ def _online_options(ns: argparse.Namespace) -> dict[str, Any]:
     if ns.forgetting is not None:
         opts["forgetting"] = ns.forgetting
     if ns.refine is not None:
-        opts["refine"] = ns.refine
+        opts["refine"] = None if ns.refine == "none" else ns.refine
     return opts
 
 
@@ -263,7 +263,8 @@ def _add_recording_commands(sub: Any) -> None:
     rp.add_argument("--option", action="append", metavar="KEY=VALUE",
                     help="override an identifier option (VALUE is JSON, e.g. --option iv_start=300); repeatable")
     rp.add_argument("--forgetting", type=float, default=None, help="override the forgetting factor lambda")
-    rp.add_argument("--refine", choices=["ml"], default=None, help="override: exact-likelihood refinement")
+    rp.add_argument("--refine", choices=["none", "ml"], default=None,
+                    help="override the recording's refinement: ml (exact likelihood) or none (the paper's 2SIV)")
     rp.add_argument("--output", default=None, help="write the estimates and the samples to this MCAP file")
     rp.add_argument("--every", type=int, default=None,
                     help="emit an estimate every K samples (default: as recorded, else 10)")
@@ -377,7 +378,8 @@ def _add_service_commands(sub: Any) -> None:
     sv.add_argument("--max-wait", type=float, default=None,
                     help="seconds a missing sample may hold back later ones before it is a gap (default 0.5)")
     sv.add_argument("--forgetting", type=float, default=None, help="identifier forgetting factor lambda")
-    sv.add_argument("--refine", choices=["ml"], default=None, help="exact-likelihood refinement of the online estimate")
+    sv.add_argument("--refine", choices=["none", "ml"], default=None,
+                    help="ml (default): exact-likelihood refinement of the online estimate; none: the paper's 2SIV")
     sv.add_argument("--option", action="append", metavar="KEY=VALUE",
                     help="identifier option (VALUE is JSON, e.g. --option iv_start=300); repeatable")
     sv.set_defaults(func=_cmd_serve)
@@ -445,8 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"Stage II instruments for 2siv (default {DEFAULT_STAGE2_INSTRUMENTS})")
     i.add_argument("--online", action="store_true", help="run the recursive identifier sample by sample")
     i.add_argument("--forgetting", type=float, default=None, help="online: forgetting factor lambda (default 1)")
-    i.add_argument("--refine", choices=["ml"], default=None,
-                   help="online: exact-likelihood refinement after Stage II has settled")
+    i.add_argument("--refine", choices=["none", "ml"], default=None,
+                   help="online: ml (default): exact-likelihood refinement after Stage II has settled; "
+                        "none: the paper's two-stage IV")
     i.add_argument("--trace", default=None, help="online: write per-sample estimates to this CSV")
     i.add_argument("--json", action="store_true", help="print the model JSON with diagnostics")
     i.set_defaults(func=_cmd_identify)

@@ -128,6 +128,7 @@ __all__ = [
     "gradient",
     "scores",
     "information",
+    "point_powers",
     "stats_loglik",
     "stats_scoring",
     "stats_information",
@@ -527,53 +528,68 @@ def information(model: WienerModel, u: Any, y: Any, sigma: float, *, sigma_known
 # (:mod:`online_wiener.online.refiner`): ``sum e_i^2 = w(p)^T S w(p)`` with
 # ``S = sum v_i v_i^T`` (:mod:`online_wiener.parametrisation`) is exact for every ``p``;
 # ``sum log g'(y_i)`` is a weighted sum over points ``ybar`` with weights ``n`` (the
-# bins of an output histogram).  ``N`` is the (weighted) number of samples.
+# bins of an output histogram), given by their powers ``Yp = [ybar^0 .. ybar^(r-1)]``
+# (:func:`point_powers`, made once per set of points).  ``N`` is the (weighted) number of
+# samples.
 
-def _gprime(gam: np.ndarray, ybar: np.ndarray) -> np.ndarray:
-    return P.polyval(ybar, P.polyder(gam))
+def point_powers(ybar: np.ndarray, r: int) -> np.ndarray:
+    """``[ybar^0, .., ybar^(r-1)]`` as columns, by repeated multiplication.
+
+    Examples
+    --------
+    >>> point_powers(np.array([2.0, -1.0]), 3).tolist()
+    [[1.0, 2.0, 4.0], [1.0, -1.0, 1.0]]
+    """
+    Yp = np.empty((ybar.size, r))
+    Yp[:, 0] = 1.0
+    Yp[:, 1:] = ybar[:, None]
+    np.multiply.accumulate(Yp[:, 1:], axis=1, out=Yp[:, 1:])
+    return Yp
 
 
-def _kappa(ybar: np.ndarray, dg: np.ndarray, na: int, nb: int, r: int) -> np.ndarray:
-    """``d log g'(ybar) / dp`` per point (rows), nonzero for ``gamma_2..gamma_r`` only."""
-    kappa = np.zeros((ybar.size, na + nb + r))
-    for col, j in enumerate(range(2, r + 1), start=na + nb + 1):
-        kappa[:, col] = j * ybar ** (j - 1) / dg
-    return kappa
+def _gprime(gam: np.ndarray, Yp: np.ndarray) -> np.ndarray:
+    """``g'`` at the points: ``sum_j j gamma_j ybar^(j-1)``."""
+    return Yp @ (np.arange(1, gam.size) * gam[1:])
 
 
-def stats_loglik(p: np.ndarray, S: np.ndarray, N: float, ybar: np.ndarray, n: np.ndarray,
+def _kappa(Yp: np.ndarray, dg: np.ndarray) -> np.ndarray:
+    """``d log g'(ybar) / d gamma_j = j ybar^(j-1) / g'(ybar)`` per point (rows) for
+    ``j = 2..r``; zero for every other parameter."""
+    return Yp[:, 1:] * (np.arange(2, Yp.shape[1] + 1) / dg[:, None])
+
+
+def stats_loglik(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray,
                  na: int, nb: int, r: int) -> float | None:
     """Profile log-likelihood ``-N/2 log(w^T S w / N) + sum n log g'(ybar)`` (up to a constant);
-    ``None`` when ``w^T S w <= 0`` or ``g' <= 0`` at a point."""
+    ``None`` when ``w^T S w <= 0`` or ``g' <= 0`` at a point (``Yp``: :func:`point_powers`)."""
     wv, gam = w_of(p, na, nb, r)
     Q = float(wv @ S @ wv)
-    dg = _gprime(gam, ybar)
-    if not (Q > 0 and np.all(dg > 0)):
+    dg = _gprime(gam, Yp)
+    if not (Q > 0 and float(dg.min()) > 0):
         return None
     return -0.5 * N * math.log(Q / N) + float(n @ np.log(dg))
 
 
-def stats_scoring(p: np.ndarray, S: np.ndarray, N: float, ybar: np.ndarray, n: np.ndarray,
+def stats_scoring(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray,
                   na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
     """Gradient of :func:`stats_loglik` and its scoring metric (the information, module notes)."""
     wv, J, gam = w_jacobian(p, na, nb, r)
     Sw = S @ wv
     Q = float(wv @ Sw)
-    dg = _gprime(gam, ybar)
-    kappa = _kappa(ybar, dg, na, nb, r)
-    grad = -(N / Q) * (J.T @ Sw) + kappa.T @ n
-    H = (N / Q) * (J.T @ S @ J) + (kappa * n[:, None]).T @ kappa
+    dg = _gprime(gam, Yp)
+    kappa = _kappa(Yp, dg)
+    k = na + nb + 1
+    grad = -(N / Q) * (J.T @ Sw)
+    grad[k:] += kappa.T @ n
+    H = (N / Q) * (J.T @ S @ J)
+    H[k:, k:] += (kappa * n[:, None]).T @ kappa
     return grad, H
 
 
-def stats_information(p: np.ndarray, S: np.ndarray, N: float, ybar: np.ndarray, n: np.ndarray,
+def stats_information(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray,
                       na: int, nb: int, r: int) -> np.ndarray:
     """The information on ``p`` carried by the statistics (standard errors of the refinement)."""
-    wv, J, gam = w_jacobian(p, na, nb, r)
-    Q = float(wv @ S @ wv)
-    dg = _gprime(gam, ybar)
-    kappa = _kappa(ybar, dg, na, nb, r)
-    return (N / Q) * (J.T @ S @ J) + (kappa * n[:, None]).T @ kappa
+    return stats_scoring(p, S, N, Yp, n, na, nb, r)[1]
 
 
 class ScoringRun:

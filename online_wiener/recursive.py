@@ -12,9 +12,11 @@ Examples
 >>> ident = OnlineIdentifier(2, 2, 5)
 >>> est = ident.update_many(d.u, d.y)
 >>> est.n, est.stage
-(3000, 'iv')
->>> bool(abs(est.model.a[0] + 1.6253) < 0.05)
+(3000, 'ml')
+>>> bool(abs(est.model.a[0] + 1.6253) < 0.01)
 True
+>>> OnlineIdentifier(2, 2, 5, refine=None).update_many(d.u, d.y).stage   # the paper's 2SIV
+'iv'
 """
 
 from __future__ import annotations

@@ -4,20 +4,22 @@
 
 ``paper_sigma0025.mcap``
     the paper system (49)-(51), sigma 0.025, 20 000 samples, seed 0, with the
-    online estimates (default options) after every 20th sample.
+    online estimates (default options: the exact-likelihood refinement) after every
+    20th sample.
 ``parameter_change.mcap``
     the paper system whose ``a_1, a_2`` change at sample 10 000 from
     ``(-1.6253, 0.6592)`` to ``(-1.5, 0.5339)`` (same static gain ``B(1)/A(1)``,
     poles 0.919 and 0.581 instead of 0.847 and 0.778), b and g unchanged, sigma 0.025,
     20 000 samples, seed 1; estimates with forgetting factor lambda = 0.999 after
-    every 20th sample.  The linear block keeps its state across the change.
+    every 20th sample (the refinement on by default).  The linear block keeps its state
+    across the change.
 ``paper_ml.mcap``
     the paper system, sigma 0.025, 20 000 samples, seed 2, with the estimates of
     the exact-likelihood refinement (``refine="ml"``) after every 20th sample.
 ``paper_kalman.mcap``
     the paper system, sigma 0.025, 20 000 samples, seed 3, with the estimates of
-    the Kalman mode (``mode="kalman"``, ``drift=1e-10``, ``noise_var=1e-3``) after
-    every 20th sample.
+    the Kalman mode (``mode="kalman"``, ``drift=1e-10``, ``noise_var=1e-3``,
+    ``refine=None``: the Kalman estimate itself) after every 20th sample.
 
 With ``--check`` the files are written to a temporary directory and their content
 (metadata but the writer's numeric platform, every sample and every encoded estimate)
@@ -47,7 +49,7 @@ EVERY = 20
 CHANGE_AT = N // 2
 A_AFTER = (-1.5, 0.5339)
 ML_OPTIONS = {"refine": "ml"}
-KALMAN_OPTIONS = {"mode": "kalman", "drift": 1e-10, "noise_var": 1e-3}
+KALMAN_OPTIONS = {"mode": "kalman", "drift": 1e-10, "noise_var": 1e-3, "refine": None}
 
 
 def parameter_change_dataset(seed: int = 1) -> Dataset:

@@ -4,6 +4,10 @@ persistence, bad samples, freeze/reset, tracking, anti-windup, options and the o
 Every comparison is against an independent computation (batch formulas built here from
 ``online_wiener.regressors``, a filterpy KalmanFilter run here, a second identifier fed
 differently), never against stored numbers.
+
+These tests are about the recursion of the paper's estimator, so the identifiers here are made
+with ``refine=None`` (:func:`paper_identifier`); the default exact-likelihood refinement has its
+own tests (``tests/test_refine.py``), and the identity tests below run it too.
 """
 
 from __future__ import annotations
@@ -36,6 +40,11 @@ def data():
     return generate(TRUE, 4000, 0.01, seed=11)
 
 
+def paper_identifier(*orders, **opts) -> OnlineIdentifier:
+    """The paper's two-stage IV estimator (``refine=None`` unless ``opts`` says otherwise)."""
+    return OnlineIdentifier(*orders, **{"refine": None, **opts})
+
+
 def rel(x: np.ndarray, ref: np.ndarray) -> float:
     """Largest deviation relative to the largest reference entry."""
     return float(np.max(np.abs(np.asarray(x) - ref)) / np.max(np.abs(ref)))
@@ -61,7 +70,7 @@ def test_stage1_iv_with_held_instruments_equals_batch_iv():
     after N samples equals the batch IV solution (36) with the same instruments."""
     n = 5000
     d = generate(TRUE, n, 0.01, seed=1)
-    ident = OnlineIdentifier(NA, NB, NR, p0=1e12, iv_start=0, iv_settle=0)
+    ident = paper_identifier(NA, NB, NR, p0=1e12, iv_start=0, iv_settle=0)
     ident.set_auxiliary(TRUE.a, TRUE.b, hold=True)
     est = ident.update_many(d.u, d.y)
     assert est.n == n and est.stage == "iv"
@@ -74,7 +83,7 @@ def test_stage1_iv_with_held_instruments_equals_batch_iv():
     theta_ls = B.ls(d.u, d.y, NA, NB, NR).theta
     assert rel(theta_ls, theta_iv) > 1e-3
     # a mid-block estimate is exact as well (the unfinished block is included)
-    ident2 = OnlineIdentifier(NA, NB, NR, p0=1e12, iv_start=0, iv_settle=0)
+    ident2 = paper_identifier(NA, NB, NR, p0=1e12, iv_start=0, iv_settle=0)
     ident2.set_auxiliary(TRUE.a, TRUE.b, hold=True)
     est2 = ident2.update_many(d.u[:n - 3], d.y[:n - 3])
     Z2 = R.stage1_instruments(d.u[:n - 3], s_hat[:n - 3], NA, NB, NR)
@@ -87,7 +96,7 @@ def test_online_stage2_on_noise_free_data_gives_the_true_gamma():
     """The corrected sign of (45)-(48) (docs/paper-notes.md): with the printed sign the
     online Stage II would return -theta_2, i.e. gamma_0 and gamma_2..r negated."""
     d = generate(TRUE, 4000, 0.0, seed=3)
-    ident = OnlineIdentifier(NA, NB, NR, p0=1e12, iv_start=0, iv_settle=0)
+    ident = paper_identifier(NA, NB, NR, p0=1e12, iv_start=0, iv_settle=0)
     ident.set_auxiliary(TRUE.a, TRUE.b, hold=True)
     est = ident.update_many(d.u, d.y)
     assert est.stage == "iv"
@@ -97,7 +106,7 @@ def test_online_stage2_on_noise_free_data_gives_the_true_gamma():
 
 def test_recursive_ls_equals_batch_ls(data):
     n = 3000
-    ident = OnlineIdentifier(NA, NB, NR, p0=1e12, iv_start=10**9)
+    ident = paper_identifier(NA, NB, NR, p0=1e12, iv_start=10**9)
     est = ident.update_many(data.u[:n], data.y[:n])
     assert est.stage == "ls" and est.n == n
     ref = B.ls(data.u[:n], data.y[:n], NA, NB, NR)
@@ -134,15 +143,15 @@ def test_ls_recursion_equals_filterpy_kalman_filter():
     d = generate(TRUE, n, 0.01, seed=2)
     X, t = R.stage1_regressors(d.u, d.y, NA, NB, NR)
     x_kf = _filterpy_ls(X, t, p0)
-    ident = OnlineIdentifier(NA, NB, NR, p0=p0, iv_start=10**9)
+    ident = paper_identifier(NA, NB, NR, p0=p0, iv_start=10**9)
     est = ident.update_many(d.u, d.y)
     assert est.stage == "ls"
     assert rel(est.theta, x_kf) < 1e-9
     # the same regression solved with a different prior is measurably different (the
     # comparison can detect a wrong prior)
-    assert rel(OnlineIdentifier(NA, NB, NR, p0=0.01, iv_start=10**9).update_many(d.u, d.y).theta, x_kf) > 1e-6
+    assert rel(paper_identifier(NA, NB, NR, p0=0.01, iv_start=10**9).update_many(d.u, d.y).theta, x_kf) > 1e-6
     # mode="kalman" with Q = 0, R = 1 is the same filter
-    kal = OnlineIdentifier(NA, NB, NR, p0=p0, mode="kalman", drift=0.0, noise_var=1.0).update_many(d.u, d.y)
+    kal = paper_identifier(NA, NB, NR, p0=p0, mode="kalman", drift=0.0, noise_var=1.0).update_many(d.u, d.y)
     assert rel(kal.theta, x_kf) < 1e-9
 
 
@@ -160,7 +169,7 @@ def test_state_dict_round_trip_continues_bit_identically(data, opts):
     n = 1500
     u, y = data.u[:n], data.y[:n]
     checkpoints = [9, 10, 211, 399, 400, 401, 777, 1234, n]
-    ref = OnlineIdentifier(NA, NB, NR, **opts)
+    ref = paper_identifier(NA, NB, NR, **opts)
     ref_est, ref_state, k0 = {}, None, 0
     for k in checkpoints:
         ref_est[k] = ref.update_many(u[k0:k], y[k0:k])
@@ -169,7 +178,7 @@ def test_state_dict_round_trip_continues_bit_identically(data, opts):
     assert ref_est[n].stage == ("ls" if opts.get("mode") == "kalman" else "iv")
     # split at a block boundary, mid-block, while warming, around the start of IV
     for split in (3, 9, 205, 404, 999):
-        ident = OnlineIdentifier(NA, NB, NR, **opts)
+        ident = paper_identifier(NA, NB, NR, **opts)
         ident.update_many(u[:split], y[:split])
         text = json.dumps(ident.state_dict(), allow_nan=False)
         restored = OnlineIdentifier.from_state_dict(json.loads(text))
@@ -186,7 +195,7 @@ def test_state_dict_round_trip_continues_bit_identically(data, opts):
 
 
 def test_from_state_dict_rejects_garbage(data):
-    ident = OnlineIdentifier(NA, NB, NR)
+    ident = paper_identifier(NA, NB, NR)
     ident.update_many(data.u[:50], data.y[:50])
     good = ident.state_dict()
     for bad in ({}, {**good, "format": "something else"}, {**good, "orders": [2, 2, 4]}):
@@ -200,12 +209,12 @@ def test_from_state_dict_rejects_garbage(data):
 def test_update_and_update_many_are_bit_identical(data, opts, orders):
     n = 1200
     u, y = data.u[:n], data.y[:n]
-    one = OnlineIdentifier(*orders, **opts)
+    one = paper_identifier(*orders, **opts)
     per_sample = [one.update(ui, yi) for ui, yi in zip(u.tolist(), y.tolist())]
     assert any(e.stage == "iv" for e in per_sample)  # the Stage II rows are exercised too
     rng = np.random.default_rng(5)
     for _ in range(3):
-        many = OnlineIdentifier(*orders, **opts)
+        many = paper_identifier(*orders, **opts)
         k = 0
         while k < n:
             step = int(rng.integers(1, 60))
@@ -217,7 +226,7 @@ def test_update_and_update_many_are_bit_identical(data, opts, orders):
         assert same(many.estimate(), per_sample[-1])
         assert many.state_dict() == one.state_dict()
     # lists, numpy scalars and arrays give the same as floats
-    lst = OnlineIdentifier(*orders, **opts)
+    lst = paper_identifier(*orders, **opts)
     assert same(lst.update_many(list(u), list(y)), per_sample[-1])
 
 
@@ -246,8 +255,8 @@ def test_update_and_update_many_are_bit_identical_in_every_mode(data, opts):
     n = 1400
     u, y = data.u[:n].copy(), data.y[:n].copy()
     u[600] = np.nan
-    one = OnlineIdentifier(NA, NB, NR, **opts)
-    many = OnlineIdentifier(NA, NB, NR, **opts)
+    one = paper_identifier(NA, NB, NR, **opts)
+    many = paper_identifier(NA, NB, NR, **opts)
     cuts = [0, 1, 7, 250, 401, 599, 610, 900, 1000, 1111, n]
     for a, b in zip(cuts[:-1], cuts[1:]):
         if a == 900:
@@ -266,8 +275,8 @@ def test_update_and_update_many_are_bit_identical_in_every_mode(data, opts):
 
 def test_bad_samples_are_rejected_state_untouched_and_lags_restart(data):
     u, y = data.u.tolist(), data.y.tolist()
-    ident = OnlineIdentifier(NA, NB, NR)
-    ref = OnlineIdentifier(NA, NB, NR)  # sees restart_lags() instead of each bad sample
+    ident = paper_identifier(NA, NB, NR)
+    ref = paper_identifier(NA, NB, NR)  # sees restart_lags() instead of each bad sample
     k = 0
     positions = [3, 17, 233, 234, 235, 450, 455, 800, 801, 1003]  # warming, LS, consecutive, IV
     for bad, pos in zip(BAD_SAMPLES, positions):
@@ -291,7 +300,7 @@ def test_bad_samples_are_rejected_state_untouched_and_lags_restart(data):
     assert e1.stage == "iv"
     # the restart really matters: an identifier that just skipped the bad samples without
     # restarting its lag buffers would use rows mixing samples across the gap
-    skip = OnlineIdentifier(NA, NB, NR)
+    skip = paper_identifier(NA, NB, NR)
     skip.update_many(data.u[:k], data.y[:k])
     assert not same(skip.estimate(), e2, skip=("rejected",))
 
@@ -301,16 +310,16 @@ def test_update_many_rejects_bad_samples_like_update(data):
     u = [float(v) for v in data.u[:300]]
     y = [float(v) for v in data.y[:300]]
     u[100], y[150], u[200] = float("nan"), None, float("inf")
-    one = OnlineIdentifier(NA, NB, NR)
+    one = paper_identifier(NA, NB, NR)
     for ui, yi in zip(u, y):
         e1 = one.update(ui, yi)
-    e2 = OnlineIdentifier(NA, NB, NR).update_many(u, y)
+    e2 = paper_identifier(NA, NB, NR).update_many(u, y)
     assert e1.rejected == 3 and same(e1, e2)
     u[250] = "abc"  # a non-numeric string: rejected and counted, not an exception
-    one = OnlineIdentifier(NA, NB, NR)
+    one = paper_identifier(NA, NB, NR)
     for ui, yi in zip(u, y):
         e1 = one.update(ui, yi)
-    e2 = OnlineIdentifier(NA, NB, NR).update_many(u, y)
+    e2 = paper_identifier(NA, NB, NR).update_many(u, y)
     assert e1.rejected == 4 and same(e1, e2)
 
 
@@ -318,7 +327,7 @@ def test_update_many_rejects_bad_samples_like_update(data):
 def test_string_and_bool_samples_are_rejected(data, bad):
     """A sample must be a number: a numeric string, bytes or a bool is a malformed sample
     (what a broken publisher sends), rejected and counted like any other."""
-    ident = OnlineIdentifier(NA, NB, NR)
+    ident = paper_identifier(NA, NB, NR)
     ident.update_many(data.u[:100], data.y[:100])
     assert ident.update(bad, 0.5).rejected == 1
     assert ident.update(0.1, bad).rejected == 2
@@ -331,7 +340,7 @@ def test_estimate_never_contains_nan(data):
     bad = rng.random(u.size) < 0.05
     for i in np.flatnonzero(bad):
         (u if rng.random() < 0.5 else y)[i] = [float("nan"), float("inf"), -float("inf"), None][int(rng.integers(4))]
-    ident = OnlineIdentifier(NA, NB, NR, forgetting=0.999)
+    ident = paper_identifier(NA, NB, NR, forgetting=0.999)
     stages = set()
     for i, (ui, yi) in enumerate(zip(u, y)):
         est = ident.update(ui, yi)
@@ -349,7 +358,7 @@ def test_estimate_never_contains_nan(data):
 # ----------------------------------------------------------- freeze, reset
 def test_freeze_predicts_without_adapting(data):
     u, y = data.u.tolist(), data.y.tolist()
-    ident = OnlineIdentifier(NA, NB, NR)
+    ident = paper_identifier(NA, NB, NR)
     pre = ident.update_many(u[:605], y[:605])  # IV stage, mid-block
     assert pre.stage == "iv"
     ident.freeze()
@@ -379,7 +388,7 @@ def test_frozen_samples_are_left_out_and_errors_use_the_frozen_estimate(data):
     on exactly the rows seen while not frozen, and each frozen error is y_i - x_i^T theta."""
     n, f0, f1 = 1000, 400, 650
     u, y = data.u[:n], data.y[:n]
-    ident = OnlineIdentifier(NA, NB, NR, p0=1e12, iv_start=10**9, aux_every=1)
+    ident = paper_identifier(NA, NB, NR, p0=1e12, iv_start=10**9, aux_every=1)
     frozen_est = ident.update_many(u[:f0], y[:f0])
     ident.freeze()
     errors = np.array([ident.update(ui, yi).error for ui, yi in zip(u[f0:f1].tolist(), y[f0:f1].tolist())])
@@ -401,13 +410,13 @@ def test_frozen_samples_are_left_out_and_errors_use_the_frozen_estimate(data):
 def test_reset_returns_to_a_fresh_state(data):
     u, y = data.u, data.y
     opts = {"forgetting": 0.998, "instruments": "paper"}
-    ident = OnlineIdentifier(NA, NB, NR, **opts)
+    ident = paper_identifier(NA, NB, NR, **opts)
     ident.update_many(u[:700], y[:700])
     ident.update(float("nan"), 0.0)
     ident.freeze()
     ident.reset()
-    assert not ident.frozen and ident.options == OnlineIdentifier(NA, NB, NR, **opts).options
-    fresh = OnlineIdentifier(NA, NB, NR, **opts)
+    assert not ident.frozen and ident.options == paper_identifier(NA, NB, NR, **opts).options
+    fresh = paper_identifier(NA, NB, NR, **opts)
     e0 = ident.estimate()
     assert e0.n == 0 and e0.rejected == 0 and e0.stage == "warming"
     assert same(e0, fresh.estimate())
@@ -426,7 +435,7 @@ def test_parameter_jump_is_tracked_with_forgetting():
     before = {}
     final = {}
     for lam in (0.999, 1.0):
-        ident = OnlineIdentifier(NA, NB, NR, forgetting=lam)
+        ident = paper_identifier(NA, NB, NR, forgetting=lam)
         before[lam] = ident.update_many(u[: n // 2], y[: n // 2])
         final[lam] = ident.update_many(u[n // 2 :], y[n // 2 :])
         assert np.all(np.isfinite(final[lam].theta))
@@ -446,7 +455,7 @@ def test_parameter_jump_is_tracked_in_kalman_mode():
     u, y = jump_data(n, 0.01, seed=1, a_new=A_NEW)
     dev = {}
     for q in (1e-7, 0.0):
-        ident = OnlineIdentifier(NA, NB, NR, mode="kalman", drift=q, noise_var=1e-4)
+        ident = paper_identifier(NA, NB, NR, mode="kalman", drift=q, noise_var=1e-4)
         est = ident.update_many(u, y)
         assert est.stage == "ls" and np.all(np.isfinite(est.theta))
         dev[q] = float(np.abs(est.model.a - A_NEW).max())
@@ -469,7 +478,7 @@ def test_anti_windup_keeps_the_covariance_bounded():
     (the documented anti-windup guarantee) and the identifier recovers afterwards."""
     p0 = 1e4
     u, y, (n1, n2, n3) = _poor_excitation()
-    ident = OnlineIdentifier(NA, NB, NR, forgetting=0.99, p0=p0, iv_start=10**9)
+    ident = paper_identifier(NA, NB, NR, forgetting=0.99, p0=p0, iv_start=10**9)
     worst = 0.0
     for k in range(0, u.size, 100):
         est = ident.update_many(u[k:k + 100], y[k:k + 100])
@@ -482,7 +491,7 @@ def test_anti_windup_keeps_the_covariance_bounded():
 
 def test_poor_excitation_default_options_stay_finite_and_recover():
     u, y, (n1, n2, n3) = _poor_excitation()
-    ident = OnlineIdentifier(NA, NB, NR, forgetting=0.99)
+    ident = paper_identifier(NA, NB, NR, forgetting=0.99)
     for k in range(0, u.size, 100):
         est = ident.update_many(u[k:k + 100], y[k:k + 100])
         assert np.all(np.isfinite(est.theta)) and np.all(np.isfinite(est.model.gamma)), k
@@ -522,27 +531,27 @@ def test_poor_excitation_default_options_stay_finite_and_recover():
 )
 def test_bad_options_raise_config_error(kwargs):
     with pytest.raises(ConfigError):
-        OnlineIdentifier(NA, NB, NR, **kwargs)
+        paper_identifier(NA, NB, NR, **kwargs)
 
 
 @pytest.mark.parametrize("orders", [(0, 2, 5), (2, 0, 5), (2, 2, 0), (-1, 2, 5), (2.5, 2, 5), (2, 2, True)])
 def test_bad_orders_raise_config_error(orders):
     with pytest.raises(ConfigError):
-        OnlineIdentifier(*orders)
+        paper_identifier(*orders)
 
 
 def test_good_options_accepted_and_json():
     p = R.n_params(NA, NB, NR)
     for p0 in (1e3, [1e3] * p, (np.eye(p) * 5.0).tolist()):
-        ident = OnlineIdentifier(NA, NB, NR, p0=p0, forgetting=0.99, instruments="paper")
+        ident = paper_identifier(NA, NB, NR, p0=p0, forgetting=0.99, instruments="paper")
         opts = json.loads(json.dumps(ident.options, allow_nan=False))
         assert opts["forgetting"] == 0.99 and opts["instruments"] == "paper"
-        assert OnlineIdentifier(NA, NB, NR, **opts).options == ident.options
+        assert paper_identifier(NA, NB, NR, **opts).options == ident.options
 
 
 # --------------------------------------------------------------- Estimate
 def test_estimate_is_immutable_and_json(data):
-    ident = OnlineIdentifier(NA, NB, NR)
+    ident = paper_identifier(NA, NB, NR)
     warm = ident.update_many(data.u[:5], data.y[:5])
     est = ident.update_many(data.u[5:800], data.y[5:800])
     for name in ("n", "stage", "error", "sigma2", "rejected", "theta", "model"):
@@ -569,8 +578,9 @@ def test_estimate_is_immutable_and_json(data):
     assert est.to_dict() == snap
     for e in (warm, est):
         d = e.to_dict()
-        assert set(d) == {"n", "stage", "a", "b", "gamma", "sigma2", "error", "se_a", "se_b", "se_gamma",
+        assert set(d) == {"n", "stage", "delay", "a", "b", "gamma", "sigma2", "error", "se_a", "se_b", "se_gamma",
                           "rejected", "projections", "resets"}
+        assert d["delay"] == 1 and e.delay == 1
         text = json.dumps(d, allow_nan=False)
         assert json.loads(text) == d
     assert est.to_dict()["a"] == est.model.a.tolist() and est.to_dict()["n"] == 800
@@ -587,13 +597,14 @@ def csv_file(tmp_path_factory):
 
 def test_cli_identify_online_json_and_trace(csv_file, tmp_path, capsys):
     trace = tmp_path / "trace.csv"
-    rc = cli.main(["identify", str(csv_file), "--orders", "2", "2", "5", "--online", "--trace", str(trace), "--json"])
+    rc = cli.main(["identify", str(csv_file), "--orders", "2", "2", "5", "--online", "--refine", "none", "--trace",
+                   str(trace), "--json"])
     out, err = capsys.readouterr()
     assert rc == 0, err
     doc = json.loads(out)
     assert doc["online"] is True
     u, y = read_csv(csv_file)
-    ref = OnlineIdentifier(NA, NB, NR).update_many(u, y)
+    ref = paper_identifier(NA, NB, NR).update_many(u, y)
     assert {k: v for k, v in doc.items() if k != "online"} == json.loads(json.dumps(ref.to_dict()))
     lines = trace.read_text().splitlines()
     header = lines[0].split(",")
@@ -607,12 +618,13 @@ def test_cli_identify_online_json_and_trace(csv_file, tmp_path, capsys):
 
 
 def test_cli_identify_online_text_and_forgetting(csv_file, capsys):
-    rc = cli.main(["identify", str(csv_file), "--orders", "2", "2", "5", "--online", "--forgetting", "0.999"])
+    rc = cli.main(["identify", str(csv_file), "--orders", "2", "2", "5", "--online", "--forgetting", "0.999",
+                   "--refine", "none"])
     out, err = capsys.readouterr()
     assert rc == 0, err
     assert out.startswith("online") and "samples 1500" in out and "gamma" in out
     u, y = read_csv(csv_file)
-    ref = OnlineIdentifier(NA, NB, NR, forgetting=0.999).update_many(u, y)
+    ref = paper_identifier(NA, NB, NR, forgetting=0.999).update_many(u, y)
     assert " ".join(f"{v: .6f}" for v in ref.model.a) in out
 
 

@@ -38,7 +38,7 @@ def test_noise_free_data_recover_the_truth():
 def test_refinement_beats_two_stage_iv_and_nears_batch_ml(data_025):
     d = data_025
     _, est = _refined(d)
-    plain = OnlineIdentifier(2, 2, 5).update_many(d.u, d.y)
+    plain = OnlineIdentifier(2, 2, 5, refine=None).update_many(d.u, d.y)
     batch_2siv = identify(d.u, d.y, 2, 2, 5, method="2siv")
     ml = mse_index(est.model, TRUTH)
     assert ml < mse_index(plain.model, TRUTH) / 5

@@ -3,7 +3,11 @@
 ``tests/data/state_v1_*.json`` were written by ``OnlineIdentifier.state_dict`` in the first
 state format (no ``"version"`` key of the state itself, commit 5b9867b), after 1234 samples of
 ``generate(paper_system(), 3000, 0.025, seed=21)`` with orders (2, 2, 3) and the options in
-``SETS``.  A restored identifier must continue exactly like a fresh one that saw every sample.
+``SETS`` (the first format's defaults had no refinement: ``refine=None`` is explicit in them).
+A restored identifier must continue exactly like a fresh one that saw every sample; the state of
+the refinement of that time (damped steps after each block, its iterate reported) continues with
+the present one (converged maximisers): the same statistics, so the same estimate a few blocks
+after the cut, within the replay tolerance.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from online_wiener import cli
+from online_wiener.comparison import DEFAULT_RTOL, tolerant_difference
 from online_wiener.errors import ConfigError
 from online_wiener.mcap_io import read_recording
 from online_wiener.recursive import OnlineIdentifier
@@ -22,10 +27,10 @@ from online_wiener.systems import generate, paper_system
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data"
 SETS = {
-    "default": {},
+    "default": {"refine": None},
     "ml": {"refine": "ml", "forgetting": 0.999},
-    "kalman": {"mode": "kalman", "drift": 1e-9, "noise_var": 1e-3},
-    "paper_instruments": {"instruments": "paper", "aux_every": 37},
+    "kalman": {"mode": "kalman", "drift": 1e-9, "noise_var": 1e-3, "refine": None},
+    "paper_instruments": {"instruments": "paper", "aux_every": 37, "refine": None},
 }
 CUT = 1234
 
@@ -44,12 +49,17 @@ def test_first_format_state_loads_and_continues_bit_identically(name, data):
 
     fresh = OnlineIdentifier(2, 2, 3, **SETS[name])
     fresh.update_many(data.u[:CUT], data.y[:CUT])
-    assert restored.estimate().to_dict() == fresh.estimate().to_dict()
+    exact = name != "ml"
+    if exact:
+        assert restored.estimate().to_dict() == fresh.estimate().to_dict()
     stages = set()
-    for u, y in zip(data.u[CUT:], data.y[CUT:]):
+    for i, (u, y) in enumerate(zip(data.u[CUT:], data.y[CUT:])):
         a, b = restored.update(u, y), fresh.update(u, y)
-        assert a.to_dict() == b.to_dict()
-        assert a.theta.tolist() == b.theta.tolist()
+        assert a.theta.tolist() == b.theta.tolist()  # Stage I is the same recursion
+        if exact:
+            assert a.to_dict() == b.to_dict()
+        elif i >= 200:  # a few blocks after the cut both report the maximiser of the same statistics
+            assert tolerant_difference(a.to_dict(), b.to_dict(), DEFAULT_RTOL) is None, i
         stages.add(a.stage)
     # the state is past warming, in the stage its options lead to
     assert {"default": "iv", "ml": "ml", "kalman": "ls", "paper_instruments": "iv"}[name] in stages
@@ -70,7 +80,7 @@ def test_current_format_is_version_2_with_one_entry_per_component(data):
     state = ident.state_dict()
     assert state["format"] == "online-wiener/OnlineIdentifier" and state["version"] == 2
     assert {"counters", "lags", "aux", "rows", "stage1", "residual", "stage2", "refiner"} <= set(state)
-    assert OnlineIdentifier(2, 2, 3).state_dict()["refiner"] is None
+    assert OnlineIdentifier(2, 2, 3, refine=None).state_dict()["refiner"] is None
 
 
 def test_unknown_version_and_damaged_first_format_are_config_errors():

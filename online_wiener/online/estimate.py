@@ -78,12 +78,26 @@ class Estimate:
         non-finite sums.
     frozen : bool
         Whether the identifier was frozen (predicting without adapting).
+    delay : int
+        Input delay ``nk`` of the model (``B(q) = b_1 q^-nk + ..``).  Kept here, not in
+        :attr:`model`: :class:`~online_wiener.model.WienerModel` has no delay in this tree
+        (its simulation assumes ``nk = 1``); the model's ``b`` are the coefficients of
+        ``q^-nk .. q^-(nk+nb-1)``.
 
     Notes
     -----
     The snapshot holds references to the identifier's sums and views of its block
     rows (neither is modified in place afterwards); the Stage I and Stage II
-    solves and the standard errors are computed the first time they are read.
+    solves and the standard errors are computed the first time they are read.  With
+    the refinement (stage ``"ml"``) ``a``, ``b``, ``gamma`` and :attr:`model` are read from
+    its iterate without any solve; the standard errors cost one information matrix.
+
+    Which samples an estimate includes: ``n`` counts every sample taken.  The Stage I/II
+    estimates include every sample up to the current one.  The refined estimate is the
+    scoring iterate on the statistics of the blocks (``aux_every`` samples) completed
+    before the current sample, after one step per sample since the last block
+    (:mod:`~online_wiener.online.refiner`): it includes the samples up to the
+    last completed block, and it is their maximiser a few samples after the block.
     """
 
     n: int
@@ -94,6 +108,7 @@ class Estimate:
     projections: int
     resets: int
     frozen: bool
+    delay: int
     _orders: tuple[int, int, int] = field(repr=False)
     _stage1: Stage1View = field(repr=False)
     _stage2: Stage2View | None = field(repr=False)
@@ -125,14 +140,22 @@ class Estimate:
         return out
 
     @_lazy
+    def _gamma(self) -> list[float]:
+        """``gamma``: refined (no solve), else that of :attr:`_solution`."""
+        if self._refined is not None:
+            k = self._orders[0] + self._orders[1]
+            phi = self._refined.phi.tolist()
+            return [phi[k], 1.0] + phi[k + 1 :]
+        return self._solution[0]
+
+    @_lazy
     def _solution(self) -> tuple[list[float], list[float]]:
         """``(gamma, se_gamma)``: refined, Stage II (48) when settled, else (20)/(38)."""
         na, nb, r = self._orders
         if self._refined is not None:
             k = na + nb
-            phi = self._refined.phi.tolist()
             se = self._refined_se.tolist()
-            return [phi[k], 1.0] + phi[k + 1 :], [se[k], 0.0] + se[k + 1 :]
+            return self._gamma, [se[k], 0.0] + se[k + 1 :]
         theta = self._theta_cov[0]
         if self._stage2 is not None:
             solved = self._stage2.solve(theta, self.sigma2, na, nb, r)
@@ -151,23 +174,30 @@ class Estimate:
         """``[a, b]`` and their standard errors as lists."""
         k = self._orders[0] + self._orders[1]
         if self._refined is not None:
-            return self._refined.phi[:k].tolist(), self._refined_se[:k].tolist()
-        return self._theta_cov[0][:k].tolist(), self._se1[:k]
+            return self._ab_values(), self._refined_se[:k].tolist()
+        return self._ab_values(), self._se1[:k]
+
+    def _ab_values(self) -> list[float]:
+        """``[a, b]`` as a list, without the standard errors."""
+        k = self._orders[0] + self._orders[1]
+        if self._refined is not None:
+            return self._refined.phi[:k].tolist()
+        return self._theta_cov[0][:k].tolist()
 
     @property
     def a(self) -> np.ndarray:
         """``a_1..a_na`` (of the refined model when stage is ``"ml"``)."""
-        return np.array(self._ab()[0][: self._orders[0]])
+        return np.array(self._ab_values()[: self._orders[0]])
 
     @property
     def b(self) -> np.ndarray:
-        """``b_1..b_nb``."""
-        return np.array(self._ab()[0][self._orders[0] :])
+        """``b_1..b_nb`` (of ``q^-nk .. q^-(nk+nb-1)``, ``nk`` = :attr:`delay`)."""
+        return np.array(self._ab_values()[self._orders[0] :])
 
     @property
     def gamma(self) -> np.ndarray:
         """``gamma_0..gamma_r`` (``gamma_1 = 1``)."""
-        return np.array(self._solution[0])
+        return np.array(self._gamma)
 
     @property
     def se_a(self) -> np.ndarray:
@@ -186,13 +216,14 @@ class Estimate:
 
     @_lazy
     def model(self) -> WienerModel:
-        """The current :class:`~online_wiener.model.WienerModel`."""
+        """The current :class:`~online_wiener.model.WienerModel` (its input delay is
+        :attr:`delay`, see there)."""
         return WienerModel._trusted(self.a, self.b, self.gamma)
 
     def to_dict(self) -> dict[str, Any]:
         """Flat JSON-able dict: the estimate message of the MCAP/Zenoh contract.
 
-        Keys ``n, stage, a, b, gamma, sigma2, error, se_a, se_b, se_gamma,
+        Keys ``n, stage, delay, a, b, gamma, sigma2, error, se_a, se_b, se_gamma,
         rejected, projections, resets``; a non-finite number is written as ``None``.
         """
         na = self._orders[0]
@@ -201,6 +232,7 @@ class Estimate:
         return {
             "n": self.n,
             "stage": self.stage,
+            "delay": self.delay,
             "a": _json_list(ab[:na]),
             "b": _json_list(ab[na:]),
             "gamma": _json_list(gamma),

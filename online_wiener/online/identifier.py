@@ -84,7 +84,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ConfigError, DataError
-from ..regressors import n_params, start_index
+from ..regressors import n_params
 from .estimate import Estimate
 from .lags import AuxiliaryModel, BlockRows, LagBuffers
 from .options import Options, matrix_option
@@ -146,9 +146,10 @@ class OnlineIdentifier:
         self._P0 = P0
         self._G0 = np.linalg.inv(P0)
         self._Q = matrix_option(self._opts.drift, self.p, "drift") if self._opts.mode == "kalman" else None
-        self._n0 = start_index(self.na, self.nb)
+        self.delay = self._opts.delay
+        self._n0 = max(self.na, self.nb + self.delay - 1)  # lags a complete row needs
         self._ylim = _MAX_ABS ** (1.0 / self.r)  # |y|^r <= _MAX_ABS
-        self._rows = BlockRows(self.na, self.nb, self.r, self._opts.aux_every)
+        self._rows = BlockRows(self.na, self.nb, self.r, self._opts.aux_every, self.delay)
         self.reset()
 
     # ---------------------------------------------------------------- options
@@ -159,7 +160,7 @@ class OnlineIdentifier:
 
     @property
     def orders(self) -> tuple[int, int, int]:
-        """``(na, nb, r)``."""
+        """``(na, nb, r)`` (the input delay is :attr:`delay`)."""
         return self.na, self.nb, self.r
 
     # ------------------------------------------------------------------ state
@@ -175,8 +176,8 @@ class OnlineIdentifier:
         self._frozen = False
         self._iv_on = opts.iv_start == 0  # second phase: Stage I IV (rls) and Stage II
         self._error = 0.0
-        self._lags = LagBuffers(na, nb)
-        self._aux = AuxiliaryModel(na, nb, opts.rho)
+        self._lags = LagBuffers(na, nb, self.delay)
+        self._aux = AuxiliaryModel(na, nb, opts.rho, self.delay)
         self._rows.m = 0
         self._rows.renew()
         self._stage1: Stage1
@@ -232,7 +233,7 @@ class OnlineIdentifier:
         return self._stage(self._refined())
 
     def _refined(self) -> bool:
-        return self._refiner is not None and self._refiner.on
+        return self._refiner is not None and self._refiner.reported is not None
 
     def _stage(self, refined: bool) -> Stage:
         if self._nreg < self.p:
@@ -253,8 +254,9 @@ class OnlineIdentifier:
     def update(self, u: float, y: float) -> Estimate:
         """Take sample ``i`` (input ``u_i``, output ``y_i``); return the new estimate.
 
-        By (1) the update at ``i`` uses ``y_i`` and ``u_{i-1}, u_{i-2}, ...``; ``u_i``
-        enters the lag buffers for the next samples.  A non-finite sample is
+        By (1) the update at ``i`` uses ``y_i`` and ``u_{i-nk}, .., u_{i-nk-nb+1}`` (``nk`` the
+        input ``delay``, 1 by default: ``u_i`` enters the lag buffers for the next samples;
+        with ``nk = 0`` it enters the regressor of ``y_i``).  A non-finite sample is
         rejected (counted in ``rejected``), leaves every estimate untouched and
         restarts the lag buffers.
         """
@@ -310,7 +312,7 @@ class OnlineIdentifier:
         Bad samples (NaN, infinity, ``|u|`` or ``|y|^r`` above 1e150) are rejected and
         restart the lag buffers.
         """
-        lags, aux, rows = self._lags, self._aux, self._rows
+        lags, aux, rows, ref = self._lags, self._aux, self._rows, self._refiner
         n0, K, ylim, frozen = self._n0, rows.size, self._ylim, self._frozen
         pend_y: list[float] = []
         pend_u: list[float] = []
@@ -322,7 +324,9 @@ class OnlineIdentifier:
                 lag = None
                 self._reject()
                 continue
-            s = aux.output(lags)
+            if ref is not None and ref.pending and not frozen:
+                ref.step()  # the refinement's work of the last block, one step per sample
+            s = aux.output(lags, u)
             if lags.fill >= n0:
                 if lag is None:
                     lag = lags.oldest_first()
@@ -442,6 +446,7 @@ class OnlineIdentifier:
             projections=self._projections,
             resets=self._resets,
             frozen=self._frozen,
+            delay=self.delay,
             _orders=(self.na, self.nb, self.r),
             _stage1=self._stage1.view(self._reports_iv(), X, Z, Y, lam),
             _stage2=stage2,

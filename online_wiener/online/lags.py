@@ -1,7 +1,8 @@
 """Lag buffers and the one row builder of the online identifier.
 
 :class:`LagBuffers` hold the past samples a row needs: ``y_{i-1}..y_{i-1-na}``,
-``u_{i-1}..u_{i-nb}``, the auxiliary output ``s^_{i-1}..`` (34) and, for the paper's Stage
+``u_{i-1}..u_{i-L}`` (``L = nk + nb - 1`` for the input delay ``nk``: the row of ``y_i``
+takes ``u_{i-nk}..u_{i-nk-nb+1}``, ``u_i`` itself when ``nk = 0``), the auxiliary output ``s^_{i-1}..`` (34) and, for the paper's Stage
 II instruments, ``s~_{i-1}..`` (41).  :class:`AuxiliaryModel` is the linear model ``B/A``
 simulated sample by sample for the instruments.  :class:`BlockRows` is the block of rows
 not yet folded into the sums, and :meth:`BlockRows.build` the only place rows are made:
@@ -47,8 +48,9 @@ class LagBuffers:
     Plain lists: cheaper than small arrays for per-sample shifting.
     """
 
-    def __init__(self, na: int, nb: int) -> None:
-        self.na, self.nb = na, nb
+    def __init__(self, na: int, nb: int, delay: int = 1) -> None:
+        self.na, self.nb, self.delay = na, nb, delay
+        self.nu = delay + nb - 1  # past inputs kept
         self.restart()
 
     def restart(self) -> None:
@@ -57,7 +59,7 @@ class LagBuffers:
         na = self.na
         self.fill = 0
         self.y = [0.0] * (na + 1)    # y_{i-1}..y_{i-1-na}
-        self.u = [0.0] * self.nb     # u_{i-1}..u_{i-nb}
+        self.u = [0.0] * self.nu     # u_{i-1}..u_{i-nk-nb+1}
         self.s = [0.0] * (na + 1)    # s^_{i-1}..s^_{i-1-na}
         self.st = [0.0] * (na + 1)   # s~_{i-1}..s~_{i-1-na} (Stage II "paper" instruments)
 
@@ -67,12 +69,13 @@ class LagBuffers:
         self.y.insert(0, y)
         self.s.pop()
         self.s.insert(0, s)
-        self.u.pop()
-        self.u.insert(0, u)
+        if self.nu:
+            self.u.pop()
+            self.u.insert(0, u)
         self.fill += 1
 
     def oldest_first(self) -> tuple[list[float], list[float], list[float]]:
-        """``(y_{i-na}..y_{i-1}, u_{i-nb}..u_{i-1}, s^_{i-na}..s^_{i-1})`` before sample ``i``."""
+        """``(y_{i-na}..y_{i-1}, u_{i-L}..u_{i-1}, s^_{i-na}..s^_{i-1})`` before sample ``i``."""
         na = self.na
         return self.y[na - 1 :: -1], self.u[::-1], self.s[na - 1 :: -1]
 
@@ -83,7 +86,7 @@ class LagBuffers:
         na = self.na
         self.fill = int(d["fill"])
         self.y, self.s, self.st = (_floats(d[k], na + 1, k) for k in ("y", "s", "st"))
-        self.u = _floats(d["u"], self.nb, "u")
+        self.u = _floats(d["u"], self.nu, "u")
 
 
 class AuxiliaryModel:
@@ -95,16 +98,17 @@ class AuxiliaryModel:
     lists, never changed in place (the row builder caches coefficients by the list).
     """
 
-    def __init__(self, na: int, nb: int, rho: float) -> None:
-        self.na, self.nb, self.rho = na, nb, rho
+    def __init__(self, na: int, nb: int, rho: float, delay: int = 1) -> None:
+        self.na, self.nb, self.rho, self.delay = na, nb, rho, delay
         self.a = [0.0] * na
         self.b = [0.0] * nb
         self.hold = False
 
-    def output(self, lags: LagBuffers) -> float:
-        """``s^_i`` from ``u_{i-1}..`` and ``s^_{i-1}..``."""
+    def output(self, lags: LagBuffers, u: float) -> float:
+        """``s^_i`` from ``u_{i-nk}..`` (``u = u_i``, used when ``nk = 0``) and ``s^_{i-1}..``."""
         s = 0.0
-        for bm, um in zip(self.b, lags.u):
+        ins = lags.u if self.delay else [u] + lags.u
+        for bm, um in zip(self.b, ins[max(self.delay - 1, 0) :]):
             s += bm * um
         for am, sm in zip(self.a, lags.s):
             s -= am * sm
@@ -147,8 +151,9 @@ class BlockRows:
     ``Z2`` (z-bar_i); ``m`` rows are filled.  A completed block is replaced by fresh buffers
     (:meth:`renew`), so a snapshot may keep views of the old ones."""
 
-    def __init__(self, na: int, nb: int, r: int, size: int) -> None:
-        self.na, self.nb, self.r = na, nb, r
+    def __init__(self, na: int, nb: int, r: int, size: int, delay: int = 1) -> None:
+        self.na, self.nb, self.r, self.delay = na, nb, r, delay
+        self.nu = delay + nb - 1  # past inputs in the lags
         self.size = size
         self.p = na + nb + 1 + (r - 1) * (na + 1)
         self.m = 0
@@ -170,7 +175,8 @@ class BlockRows:
         """Index and sign arrays that build ``k`` rows of the ``parts`` (``x``, ``z``, ``q``, and
         ``w``: the terms of ``z-bar`` (44)) side by side with one gather.
 
-        The source vector of a segment is ``[P (r rows, row-major), u, 1]`` where ``P[j - 1]``
+        The source vector of a segment is ``[P (r rows, row-major), u, 1]`` (``u``: the ``L``
+        input lags oldest first, then the segment's inputs) where ``P[j - 1]``
         holds the ``j``-th powers of ``[y lags, y of the segment, s^ lags, s^ of the
         segment]`` (see :meth:`build`); the result depends on ``k`` and ``parts`` only, so it
         is cached.
@@ -178,10 +184,11 @@ class BlockRows:
         cached = self._gathers.get((k, parts))
         if cached is not None:
             return cached
-        na, nb, r = self.na, self.nb, self.r
+        na, nb, r, nu, nk = self.na, self.nb, self.r, self.nu, self.delay
         n2 = 2 * (na + k)  # values per power row
         OU = r * n2  # u: lags oldest first, then the segment
-        OC = OU + nb + k  # the constant 1
+        OC = OU + nu + k  # the constant 1
+        ub = OU + nu - nk + 1  # u_{i-nk-mm+1} of row 0 is at ub - mm
         t = np.arange(k)[:, None]
 
         def rows(v_off: int, const_sign: float, *, q: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -189,7 +196,7 @@ class BlockRows:
             ent: list[tuple[int, int, float]] = []
             if not q:
                 ent += [(v_off + na - mm, 1, -1.0) for mm in range(1, na + 1)]  # -y_{i-mm} (or -s^)
-                ent += [(OU + nb - mm, 1, 1.0) for mm in range(1, nb + 1)]     # u_{i-mm}
+                ent += [(ub - mm, 1, 1.0) for mm in range(1, nb + 1)]          # u_{i-nk-mm+1}
                 ent.append((OC, 0, const_sign))
             else:
                 ent += [(OC, 0, 1.0)] * (na + 1)
@@ -197,7 +204,7 @@ class BlockRows:
                     for j in range(2, r + 1) for mm in range(na + 1)]
             if q:  # x~_i (the first na + nb regressors), then y_i
                 ent += [(na - mm, 1, -1.0) for mm in range(1, na + 1)]
-                ent += [(OU + nb - mm, 1, 1.0) for mm in range(1, nb + 1)]
+                ent += [(ub - mm, 1, 1.0) for mm in range(1, nb + 1)]
                 ent.append((na, 1, 1.0))
             base, stride, sign = (np.asarray(col) for col in zip(*ent))
             return base + t * stride, sign.astype(float)
@@ -229,7 +236,7 @@ class BlockRows:
         k = len(ys)
         m0 = self.m
         n2 = 2 * (na + k)
-        src = np.empty(r * n2 + self.nb + k + 1)
+        src = np.empty(r * n2 + self.nu + k + 1)
         P = src[: r * n2].reshape(r, n2)
         P[:] = lag[0] + ys + lag[2] + ss
         np.multiply.accumulate(P, axis=0, out=P)  # P[j] = P[j - 1] * v: repeated multiplication

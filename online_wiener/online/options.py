@@ -50,8 +50,17 @@ class Options:
         ``Q`` of the Kalman mode: scalar (times identity) or diagonal.
     noise_var : float, default 1.0
         ``R`` of the Kalman mode.
-    refine : {None, "ml"}
-        Exact-likelihood refinement after Stage II has settled.
+    refine : {"ml", None}, default "ml"
+        ``"ml"``: the exact-likelihood refinement after Stage II has settled, with the
+        two-stage IV as its warm start (the estimate at the Cramer-Rao bound).  ``None``:
+        the paper's two-stage IV estimator itself.  The refinement assumes constant
+        parameters over the forgetting horizon; with ``mode="kalman"`` (fast drift) pass
+        ``refine=None`` to report the Kalman estimate.
+    delay : int, default 1
+        Input delay ``nk >= 0`` (MATLAB convention): ``B(q) = b_1 q^-nk + .. +
+        b_nb q^-(nk+nb-1)``; 1 is the paper.  With ``nk = 0`` (direct feedthrough)
+        ``y_i`` depends on ``u_i``: :meth:`update` with ``(u_i, y_i)`` puts ``u_i`` in
+        the regressor of ``y_i``.
     """
 
     forgetting: float = 1.0
@@ -64,7 +73,8 @@ class Options:
     mode: str = "rls"
     drift: Any = 0.0
     noise_var: float = 1.0
-    refine: str | None = None
+    refine: str | None = "ml"
+    delay: int = 1
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> None:
@@ -75,7 +85,7 @@ class Options:
 
         if not (number(self.forgetting) and 0.0 < self.forgetting <= 1.0):
             bad(f"forgetting must be in (0, 1], got {self.forgetting!r}")
-        for name in ("iv_start", "iv_settle", "aux_every"):
+        for name in ("iv_start", "iv_settle", "aux_every", "delay"):
             v = getattr(self, name)
             low = 1 if name == "aux_every" else 0
             if not isinstance(v, int) or isinstance(v, bool) or v < low:

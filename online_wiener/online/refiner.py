@@ -10,9 +10,13 @@ exact for every ``phi``.  ``sum log g'(y_i)`` is evaluated on a histogram of the
 (:class:`OutputHistogram`).  The formulas are those of :mod:`online_wiener.likelihood`
 (``stats_loglik``, ``stats_scoring``, ``stats_information``).
 
-After every block a few damped Newton (scoring) steps maximise this likelihood from the
-current estimate (:meth:`LikelihoodRefiner.add_block`).  Work: O(m D^2) per block
-(``D = (na+1)(r+1) + nb``), nothing per sample.
+After every block the statistics take the block (:meth:`LikelihoodRefiner.add_block`,
+O(m D^2) with ``D = (na+1)(r+1) + nb``), and damped scoring steps maximise the likelihood
+from the current estimate, **one step per sample** over the next samples
+(:meth:`LikelihoodRefiner.step`) until the Newton decrement is below ``DEC_STOP``: no call
+does the work of all the steps.  So the refined estimate at sample ``i`` is the iterate on
+the statistics of the blocks completed before ``i``, after the steps taken since; once
+converged (typically 4-6 samples after a block) it is their maximiser.
 """
 
 from __future__ import annotations
@@ -23,12 +27,14 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ..likelihood import stats_information, stats_loglik, stats_scoring
-from ..linalg import solve_or_none
+from ..likelihood import point_powers, stats_information, stats_loglik, stats_scoring
+from ..linalg import solve_psd
 from ..model import is_stable
 from ..parametrisation import w_size
 
 __all__ = ["OutputHistogram", "LikelihoodRefiner", "RefinedView"]
+
+_LEGACY: Any = object()  # a state entry written before it existed
 
 
 class OutputHistogram:
@@ -88,9 +94,10 @@ class OutputHistogram:
         n = n_all[mask]
         return s_all[mask] / n, n
 
-    def points(self) -> tuple[np.ndarray, np.ndarray]:
-        """Where ``log g'`` is summed: the bin means (weights: their counts) and a grid over
-        their range with a tiny weight.
+    def points(self, r: int) -> tuple[np.ndarray, np.ndarray]:
+        """Where ``log g'`` is summed, as their powers up to ``r - 1``
+        (:func:`~online_wiener.likelihood.point_powers`) and weights: the bin means (weights:
+        their counts) and a grid over their range with a tiny weight.
 
         The grid is a log barrier: it keeps ``g`` monotone on the whole interval of the data,
         also in gaps without data (the paper's ``g' = (y - 1)^4`` leaves one around ``y = 1``),
@@ -101,7 +108,7 @@ class OutputHistogram:
             return cached[2]
         ybar, n = self.means(self.n, self.s)
         grid = np.linspace(ybar[0], ybar[-1], self.GRID)
-        pts = np.concatenate((ybar, grid)), np.concatenate((n, np.full(grid.size, self.BARRIER)))
+        pts = point_powers(np.concatenate((ybar, grid)), r), np.concatenate((n, np.full(grid.size, self.BARRIER)))
         self._pts = (self.n, self.s, pts)
         return pts
 
@@ -130,7 +137,7 @@ class RefinedView:
     def std_errors(self, na: int, nb: int, r: int) -> np.ndarray:
         """``sqrt(diag(R^-1))`` with ``R`` the information of the statistics."""
         ybar, n = OutputHistogram.means(self.hn, self.hs)
-        R = stats_information(self.phi, self.S, self.Nw, ybar, n, na, nb, r)
+        R = stats_information(self.phi, self.S, self.Nw, point_powers(ybar, r), n, na, nb, r)
         try:
             return np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
         except np.linalg.LinAlgError:
@@ -149,7 +156,18 @@ class LikelihoodRefiner:
     model, the LS linear part with ``g(y) = y``).
     """
 
+    #: blocks between looks at the identifier's candidate starting points
     RESTART_EVERY = 20
+    #: log-likelihood a candidate must gain over the current maximum to replace it
+    SWITCH_MARGIN = 1.0
+    #: Newton decrement below which a valid step is taken whole (no likelihood comparison)
+    DEC_TRUST = 1e-4
+    #: Newton decrement at which the iterations of a block stop (steps of 1e-7 standard errors)
+    DEC_STOP = 1e-14
+    #: fraction of the way to ``g' = 0`` a step may go
+    TO_BOUNDARY = 0.9
+    #: most scoring steps per block
+    MAX_STEPS = 50
 
     def __init__(self, na: int, nb: int, r: int) -> None:
         self.na, self.nb, self.r = na, nb, r
@@ -160,9 +178,15 @@ class LikelihoodRefiner:
         self.S = np.zeros((D, D))
         self.Nw = 0.0
         self.hist = OutputHistogram()
+        self.pending = False  # scoring steps due on the statistics of the completed blocks
+        self.steps = 0        # samples since the last block
+        self.status = "iterating"  # of this block's iterations: "iterating", "converged", "failed"
+        self.reported: RefinedView | None = None
 
-    def view(self) -> RefinedView:
-        return RefinedView(self.phi.copy(), self.S, self.hist.n, self.hist.s, self.Nw)
+    def view(self) -> RefinedView | None:
+        """The estimate reported: the maximiser of the last block whose iterations converged
+        (``None`` before the first)."""
+        return self.reported
 
     def _statistic_rows(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
         """``v_i`` (module notes) from the Stage I rows (22) and outputs of a block."""
@@ -181,40 +205,73 @@ class LikelihoodRefiner:
 
     def add_block(self, X: np.ndarray, Y: np.ndarray, decay: float, w: np.ndarray | None,
                   starts: Callable[[], list[np.ndarray]]) -> None:
-        """Fold a completed block in and take the Newton steps; ``starts()`` gives the
-        candidate starting points other than the current estimate."""
+        """Fold a completed block in and choose where the scoring steps (:meth:`step`) start;
+        ``starts()`` gives the candidate starting points other than the current estimate."""
+        self._publish()  # the previous block's iterations end here at the latest
         V = self._statistic_rows(X, Y)
         Vw = V if w is None else V * w[:, None]
         self.S = decay * self.S + Vw.T @ V
         self.Nw = decay * self.Nw + (float(Y.size) if w is None else float(w.sum()))
         self.hist.add(Y, decay, w)
-        iters = 2
         self.blocks += 1
-        if not self.on or self.blocks % self.RESTART_EVERY == 0:
-            cands = ([self.phi] if self.on else []) + starts()
-            start, best = None, -math.inf
-            for phi in cands:
-                ll = self.loglik(phi)
-                if ll is not None and ll > best:
-                    start, best = phi, ll
+        if not self.on:
+            start = self._best(starts(), -math.inf)
             if start is None:
                 return
-            if not self.on or start is not self.phi:
-                iters = 20
-            self.phi = start
-            self.on = True
-        reached: float | None = None
-        for _ in range(iters):
-            reached = self.newton(reached)
-            if reached is None:
-                break
+            self.phi, self.on = start, True
+        elif self.blocks % self.RESTART_EVERY == 0:
+            here = self.loglik(self.phi)
+            start = self._best(starts(), -math.inf if here is None else here + self.SWITCH_MARGIN)
+            if start is not None:
+                self.phi = start
+        self.pending, self.steps, self.status = True, 0, "iterating"
+
+    def _best(self, cands: list[np.ndarray], floor: float) -> np.ndarray | None:
+        """The most likely of ``cands`` if its log-likelihood exceeds ``floor``, else ``None``."""
+        start, best = None, floor
+        for phi in cands:
+            ll = self.loglik(phi)
+            if ll is not None and ll > best:
+                start, best = phi, ll
+        return start
+
+    def step(self) -> None:
+        """One sample's share of the refinement work (the identifier calls it on every sample
+        while ``pending``): a scoring step towards the maximum of the statistics of the
+        completed blocks until the Newton decrement ``g^T H^-1 g`` falls below ``DEC_STOP``,
+        then nothing; ``MAX_STEPS`` samples after the block the converged maximiser is
+        published (:meth:`_publish`).
+
+        A converged iterate is the maximiser to far below its standard error, so it moves
+        continuously with the data: no accept/reject decision is taken on a likelihood
+        difference at the level of rounding.  An unconverged one depends on the path of the
+        steps, and so on the last bits of the data: it is never published.  Publishing at a
+        fixed sample (not when the iterations happen to converge) keeps the sample at which
+        the reported estimate changes independent of the data's last bits too.
+        """
+        if self.status == "iterating":
+            dec = self.newton()
+            if dec is None:
+                self.status = "failed"
+            elif dec < self.DEC_STOP:
+                self.status = "converged"
+        self.steps += 1
+        if self.steps >= self.MAX_STEPS:
+            self._publish()
+
+    def _publish(self) -> None:
+        """End of a block's iterations: the maximiser becomes the reported estimate if they
+        converged (else the last one stays)."""
+        if self.pending and self.status == "converged":
+            self.reported = RefinedView(self.phi.copy(), self.S, self.hist.n, self.hist.s, self.Nw)
+        self.pending = False
 
     def loglik(self, phi: np.ndarray) -> float | None:
         """Profile log-likelihood (up to a constant) on the statistics; ``None`` if invalid
         (not finite, ``A`` unstable, ``g' <= 0`` at a point)."""
         if not (bool(np.all(np.isfinite(phi))) and is_stable(phi[: self.na])):
             return None
-        ybar, n = self.hist.points()
+        ybar, n = self.hist.points(self.r)
         return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
 
     def _feasible_towards_identity(self, phi: np.ndarray) -> np.ndarray:
@@ -233,12 +290,11 @@ class LikelihoodRefiner:
         phi[k:] *= lo
         return phi
 
-    def newton(self, base: float | None = None) -> float | None:
-        """One damped scoring step from ``phi`` (log-likelihood ``base``, computed when ``None``);
-        the log-likelihood it reached, ``None`` when no improving step exists."""
+    def newton(self) -> float | None:
+        """One damped scoring step from ``phi``; its Newton decrement ``g^T H^-1 g`` (twice the
+        predicted gain), ``None`` when no valid step exists."""
         phi = self.phi
-        if base is None:
-            base = self.loglik(phi)
+        base = self.loglik(phi)
         if base is None:
             # new data where g' <= 0: pull the nonlinearity towards g(y) = y just far enough
             phi = self._feasible_towards_identity(phi)
@@ -246,23 +302,47 @@ class LikelihoodRefiner:
             if base is None:
                 return None
             self.phi = phi
-        ybar, n = self.hist.points()
+        ybar, n = self.hist.points(self.r)
         grad, H = stats_scoring(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
-        step = solve_or_none(H, grad)
-        if step is None:
+        if not (math.isfinite(float(grad.sum())) and math.isfinite(float(H.sum()))):
             return None
+        step = solve_psd(H, grad)  # the equilibrated eigen-solve: an ascent direction (dec >= 0)
+        dec = float(grad @ step)
+        if not math.isfinite(dec):
+            return None
+        trust = dec < self.DEC_TRUST
+        # g' is linear in gamma: stop short of where the step would make it vanish at a point
+        k = self.na + self.nb + 1
+        jj = np.arange(2, self.r + 1)
+        gp = ybar[:, 1:] @ (jj * phi[k:]) + 1.0
+        dgp = ybar[:, 1:] @ (jj * step[k:])
+        falling = dgp < 0
+        if falling.any():
+            t_max = float(np.min(gp[falling] / -dgp[falling]))
+            if t_max < 1.0 / self.TO_BOUNDARY:
+                step = (self.TO_BOUNDARY * t_max) * step
+                trust = False
         for _ in range(30):
             cand = phi + step
             ll = self.loglik(cand)
-            if ll is not None and ll >= base:
+            if ll is not None and (trust or ll >= base):
                 self.phi = cand
-                return ll if ll > base else None
+                return dec
             step = 0.5 * step
+            trust = False
         return None
 
     def state_dict(self) -> dict[str, Any]:
-        return {"on": self.on, "blocks": self.blocks, "phi": self.phi.tolist(), "S": self.S.tolist(),
-                "Nw": self.Nw, "hist": self.hist.state_dict()}
+        rep = self.reported
+        reported: dict[str, Any] | None = None
+        if rep is not None:
+            current = rep.S is self.S and rep.hn is self.hist.n and rep.hs is self.hist.s
+            reported = {"phi": rep.phi.tolist(), "current": current}
+            if not current:  # the statistics of an earlier block
+                reported.update(S=rep.S.tolist(), Nw=rep.Nw, hn=rep.hn.tolist(), hs=rep.hs.tolist())
+        return {"reported": reported, "on": self.on, "blocks": self.blocks, "phi": self.phi.tolist(), "S": self.S.tolist(),
+                "Nw": self.Nw, "hist": self.hist.state_dict(), "pending": self.pending, "steps": self.steps,
+                "status": self.status}
 
     @classmethod
     def from_state_dict(cls, d: Mapping[str, Any], na: int, nb: int, r: int) -> "LikelihoodRefiner":
@@ -272,4 +352,23 @@ class LikelihoodRefiner:
         ref.S = np.array(d["S"], dtype=float).reshape(ref.S.shape)
         ref.Nw = float(d["Nw"])
         ref.hist = OutputHistogram.from_state_dict(d["hist"])
+        # states written before the steps were spread over the samples have neither
+        ref.pending, ref.steps = bool(d.get("pending", False)), int(d.get("steps", 0))
+        ref.status = str(d.get("status", "iterating"))
+        if ref.status not in ("iterating", "converged", "failed"):
+            raise ValueError(f"unknown refinement status {ref.status!r}")
+        rep = d.get("reported", _LEGACY)
+        if rep is _LEGACY:  # a state of the unspread refinement reported its iterate
+            rep = {"phi": d["phi"], "current": True} if ref.on else None
+        if rep is not None:
+            phi = np.array(rep["phi"], dtype=float).reshape(ref.phi.shape)
+            if rep["current"]:
+                ref.reported = RefinedView(phi, ref.S, ref.hist.n, ref.hist.s, ref.Nw)
+            else:
+                B = OutputHistogram.BINS
+                hn, hs = (np.array(rep[k], dtype=float).reshape(-1) for k in ("hn", "hs"))
+                if hn.size != B or hs.size != B:
+                    raise ValueError("reported histogram has a wrong size")
+                ref.reported = RefinedView(phi, np.array(rep["S"], dtype=float).reshape(ref.S.shape), hn, hs,
+                                           float(rep["Nw"]))
         return ref
