@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from online_wiener import OnlineIdentifier, mse_index
 from online_wiener.batch import equation_error, identify
+from online_wiener.comparison import DEFAULT_RTOL, field_scale, tolerant_difference
+from online_wiener.mcap_io import estimate_message, read_recording
+from online_wiener.recursive import Options
 from online_wiener.systems import generate, paper_system
 
 TRUTH = paper_system()
@@ -113,3 +117,48 @@ def test_freeze_reset_and_bad_samples_with_refinement():
     ident.reset()
     fresh = OnlineIdentifier(2, 2, 5, refine="ml")
     assert ident.update_many(d.u, d.y).to_dict() == fresh.update_many(d.u, d.y).to_dict()
+
+
+# ------------------------------------------------------ last-bit robustness
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def ulp_perturbed_estimates(path: Path, seed: int = 0) -> dict[int, dict]:
+    """The recorded estimates of ``path`` recomputed from its samples, each moved by one ulp at
+    random (as ``tests/test_platform.py`` makes another platform's recording)."""
+    rec = read_recording(path)
+    p = rec.plant()
+    rng = np.random.default_rng(seed)
+    u = np.where(rng.random(p.n) < 0.5, np.nextafter(p.u, np.inf), p.u)
+    y = np.where(rng.random(p.n) < 0.5, np.nextafter(p.y, -np.inf), p.y)
+    ident = OnlineIdentifier(*rec.orders, **rec.options)
+    out, pos = {}, 0
+    index = {s: i for i, s in enumerate(p.seq.tolist())}
+    for m in p.estimates:
+        i = index[m["seq"]]
+        est = ident.update_many(u[pos : i + 1], y[pos : i + 1])
+        pos = i + 1
+        out[m["seq"]] = estimate_message(est, m["seq"], m["t"])
+    return out
+
+
+@pytest.mark.parametrize("name", ["paper_sigma0025.mcap", "parameter_change.mcap", "paper_ml.mcap"])
+def test_default_recordings_move_continuously_with_last_bit_changes_of_the_data(name):
+    """A 1-ulp change of every input moves every refined estimate by far less than the replay
+    tolerance (measured: below 5e-9 of the field's scale; the old damped steps moved it by up
+    to 5 %): the tolerant comparison across platforms holds for the default options."""
+    path = ROOT / "recordings" / name
+    rec = read_recording(path)
+    assert rec.options["refine"] == "ml" and Options().refine == "ml"
+    recorded = rec.plant().estimates
+    replayed = ulp_perturbed_estimates(path)
+    assert sum(m["stage"] == "ml" for m in recorded) > 900
+    worst = 0.0
+    for m in recorded:
+        e = replayed[m["seq"]]
+        assert tolerant_difference(m, e, DEFAULT_RTOL) is None, m["seq"]
+        if m["stage"] == "ml":
+            for k in ("a", "b", "gamma", "se_a", "se_b", "se_gamma"):
+                for i, (x, z) in enumerate(zip(m[k], e[k])):
+                    worst = max(worst, abs(x - z) / field_scale(f"{k}[{i}]", m, e))
+    assert 0.0 < worst < 2e-6  # the perturbation is real, its effect far below the tolerance
