@@ -10,16 +10,22 @@ index (53).
 
 Per data set: LS (24), 2SIV (39)-(48), the batch ML estimate
 (:func:`online_wiener.likelihood.ml`, default options: 2SIV start with the LS
-fallback), the online identifier with ``refine="ml"`` (final estimate after the
-last sample; skipped with ``--no-online``), and the Cramér-Rao bound of the index for the same data
-(:func:`online_wiener.bounds.crb`, ``sigma`` unknown).
+fallback), the online identifier with its default options (the exact-likelihood
+refinement; final estimate after the last sample; skipped with ``--no-online``), and the
+Cramér-Rao bound for the same data (:func:`online_wiener.bounds.crb`, ``sigma`` unknown): of
+the index and of every parameter.
+
+Besides the index, the **full parameter vector** ``p = (a, b, gamma_0, gamma_2..r)``: per
+method and parameter, the mean squared error over the data sets divided by the mean CRB
+variance of that parameter (``MSE / CRB`` per parameter, and its largest value).
 
 A run *fails* when the estimator raises, gives a non-finite index, or (ML) does
 not report convergence or returns a ``g`` that is not increasing on the data
-range.  Statistics are over the runs that did not fail.
+range, or (online) ends in a stage other than ``ml`` (a fallback) or with an unstable ``A``.
+Statistics are over the runs that did not fail.
 
-Targets (issue 6): batch ML mean index <= 1.5 x mean CRB, online final
-<= 2 x mean CRB, zero failures at every noise level.
+Targets (issues 6 and 14): batch ML mean index <= 1.5 x mean CRB, online final
+<= 2 x mean CRB and every parameter's MSE <= 2 x its CRB, zero failures at every noise level.
 
 Run ``python benchmarks/efficiency.py --help`` for the options; per-run results
 (JSON) go to ``--out``.
@@ -44,7 +50,7 @@ from online_wiener import batch as B  # noqa: E402
 from online_wiener import likelihood as LK  # noqa: E402
 from online_wiener.bounds import crb  # noqa: E402
 from online_wiener.cli import dumps  # noqa: E402
-from online_wiener.model import mse_index  # noqa: E402
+from online_wiener.model import is_stable, mse_index  # noqa: E402
 from online_wiener.recursive import OnlineIdentifier  # noqa: E402
 from online_wiener.systems import generate, paper_system  # noqa: E402
 
@@ -53,6 +59,11 @@ METHODS = ["LS", "2SIV", "ML", "online ML"]
 #: Target ratios of the mean index to the mean CRB.
 TARGETS = {"ML": 1.5, "online ML": 2.0}
 NA_ONLINE = "n/a (--no-online)"
+
+
+def _params(model: Any) -> np.ndarray:
+    """``p = (a, b, gamma_0, gamma_2..r)``."""
+    return np.concatenate((model.a, model.b, [model.gamma[0]], model.gamma[2:]))
 
 
 def _increasing_on(model: Any, y: np.ndarray) -> bool:
@@ -77,31 +88,42 @@ def run_one(job: tuple[float, int, int, bool]) -> dict[str, Any]:
         out[name] = {"time": dt}
         return res
 
+    p_true = _params(truth)
+
+    def scored(name: str, model: Any) -> None:
+        out[name]["index"] = mse_index(model, truth)
+        out[name]["sqerr"] = ((_params(model) - p_true) ** 2).tolist()
+
     res = record("LS", lambda: B.ls(d.u, d.y, NA, NB, R))
     if res is not None:
-        out["LS"]["index"] = mse_index(res.model, truth)
+        scored("LS", res.model)
     res = record("2SIV", lambda: B.two_stage_iv(d.u, d.y, NA, NB, R))
     if res is not None:
-        out["2SIV"]["index"] = mse_index(res.model, truth)
+        scored("2SIV", res.model)
         out["2SIV"]["projections"] = res.stability_actions
     res = record("ML", lambda: LK.ml(d.u, d.y, NA, NB, R))
     if res is not None:
         x = res.extra
-        out["ML"].update(index=mse_index(res.model, truth), converged=bool(x["converged"]),
+        scored("ML", res.model)
+        out["ML"].update(converged=bool(x["converged"]),
                          iterations=res.iterations, start=x["start"], stop=x["stop"],
                          touching=len(x["touching_points"]), monotone=_increasing_on(res.model, d.y))
         if not (x["converged"] and out["ML"]["monotone"]):
             out["ML"]["failed"] = f"converged={x['converged']} monotone={out['ML']['monotone']} ({x['stop']})"
     if with_online:
         def online() -> Any:
-            return OnlineIdentifier(NA, NB, R, refine="ml").update_many(d.u, d.y)
+            return OnlineIdentifier(NA, NB, R).update_many(d.u, d.y)  # the defaults: refine="ml"
 
         est = record("online ML", online)
         if est is not None:
-            out["online ML"].update(index=mse_index(est.model, truth), stage=est.stage)
+            scored("online ML", est.model)
+            out["online ML"]["stage"] = est.stage
+            if est.stage != "ml" or not is_stable(est.model.a):
+                out["online ML"]["failed"] = f"stage {est.stage}, A stable {is_stable(est.model.a)}"
     t0 = time.perf_counter()
     try:
-        out["CRB"] = {"index": crb(truth, d.u, d.y, sigma).index, "time": time.perf_counter() - t0}
+        bound = crb(truth, d.u, d.y, sigma)
+        out["CRB"] = {"index": bound.index, "var": (bound.std ** 2).tolist(), "time": time.perf_counter() - t0}
     except Exception as exc:
         out["CRB"] = {"index": None, "failed": f"{type(exc).__name__}: {exc}"}
     for name in METHODS + ["CRB"]:
@@ -146,6 +168,21 @@ def summarize(runs: list[dict[str, Any]], sigmas: list[float], with_online: bool
                 ok &= good
         lines.append(f"{'CRB':<11}{_fmt(cm):>11}{_fmt(cmed):>11}{'':>10}{'':>12}"
                      f"{sum(1 for r in rs if 'failed' in r['CRB']):>10}")
+        var = [r["CRB"]["var"] for r in rs if "var" in r["CRB"]]
+        if var:
+            cvar = np.mean(var, axis=0)
+            names = LK.parameter_names(NA, NB, R)
+            lines.append("per-parameter MSE / CRB (mean squared error over the data sets / mean CRB variance):")
+            lines.append(f"{'method':<11}" + "".join(f"{n:>9}" for n in names) + f"{'max':>9}")
+            for name in METHODS:
+                errs = [r[name]["sqerr"] for r in rs if name in r and "failed" not in r[name] and "sqerr" in r[name]]
+                if not errs:
+                    continue
+                ratio = np.mean(errs, axis=0) / cvar
+                lines.append(f"{name:<11}" + "".join(f"{_ratio(v):>9}" for v in ratio) + f"{_ratio(ratio.max()):>9}")
+                if name == "online ML":
+                    ok &= bool(ratio.max() <= TARGETS[name])
+            lines.append(f"{'CRB std':<11}" + "".join(f"{_fmt(v, '.2g'):>9}" for v in np.sqrt(cvar)))
         ml = [r["ML"] for r in rs if "failed" not in r["ML"]]
         if ml:
             starts = {s: sum(1 for m in ml if m["start"] == s) for s in ("2siv", "ls")}
@@ -171,8 +208,15 @@ def summarize(runs: list[dict[str, Any]], sigmas: list[float], with_online: bool
             cm = float(np.mean([r["CRB"]["index"] for r in rs if r["CRB"]["index"] is not None]))
             vals = [r[name]["index"] for r in rs if "failed" not in r[name]]
             fails = sum(1 for r in rs if "failed" in r[name])
-            res.append(fails == 0 and bool(vals) and float(np.mean(vals)) <= k * cm)
-        verdict.append(f"{name} mean <= {k} x CRB and zero failures at every sigma: {'PASS' if all(res) else 'FAIL'}")
+            good = fails == 0 and bool(vals) and float(np.mean(vals)) <= k * cm
+            if name == "online ML":
+                var = [r["CRB"]["var"] for r in rs if "var" in r["CRB"]]
+                errs = [r[name]["sqerr"] for r in rs if "failed" not in r[name]]
+                good = good and bool(errs) and float((np.mean(errs, axis=0) / np.mean(var, axis=0)).max()) <= k
+            res.append(good)
+        extra = " and every parameter's MSE <= {k} x its CRB".format(k=k) if name == "online ML" else ""
+        verdict.append(f"{name} mean <= {k} x CRB{extra} and zero failures at every sigma: "
+                       f"{'PASS' if all(res) else 'FAIL'}")
     lines.extend(verdict)
     return "\n".join(lines), ok
 

@@ -1,32 +1,32 @@
 #!/usr/bin/env python
-"""Per-sample latency of the online identifier against one filterpy Kalman update.
+"""Cost per sample of the online identifier against one filterpy Kalman update (issue 14 targets).
 
     .venv/bin/python benchmarks/online_speed.py [--samples 20000] [--block 500] [--many 100000]
+        [--loop-samples 4000] [--service SECONDS] [--refine ml|none]
 
-In one run, on the paper system (na = 2, nb = 2, r = 5: 17 Stage I parameters),
-sigma = 0.025:
+In one run, on the paper system (na = 2, nb = 2, r = 5: 17 Stage I parameters), sigma = 0.025,
+with the default options (the exact-likelihood refinement) unless ``--refine none``:
 
-1. **update**: ``OnlineIdentifier.update(u_i, y_i)`` with the default options, after a
-   warm-up of 1000 samples (so it runs Stage I LS and IV and Stage II), timed with
-   ``time.perf_counter_ns`` around each call.  ``update`` returns an
-   :class:`~online_wiener.recursive.Estimate` whose solves happen when it is read, so
-   **update + read** also times ``update`` followed by reading ``est.model`` and
-   ``est.se_theta`` (what a caller that uses every estimate pays).
-2. **filterpy**: one ``filterpy.kalman.KalmanFilter.update`` (``dim_x = 17``,
-   ``dim_z = 1``, ``H`` = the Stage I regressor (23) of the sample, a different one for
-   every call) on the same data.
+1. **update + read**: what a controller does every sample, ``est = ident.update(u_i, y_i)``
+   then ``est.model.gamma``, timed with ``time.perf_counter_ns`` around the pair, after a
+   warm-up of 3000 samples (stage ``ml``); **update** alone the same way.
+2. **filterpy**: one ``filterpy.kalman.KalmanFilter.update`` (``dim_x = 17``, ``dim_z = 1``,
+   ``H`` = the Stage I regressor (23) of the sample) on the same data: its median is the
+   unit of the target rows (its mean on a shared machine includes other processes'
+   preemptions).  The three are interleaved in blocks of ``--block`` calls so that the load of
+   the shared machine affects them alike.
+3. **update_many** over ``--many`` samples from a fresh identifier, three runs (median).
+4. The **1 kHz control loop** of ``examples/adaptive_linearization.py`` (paced at 1 kHz, the
+   two-stage options ``iv=True`` so that the default refinement runs inside the loop): the
+   histogram of the identifier's time per sample (``update`` plus, on a refresh, the read of
+   ``est.model.gamma``) and the counts of calls over 100 us and over 1 ms.
+5. With ``--service S``: ``benchmarks/service_load.py --every 1 --phases 10k,batch --seconds S``
+   in a subprocess (router, service, publisher, probe on loopback); its table is printed.
 
-The three are interleaved in blocks of ``--block`` calls (update, update + read,
-filterpy, update, ...) so that the load of the shared machine affects them alike.  For
-each: median, p99 and mean of the per-call wall times, and the CPU time per call
-(``time.process_time`` over each block, divided by its calls).  The ratio update /
-filterpy is given on the medians and on CPU time (target <= 1.0).
-
-3. **update_many** over ``--many`` samples (1e5) from a fresh identifier, three times:
-   samples/s by wall-clock and by CPU time (target >= 50 000 samples/s).
-
-Exit code 0 when both targets are met (median ratio and CPU ratio <= 1.0, update_many
->= 50 000 samples/s on CPU time), 1 otherwise.
+The target rows are printed side by side: update + read mean and p99.9 over one filterpy
+update (targets <= 0.25x and <= 2x), update_many per sample over one filterpy update
+(<= 0.1x), and the service rows when run.  Exit code 0 when the three identifier targets are
+met, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -37,11 +37,13 @@ import _blas  # noqa: F401  (one BLAS thread per process; before numpy)
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, os.path.join(os.path.dirname(HERE), "examples"))
 
 import numpy as np  # noqa: E402
 from filterpy.kalman import KalmanFilter  # noqa: E402
@@ -51,14 +53,34 @@ from online_wiener.regressors import n_params, stage1_regressors, start_index  #
 from online_wiener.systems import generate, paper_system  # noqa: E402
 
 NA, NB, NR = 2, 2, 5
-WARMUP = 1000
-TARGET_RATIO = 1.0
-TARGET_RATE = 50_000.0
+WARMUP = 3000
+TARGETS = {"mean": 0.25, "p99.9": 2.0, "many": 0.1}
+EDGES_US = [0, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, float("inf")]
 
 
-def _stats(ns: list[int]) -> tuple[float, float, float]:
-    a = np.asarray(ns, dtype=float) / 1000.0  # microseconds
-    return float(np.median(a)), float(np.percentile(a, 99)), float(a.mean())
+def _us(ns: list[int] | np.ndarray) -> np.ndarray:
+    return np.asarray(ns, dtype=float) / 1000.0
+
+
+def _histogram(us: np.ndarray) -> list[str]:
+    counts, _ = np.histogram(us, bins=EDGES_US)
+    out = []
+    for lo, hi, c in zip(EDGES_US[:-1], EDGES_US[1:], counts):
+        label = f"{lo:g}-{hi:g} us" if hi != float("inf") else f">= {lo:g} us"
+        bar = "#" * int(round(50 * c / max(1, us.size))) if c else ""
+        out.append(f"  {label:>14} {c:8d}  {bar}")
+    return out
+
+
+def control_loop(samples: int, seed: int) -> np.ndarray:
+    """Per-sample identifier time (us) of the example's loop paced at 1 kHz."""
+    import adaptive_linearization as ex
+
+    per = max(1, (samples - 2000) // len(ex.DEFAULT_SETPOINTS))
+    res = ex.run(warmup=2000, samples_per_setpoint=per, rate=1000.0, iv=True, seed=seed)
+    print(f"control loop: {res.samples} samples at 1 kHz, {res.overruns} overruns, final stage {res.stage}, "
+          f"IAE ratio {res.ratio:.2f}")
+    return _us(res.call_ns)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,23 +88,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=20000, help="timed calls of each kind (default 20000)")
     ap.add_argument("--block", type=int, default=500, help="calls per interleaved block (default 500)")
     ap.add_argument("--many", type=int, default=100_000, help="samples of the update_many runs (default 1e5)")
+    ap.add_argument("--loop-samples", type=int, default=4000, help="samples of the 1 kHz loop (0: skip)")
+    ap.add_argument("--service", type=float, default=0.0, metavar="SECONDS",
+                    help="also run the service phases for this many seconds each (default: skip)")
+    ap.add_argument("--refine", choices=["ml", "none"], default="ml", help="identifier refinement (default ml)")
     ap.add_argument("--seed", type=int, default=0, help="data seed (default 0)")
     ns = ap.parse_args(argv)
     if ns.samples < 1 or ns.block < 1 or ns.many < 1:
         ap.error("--samples, --block and --many must be >= 1")
+    opts = {"refine": None if ns.refine == "none" else "ml"}
 
-    m = paper_system()
-    n_total = WARMUP + 2 * ns.samples
-    d = generate(m, max(n_total, ns.many), 0.025, seed=ns.seed)
+    d = generate(paper_system(), max(WARMUP + 2 * ns.samples, ns.many), 0.025, seed=ns.seed)
     u, y = d.u.tolist(), d.y.tolist()
     p = n_params(NA, NB, NR)
     X, t = stage1_regressors(d.u, d.y, NA, NB, NR)
     n0 = start_index(NA, NB)
 
-    # identifiers in steady state (past warming, LS and the start of IV)
-    ident = OnlineIdentifier(NA, NB, NR)
+    ident = OnlineIdentifier(NA, NB, NR, **opts)
     ident.update_many(d.u[:WARMUP], d.y[:WARMUP])
-    ident_read = OnlineIdentifier(NA, NB, NR)
+    ident_read = OnlineIdentifier(NA, NB, NR, **opts)
     ident_read.update_many(d.u[:WARMUP], d.y[:WARMUP])
     kf = KalmanFilter(dim_x=p, dim_z=1)
     kf.x = np.zeros((p, 1))
@@ -95,82 +119,99 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(200):  # a filter that has seen data, like the identifier
         kf.update(np.array([[t[i]]]), H=X[i][None, :])
 
-    lat = {"update": [], "update + read": [], "filterpy": []}
-    cpu = {k: 0.0 for k in lat}
+    lat: dict[str, list[int]] = {"update": [], "update + read": [], "filterpy": []}
     clock = time.perf_counter_ns
-    pclock = time.process_time
-    stage_seen = set()
+    stages = set()
+    print(f"online_speed: refine={opts['refine']}, {ns.samples} timed calls of each kind in blocks of {ns.block}, "
+          f"Python {platform.python_version()}, numpy {np.__version__}, load average {os.getloadavg()[0]:.1f}",
+          flush=True)
     k = 0
-    print(f"online_speed: {ns.samples} timed calls of each kind in blocks of {ns.block}, Python "
-          f"{platform.python_version()}, numpy {np.__version__}, load average {os.getloadavg()[0]:.1f}", flush=True)
     while k < ns.samples:
         kk = min(ns.samples, k + ns.block)
-        # update
         rec = lat["update"]
-        c0 = pclock()
         for i in range(WARMUP + k, WARMUP + kk):
             ui, yi = u[i], y[i]
             s = clock()
             ident.update(ui, yi)
             rec.append(clock() - s)
-        cpu["update"] += pclock() - c0
-        # update + read of the estimate
         rec = lat["update + read"]
-        c0 = pclock()
         for i in range(WARMUP + k, WARMUP + kk):
             ui, yi = u[i], y[i]
             s = clock()
             est = ident_read.update(ui, yi)
-            _ = est.model, est.se_theta
+            _ = est.model.gamma
             rec.append(clock() - s)
-        stage_seen.add(est.stage)
-        cpu["update + read"] += pclock() - c0
-        # filterpy
+        stages.add(est.stage)
         rec = lat["filterpy"]
-        c0 = pclock()
         for j in range(k, kk):
             H, z = H_rows[j], z_rows[j]
             s = clock()
             kf.update(z, H=H)
             rec.append(clock() - s)
-        cpu["filterpy"] += pclock() - c0
         k = kk
 
     print()
-    print(f"{'per call':>15} {'median us':>10} {'p99 us':>8} {'mean us':>8} {'CPU us':>7}")
+    print(f"{'per call':>15} {'median us':>10} {'mean us':>8} {'p99 us':>8} {'p99.9 us':>9} {'max us':>8}")
     res = {}
-    for name, ns_list in lat.items():
-        med, p99, mean = _stats(ns_list)
-        c = cpu[name] / len(ns_list) * 1e6
-        res[name] = (med, p99, mean, c)
-        print(f"{name:>15} {med:10.1f} {p99:8.1f} {mean:8.1f} {c:7.1f}")
-    print(f"(identifier stage during the timing: {', '.join(sorted(stage_seen))}; "
-          f"filterpy P trace {float(np.trace(kf.P)):.3g})")
-    r_med = res["update"][0] / res["filterpy"][0]
-    r_cpu = res["update"][3] / res["filterpy"][3]
-    r_med_read = res["update + read"][0] / res["filterpy"][0]
-    r_cpu_read = res["update + read"][3] / res["filterpy"][3]
-    print()
-    print(f"ratio update / filterpy update: {r_med:.2f} (medians), {r_cpu:.2f} (CPU time)   target <= {TARGET_RATIO}")
-    print(f"ratio update + read / filterpy update: {r_med_read:.2f} (medians), {r_cpu_read:.2f} (CPU time)")
+    for name, vals in lat.items():
+        a = _us(vals)
+        res[name] = {"median": float(np.median(a)), "mean": float(a.mean()), "p99": float(np.percentile(a, 99)),
+                     "p99.9": float(np.percentile(a, 99.9)), "max": float(a.max())}
+        r = res[name]
+        print(f"{name:>15} {r['median']:10.1f} {r['mean']:8.1f} {r['p99']:8.1f} {r['p99.9']:9.1f} {r['max']:8.1f}")
+    print(f"(identifier stage during the timing: {', '.join(sorted(stages))})")
 
-    print()
-    rates = []
+    many = []
     for rep in range(3):
-        fresh = OnlineIdentifier(NA, NB, NR)
-        uu, yy = d.u[: ns.many], d.y[: ns.many]
-        w0, c0 = time.perf_counter(), pclock()
-        est = fresh.update_many(uu, yy)
-        w, c = time.perf_counter() - w0, pclock() - c0
-        rates.append((ns.many / w, ns.many / c))
-        print(f"update_many {ns.many} samples, run {rep + 1}: {w:.3f} s wall ({ns.many / w:,.0f} samples/s), "
-              f"{c:.3f} s CPU ({ns.many / c:,.0f} samples/s); final stage {est.stage}")
-    best_cpu = max(r[1] for r in rates)
-    med_cpu = float(np.median([r[1] for r in rates]))
-    print(f"update_many: median {med_cpu:,.0f} samples/s (CPU time), best {best_cpu:,.0f}   target >= {TARGET_RATE:,.0f}")
-    ok = r_med <= TARGET_RATIO and r_cpu <= TARGET_RATIO and med_cpu >= TARGET_RATE
+        fresh = OnlineIdentifier(NA, NB, NR, **opts)
+        w0 = time.perf_counter()
+        est = fresh.update_many(d.u[: ns.many], d.y[: ns.many])
+        many.append((time.perf_counter() - w0) / ns.many * 1e6)
+    many_us = float(np.median(many))
+    print(f"update_many: {ns.many} samples, median of 3 runs {many_us:.2f} us per sample "
+          f"({1e6 / many_us:,.0f} samples/s), final stage {est.stage}")
+
+    # the unit: the median filterpy update (its mean on this shared machine includes the
+    # preemptions of other processes, which the percentiles of every row include anyway)
+    kf_unit = res["filterpy"]["median"]
+    rows = [
+        ("update + read est.model, mean / one filterpy KF update", res["update + read"]["mean"] / kf_unit,
+         TARGETS["mean"]),
+        ("same, p99.9 / one filterpy KF update", res["update + read"]["p99.9"] / kf_unit, TARGETS["p99.9"]),
+        ("update_many, per sample / one filterpy KF update", many_us / kf_unit, TARGETS["many"]),
+    ]
+    loop = None
+    if ns.loop_samples > 0:
+        print()
+        loop = control_loop(ns.loop_samples, ns.seed)
     print()
-    print(f"load average now {os.getloadavg()[0]:.1f}; targets: {'met' if ok else 'NOT met'}")
+    print(f"targets (one filterpy KF update = {kf_unit:.1f} us, its median in this run; mean "
+          f"{res['filterpy']['mean']:.1f} us)")
+    print(f"{'figure':<58} {'measured':>9} {'target':>8}")
+    ok = True
+    for name, value, target in rows:
+        met = value <= target
+        ok &= met
+        print(f"{name:<58} {value:8.2f}x {'<= ' + format(target, 'g') + 'x':>8}  {'met' if met else 'NOT met'}")
+    if loop is not None:
+        print()
+        print(f"1 kHz control loop (examples/adaptive_linearization.py): identifier time per sample, "
+              f"median {np.median(loop):.1f} us, p99.9 {np.percentile(loop, 99.9):.1f} us, max {loop.max():.1f} us")
+        for line in _histogram(loop):
+            print(line)
+        print(f"  calls over 100 us: {int((loop > 100).sum())}, over 1 ms: {int((loop > 1000).sum())} "
+              f"(of {loop.size})")
+    if ns.service > 0:
+        print()
+        print("service (benchmarks/service_load.py --every 1 --phases 10k,batch):", flush=True)
+        proc = subprocess.run([sys.executable, os.path.join(HERE, "service_load.py"), "--every", "1",
+                               "--phases", "10k,batch", "--seconds", f"{ns.service:g}"],
+                              capture_output=True, text=True, timeout=60 + 10 * ns.service)
+        print(proc.stdout.rstrip())
+        if proc.returncode != 0:
+            print(proc.stderr.rstrip()[-2000:])
+    print()
+    print(f"load average now {os.getloadavg()[0]:.1f}; identifier targets: {'met' if ok else 'NOT met'}")
     return 0 if ok else 1
 
 

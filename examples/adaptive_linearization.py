@@ -170,6 +170,8 @@ class Result:
     overruns: int
     elapsed: float
     y: np.ndarray = field(repr=False)
+    #: wall time (ns) of the identifier's work at each sample: ``update`` and, on a refresh, the read of its estimate
+    call_ns: np.ndarray = field(repr=False)
     y_ref: np.ndarray = field(repr=False)
 
     @property
@@ -270,6 +272,8 @@ def run(
     g_hat: np.ndarray | None = None  # coefficients of the map in use (lane 0)
     switched_at, refreshes, overruns = None, 0, 0
     y_log = np.empty((n, 2))
+    call_ns = np.empty(n, dtype=np.int64)
+    clock = time.perf_counter_ns
     u = np.zeros(2)
     period = 1.0 / rate if rate else 0.0
     start = time.perf_counter()
@@ -290,11 +294,13 @@ def run(
             e0 = float(np.polynomial.polynomial.polyval(r, g_hat) - np.polynomial.polynomial.polyval(y[0], g_hat))
         e1 = c1 * (r - float(y[1]))
         u = np.array([ctrl[0](e0) + dith[i], ctrl[1](e1) + dith[i]])
-        ident.update(float(u[0]), float(y[0]))
-        if adapt and (i + 1) % refresh == 0:
-            est = ident.estimate()
-            if est.stage != "warming" and est.n >= min_samples and _usable(est.model.gamma):
-                g_hat = est.model.gamma.copy()
+        t0 = clock()
+        est = ident.update(float(u[0]), float(y[0]))
+        gamma = est.model.gamma if adapt and (i + 1) % refresh == 0 else None
+        call_ns[i] = clock() - t0
+        if gamma is not None:
+            if est.stage != "warming" and est.n >= min_samples and _usable(gamma):
+                g_hat = gamma.copy()
                 refreshes += 1
                 if switched_at is None:
                     switched_at = i + 1
@@ -325,6 +331,7 @@ def run(
         elapsed=elapsed,
         y=y_log,
         y_ref=y_ref,
+        call_ns=call_ns,
     )
 
 
