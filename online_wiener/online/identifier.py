@@ -30,10 +30,20 @@ Stage II
     ``y_i`` and solves (48) with the *current* Stage I estimate when an estimate
     is read: what the batch Stage II would give with the current linear part.
 
-Exact-likelihood refinement (``refine="ml"``)
+Exact-likelihood refinement (``refine="ml"``, the default)
     Once Stage II has settled, the exact log-likelihood (``docs/paper-notes.md``, "The
-    likelihood") is maximised on fixed-size sufficient statistics after every block
-    (:class:`~online_wiener.online.refiner.LikelihoodRefiner`); the output then has stage ``"ml"``.
+    likelihood") is maximised on fixed-size sufficient statistics
+    (:class:`~online_wiener.online.refiner.LikelihoodRefiner`): the statistics take each
+    block at its end, and the scoring steps are spread one per sample over the samples that
+    follow; the converged maximiser is published at a fixed sample after its block.  The
+    output has stage ``"ml"`` from the first published maximiser.  ``refine=None`` is the
+    paper's two-stage IV estimator (the refinement's warm start).
+
+Input delay (``delay = nk``, default 1)
+    ``B(q) = b_1 q^-nk + .. + b_nb q^-(nk+nb-1)`` (MATLAB convention): the rows take
+    ``u_{i-nk}..u_{i-nk-nb+1}``, the lag buffers keep ``nk + nb - 1`` inputs and a row is
+    complete after ``max(na, nb + nk - 1)`` samples; with ``nk = 0`` the input ``u_i`` given
+    with ``y_i`` enters the row of ``y_i``.
 
 Components (one module each, each owning its state and its ``state_dict``)
     :mod:`~online_wiener.online.lags` (lag buffers, the auxiliary model, the block rows
@@ -46,9 +56,12 @@ Components (one module each, each owning its state and its ``state_dict``)
 
 Samples are accumulated in blocks of ``aux_every`` rows; at the end of a block the
 sums take the block as one matrix product, Stage I is solved (O(p^3) once per
-block) and the auxiliary model refreshed.  Every estimate includes every sample
-up to the current one.  Work per sample is O(p^2 + p^3 / aux_every), memory
-O(p^2 + aux_every p).
+block) and the auxiliary model refreshed.  The Stage I/II estimates include every
+sample up to the current one; the refined estimate includes the samples up to the
+last published block (:mod:`~online_wiener.online.refiner`).  Work per sample is
+O(p^2 + p^3 / aux_every) plus, on the few samples after a block, one scoring step of the
+refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the histogram points);
+memory O(p^2 + aux_every p + H).
 
 Forgetting (``lambda < 1``) weights sample ``i`` by ``lambda^(n - i)`` in every
 sum and forgets *towards the prior*: ``G <- lambda^m G + (1 - lambda^m) G0 + ...``
