@@ -90,7 +90,8 @@ class Estimate:
     rows (neither is modified in place afterwards); the Stage I and Stage II
     solves and the standard errors are computed the first time they are read.  With
     the refinement (stage ``"ml"``) ``a``, ``b``, ``gamma`` and :attr:`model` are read from
-    its iterate without any solve; the standard errors cost one information matrix.
+    the published maximiser without any solve, and so are its standard errors (computed once,
+    when it was published).
 
     Which samples an estimate includes: ``n`` counts every sample taken.  The Stage I/II
     estimates include every sample up to the current one.  The refined estimate is the
@@ -168,7 +169,7 @@ class Estimate:
     def _refined_se(self) -> np.ndarray:
         """Standard errors of the refinement: ``sqrt(diag(R^-1))`` (``R`` is the information)."""
         assert self._refined is not None
-        return self._refined.std_errors(*self._orders)
+        return self._refined.se
 
     def _ab(self) -> tuple[list[float], list[float]]:
         """``[a, b]`` and their standard errors as lists."""

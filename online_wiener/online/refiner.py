@@ -126,22 +126,32 @@ class OutputHistogram:
 
 @dataclass(frozen=True, slots=True)
 class RefinedView:
-    """What a snapshot needs of the refinement: the estimate and the statistics for its errors."""
+    """The published estimate of the refinement: the maximiser ``phi``, the statistics it
+    maximises and its standard errors ``se`` (computed once, when it is published: reading an
+    estimate costs no solve)."""
 
     phi: np.ndarray
     S: np.ndarray
     hn: np.ndarray
     hs: np.ndarray
     Nw: float
+    se: np.ndarray
 
-    def std_errors(self, na: int, nb: int, r: int) -> np.ndarray:
-        """``sqrt(diag(R^-1))`` with ``R`` the information of the statistics."""
-        ybar, n = OutputHistogram.means(self.hn, self.hs)
-        R = stats_information(self.phi, self.S, self.Nw, point_powers(ybar, r), n, na, nb, r)
+    @classmethod
+    def of(cls, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float, na: int, nb: int,
+           r: int) -> "RefinedView":
+        """The view of ``phi`` on the statistics, with ``se = sqrt(diag(R^-1))`` (``R``: their
+        information on ``phi``)."""
+        ybar, n = OutputHistogram.means(hn, hs)
+        R = stats_information(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)
         try:
-            return np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
+            se = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
         except np.linalg.LinAlgError:
-            return np.full(R.shape[0], np.inf)
+            se = np.full(R.shape[0], np.inf)
+        phi = phi.copy()
+        phi.setflags(write=False)
+        se.setflags(write=False)
+        return cls(phi, S, hn, hs, Nw, se)
 
 
 class LikelihoodRefiner:
@@ -167,7 +177,7 @@ class LikelihoodRefiner:
     #: fraction of the way to ``g' = 0`` a step may go
     TO_BOUNDARY = 0.9
     #: most scoring steps per block
-    MAX_STEPS = 50
+    MAX_STEPS = 40
 
     def __init__(self, na: int, nb: int, r: int) -> None:
         self.na, self.nb, self.r = na, nb, r
@@ -182,6 +192,9 @@ class LikelihoodRefiner:
         self.steps = 0        # samples since the last block
         self.status = "iterating"  # of this block's iterations: "iterating", "converged", "failed"
         self.reported: RefinedView | None = None
+        # (phi, S, histogram counts, log-likelihood) of the last accepted step: a pure function
+        # of the state, kept to save its evaluation (not saved: recomputed to the same bits)
+        self._accepted: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
 
     def view(self) -> RefinedView | None:
         """The estimate reported: the maximiser of the last block whose iterations converged
@@ -226,6 +239,9 @@ class LikelihoodRefiner:
                 self.phi = start
         self.pending, self.steps, self.status = True, 0, "iterating"
 
+    def _view(self, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float) -> RefinedView:
+        return RefinedView.of(phi, S, hn, hs, Nw, self.na, self.nb, self.r)
+
     def _best(self, cands: list[np.ndarray], floor: float) -> np.ndarray | None:
         """The most likely of ``cands`` if its log-likelihood exceeds ``floor``, else ``None``."""
         start, best = None, floor
@@ -263,7 +279,7 @@ class LikelihoodRefiner:
         """End of a block's iterations: the maximiser becomes the reported estimate if they
         converged (else the last one stays)."""
         if self.pending and self.status == "converged":
-            self.reported = RefinedView(self.phi.copy(), self.S, self.hist.n, self.hist.s, self.Nw)
+            self.reported = self._view(self.phi, self.S, self.hist.n, self.hist.s, self.Nw)
         self.pending = False
 
     def loglik(self, phi: np.ndarray) -> float | None:
@@ -294,7 +310,11 @@ class LikelihoodRefiner:
         """One damped scoring step from ``phi``; its Newton decrement ``g^T H^-1 g`` (twice the
         predicted gain), ``None`` when no valid step exists."""
         phi = self.phi
-        base = self.loglik(phi)
+        cached = self._accepted
+        if cached is not None and cached[0] is phi and cached[1] is self.S and cached[2] is self.hist.n:
+            base: float | None = cached[3]  # the likelihood of the step accepted last, on the same statistics
+        else:
+            base = self.loglik(phi)
         if base is None:
             # new data where g' <= 0: pull the nonlinearity towards g(y) = y just far enough
             phi = self._feasible_towards_identity(phi)
@@ -327,6 +347,7 @@ class LikelihoodRefiner:
             ll = self.loglik(cand)
             if ll is not None and (trust or ll >= base):
                 self.phi = cand
+                self._accepted = (cand, self.S, self.hist.n, ll)
                 return dec
             step = 0.5 * step
             trust = False
@@ -363,12 +384,12 @@ class LikelihoodRefiner:
         if rep is not None:
             phi = np.array(rep["phi"], dtype=float).reshape(ref.phi.shape)
             if rep["current"]:
-                ref.reported = RefinedView(phi, ref.S, ref.hist.n, ref.hist.s, ref.Nw)
+                ref.reported = ref._view(phi, ref.S, ref.hist.n, ref.hist.s, ref.Nw)
             else:
                 B = OutputHistogram.BINS
                 hn, hs = (np.array(rep[k], dtype=float).reshape(-1) for k in ("hn", "hs"))
                 if hn.size != B or hs.size != B:
                     raise ValueError("reported histogram has a wrong size")
-                ref.reported = RefinedView(phi, np.array(rep["S"], dtype=float).reshape(ref.S.shape), hn, hs,
-                                           float(rep["Nw"]))
+                ref.reported = ref._view(phi, np.array(rep["S"], dtype=float).reshape(ref.S.shape), hn, hs,
+                                         float(rep["Nw"]))
         return ref
