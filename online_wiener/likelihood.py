@@ -131,6 +131,7 @@ __all__ = [
     "point_powers",
     "stats_loglik",
     "stats_scoring",
+    "stats_newton",
     "stats_information",
     "ScoringRun",
     "ml",
@@ -584,6 +585,37 @@ def stats_scoring(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.
     H = (N / Q) * (J.T @ S @ J)
     H[k:, k:] += (kappa * n[:, None]).T @ kappa
     return grad, H
+
+
+def stats_newton(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray,
+                 na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gradient of :func:`stats_loglik`, its scoring metric and its exact negative Hessian.
+
+    With ``f = -N/2 log Q``, ``Q = w^T S w``: ``-f'' = (N/Q) (J^T S J + M) - (2/N) f' f'^T``,
+    where ``M`` holds ``(S w)_(m, j)`` at ``(a_m, gamma_j)`` (``w`` is bilinear:
+    ``w_(m, j) = a_m gamma_j``); the ``log g'`` part, linear in ``gamma``, has the exact
+    negative Hessian ``kappa^T diag(n) kappa`` in both.
+    """
+    wv, J, gam = w_jacobian(p, na, nb, r)
+    Sw = S @ wv
+    Q = float(wv @ Sw)
+    dg = _gprime(gam, Yp)
+    kappa = _kappa(Yp, dg)
+    k = na + nb + 1
+    gq = -(N / Q) * (J.T @ Sw)
+    grad = gq.copy()
+    grad[k:] += kappa.T @ n
+    H = (N / Q) * (J.T @ S @ J)
+    H[k:, k:] += (kappa * n[:, None]).T @ kappa
+    M = np.zeros_like(H)
+    cols = [na + nb] + list(range(k, na + nb + r))  # gamma_0, gamma_2..r
+    js = [0] + list(range(2, r + 1))
+    for mm in range(1, na + 1):
+        for col, j in zip(cols, js):
+            M[mm - 1, col] = Sw[mm * (r + 1) + j]
+    M = M + M.T
+    Hn = H + (N / Q) * M - (2.0 / N) * np.outer(gq, gq)
+    return grad, H, Hn
 
 
 def stats_information(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray,

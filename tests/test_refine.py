@@ -11,6 +11,7 @@ import pytest
 from online_wiener import OnlineIdentifier, mse_index
 from online_wiener.batch import equation_error, identify
 from online_wiener.comparison import DEFAULT_RTOL, field_scale, tolerant_difference
+from online_wiener.likelihood import stats_loglik, stats_newton
 from online_wiener.mcap_io import estimate_message, read_recording
 from online_wiener.recursive import Options
 from online_wiener.systems import generate, paper_system
@@ -162,3 +163,28 @@ def test_default_recordings_move_continuously_with_last_bit_changes_of_the_data(
                 for i, (x, z) in enumerate(zip(m[k], e[k])):
                     worst = max(worst, abs(x - z) / field_scale(f"{k}[{i}]", m, e))
     assert 0.0 < worst < 2e-6  # the perturbation is real, its effect far below the tolerance
+
+
+def test_newton_hessian_of_the_statistics_matches_finite_differences():
+    """``stats_newton``'s exact negative Hessian (and gradient) against central differences of
+    ``stats_loglik`` on the statistics of a real run, away from the maximum."""
+    d = generate(TRUTH, 5000, 0.025, seed=3)
+    ident = OnlineIdentifier(2, 2, 5)
+    ident.update_many(d.u, d.y)
+    ref = ident._refiner
+    Yp, n = ref.hist.points(5)
+    phi = ref.phi + 0.001
+    grad, H, Hn = stats_newton(phi, ref.S, ref.Nw, Yp, n, 2, 2, 5)
+
+    def f(p):
+        return stats_loglik(p, ref.S, ref.Nw, Yp, n, 2, 2, 5)
+
+    P, h = phi.size, 1e-5
+    E = np.eye(P) * h
+    g_num = np.array([(f(phi + E[i]) - f(phi - E[i])) / (2 * h) for i in range(P)])
+    H_num = np.array([[-(f(phi + E[i] + E[j]) - f(phi + E[i] - E[j]) - f(phi - E[i] + E[j]) + f(phi - E[i] - E[j]))
+                       / (4 * h * h) for j in range(P)] for i in range(P)])
+    scale = np.max(np.abs(Hn))
+    assert np.max(np.abs(g_num - grad)) < 1e-4 * np.max(np.abs(grad))
+    assert np.max(np.abs(H_num - Hn)) < 1e-3 * scale
+    assert np.max(np.abs(H_num - H)) > 1e-2 * scale  # the scoring metric is not the Hessian here

@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ..likelihood import point_powers, stats_information, stats_loglik, stats_scoring
+from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from ..linalg import solve_psd
 from ..model import is_stable
 from ..parametrisation import w_size
@@ -154,6 +154,18 @@ class RefinedView:
         return cls(phi, S, hn, hs, Nw, se)
 
 
+def _newton_step(Hn: np.ndarray, grad: np.ndarray) -> np.ndarray | None:
+    """``Hn^-1 grad`` (equilibrated eigen-solve) when the negative Hessian ``Hn`` is positive
+    definite (its equilibrated eigenvalues above ``1e-10`` of the largest), else ``None``."""
+    d = np.sqrt(np.abs(np.diag(Hn)))
+    if not d.all():
+        return None
+    w, V = np.linalg.eigh(Hn / np.outer(d, d))
+    if not float(w[0]) > 1e-10 * float(w[-1]):
+        return None
+    return (V @ ((V.T @ (grad / d)) / w)) / d
+
+
 class LikelihoodRefiner:
     """Maximises the exact likelihood on sufficient statistics after every block.
 
@@ -172,8 +184,9 @@ class LikelihoodRefiner:
     SWITCH_MARGIN = 1.0
     #: Newton decrement below which a valid step is taken whole (no likelihood comparison)
     DEC_TRUST = 1e-4
-    #: Newton decrement at which the iterations of a block stop (steps of 1e-7 standard errors)
-    DEC_STOP = 1e-14
+    #: Newton decrement at which the iterations of a block stop (steps of 1e-6 standard errors;
+    #: the remaining error after the last one is far smaller)
+    DEC_STOP = 1e-12
     #: fraction of the way to ``g' = 0`` a step may go
     TO_BOUNDARY = 0.9
     #: most scoring steps per block
@@ -307,8 +320,9 @@ class LikelihoodRefiner:
         return phi
 
     def newton(self) -> float | None:
-        """One damped scoring step from ``phi``; its Newton decrement ``g^T H^-1 g`` (twice the
-        predicted gain), ``None`` when no valid step exists."""
+        """One damped Newton step from ``phi`` (the exact Hessian where it is negative definite,
+        else the scoring metric: the information); its Newton decrement ``g^T H^-1 g`` (twice
+        the predicted gain), ``None`` when no valid step exists."""
         phi = self.phi
         cached = self._accepted
         if cached is not None and cached[0] is phi and cached[1] is self.S and cached[2] is self.hist.n:
@@ -323,10 +337,12 @@ class LikelihoodRefiner:
                 return None
             self.phi = phi
         ybar, n = self.hist.points(self.r)
-        grad, H = stats_scoring(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
-        if not (math.isfinite(float(grad.sum())) and math.isfinite(float(H.sum()))):
+        grad, H, Hn = stats_newton(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        if not (math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))):
             return None
-        step = solve_psd(H, grad)  # the equilibrated eigen-solve: an ascent direction (dec >= 0)
+        step = _newton_step(Hn, grad)
+        if step is None:  # the Hessian is not negative definite here: the scoring metric
+            step = solve_psd(H, grad)  # the equilibrated eigen-solve: an ascent direction (dec >= 0)
         dec = float(grad @ step)
         if not math.isfinite(dec):
             return None
