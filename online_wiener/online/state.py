@@ -7,7 +7,13 @@ Version 2 (written now)::
      "counters": {...}, "lags": {...}, "aux": {...}, "rows": {...},
      "stage1": {...}, "residual": {...}, "stage2": {...}, "refiner": {...} | null}
 
-one entry per component, each written by the component's own ``state_dict``.
+one entry per component, each written by the component's own ``state_dict``.  Entries added
+since without a version change (a state without them reads as before them): the option
+``delay`` (absent: 1, the default), and in ``refiner`` the keys ``pending``, ``steps``,
+``status`` (the iterations of the last block) and ``reported`` (the published maximiser:
+``{"phi", "current": true}`` when it is the maximiser of the current statistics, else also
+their ``S``, ``Nw``, ``hn``, ``hs``; absent: the saved iterate was the reported estimate, as
+the refinement of that time reported it).
 
 Version 1 (read only): ``"format": "online-wiener/OnlineIdentifier/1"`` with
 ``"version"`` the package version and the identifier's private attributes flattened into
