@@ -105,3 +105,24 @@ def test_golden_recording_of_a_mode_replays_bit_for_bit(name, stage, capsys):
     out, err = capsys.readouterr()
     assert rc == 0, err
     assert "compared 1000 recorded estimates: all equal" in out
+
+
+@pytest.mark.parametrize("name", ["default", "ml"])
+def test_version_2_state_of_the_unspread_refinement_loads_and_continues(name, data):
+    """``tests/data/state_v2_*.json``: version 2 states written at commit aa7f105 (before the
+    ``delay`` option and the convergent refinement), orders (2, 2, 5), after 1234 samples of the
+    same data; "default" then meant ``refine=None``."""
+    state = json.loads((DATA / f"state_v2_{name}.json").read_text())
+    assert state["version"] == 2 and "delay" not in state["options"]
+    restored = OnlineIdentifier.from_state_dict(state)
+    opts = {"refine": None} if name == "default" else {"refine": "ml"}
+    assert restored.options == OnlineIdentifier(2, 2, 5, **opts).options and restored.delay == 1
+    fresh = OnlineIdentifier(2, 2, 5, **opts)
+    fresh.update_many(data.u[:CUT], data.y[:CUT])
+    for i, (u, y) in enumerate(zip(data.u[CUT:], data.y[CUT:])):
+        a, b = restored.update(u, y), fresh.update(u, y)
+        assert a.theta.tolist() == b.theta.tolist()
+        if name == "default":
+            assert a.to_dict() == b.to_dict()
+        elif i >= 200:  # the refinement of that time reported its iterate; a few blocks later both publish maximisers
+            assert a.stage == "ml" and tolerant_difference(a.to_dict(), b.to_dict(), DEFAULT_RTOL) is None, i
