@@ -35,9 +35,15 @@ Identification in closed loop
     linear part ``a, b`` is poorly determined from them.  Stage I IV builds its
     instruments from the linear part of the LS estimate (34); with a poor ``a`` they
     are weak, and the IV / Stage II ``g`` is unreliable in this loop.  Measured with
-    the defaults and the two-stage options (``--iv``), seeds 0, 1, 2: ``g_hat`` was
+    the paper's two-stage options (``refine=None``), seeds 0, 1, 2: ``g_hat`` was
     never usable (seed 0), the linearised loop did 2.0 times *worse* than the plain
-    PI (seed 1), 0.40 of its IAE (seed 2).  The LS ``g`` (read from the ``m = 0``
+    PI (seed 1), 0.40 of its IAE (seed 2).  The identifier's defaults (``--iv``) now add
+    the exact-likelihood refinement, a prediction-error estimate that needs no
+    instruments: full runs of seeds 0, 1, 2 reach IAE ratios 0.34, 0.36, 0.35 with
+    ``max |g_hat - g0|`` 0.0005, 0.0002, 0.0009 (recursive LS: 0.0018, 0.0036, 0.0025), but in
+    short runs (600 warm-up samples) its iterations may not converge on this loop's data
+    (the maximiser sits where ``g'`` nearly vanishes near ``y = 1``) and the output stays at
+    the unusable IV stage.  The LS ``g`` (read from the ``m = 0``
     entries (20), (38)) is only slightly biased at this noise level (maximum error
     on the range 0.002 .. 0.005, seeds 0-5), so the example runs the identifier as
     recursive LS (``iv_start`` beyond the run): IAE ratio 0.34 .. 0.37 (seeds 0-5).
