@@ -35,9 +35,15 @@ Identification in closed loop
     linear part ``a, b`` is poorly determined from them.  Stage I IV builds its
     instruments from the linear part of the LS estimate (34); with a poor ``a`` they
     are weak, and the IV / Stage II ``g`` is unreliable in this loop.  Measured with
-    the defaults and the two-stage options (``--iv``), seeds 0, 1, 2: ``g_hat`` was
+    the paper's two-stage options (``refine=None``), seeds 0, 1, 2: ``g_hat`` was
     never usable (seed 0), the linearised loop did 2.0 times *worse* than the plain
-    PI (seed 1), 0.40 of its IAE (seed 2).  The LS ``g`` (read from the ``m = 0``
+    PI (seed 1), 0.40 of its IAE (seed 2).  The identifier's defaults (``--iv``) now add
+    the exact-likelihood refinement, a prediction-error estimate that needs no
+    instruments: full runs of seeds 0, 1, 2 reach IAE ratios 0.34, 0.36, 0.35 with
+    ``max |g_hat - g0|`` 0.0005, 0.0002, 0.0009 (recursive LS: 0.0018, 0.0036, 0.0025), but in
+    short runs (600 warm-up samples) its iterations may not converge on this loop's data
+    (the maximiser sits where ``g'`` nearly vanishes near ``y = 1``) and the output stays at
+    the unusable IV stage.  The LS ``g`` (read from the ``m = 0``
     entries (20), (38)) is only slightly biased at this noise level (maximum error
     on the range 0.002 .. 0.005, seeds 0-5), so the example runs the identifier as
     recursive LS (``iv_start`` beyond the run): IAE ratio 0.34 .. 0.37 (seeds 0-5).
@@ -170,6 +176,8 @@ class Result:
     overruns: int
     elapsed: float
     y: np.ndarray = field(repr=False)
+    #: wall time (ns) of the identifier's work at each sample: ``update`` and, on a refresh, the read of its estimate
+    call_ns: np.ndarray = field(repr=False)
     y_ref: np.ndarray = field(repr=False)
 
     @property
@@ -270,6 +278,8 @@ def run(
     g_hat: np.ndarray | None = None  # coefficients of the map in use (lane 0)
     switched_at, refreshes, overruns = None, 0, 0
     y_log = np.empty((n, 2))
+    call_ns = np.empty(n, dtype=np.int64)
+    clock = time.perf_counter_ns
     u = np.zeros(2)
     period = 1.0 / rate if rate else 0.0
     start = time.perf_counter()
@@ -290,11 +300,13 @@ def run(
             e0 = float(np.polynomial.polynomial.polyval(r, g_hat) - np.polynomial.polynomial.polyval(y[0], g_hat))
         e1 = c1 * (r - float(y[1]))
         u = np.array([ctrl[0](e0) + dith[i], ctrl[1](e1) + dith[i]])
-        ident.update(float(u[0]), float(y[0]))
-        if adapt and (i + 1) % refresh == 0:
-            est = ident.estimate()
-            if est.stage != "warming" and est.n >= min_samples and _usable(est.model.gamma):
-                g_hat = est.model.gamma.copy()
+        t0 = clock()
+        est = ident.update(float(u[0]), float(y[0]))
+        gamma = est.model.gamma if adapt and (i + 1) % refresh == 0 else None
+        call_ns[i] = clock() - t0
+        if gamma is not None:
+            if est.stage != "warming" and est.n >= min_samples and _usable(gamma):
+                g_hat = gamma.copy()
                 refreshes += 1
                 if switched_at is None:
                     switched_at = i + 1
@@ -325,6 +337,7 @@ def run(
         elapsed=elapsed,
         y=y_log,
         y_ref=y_ref,
+        call_ns=call_ns,
     )
 
 

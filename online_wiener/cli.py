@@ -86,10 +86,9 @@ def _cmd_simulate(ns: argparse.Namespace) -> int:
         raise DataError("--sigma must be a finite number >= 0")
     d = generate(model, ns.samples, ns.sigma, seed=ns.seed, delay=_delay(ns))
     if str(ns.output).endswith(".mcap"):
-        if d.model.delay != 1:  # the recording contract and the online identifier have delay 1 only
-            raise DataError("--delay other than 1: write a .csv (MCAP recordings carry delay 1 only)")
         with closing_on_signals():  # SIGTERM/SIGINT close the writer: a complete file with a summary
-            write_simulation(ns.output, d, with_estimates=ns.with_estimates, seed=ns.seed, system=ns.system)
+            write_simulation(ns.output, d, with_estimates=ns.with_estimates, seed=ns.seed, system=ns.system,
+                             options={"delay": d.model.delay})
     else:
         if ns.with_estimates:
             raise DataError("--with-estimates needs an .mcap output")
@@ -119,8 +118,6 @@ def _cmd_identify(ns: argparse.Namespace) -> int:
     # u, y and where the lag buffers restart (gaps): CSV, an online-wiener recording, or --u/--y resampled
     u, y, starts, more = load_samples(ns, ns.file, 1 if ns.online else min_samples(na, nb, r), read_csv)
     if ns.online:
-        if nk != 1:
-            raise DataError("--online: the online identifier runs with delay 1 only")
         return _identify_online(ns, u, y, (na, nb, r), starts, more)
     if nk != 1 and len(starts) > 0:
         raise DataError(f"--delay {nk}: the resampled data have {len(starts)} gaps; a delay other than 1 "
@@ -190,12 +187,14 @@ def _identify_online(ns: argparse.Namespace, u: np.ndarray, y: np.ndarray, order
 
 
 def _online_options(ns: argparse.Namespace) -> dict[str, Any]:
-    """``--forgetting`` and ``--refine`` (of identify, replay and serve) as identifier options."""
+    """``--forgetting``, ``--refine`` and ``--delay`` (of identify, replay and serve) as identifier options."""
     opts: dict[str, Any] = {}
+    if getattr(ns, "delay", None) is not None:
+        opts["delay"] = _delay(ns)
     if ns.forgetting is not None:
         opts["forgetting"] = ns.forgetting
     if ns.refine is not None:
-        opts["refine"] = ns.refine
+        opts["refine"] = None if ns.refine == "none" else ns.refine
     return opts
 
 
@@ -374,7 +373,10 @@ def _add_recording_commands(sub: Any) -> None:
     rp.add_argument("--option", action="append", metavar="KEY=VALUE",
                     help="override an identifier option (VALUE is JSON, e.g. --option iv_start=300); repeatable")
     rp.add_argument("--forgetting", type=float, default=None, help="override the forgetting factor lambda")
-    rp.add_argument("--refine", choices=["ml"], default=None, help="override: exact-likelihood refinement")
+    rp.add_argument("--refine", choices=["none", "ml"], default=None,
+                    help="override the recording's refinement: ml (exact likelihood) or none (the paper's 2SIV)")
+    rp.add_argument("--delay", type=int, default=None, metavar="NK",
+                    help="override the recorded input delay nk (recordings without one: 1)")
     rp.add_argument("--output", default=None, help="write the estimates and the samples to this MCAP file")
     rp.add_argument("--every", type=int, default=None,
                     help="emit an estimate every K samples (default: as recorded, else 10)")
@@ -490,7 +492,10 @@ def _add_service_commands(sub: Any) -> None:
     sv.add_argument("--max-wait", type=float, default=None,
                     help="seconds a missing sample may hold back later ones before it is a gap (default 0.5)")
     sv.add_argument("--forgetting", type=float, default=None, help="identifier forgetting factor lambda")
-    sv.add_argument("--refine", choices=["ml"], default=None, help="exact-likelihood refinement of the online estimate")
+    sv.add_argument("--refine", choices=["none", "ml"], default=None,
+                    help="ml (default): exact-likelihood refinement of the online estimate; none: the paper's 2SIV")
+    sv.add_argument("--delay", type=int, default=None, metavar="NK",
+                    help="input delay nk of the plants (default 1); 0: y_i depends on u_i")
     sv.add_argument("--option", action="append", metavar="KEY=VALUE",
                     help="identifier option (VALUE is JSON, e.g. --option iv_start=300); repeatable")
     sv.set_defaults(func=_cmd_serve)
@@ -565,8 +570,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"Stage II instruments for 2siv (default {DEFAULT_STAGE2_INSTRUMENTS})")
     i.add_argument("--online", action="store_true", help="run the recursive identifier sample by sample")
     i.add_argument("--forgetting", type=float, default=None, help="online: forgetting factor lambda (default 1)")
-    i.add_argument("--refine", choices=["ml"], default=None,
-                   help="online: exact-likelihood refinement after Stage II has settled")
+    i.add_argument("--refine", choices=["none", "ml"], default=None,
+                   help="online: ml (default): exact-likelihood refinement after Stage II has settled; "
+                        "none: the paper's two-stage IV")
     i.add_argument("--trace", default=None, help="online: write per-sample estimates to this CSV")
     i.add_argument("--json", action="store_true", help="print the model JSON with diagnostics")
     add_options(i)

@@ -369,9 +369,9 @@ def estimate_cdr(msg: Mapping[str, Any]) -> bytes:
     """The estimate message of the Zenoh/MCAP contract as a CDR ``WienerEstimate``.
 
     ``msg`` has the keys of :func:`online_wiener.mcap_io.estimate_message`
-    (``seq``, ``t`` in ns, ``n``, ``stage``, ``a``, ``b``, ``gamma``, ``sigma2``,
+    (``seq``, ``t`` in ns, ``n``, ``stage``, ``delay``, ``a``, ``b``, ``gamma``, ``sigma2``,
     ``error``, ``se_*``, counters; missing counters and standard errors count as
-    0 and empty).  ``stamp`` is ``t`` split into seconds and nanoseconds; a
+    0 and empty, a missing delay as 1).  ``stamp`` is ``t`` split into seconds and nanoseconds; a
     ``None`` (non-finite) number becomes NaN.
 
     Raises
@@ -391,6 +391,7 @@ def estimate_cdr(msg: Mapping[str, Any]) -> bytes:
         value = {
             "stamp": {"sec": t // _NS, "nanosec": t % _NS},
             "seq": int(msg["seq"]), "n": int(msg["n"]), "stage": str(msg["stage"]),
+            "delay": int(msg.get("delay", 1)),
             **{k: [_float(x) for x in (msg.get(k) or ())] for k in ("a", "b", "gamma", "se_a", "se_b", "se_gamma")},
             "sigma2": _float(msg.get("sigma2")), "error": _float(msg.get("error")),
             **{k: int(msg.get(k) or 0) for k in ("rejected", "projections", "resets")},

@@ -258,9 +258,7 @@ def test_cli_simulate_and_identify_with_delay(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv", [
     ["simulate", "--delay", "-1", "--output", "OUT.csv"],
-    ["simulate", "--delay", "2", "--output", "OUT.mcap"],
     ["identify", "DATA", "--orders", "2", "2", "5", "--delay", "-3"],
-    ["identify", "DATA", "--orders", "2", "2", "5", "--delay", "2", "--online"],
     ["identify", "DATA", "--orders", "2", "2", "5", "--delay", "2.5"],
     ["identify", "DATA", "--orders", "2", "2", "5", "--delay", "900"],
 ])
@@ -276,3 +274,29 @@ def test_cli_bad_delay_is_one_line(tmp_path, capsys, argv):
     out, err = capsys.readouterr()
     assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "OUT.mcap").exists()
+
+
+def test_a_delayed_recording_replays_and_the_online_identifier_finds_its_b(tmp_path, capsys):
+    """simulate --delay to MCAP records online estimates with the delay; replay reproduces them."""
+    from online_wiener import cli
+    from online_wiener.mcap_io import read_recording
+
+    rec = tmp_path / "d2.mcap"
+    assert cli.main(["simulate", "--delay", "2", "--samples", "6000", "--sigma", "0", "--seed", "4",
+                     "--with-estimates", "--output", str(rec)]) == 0
+    r = read_recording(rec)
+    assert r.options["delay"] == 2 and r.meta_json("truth")[0]["model"]["delay"] == 2
+    last = r.plant().estimates[-1]
+    assert last["delay"] == 2
+    np.testing.assert_allclose(last["b"], paper_system().b, atol=1e-3)  # a wrong delay is off by 0.3
+    capsys.readouterr()
+    assert cli.main(["replay", str(rec), "--compare"]) == 0
+    assert "all equal" in capsys.readouterr().out
+    csv = tmp_path / "d2.csv"
+    assert cli.main(["simulate", "--delay", "2", "--samples", "6000", "--sigma", "0", "--seed", "4",
+                     "--output", str(csv)]) == 0
+    capsys.readouterr()
+    assert cli.main(["identify", str(csv), "--orders", "2", "2", "5", "--delay", "2", "--online", "--json"]) == 0
+    est = json.loads(capsys.readouterr().out)
+    assert est["delay"] == 2
+    np.testing.assert_allclose(est["b"], paper_system().b, atol=1e-3)

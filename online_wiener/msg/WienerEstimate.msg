@@ -12,6 +12,7 @@ builtin_interfaces/Time stamp  # sample time of the last sample included (t of t
 uint64 seq                     # seq of the last sample included
 uint64 n                       # number of samples the estimate includes
 string stage                   # estimator stage: warming, ls, iv or ml
+uint32 delay                   # input delay nk: B(q) = b_1 q^-nk + ... + b_nb q^-(nk+nb-1)
 
 float64[] a                    # a_1..a_na of A(q^-1), eq. (9)
 float64[] b                    # b_1..b_nb of B(q^-1), eq. (10)
