@@ -107,6 +107,10 @@ def run_demo(*, duration: float = 20.0, output: str = "demo-output", rate: float
              stop: threading.Event | None = None) -> DemoResult:
     """Run the demo (see the module docstring); return what it produced.
 
+    One procedure on purpose, although over 100 lines: it is the demo's script, read top to
+    bottom (router, service, plant, live view; then everything stopped in reverse order in one
+    ``finally``), and splitting it would scatter that one lifetime over several functions.
+
     Parameters
     ----------
     duration : float
