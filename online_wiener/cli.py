@@ -232,11 +232,20 @@ def _read_model(path: str) -> Any:
 
 def _cmd_validate(ns: argparse.Namespace) -> int:
     model = _read_model(ns.model)
-    u, y = read_csv(ns.data)
+    # a u,y CSV, an online-wiener recording, or any MCAP / timed CSV with --u/--y (resampled)
+    u, y, starts, more = load_samples(ns, ns.data, 1, read_csv)
+    if len(starts) > 0:  # a free-run simulation cannot cross a gap: the longest gap-free segment
+        edges = [0, *starts, u.size]
+        lo, hi = max(zip(edges[:-1], edges[1:]), key=lambda e: e[1] - e[0])
+        if not ns.json:
+            print(f"note: the data have {len(starts)} gaps; validating on the longest gap-free segment, "
+                  f"samples {lo}..{hi - 1}")
+        u, y = u[lo:hi], y[lo:hi]
+        more = {**more, "segment": [int(lo), int(hi)]}
     v = validate(model, u, y)
     plot = v.plot(ns.plot) if ns.plot is not None else None
     if ns.json:
-        print(dumps({**v.to_dict(), "plot": plot}))
+        print(dumps({**v.to_dict(), "plot": plot, **more}))
         return 0
 
     def pct(x: float | None) -> str:
@@ -583,9 +592,11 @@ def build_parser() -> argparse.ArgumentParser:
                                    "100 (1 - |y - yhat| / |y - mean y|)), residual whiteness (lags 1..25, 99 %% band) "
                                    "and cross-correlation of the residuals with u.")
     v.add_argument("model", help="model JSON (identify --output), with na, nb, r, delay, a, b, gamma")
-    v.add_argument("data", help="CSV file with a header containing u and y")
+    v.add_argument("data", help="CSV file with a header containing u and y, an online-wiener recording, or any "
+                                "MCAP file or timed CSV with --u/--y")
     v.add_argument("--json", action="store_true", help="print the numbers as JSON")
     v.add_argument("--plot", default=None, metavar="DIR", help="write DIR/validation.png")
+    add_options(v)
     v.set_defaults(func=_cmd_validate)
 
     se = sub.add_parser("select", help="choose orders and delay by batch ML over a grid",

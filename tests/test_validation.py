@@ -171,3 +171,22 @@ def test_constant_input_and_exact_model_have_stated_results():
     v = validate(m, u, y)
     assert v.q_cross == 0.0 and np.all(v.crosscorr == 0.0)  # nothing to correlate with a constant
     assert np.all(np.abs(v.autocorr) <= 1.0) and v.fit == pytest.approx(100.0)
+
+
+def test_cli_validate_reads_recordings_and_message_paths_like_identify(tmp_path, capsys):
+    """DATA may be an online-wiener recording, or any MCAP file with --u/--y: the same samples, the same fit."""
+    from online_wiener.mcap_io import write_simulation
+    from online_wiener.systems import paper_system
+
+    d = generate(paper_system(), 3000, 0.01, seed=5)
+    rec, csv, mj = tmp_path / "r.mcap", tmp_path / "r.csv", tmp_path / "m.json"
+    write_simulation(rec, d, with_estimates=False, seed=5, system="paper")
+    write_csv(csv, d.u, d.y)
+    mj.write_text(json.dumps(paper_system().to_dict()))
+    got = []
+    for args in ([str(csv)], [str(rec)], [str(rec), "--u", "wiener/paper/u.value", "--y", "wiener/paper/y.value"]):
+        assert cli.main(["validate", str(mj), *args, "--json"]) == 0
+        got.append(json.loads(capsys.readouterr().out))
+    assert got[0]["n"] == got[1]["n"] == got[2]["n"] == 3000
+    assert got[0]["fit"] == got[1]["fit"] == got[2]["fit"]
+    assert got[2]["resampling"]["gaps"] == 0
