@@ -112,24 +112,41 @@ def _parse(cls: Any, body: bytes | memoryview) -> Any:
 
 
 def _decompress(chunk: Any, limits: Limits) -> bytes:
-    """The records of a chunk; never allocates more than ``min(declared size, max_chunk)`` + 1 bytes."""
-    declared = int(chunk.uncompressed_size)
+    """The records of a chunk record (:func:`decompress_chunk`)."""
+    return decompress_chunk(chunk.compression, chunk.data, int(chunk.uncompressed_size), limits)
+
+
+def decompress_chunk(compression: str, data: bytes | memoryview, declared: int, limits: Limits = Limits()) -> bytes:
+    """A chunk's records from its compressed bytes; never allocates more than ``min(declared, max_chunk)`` + 1 bytes.
+
+    The one decompression of every MCAP reader of the project (this module's and
+    :mod:`~online_wiener.mcap_scan`'s): a chunk that declares more than ``limits.max_chunk``,
+    a zstd frame that claims more than the chunk declares, or data that decompress to another
+    size than declared raise ``ValueError`` with the reason, before any large allocation.
+
+    Examples
+    --------
+    >>> decompress_chunk("", b"abc", 3)
+    b'abc'
+    >>> decompress_chunk("zstd", zstandard.ZstdCompressor().compress(b"0" * 100), 10)
+    Traceback (most recent call last):
+    ...
+    ValueError: zstd frame of 100 bytes in a chunk that declares 10
+    """
     if declared > limits.max_chunk:
         raise ValueError(f"chunk declares {declared} bytes, more than the {limits.max_chunk}-byte budget")
-    comp = chunk.compression
-    data = chunk.data
-    if comp == "zstd":
+    if compression == "zstd":
         size = zstandard.frame_content_size(data)
         if size > declared:
             raise ValueError(f"zstd frame of {size} bytes in a chunk that declares {declared}")
         with zstandard.ZstdDecompressor().stream_reader(BytesIO(data), read_across_frames=True) as r:
             out = r.read(declared + 1)
-    elif comp == "lz4":
+    elif compression == "lz4":
         out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=declared + 1)
-    elif comp == "":
+    elif compression == "":
         out = bytes(data)
     else:
-        raise ValueError(f"unsupported chunk compression {shorten(str(comp), 20)}")
+        raise ValueError(f"unsupported chunk compression {shorten(str(compression), 20)}")
     if len(out) != declared:
         raise ValueError(f"chunk decompresses to {'more' if len(out) > declared else len(out)} bytes, "
                          f"it declares {declared}")

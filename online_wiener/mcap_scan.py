@@ -24,6 +24,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Schema
 
 from .errors import RecordingError
+from .mcap_reader import decompress_chunk
 
 __all__ = ["McapScan", "RawMessage"]
 
@@ -148,21 +149,12 @@ def _chunk_records(body: bytes) -> bytes:
     off = 32 + clen
     (rlen,) = struct.unpack_from("<Q", body, off)
     raw = body[off + 8 : off + 8 + rlen]
-    if comp == "zstd":
-        try:
-            data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=size)
-        except zstandard.ZstdError as exc:
-            raise RecordingError(f"corrupt zstd chunk ({exc})") from None
-    elif comp == "lz4":
-        try:
-            import lz4.frame  # type: ignore[import-not-found]  # noqa: PLC0415 - imported for lz4 files only
-        except ImportError:
-            raise RecordingError("the recording uses lz4 chunks: install the lz4 package") from None
-        data = lz4.frame.decompress(raw)
-    elif comp == "":
-        data = bytes(raw)
-    else:
-        raise RecordingError(f"unsupported chunk compression {comp!r}")
+    try:
+        data = decompress_chunk(comp, raw, size)  # the reader's budgets: no chunk bomb
+    except ValueError as exc:
+        raise RecordingError(str(exc)) from None
+    except (zstandard.ZstdError, RuntimeError) as exc:  # corrupt zstd / lz4 data
+        raise RecordingError(f"corrupt {comp} chunk ({exc})") from None
     if crc and zlib.crc32(data) != crc:
         raise RecordingError("chunk CRC mismatch")
     return data

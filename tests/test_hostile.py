@@ -376,8 +376,10 @@ def test_a_chunk_bomb_is_refused_within_a_memory_bound(tmp_path, compression, de
     path = tmp_path / f"bomb-{compression}.mcap"
     _bomb_file(path, compression, declared=declared)
     assert path.stat().st_size < 8 << 20
+    paths = ["--u", "wiener/p/u.value", "--y", "wiener/p/y.value"]  # the reader of other programs' files
     for cmd in (["replay", str(path), "--orders", "1", "1", "2"], ["report", str(path), "--output",
-                                                                  str(tmp_path / "rep"), "--orders", "1", "1", "2"]):
+                                                                  str(tmp_path / "rep"), "--orders", "1", "1", "2"],
+                ["inspect", str(path)], ["identify", str(path), *paths, "--orders", "1", "1", "2", "--online"]):
         rc, err, peak = _child_peak_mb(cmd)
         assert "Traceback" not in err, err
         assert peak < 400, peak  # never the 1 GiB the chunk holds
