@@ -66,8 +66,11 @@ class QueryServer:
         """Declare the queryables of ``patterns`` and start the query thread."""
         for p in patterns:
             for kind in ("model", "status"):
-                self._queryables.append(session.declare_queryable(key(self.prefix, p, kind, pattern=True),
-                                                                  self._callback(kind)))
+                # a direct callback (it only queues the query): an indirect one runs in a Python thread of
+                # zenoh's that may still be alive when the interpreter exits, which aborts the process
+                self._queryables.append(session.declare_queryable(
+                    key(self.prefix, p, kind, pattern=True),
+                    zenoh.handlers.Callback(self._callback(kind), indirect=False)))
         self._thread = threading.Thread(target=self._serve, name="identifier-queries", daemon=True)
         self._thread.start()
 
@@ -90,7 +93,9 @@ class QueryServer:
         self._stop.set()
         self._queue.wake()
         if self._thread is not None:
-            self._thread.join(timeout=1.0)
+            # never leave the thread inside a reply: a daemon thread still in Zenoh's code when the
+            # interpreter exits aborts the process ("FATAL: exception not rethrown") on a loaded machine
+            self._thread.join(timeout=10.0)
         for _kind, query in self._queue.get_many(1 << 20, timeout=0.0):
             self._drop(query)
 
