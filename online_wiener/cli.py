@@ -415,7 +415,8 @@ def _cmd_serve(ns: argparse.Namespace) -> int:
         every=ns.every, record=ns.record, rotate_mb=ns.rotate_mb, rotate_s=ns.rotate_s, queue=ns.queue,
         window=ns.window, max_wait=ns.max_wait, mode=ns.mode, connect=ns.connect, listen=ns.listen,
         queue_mb=ns.queue_mb, plant_idle=ns.plant_idle, max_plants=ns.max_plants, rotate_min_s=ns.rotate_min_s,
-        options=opts or None)
+        options=opts or None, u=ns.u, y=ns.y, period=ns.period, ros_domain=ns.ros_domain, msg_files=ns.msg_file,
+        hold=ns.hold, ros2_out=ns.ros2_out or None, foxglove=ns.foxglove)
     return serve(cfg, standby=ns.standby)
 
 
@@ -493,6 +494,20 @@ def _add_service_commands(sub: Any) -> None:
     sv.add_argument("--refine", choices=["ml"], default=None, help="exact-likelihood refinement of the online estimate")
     sv.add_argument("--option", action="append", metavar="KEY=VALUE",
                     help="identifier option (VALUE is JSON, e.g. --option iv_start=300); repeatable")
+    sv.add_argument("--u", default=None, metavar="SPEC",
+                    help="input stream paired by time: ros2:/topic.field (ROS 2 over rmw_zenoh) or KEYEXPR.field (JSON)")
+    sv.add_argument("--y", default=None, metavar="SPEC", help="output stream paired by time (as --u)")
+    sv.add_argument("--period", type=float, default=None, metavar="S", help="grid period of --u/--y in seconds")
+    sv.add_argument("--hold", default=None, metavar="auto|S|inf",
+                    help="oldest command in force, in seconds (default auto: from the first commands)")
+    sv.add_argument("--ros-domain", type=int, default=None, metavar="N",
+                    help="ROS 2 domain id (default ROS_DOMAIN_ID, else 0)")
+    sv.add_argument("--msg-file", action="append", default=None, metavar="PATH",
+                    help="ROS 2 .msg definition <package>/msg/<Type>.msg of a custom type (repeatable)")
+    sv.add_argument("--ros2-out", action="store_true",
+                    help="publish every estimate also as a ROS 2 WienerEstimate on /<plant>/wiener_estimate")
+    sv.add_argument("--foxglove", default=None, metavar="HOST:PORT",
+                    help="Foxglove WebSocket server with the plants' u, y, estimate and model (127.0.0.1 for a port alone)")
     sv.set_defaults(func=_cmd_serve)
 
     pp = sub.add_parser("plant", help="publish a simulated plant's u/y samples on Zenoh",

@@ -184,6 +184,48 @@ class Resampler:
         if t >= self._need_y and (self._u_done or (self._u_last is not None and self._u_last >= self._need_u)):
             self._advance()
 
+    def hold_u_until(self, t: int) -> None:
+        """No command before ``t`` will come (a live wait for it expired): decide up to there.
+
+        The command in force is held (``max_hold`` still applies); a command
+        that comes later with a time at or before ``t`` is out of order.
+        Nothing happens before the first command.
+        """
+        if self._u_first is None or (self._u_last is not None and t <= self._u_last):
+            return
+        self._u_last = t
+        if t >= self._need_u and (self._y_done or (self._y_last is not None and self._y_last >= self._need_y)):
+            self._advance()
+
+    def hold_y_until(self, t: int) -> None:
+        """No measurement before ``t`` will come (a live wait for it expired): the instants up to there
+        without one are gaps; a measurement that comes later with a time at or before ``t`` is out of order."""
+        if self._y_last is not None and t <= self._y_last:
+            return
+        self._y_last = t
+        if t >= self._need_y and (self._u_done or (self._u_last is not None and self._u_last >= self._need_u)):
+            self._advance()
+
+    @property
+    def last_u(self) -> int | None:
+        """The time up to which commands are known (the latest pushed, or held until), ns."""
+        return self._u_last
+
+    @property
+    def last_y(self) -> int | None:
+        """The time up to which measurements are known, ns."""
+        return self._y_last
+
+    @property
+    def pending_u(self) -> int:
+        """Commands pushed and not yet used or dropped."""
+        return len(self._u)
+
+    @property
+    def pending_y(self) -> int:
+        """Measurements pushed and not yet used or dropped."""
+        return len(self._y)
+
     def end_u(self) -> None:
         """No more commands will come: the one in force is held from now on (the y stream goes on deciding)."""
         self._u_done = True

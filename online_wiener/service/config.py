@@ -13,7 +13,11 @@ import zenoh
 from ..contract import DEFAULT_PREFIX, MAX_PAYLOAD_BYTES, check_orders, check_pattern, check_prefix, shorten
 from ..errors import ConfigError, DataError
 from ..recursive import Options
+from ..foxglove_live import parse_address
+from ..rmw_zenoh import domain_id
+from ..ros2_msg import estimate_topic
 from ..transport import zenoh_config
+from .timed import StreamSpec, parse_hold
 
 __all__ = ["ServiceConfig", "load_config_file", "config_from_file", "DEFAULT_ORDERS"]
 
@@ -78,6 +82,21 @@ class ServiceConfig:
         Override the Zenoh mode and endpoints (see :func:`~online_wiener.transport.zenoh_config`).
     metadata : dict
         Extra entries of the recordings' ``online-wiener`` metadata (e.g. ``truth``).
+    u, y : str or None
+        Live streams of other programs (:mod:`.timed`): ``ros2:/topic.field`` or
+        ``KEYEXPR.field``; both or neither.  They need one plant name and ``period``.
+    period : float or None
+        Grid period in seconds of the streams paired by time.
+    ros_domain : int or None
+        ROS 2 domain id (default ``ROS_DOMAIN_ID``, else 0).
+    msg_files : list of str
+        ``.msg`` definitions of custom ROS 2 types (``<package>/msg/<Type>.msg``).
+    hold : str or float
+        The oldest command in force: ``auto``, ``inf`` or seconds (:mod:`.timed`).
+    ros2_out : bool
+        Publish every estimate also as a ROS 2 ``WienerEstimate`` on ``/<plant>/wiener_estimate``.
+    foxglove : str or None
+        ``HOST:PORT`` of a Foxglove WebSocket server with the plants' channels (``None``: off).
     """
 
     prefix: str = DEFAULT_PREFIX
@@ -101,10 +120,19 @@ class ServiceConfig:
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     metadata: dict[str, Any] = field(default_factory=dict)
+    u: str | None = None
+    y: str | None = None
+    period: float | None = None
+    ros_domain: int | None = None
+    msg_files: list[str] = field(default_factory=list)
+    hold: Any = "auto"
+    ros2_out: bool = False
+    foxglove: str | None = None
 
     #: keys of the ``service`` section of a configuration file
     FILE_KEYS = ("prefix", "plants", "plant", "orders", "every", "record", "rotate_mb", "rotate_s", "rotate_min_s",
-                 "queue", "queue_mb", "window", "max_wait", "max_plants", "plant_idle", "max_payload")
+                 "queue", "queue_mb", "window", "max_wait", "max_plants", "plant_idle", "max_payload",
+                 "u", "y", "period", "ros_domain", "msg_files", "hold", "ros2_out", "foxglove")
 
     def validate(self) -> "ServiceConfig":
         """Check every field; raise :class:`ConfigError` with one line otherwise; return self."""
@@ -141,7 +169,48 @@ class ServiceConfig:
         if not isinstance(self.zenoh, dict):
             raise ConfigError("the zenoh section must be an object")
         Options.from_dict(self.options)  # raises ConfigError for a bad option
+        self._validate_interop()
         return self
+
+    @property
+    def timed(self) -> bool:
+        """Whether the service takes u and y from two live streams paired by time (``--u``/``--y``)."""
+        return self.u is not None
+
+    @property
+    def domain(self) -> int:
+        """The ROS 2 domain id (``ros_domain``, else ``ROS_DOMAIN_ID``, else 0)."""
+        return domain_id(self.ros_domain)
+
+    def _validate_interop(self) -> None:
+        if (self.u is None) != (self.y is None):
+            raise ConfigError("--u and --y go together (give both streams or neither)")
+        self.hold = parse_hold(self.hold)
+        if not isinstance(self.msg_files, list) or not all(isinstance(m, str) for m in self.msg_files):
+            raise ConfigError("msg_files must be a list of .msg file names")
+        self.domain  # noqa: B018  (raises ConfigError for a bad domain)
+        if self.foxglove is not None:
+            parse_address(self.foxglove)
+        if self.ros2_out:
+            for p in self.plants:
+                if not any(c in p for c in "*$"):
+                    try:
+                        estimate_topic(p)
+                    except DataError as exc:
+                        raise ConfigError(f"--ros2-out: {exc}") from None
+        if not self.timed:
+            if self.period is not None:
+                raise ConfigError("--period is for streams paired by time (--u, --y)")
+            return
+        if len(self.plants) != 1 or any(c in self.plants[0] for c in "*$"):
+            raise ConfigError("--u/--y need one plant name (--plant NAME) for the output keys")
+        if self.period is None:
+            raise ConfigError("--u/--y need the grid period (--period S)")
+        if (not isinstance(self.period, (int, float)) or isinstance(self.period, bool)
+                or not math.isfinite(self.period) or not 1e-9 < self.period <= 1e6):
+            raise ConfigError(f"--period must be a number of seconds in (1e-9, 1e6], got {shorten(str(self.period), 30)}")
+        for spec in (self.u, self.y):
+            StreamSpec.parse(spec, self.domain)
 
     @property
     def max_message(self) -> int:

@@ -55,13 +55,18 @@ from typing import Any, Callable
 from .. import __version__
 from ..alignment import Aligner, Gap
 from ..contract import Message, PayloadError, encode, estimate_message, jsonable, key, parse_payload, shorten
-from ..errors import ConfigError, OnlineWienerError
+from ..errors import ConfigError, DataError, OnlineWienerError
+from ..foreign import period_ns
+from ..foxglove_live import FoxgloveLive
 from ..recursive import OnlineIdentifier
+from ..rmw_zenoh import Ros2Publisher
+from ..ros2_msg import WIENER_ESTIMATE, WIENER_ESTIMATE_HASH, estimate_cdr, estimate_topic
 from ..transport import Inbox, close_session, is_matched, open_session
 from .config import ServiceConfig
 from .plant import PlantState
 from .queries import QueryServer
 from .recording import ServiceRecording
+from .timed import MessageDecoder, StreamSpec, TimedAligner, TimedInbox, message_time
 
 __all__ = ["IdentifierService", "RESUME_S"]
 
@@ -87,7 +92,10 @@ class IdentifierService:
     def __init__(self, config: ServiceConfig, *, log: Callable[[str], None] | None = None) -> None:
         self.cfg = config
         self.log = log or (lambda s: print(f"online-wiener serve: {s}", file=sys.stderr, flush=True))
-        self._inbox: Inbox | None = None
+        self._inbox: Inbox | TimedInbox | None = None
+        self._decoder: MessageDecoder | None = None  # streams paired by time (--u/--y)
+        self._specs: dict[str, StreamSpec] = {}
+        self._foxglove: FoxgloveLive | None = None
         self._plants: dict[str, PlantState] = {}
         self._refused_plants: set[str] = set()  # names refused by the plant limit (bounded)
         self._refused = {"plants_over_limit": 0, "messages_over_limit": 0, "released_idle": 0}
@@ -117,6 +125,12 @@ class IdentifierService:
         """Open the session, declare subscribers and queryables, start the threads."""
         cfg = self.cfg
         zcfg = cfg.zenoh_config()
+        if cfg.timed:
+            assert cfg.u is not None and cfg.y is not None
+            self._specs = {"u": StreamSpec.parse(cfg.u, cfg.domain), "y": StreamSpec.parse(cfg.y, cfg.domain)}
+            self._decoder = MessageDecoder(cfg.msg_files)
+        if cfg.foxglove is not None:
+            self._foxglove = FoxgloveLive(cfg.foxglove, prefix=cfg.prefix)
         if cfg.record is not None:
             try:
                 os.makedirs(cfg.record, exist_ok=True)
@@ -154,7 +168,11 @@ class IdentifierService:
         for p in cfg.plants:
             if not any(c in p for c in "*$"):
                 self._plant(p, self._started)
-        self._inbox = Inbox(self._session, cfg.prefix, cfg.plants, cfg.capacity, cfg.max_payload)
+        if cfg.timed:
+            self._inbox = TimedInbox(self._session, cfg.plants[0], self._specs["u"], self._specs["y"],
+                                     cfg.capacity, cfg.max_payload)
+        else:
+            self._inbox = Inbox(self._session, cfg.prefix, cfg.plants, cfg.capacity, cfg.max_payload)
         self.queries.declare(self._session, cfg.plants)
         self._resume_probe = self._session.declare_publisher(key(cfg.prefix, "*", "resume", pattern=True))
 
@@ -175,10 +193,14 @@ class IdentifierService:
         self.queries.close()  # queryables first: no query outlives the session
         ents: list[Any] = [self._resume_probe]
         for p in list(self._plants.values()):
+            if p.ros2 is not None:
+                p.ros2.close()
             ents += [p.token, p.pub]
         close_session(self._session, ents)
         self._session = None
         self.recording.close()  # worker did not finish in time
+        if self._foxglove is not None:
+            self._foxglove.close()
 
     # ----------------------------------------------------------------- plants
     def _plant(self, name: str, now: float) -> PlantState | None:
@@ -193,15 +215,28 @@ class IdentifierService:
                 self._refused_plants.add(name)
                 self._refused["plants_over_limit"] += 1
             return None
-        ps = PlantState(name, OnlineIdentifier(*self.cfg.orders, **self.cfg.options),
-                        Aligner(self.cfg.window, self.cfg.max_wait), now)
-        s = self._session
-        ps.pub = s.declare_publisher(key(self.cfg.prefix, name, "estimate"))
-        ps.token = s.liveliness().declare_token(key(self.cfg.prefix, name, "alive"))
+        cfg = self.cfg
+        aligner: Any = (TimedAligner(period_ns(cfg.period), cfg.max_wait, cfg.hold, cfg.window) if cfg.timed
+                        else Aligner(cfg.window, cfg.max_wait))
+        ps = PlantState(name, OnlineIdentifier(*cfg.orders, **cfg.options), aligner, now)
+        self._declare_outputs(ps)
         self._plants[name] = ps
         if self.recording.was_released(name):  # a new identifier: the file holds the old one's samples
             self.recording.restart(ps, now, self._plants.values(), self._feed_quietly)
         return ps
+
+    def _declare_outputs(self, ps: PlantState) -> None:
+        """The plant's estimate publisher, liveliness token, ROS 2 publisher and Foxglove channels."""
+        cfg, s = self.cfg, self._session
+        ps.pub = s.declare_publisher(key(cfg.prefix, ps.name, "estimate"))
+        ps.token = s.liveliness().declare_token(key(cfg.prefix, ps.name, "alive"))
+        if cfg.ros2_out:
+            try:
+                ps.ros2 = Ros2Publisher(s, cfg.domain, estimate_topic(ps.name), WIENER_ESTIMATE, WIENER_ESTIMATE_HASH)
+            except DataError as exc:  # a plant of a pattern whose name is not a ROS 2 name
+                self._error(exc)
+        if self._foxglove is not None:
+            self._foxglove.add_plant(ps.name)
 
     def _release_idle(self, now: float) -> None:
         """Release the plants without a message for ``plant_idle`` seconds (fed, published, undeclared)."""
@@ -212,6 +247,8 @@ class IdentifierService:
             del self._plants[ps.name]
             self.recording.released(ps.name)
             self._refused["released_idle"] += 1
+            if ps.ros2 is not None:
+                ps.ros2.close()
             close_session(None, [ps.token, ps.pub])
             self.log(f"released plant {shorten(ps.name)} after {now - ps.last_heard:.0f} s without a message")
 
@@ -266,6 +303,8 @@ class IdentifierService:
 
     def _ingest(self, items: list[Any], recv: float) -> set[str]:
         """Parse the messages of a take and push their samples (u and y of a plant interleaved)."""
+        if self._decoder is not None:
+            return self._ingest_timed(items, recv)
         maxb, plants = self.cfg.max_payload, self._plants
         taken: dict[str, tuple[PlantState, list[Message], list[Message]]] = {}
         for plant, kind, data in items:
@@ -297,6 +336,43 @@ class IdentifierService:
             except Exception as exc:
                 self._error(exc)
         return set(taken)
+
+    def _ingest_timed(self, items: list[Any], recv: float) -> set[str]:
+        """Decode the messages of the live streams, time them and push them to the grid (:mod:`.timed`)."""
+        decoder, specs = self._decoder, self._specs
+        assert decoder is not None
+        arrival = time.time_ns()
+        touched: set[str] = set()
+        for plant, kinds, (k, payload, attachment) in items:
+            try:
+                ps = self._plants.get(plant) or self._plant(plant, recv)
+                if ps is None:
+                    continue
+                touched.add(plant)
+                ps.last_heard = recv
+                if payload is None:
+                    ps.reject("oversized")
+                    continue
+                try:
+                    msg = decoder.decode(specs[kinds[0]], k, payload)
+                except DataError as exc:
+                    ps.reject(getattr(exc, "reason", "undecodable"))
+                    continue
+                t, source = message_time(msg, attachment, arrival)
+                al = ps.aligner
+                for kind in kinds:
+                    try:
+                        v = specs[kind].path.extract(msg)
+                    except DataError:
+                        ps.reject(f"{kind}_field")
+                        continue
+                    ps.messages[kind] += 1
+                    ps.samples[kind] += 1
+                    al.time_sources[kind][source] += 1
+                    al.push(kind, t, v, recv)
+            except Exception as exc:  # counted; the other items go on
+                self._error(exc)
+        return touched
 
     @staticmethod
     def _push(ps: PlantState, ums: list[Message], yms: list[Message], recv: float) -> None:
@@ -369,12 +445,23 @@ class IdentifierService:
                 self._error(exc)
             done = b
         ps.fed += done
+        if self._foxglove is not None:
+            self._log_samples(ps.name, p, done)
         ps.last_seq = p.seq[done - 1]
         ps.last_t = p.ty[done - 1]
         ps.lat_pending.extend(p.ty[:done])
         p.clear()
         if publish:
             self._publish(ps)
+
+    def _log_samples(self, plant: str, p: Any, n: int) -> None:
+        """The fed u/y samples to Foxglove (log time = sample time), while a viewer subscribes."""
+        fx = self._foxglove
+        assert fx is not None
+        for kind, times, values in (("u", p.tu, p.u), ("y", p.ty, p.y)):
+            if fx.subscribed(plant, kind):
+                for i in range(n):
+                    fx.log_sample(plant, kind, p.seq[i], times[i], values[i])
 
     def _past_hard_deadline(self) -> bool:
         return self._stop_worker.is_set() and time.monotonic() > self._drain_deadline + 0.4
@@ -386,9 +473,20 @@ class IdentifierService:
         if ps.pub is None:  # a standby plant: no output
             return
         data = self.recording.write_estimate(ps, est, seq, t)
+        msg = estimate_message(est, seq, t) if data is None or ps.ros2 is not None or self._foxglove else None
         if data is None:
-            data = encode(estimate_message(est, seq, t))
+            data = encode(msg)
         ps.pub.put(data)
+        if ps.ros2 is not None:
+            try:
+                ps.ros2.put(estimate_cdr(msg))
+            except OnlineWienerError as exc:
+                self._error(exc)
+        if self._foxglove is not None:
+            self._foxglove.log(ps.name, "estimate", msg)
+            model = self.model(ps.name)
+            if model is not None:
+                self._foxglove.log(ps.name, "model", model)
         done = time.time_ns()
         ps.latency.extend([done - ty for ty in ps.lat_pending])
         ps.lat_pending = []
@@ -453,6 +551,8 @@ class IdentifierService:
                              "uptime_s": round(time.monotonic() - self._started, 3), "orders": list(self.cfg.orders),
                              "every": self.cfg.every}
         d.update(ps.counters())
+        if isinstance(ps.aligner, TimedAligner):
+            d["time_pairing"] = ps.aligner.status()
         d.update({
             "queue": {"capacity": self.cfg.capacity},
             "queue_bytes": self.cfg.queue_bytes,

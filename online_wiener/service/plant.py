@@ -84,6 +84,7 @@ class PlantState:
         self.aligner = aligner
         self.pub: Any = None
         self.token: Any = None
+        self.ros2: Any = None  # the Ros2Publisher of --ros2-out
         self.messages = {"u": 0, "y": 0}
         self.samples = {"u": 0, "y": 0}
         self.rejected = 0

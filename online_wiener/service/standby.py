@@ -24,7 +24,7 @@ import zenoh
 
 from ..alignment import Aligner
 from ..contract import key, parse_json, plant_problem, shorten
-from ..errors import DataError
+from ..errors import ConfigError, DataError
 from ..recursive import OnlineIdentifier
 from ..transport import Inbox, close_session
 from .identifier import IdentifierService
@@ -38,6 +38,8 @@ class StandbyService(IdentifierService):
 
     def __init__(self, *args: Any, **kw: Any) -> None:
         super().__init__(*args, **kw)
+        if self.cfg.timed:
+            raise ConfigError("--standby takes our own sample keys; streams paired by time (--u/--y) have no standby")
         self._active: set[str] = set()
         self._states: dict[str, dict[str, Any]] = {}
         self._pairs: dict[str, deque[tuple[int, int, float, int, float]]] = {}
