@@ -51,6 +51,10 @@ __all__ = [
     "ESTIMATE_SCHEMA_NAME",
     "MODEL_SCHEMA",
     "MODEL_SCHEMA_NAME",
+    "CONTROL_SCHEMA",
+    "CONTROL_SCHEMA_NAME",
+    "CONTROL_COMMANDS",
+    "parse_control",
     "SCHEMA_ENCODING",
     "CHANNEL_SCHEMAS",
     "SCHEMA_REQUIRED",
@@ -92,17 +96,20 @@ MAX_NAME = 128
 #: The streams of a plant.
 SAMPLE_KINDS = ("u", "y")
 #: Keys of a plant: samples, estimates, queryables and the liveliness token.
-KEY_KINDS = ("u", "y", "estimate", "model", "status", "alive", "resume")
+KEY_KINDS = ("u", "y", "estimate", "model", "status", "alive", "resume", "control")
+#: The operator's commands (``<prefix>/<plant>/control`` queries).
+CONTROL_COMMANDS = ("reset", "freeze", "unfreeze", "set")
 
 _INT64 = 1 << 63
 
 SAMPLE_SCHEMA_NAME = "online_wiener.Sample"
 ESTIMATE_SCHEMA_NAME = "online_wiener.Estimate"
 MODEL_SCHEMA_NAME = "online_wiener.Model"
+CONTROL_SCHEMA_NAME = "online_wiener.Control"
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 #: The MCAP channels of a plant.
-KINDS = ("u", "y", "estimate")
+KINDS = ("u", "y", "estimate", "control")
 
 _NULLABLE = "null stands for a non-finite value (JSON has no NaN/Infinity)"
 _num_or_null = {"type": ["number", "null"], "description": _NULLABLE}
@@ -175,11 +182,64 @@ MODEL_SCHEMA: dict[str, Any] = {
     "required": ["na", "nb", "r", "a", "b", "gamma"],
 }
 
+#: An operator's control accepted by the service, recorded so that a replay applies it at the same place.
+CONTROL_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": CONTROL_SCHEMA_NAME,
+    "description": "A control accepted on <prefix>/<plant>/control; it applies before the first sample with "
+    "seq at or after this seq.",
+    "type": "object",
+    "properties": {
+        "seq": {"type": "integer", "minimum": 0, "description": "the next sample: the control applies before it"},
+        "t": {"type": "integer", "minimum": 0, "description": "sample time of the last sample before it, ns"},
+        "command": {"type": "string", "enum": list(CONTROL_COMMANDS), "description": "the command"},
+        "option": {"type": ["string", "null"], "description": "the option of a set command"},
+        "value": {"description": "the value of a set command (JSON)"},
+    },
+    "required": ["seq", "t", "command"],
+}
+
 #: Schema name and schema of each channel kind.
 CHANNEL_SCHEMAS = {"u": (SAMPLE_SCHEMA_NAME, SAMPLE_SCHEMA), "y": (SAMPLE_SCHEMA_NAME, SAMPLE_SCHEMA),
-            "estimate": (ESTIMATE_SCHEMA_NAME, ESTIMATE_SCHEMA)}
+                   "estimate": (ESTIMATE_SCHEMA_NAME, ESTIMATE_SCHEMA),
+                   "control": (CONTROL_SCHEMA_NAME, CONTROL_SCHEMA)}
 #: Fields a foreign JSON schema must declare to be accepted for a channel.
-SCHEMA_REQUIRED = {"u": ("seq", "t", "value"), "y": ("seq", "t", "value"), "estimate": ("seq", "a", "b", "gamma")}
+SCHEMA_REQUIRED = {"u": ("seq", "t", "value"), "y": ("seq", "t", "value"), "estimate": ("seq", "a", "b", "gamma"),
+                   "control": ("seq", "command")}
+
+
+def parse_control(data: bytes | None) -> dict[str, Any]:
+    """A control query's payload ``{"command", "option", "value"}``; DataError with the reason otherwise.
+
+    Examples
+    --------
+    >>> parse_control(b'{"command": "set", "option": "forgetting", "value": 0.99}')
+    {'command': 'set', 'option': 'forgetting', 'value': 0.99}
+    >>> parse_control(b'{"command": "stop"}')
+    Traceback (most recent call last):
+    ...
+    online_wiener.errors.DataError: unknown command 'stop' (expected reset, freeze, unfreeze, set)
+    """
+    if not data:
+        raise DataError('a control needs a JSON payload {"command": ...}')
+    if len(data) > 4096:
+        raise DataError("a control payload has at most 4096 bytes")
+    doc = parse_json(data)
+    if not isinstance(doc, dict) or not isinstance(doc.get("command"), str):
+        raise DataError('a control is a JSON object {"command": "reset"|"freeze"|"unfreeze"|"set", ...}')
+    extra = sorted(set(doc) - {"command", "option", "value"})
+    if extra:
+        raise DataError(f"unknown control field(s) {shorten(', '.join(extra), 60)}")
+    cmd = doc["command"]
+    if cmd not in CONTROL_COMMANDS:
+        raise DataError(f"unknown command {shorten(cmd, 30)} (expected {', '.join(CONTROL_COMMANDS)})")
+    if cmd == "set":
+        if not isinstance(doc.get("option"), str) or "value" not in doc:
+            raise DataError('set needs "option" and "value"')
+        return {"command": cmd, "option": doc["option"], "value": doc["value"]}
+    if "option" in doc or "value" in doc:
+        raise DataError(f"{cmd} takes no option or value")
+    return {"command": cmd}
 
 
 

@@ -413,6 +413,7 @@ class Recorder:
                 SAMPLE_SCHEMA_NAME, SCHEMA_ENCODING, json.dumps(SAMPLE_SCHEMA, sort_keys=True).encode()),
             ESTIMATE_SCHEMA_NAME: self._writer.register_schema(
                 ESTIMATE_SCHEMA_NAME, SCHEMA_ENCODING, json.dumps(ESTIMATE_SCHEMA, sort_keys=True).encode()),
+
         }
         self._writer.flush()
 
@@ -426,6 +427,9 @@ class Recorder:
             schema_name = CHANNEL_SCHEMAS[kind][0] if kind in CHANNEL_SCHEMAS else None
             name = topic(self.prefix, plant, kind)
             assert schema_name is not None
+            if schema_name not in self._schema_ids:  # the control schema: only in files with controls
+                self._schema_ids[schema_name] = self._writer.register_schema(
+                    schema_name, SCHEMA_ENCODING, json.dumps(CHANNEL_SCHEMAS[kind][1], sort_keys=True).encode())
             cid = self._writer.register_channel(
                 name, MESSAGE_ENCODING, self._schema_ids[schema_name], {"plant": plant, "kind": kind})
             self._channels[key] = cid

@@ -54,6 +54,8 @@ from .contract import (
     SCHEMA_REQUIRED,
     PayloadError,
     check_orders,
+    encode,
+    parse_control,
     parse_json,
     parse_payload,
     plant_problem,
@@ -76,7 +78,7 @@ _OP_NAMES = {0x01: "header", 0x02: "footer", 0x03: "schema", 0x04: "channel", 0x
              0x0F: "data end"}
 MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 REC_HEAD = struct.Struct("<BQ")  # opcode, record length
-_TOPIC_RE = re.compile(r"^(?P<prefix>.+)/(?P<plant>[^/]+)/(?P<kind>u|y|estimate)$")
+_TOPIC_RE = re.compile(r"^(?P<prefix>.+)/(?P<plant>[^/]+)/(?P<kind>u|y|estimate|control)$")
 
 
 @dataclass(frozen=True)
@@ -263,6 +265,8 @@ class PlantData:
     estimates: list[dict[str, Any]]
     counts: dict[str, int]
     segment_starts: list[int] = field(default_factory=list)
+    #: the operator's controls accepted by the service (``<prefix>/<plant>/control``), in file order
+    controls: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def n(self) -> int:
@@ -583,8 +587,18 @@ class RecordingReader:
             if tt is not None and ((lo is not None and tt < lo) or (hi is not None and tt >= hi)):
                 continue
             estimates.append(m)
+        controls: list[dict[str, Any]] = []
+        for payload in self.messages.get((name, "control"), []):
+            try:
+                m = parse_json(payload)
+                cmd = parse_control(encode({k: v for k, v in m.items() if k not in ("seq", "t")}))
+                if type(m.get("seq")) is not int or m["seq"] < 0:
+                    raise DataError("bad seq")
+            except (DataError, AttributeError):
+                raise RecordingError(f"plant {shorten(name)}: a control message that is not one") from None
+            controls.append({"seq": m["seq"], **cmd})
         return PlantData(plant=name, seq=seq, t=t, u=u, y=y, estimates=estimates, counts=counts,
-                         segment_starts=starts)
+                         segment_starts=starts, controls=controls)
 
 
 def read_recording(

@@ -34,6 +34,7 @@ from typing import IO, Any, Mapping, Sequence
 import numpy as np
 
 from .comparison import MISSING, Rule, choose_rule, field_scale, first_difference
+from .controls import apply_control
 from .contract import DEFAULT_PREFIX, check_orders, encode, estimate_message, shorten
 from .errors import ConfigError, DataError, OnlineWienerError, RecordingError
 from .mcap_io import Recorder, make_metadata
@@ -194,6 +195,7 @@ class _Plan:
     recorded: dict[int, dict[str, Any]]  # recorded estimates by seq (compare)
     missing_seq: int | None  # the lowest recorded seq the replayed samples do not reach
     rule: Rule | None  # how the estimates are compared (compare)
+    controls: dict[int, list[dict[str, Any]]]  # the recorded controls by the sample index they apply before
 
 
 def _plan(pdata: PlantData, every: int, since: int, next_seq: int | None, rule: Rule | None) -> _Plan:
@@ -217,8 +219,11 @@ def _plan(pdata: PlantData, every: int, since: int, next_seq: int | None, rule: 
     seg_starts = set(pdata.segment_starts)
     if isinstance(next_seq, int) and int(seqs[0]) != next_seq:
         seg_starts.add(0)  # a gap at the start of a rotated file
-    bounds = sorted(emit | {s - 1 for s in seg_starts if s > 0})
-    return _Plan(emit, bounds, seg_starts, recorded, missing_seq, rule)
+    controls: dict[int, list[dict[str, Any]]] = {}
+    for c in pdata.controls:
+        controls.setdefault(int(np.searchsorted(seqs, c["seq"])), []).append(c)
+    bounds = sorted(emit | {s - 1 for s in seg_starts if s > 0} | {i - 1 for i in controls if 0 < i <= n})
+    return _Plan(emit, bounds, seg_starts, recorded, missing_seq, rule, controls)
 
 
 def _writer(rec: Recording, output: str | os.PathLike[str] | None, orders: tuple[int, int, int],
@@ -362,6 +367,8 @@ class _Run:
                 pos = self.pos
                 if pos in plan.seg_starts:
                     ident.restart_lags()
+                for c in plan.controls.get(pos, ()):
+                    apply_control(ident, c)
                 self.est = ident.update_many(u[pos:b + 1], y[pos:b + 1])
                 if writer is not None and self.output_samples:
                     tk = ts[pos : b + 1]

@@ -4,10 +4,21 @@ from __future__ import annotations
 
 import asyncio
 import json
+import signal
 import struct
+import subprocess
+import sys
+import threading
+import time
+from types import SimpleNamespace
 
 import pytest
 import websockets
+import zenoh
+
+from online_wiener.transport import close_session, free_port, loopback_endpoint, open_router, open_session, zenoh_config
+
+DEADLINE = 60.0  # generous: the machine may be loaded
 
 FOXGLOVE_SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 _OP_MESSAGE_DATA = 1
@@ -58,3 +69,112 @@ async def foxglove_read(port, want_topic, n_messages, done=None, timeout=30):
 def foxglove_client():
     """``foxglove_read`` (see there) and ``strict_json``."""
     return foxglove_read, strict_json
+
+
+# ------------------------------------------------ a service in a subprocess, a client
+def wait_until(cond, timeout=DEADLINE, what="condition", interval=0.05):
+    end = time.monotonic() + timeout
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(interval)
+
+
+class Service:
+    """``online-wiener serve`` in a subprocess; output to a file."""
+
+    def __init__(self, tmp_path, *args):
+        self.log_path = tmp_path / "svc.log"
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", *args],
+                                     stdout=self._log, stderr=subprocess.STDOUT)
+
+    def log(self):
+        return self.log_path.read_text(errors="replace")
+
+    def terminate(self, timeout=20.0):
+        self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout=timeout)
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        self._log.close()
+
+
+class Client:
+    """A zenoh-python client session: estimates received, status queries."""
+
+    def __init__(self, ep):
+        self.session = open_session(zenoh_config(connect=[ep]))
+        self.ents = []
+        self._est = []
+        self._lock = threading.Lock()
+
+    def subscribe_estimates(self, plant):
+        def on(sample):
+            with self._lock:
+                self._est.append(sample.payload.to_bytes())
+
+        self.ents.append(self.session.declare_subscriber(f"wiener/{plant}/estimate", on))
+
+    def got(self):
+        with self._lock:
+            return list(self._est)
+
+    def status(self, plant):
+        for rep in self.session.get(f"wiener/{plant}/status", timeout=3.0):
+            if rep.ok is not None:
+                return json.loads(rep.ok.payload.to_bytes())
+        return None
+
+    def wait_status(self, plant, cond, what):
+        last = {}
+
+        def check():
+            st = self.status(plant)
+            last["st"] = st
+            return st is not None and cond(st)
+
+        try:
+            wait_until(check, DEADLINE, what)
+        except AssertionError:
+            raise AssertionError(f"{what}: last status {last.get('st')}") from None
+        return last["st"]
+
+    def publisher(self, k):
+        p = self.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.ents.append(p)
+        return p
+
+    def control(self, plant, payload):
+        """A control query; ``("ok", status)`` or ``("err", {"error": reason})``."""
+        for rep in self.session.get(f"wiener/{plant}/control", payload=payload, timeout=10.0):
+            if rep.ok is not None:
+                return "ok", json.loads(rep.ok.payload.to_bytes())
+            return "err", json.loads(rep.err.payload.to_bytes())
+        return None, None
+
+    def close(self):
+        close_session(self.session, self.ents)
+
+
+@pytest.fixture
+def zenoh_router():
+    """A Zenoh router on a free loopback port; its endpoint."""
+    ep = loopback_endpoint(free_port())
+    r = open_router(ep)
+    try:
+        yield ep
+    finally:
+        r.close()
+
+
+@pytest.fixture
+def serve_tools():
+    """``Service`` (``online-wiener serve`` in a subprocess), ``Client`` (a Zenoh client) and ``wait_until``."""
+    return SimpleNamespace(Service=Service, Client=Client, wait_until=wait_until, DEADLINE=DEADLINE)

@@ -14,11 +14,9 @@ from __future__ import annotations
 
 import asyncio
 import json
-import signal
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -32,7 +30,7 @@ from online_wiener.rmw_zenoh import Ros2Publisher, decode_attachment, parse_topi
 from online_wiener.ros2_msg import WIENER_ESTIMATE, WIENER_ESTIMATE_HASH, WIENER_ESTIMATE_MSG
 from online_wiener.service import config_from_file
 from online_wiener.systems import generate, paper_system
-from online_wiener.transport import close_session, free_port, loopback_endpoint, open_router, open_session, wait_matching, zenoh_config
+from online_wiener.transport import free_port, wait_matching
 from online_wiener.errors import ConfigError
 
 
@@ -45,94 +43,6 @@ DEADLINE = 60.0
 # the type hashes ROS 2 (Jazzy) gives these standard messages
 FLOAT64_HASH = "RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a"
 POINT_STAMPED_HASH = "RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897"
-
-
-def wait_until(cond, timeout=DEADLINE, what="condition", interval=0.05):
-    end = time.monotonic() + timeout
-    while True:
-        v = cond()
-        if v:
-            return v
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
-
-
-class Service:
-    """``online-wiener serve`` in a subprocess; output to a file."""
-
-    def __init__(self, tmp_path, *args):
-        self.log_path = tmp_path / "svc.log"
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", *args],
-                                     stdout=self._log, stderr=subprocess.STDOUT)
-
-    def log(self):
-        return self.log_path.read_text(errors="replace")
-
-    def terminate(self, timeout=20.0):
-        self.proc.send_signal(signal.SIGTERM)
-        return self.proc.wait(timeout=timeout)
-
-    def kill(self):
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-        self._log.close()
-
-
-class Client:
-    """A zenoh-python client session: estimates received, status queries."""
-
-    def __init__(self, ep):
-        self.session = open_session(zenoh_config(connect=[ep]))
-        self.ents = []
-        self._est = []
-        self._lock = threading.Lock()
-
-    def subscribe_estimates(self, plant):
-        def on(sample):
-            with self._lock:
-                self._est.append(sample.payload.to_bytes())
-
-        self.ents.append(self.session.declare_subscriber(f"wiener/{plant}/estimate", on))
-
-    def got(self):
-        with self._lock:
-            return list(self._est)
-
-    def status(self, plant):
-        for rep in self.session.get(f"wiener/{plant}/status", timeout=3.0):
-            if rep.ok is not None:
-                return json.loads(rep.ok.payload.to_bytes())
-        return None
-
-    def wait_status(self, plant, cond, what):
-        last = {}
-
-        def check():
-            st = self.status(plant)
-            last["st"] = st
-            return st is not None and cond(st)
-
-        try:
-            wait_until(check, DEADLINE, what)
-        except AssertionError:
-            raise AssertionError(f"{what}: last status {last.get('st')}") from None
-        return last["st"]
-
-    def close(self):
-        close_session(self.session, self.ents)
-
-
-@pytest.fixture
-def router():
-    ep = loopback_endpoint(free_port())
-    r = open_router(ep)
-    try:
-        yield ep
-    finally:
-        r.close()
 
 
 def _ros_store():
@@ -174,7 +84,9 @@ def _params(model):
 
 
 @pytest.mark.integration
-def test_ros2_streams_in_ros2_and_foxglove_out_replay_equal(router, tmp_path, foxglove_client):
+def test_ros2_streams_in_ros2_and_foxglove_out_replay_equal(zenoh_router, tmp_path, foxglove_client, serve_tools):
+    router = zenoh_router
+    Service, Client, wait_until = serve_tools.Service, serve_tools.Client, serve_tools.wait_until
     foxglove_read, strict_json = foxglove_client
     data = generate(paper_system(), N, sigma=0.025, seed=11)
     recdir = tmp_path / "rec"

@@ -199,6 +199,25 @@ class OnlineIdentifier:
         """Resume adapting after :meth:`freeze`."""
         self._frozen = False
 
+    #: Options that :meth:`set_option` may change while the identifier runs.
+    LIVE_OPTIONS = ("forgetting",)
+
+    def set_option(self, name: str, value: Any) -> None:
+        """Change an option of :attr:`LIVE_OPTIONS` from the next block on (the block being filled included).
+
+        ``forgetting`` (lambda of the information sums, (24), (36)) weighs the
+        blocks from the current one on; the sums gathered so far are kept.
+
+        Raises
+        ------
+        ConfigError
+            For another option or a bad value (nothing changed).
+        """
+        if name not in self.LIVE_OPTIONS:
+            raise ConfigError(f"option {name!r} cannot change while the identifier runs "
+                              f"(live: {', '.join(self.LIVE_OPTIONS)})")
+        self._opts = Options.from_dict({**self._opts.to_dict(), name: value})
+
     @property
     def frozen(self) -> bool:
         """Whether the identifier is frozen."""

@@ -54,14 +54,16 @@ from typing import Any, Callable
 
 from .. import __version__
 from ..alignment import Aligner, Gap
-from ..contract import Message, PayloadError, encode, estimate_message, jsonable, key, parse_payload, shorten
+from ..contract import (Message, PayloadError, encode, estimate_message, jsonable, key, parse_control, parse_payload,
+                        shorten)
+from ..controls import apply_control
 from ..errors import ConfigError, DataError, OnlineWienerError
 from ..foreign import period_ns
 from ..foxglove_live import FoxgloveLive
 from ..recursive import OnlineIdentifier
 from ..rmw_zenoh import Ros2Publisher
 from ..ros2_msg import WIENER_ESTIMATE, WIENER_ESTIMATE_HASH, estimate_cdr, estimate_topic
-from ..transport import Inbox, close_session, is_matched, open_session
+from ..transport import BoundedQueue, Inbox, close_session, is_matched, open_session
 from .config import ServiceConfig
 from .plant import PlantState
 from .queries import QueryServer
@@ -112,7 +114,9 @@ class IdentifierService:
         self._resume_probe: Any = None  # matched when a standby listens for the resume states
         self._resume_at = 0.0
         self.recording = ServiceRecording(config, self.log, self._error)
-        self.queries = QueryServer(config.prefix, lambda: self._plants, self.status, self.model, self._error)
+        self._controls = BoundedQueue(64)  # control queries handed to the worker
+        self.queries = QueryServer(config.prefix, lambda: self._plants, self.status, self.model, self._error,
+                                   on_control=self._controls.put)
         self.final_estimates: dict[str, bytes] = {}
 
     # ------------------------------------------------------------- lifecycle
@@ -191,6 +195,8 @@ class IdentifierService:
         if self._inbox is not None:
             self._inbox.undeclare()
         self.queries.close()  # queryables first: no query outlives the session
+        for query in self._controls.get_many(1 << 10, timeout=0.0):
+            self._answer_control(query, None, {"error": "the service is stopping"})
         ents: list[Any] = [self._resume_probe]
         for p in list(self._plants.values()):
             if p.ros2 is not None:
@@ -282,6 +288,8 @@ class IdentifierService:
     def _step(self, items: list[Any], now: float) -> None:
         """Ingest ``items`` (received at ``now``), process the plants they touched, tick."""
         try:
+            if len(self._controls):
+                self._take_controls(now)
             touched = self._ingest(items, now) if items else set()
             tick = now - self._last_tick >= 0.05
             for name in (list(self._plants) if tick else touched):
@@ -292,6 +300,57 @@ class IdentifierService:
                 self._tick(now)
         except Exception as exc:  # never let the worker die
             self._error(exc)
+
+    # --------------------------------------------------------------- controls
+    def _take_controls(self, now: float) -> None:
+        """Apply the control queries handed over by the query thread, answer them (worker thread)."""
+        for query in self._controls.get_many(64, timeout=0.0):
+            try:
+                plant, reply = self._control(query, now)
+                self._answer_control(query, plant, reply)
+            except Exception as exc:
+                self._error(exc)
+                self._answer_control(query, None, {"error": f"{type(exc).__name__}: {str(exc)[:200]}"})
+
+    def _control(self, query: Any, now: float) -> tuple[str | None, dict[str, Any]]:
+        """Apply one control; ``(plant, new status)``, or ``(None, {"error": reason})`` when refused."""
+        prefix = self.cfg.prefix
+        text = str(query.key_expr)
+        plant = text[len(prefix) + 1 : -len("/control")] if text.startswith(prefix + "/") else ""
+        ps = self._plants.get(plant)
+        if ps is None or ps.pub is None:
+            why = "name one plant" if any(c in plant for c in "*$") else f"no plant {shorten(plant)!r} here"
+            return None, {"plant": plant, "error": why}
+        payload = query.payload
+        try:
+            cmd = parse_control(None if payload is None else payload.to_bytes())
+        except OnlineWienerError as exc:
+            return None, {"plant": plant, "error": str(exc)}
+        self._process(ps, now)
+        self._feed(ps, publish=False)  # the control applies between the samples fed so far and the next
+        try:
+            apply_control(ps.ident, cmd)
+        except ConfigError as exc:
+            return None, {"plant": plant, "error": str(exc)}
+        seq = 0 if ps.last_seq is None else ps.last_seq + 1
+        self.recording.write_control(ps, {"seq": seq, "t": ps.last_t or 0, **cmd})
+        ps.controls += 1
+        self.log(f"plant {shorten(plant)}: control {encode(cmd).decode()} before seq {seq}")
+        return plant, self.status(plant)
+
+    def _answer_control(self, query: Any, plant: str | None, reply: dict[str, Any]) -> None:
+        try:
+            if plant is None:
+                query.reply_err(encode(reply))
+            else:
+                query.reply(key(self.cfg.prefix, plant, "control"), encode(reply))
+        except Exception:
+            pass
+        finally:
+            try:
+                query.drop()
+            except Exception:
+                pass
 
     def _error(self, exc: BaseException) -> None:
         self._errors += 1

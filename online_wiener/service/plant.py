@@ -92,6 +92,7 @@ class PlantState:
         self.fed = 0
         self.since = 0  # pairs fed or pending since the last published estimate
         self.estimates = 0
+        self.controls = 0  # controls accepted
         self.unrecorded = 0  # pairs not recorded (a restart waiting for the next rotation)
         self.hold_recording = False
         self.pending = PendingPairs()
@@ -136,6 +137,9 @@ class PlantState:
             "fed": self.fed,
             "unrecorded": self.unrecorded,
             "estimates": self.estimates,
+            "controls": self.controls,
+            "frozen": bool(getattr(self.ident, "frozen", False)),
+            "forgetting": self.ident.options.get("forgetting") if hasattr(self.ident, "options") else None,
             "rate_hz": round(self.rate, 3),
             "latency_ms": self.latency.summary(),
             "identifier": ({"rejected": est.rejected, "projections": est.projections, "resets": est.resets}

@@ -1,4 +1,4 @@
-"""The queryables of the identifier service: ``<prefix>/<plant>/model`` and ``/status``."""
+"""The queryables of the identifier service: ``<prefix>/<plant>/model``, ``/status`` and ``/control``."""
 
 from __future__ import annotations
 
@@ -41,10 +41,14 @@ class QueryServer:
         ``status(name) -> dict`` and ``model(name) -> dict | None``.
     on_error : callable
         Receives the exceptions of the query thread.
+    on_control : callable, optional
+        Takes a ``/control`` query over (the worker answers it; ``False``: refused, busy).
     """
 
     def __init__(self, prefix: str, plants: Callable[[], dict[str, Any]], status: Callable[[str], dict[str, Any]],
-                 model: Callable[[str], dict[str, Any] | None], on_error: Callable[[BaseException], None]) -> None:
+                 model: Callable[[str], dict[str, Any] | None], on_error: Callable[[BaseException], None],
+                 on_control: Callable[[Any], bool] | None = None) -> None:
+        self._on_control = on_control
         self.prefix = prefix
         self._plants = plants
         self._status = status
@@ -65,7 +69,7 @@ class QueryServer:
     def declare(self, session: Any, patterns: list[str]) -> None:
         """Declare the queryables of ``patterns`` and start the query thread."""
         for p in patterns:
-            for kind in ("model", "status"):
+            for kind in ("model", "status") + (("control",) if self._on_control is not None else ()):
                 self._queryables.append(session.declare_queryable(key(self.prefix, p, kind, pattern=True),
                                                                   self._callback(kind)))
         self._thread = threading.Thread(target=self._serve, name="identifier-queries", daemon=True)
@@ -104,13 +108,21 @@ class QueryServer:
     def _serve(self) -> None:
         while not self._stop.is_set():
             for kind, query in self._queue.get_many(64, timeout=0.1):
+                handed = False
                 try:
                     if not self._stop.is_set():
-                        self._answer(kind, query)
+                        if kind == "control":
+                            assert self._on_control is not None
+                            handed = self._on_control(query)
+                            if not handed:
+                                query.reply_err(json.dumps({"error": "the service is busy with other controls"}))
+                        else:
+                            self._answer(kind, query)
                 except Exception as exc:
                     self._on_error(exc)
                 finally:
-                    self._drop(query)
+                    if not handed:
+                        self._drop(query)
 
     def _answer(self, kind: str, query: Any) -> None:
         qk = query.key_expr

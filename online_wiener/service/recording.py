@@ -7,7 +7,7 @@ import os
 import time
 from typing import Any, Callable, Iterable, Mapping
 
-from ..contract import shorten
+from ..contract import encode, shorten
 from ..mcap_io import Recorder, make_metadata
 from ..recursive import Options
 from .config import ServiceConfig
@@ -109,6 +109,16 @@ class ServiceRecording:
         except Exception as exc:
             self.failed(exc)
             return None
+
+    def write_control(self, ps: PlantState, msg: Mapping[str, Any]) -> None:
+        """Record an accepted control (``<prefix>/<plant>/control``; a replay applies it at its ``seq``)."""
+        if self.rec is None or ps.hold_recording:
+            return
+        try:
+            self.rec.write_encoded(ps.name, "control", encode(msg), int(msg["seq"]), int(msg["t"]),
+                                   log_time=time.time_ns())
+        except Exception as exc:
+            self.failed(exc)
 
     # -------------------------------------------------------------- rotation
     def released(self, name: str) -> None:
