@@ -198,3 +198,61 @@ def test_interop_options_are_checked(tmp_path):
     p = subprocess.run([sys.executable, "-m", "online_wiener.cli", "serve", "--u", "ros2:/a.data"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+MEAS_MSG = "std_msgs/Header header\nfloat64[] values\n"
+
+
+@pytest.mark.integration
+def test_json_command_and_custom_ros2_type_from_a_msg_file(zenoh_router, tmp_path, serve_tools):
+    """u: JSON with any field names (stamped); y: a custom ROS 2 type given by --msg-file; bad messages counted."""
+    n, period = 3000, 1_000_000
+    data = generate(paper_system(), n, sigma=0.025, seed=4)
+    msg_file = tmp_path / "lab_msgs" / "msg" / "Meas.msg"
+    msg_file.parent.mkdir(parents=True)
+    msg_file.write_text(MEAS_MSG)
+    store = _ros_store()
+    store.register(get_types_from_msg(MEAS_MSG, "lab_msgs/msg/Meas"))
+    Meas, Header, Time = (store.types[k] for k in ("lab_msgs/msg/Meas", "std_msgs/msg/Header",
+                                                   "builtin_interfaces/msg/Time"))
+    recdir = tmp_path / "rec"
+    svc = serve_tools.Service(tmp_path, "--connect", zenoh_router, "--plant", "rig1", "--u", "lab/rig1/io.cmd.u",
+                              "--y", "ros2:/lab/meas.values[1]", "--msg-file", str(msg_file), "--period", "0.001",
+                              "--hold", "inf", "--record", str(recdir), "--every", "100", "--ros-domain", "3")
+    cl = serve_tools.Client(zenoh_router)
+    try:
+        pu = cl.publisher("lab/rig1/io")
+        with Ros2Publisher(cl.session, 3, "/lab/meas", "lab_msgs/msg/Meas", "RIHS01_" + "0" * 64) as py, \
+                Ros2Publisher(cl.session, 3, "/lab/meas", "other_msgs/msg/Unknown", "RIHS01_" + "1" * 64) as other:
+            assert wait_matching([pu, py.publisher], DEADLINE)
+            pu.put(b"not json")
+            pu.put(json.dumps({"cmd": {"v": 1.0}}).encode())  # no field cmd.u
+            other.put(b"\x00\x01\x00\x00" + bytes(8))  # a type the service has no definition of
+            for a in range(0, n, BATCH):
+                for i in range(a, min(n, a + BATCH)):
+                    t = T0 + i * period
+                    tu = t - period // 3
+                    pu.put(json.dumps({"header": {"stamp": {"sec": tu // 10**9, "nanosec": tu % 10**9}},
+                                       "cmd": {"u": float(data.u[i])}}).encode())
+                    m = Meas(header=Header(stamp=Time(sec=t // 10**9, nanosec=t % 10**9), frame_id=""),
+                             values=np.array([0.0, float(data.y[i])]))
+                    py.put(store.serialize_cdr(m, "lab_msgs/msg/Meas"))
+                k = min(n, a + BATCH)
+                cl.wait_status("rig1", lambda s: s["messages"]["u"] >= k and s["messages"]["y"] >= k, f"up to {k}")
+        st = cl.wait_status("rig1", lambda s: s["time_pairing"]["samples"] >= n - 1, "grid samples")
+        assert svc.terminate() == 0, svc.log()
+    finally:
+        cl.close()
+        svc.kill()
+    assert st["rejected_reasons"] == {"not_json": 1, "u_field": 1, "unknown_type": 1}, st["rejected_reasons"]
+    tp = st["time_pairing"]
+    assert tp["time_sources"]["u"]["header"] == n and tp["time_sources"]["y"]["header"] == n
+    assert tp["gap_samples"] == 0 and tp["max_hold_ns"] is None
+    pd = read_recording(str(sorted(recdir.glob("*.mcap"))[0]), plant="rig1").plant("rig1")
+    assert pd.n == n and list(pd.seq) == list(range(n))
+    np.testing.assert_array_equal(pd.u, data.u)
+    np.testing.assert_array_equal(pd.y, data.y)
+    np.testing.assert_array_equal(pd.t, T0 + np.arange(n) * period)
+    p = subprocess.run([sys.executable, "-m", "online_wiener.cli", "replay", str(sorted(recdir.glob("*.mcap"))[0]),
+                        "--compare"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr

@@ -186,3 +186,30 @@ def test_resampler_end_u_lets_y_go_on():
     res.close()
     got = list(res.drain())
     assert len(got) == 200 and all(s.u == 1.0 for s in got)
+
+
+def test_timed_aligner_bounded_wait_holds_the_silent_stream_and_counts_late_samples():
+    from online_wiener.alignment import Gap
+    from online_wiener.service.timed import TimedAligner
+
+    al = TimedAligner(10, max_wait=0.5, hold="inf")
+    for k in range(10):  # u at 10k - 3, y at 10k; y goes silent after k = 4
+        al.push("u", 10 * k - 3 + 10, float(k), now=0.0)
+        if k <= 4:
+            al.push("y", 10 * k + 10, 0.1 * k, now=0.0)
+    got = al.pop(now=0.1)
+    assert [p[0] for p in got] == [0, 1, 2, 3]  # the instant of the last y waits for y past it
+    assert al.waits == {"u": 0, "y": 0}
+    got = al.pop(now=0.6)  # y silent for max_wait: y known up to the latest command
+    assert al.waits["y"] == 1
+    pairs = [p for p in got if type(p) is not Gap]
+    assert [p[0] for p in pairs] == [4] and pairs[0][2] == 4.0 and pairs[0][4] == 0.4
+    al.push("y", 60, 0.5, now=0.7)  # its instant was decided: late
+    assert al.late["y"] == 1
+    al.push("y", 110, 1.0, now=0.8)
+    al.push("u", 107 + 10, 10.0, now=0.8)
+    al.push("y", 120, 1.1, now=0.8)
+    got = al.pop(now=0.8, force=True)
+    gaps = [p for p in got if type(p) is Gap]
+    assert len(gaps) == 1 and al.gaps == 1 and al.counts["gap_samples"] == 5  # instants 5..9 had no y
+    assert [p[0] for p in got if type(p) is not Gap] == [10, 11]
