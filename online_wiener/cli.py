@@ -411,7 +411,7 @@ def _add_recording_commands(sub: Any) -> None:
 def _cmd_serve(ns: argparse.Namespace) -> int:
     opts = {**_option_pairs(ns.option), **_online_options(ns)}
     cfg = config_from_file(
-        ns.config, prefix=ns.prefix, plants=ns.plant, orders=_orders(ns) if ns.orders is not None else None,
+        ns.config, ns.service_config, zenoh_cfg=ns.cfg, prefix=ns.prefix, plants=ns.plant, orders=_orders(ns) if ns.orders is not None else None,
         every=ns.every, record=ns.record, rotate_mb=ns.rotate_mb, rotate_s=ns.rotate_s, queue=ns.queue,
         window=ns.window, max_wait=ns.max_wait, mode=ns.mode, connect=ns.connect, listen=ns.listen,
         queue_mb=ns.queue_mb, plant_idle=ns.plant_idle, max_plants=ns.max_plants, rotate_min_s=ns.rotate_min_s,
@@ -462,7 +462,13 @@ def _add_service_commands(sub: Any) -> None:
                                     "<prefix>/<plant>/estimate, answer <prefix>/<plant>/model and /status. "
                                     "Default: client of a router on tcp/127.0.0.1:7447, multicast scouting off.")
     sv.add_argument("--config", default=None, metavar="FILE.json5",
-                    help="JSON5 file with sections zenoh (passed to Zenoh), service and identifier")
+                    help="JSON5 file with sections zenoh (passed to Zenoh), service and identifier; or a plain "
+                         "Zenoh configuration file with our sections under online_wiener")
+    sv.add_argument("--service-config", default=None, metavar="FILE.json5",
+                    help="JSON5 file with the sections service and identifier (over those of --config)")
+    sv.add_argument("--cfg", action="append", default=None, metavar="KEY:VALUE",
+                    help="Zenoh setting applied last, as config.insert_json5(KEY, VALUE), e.g. 'mode:\"peer\"' "
+                         "(repeatable)"),
     sv.add_argument("--connect", action="append", default=None, metavar="EP",
                     help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
     sv.add_argument("--listen", action="append", default=None, metavar="EP",

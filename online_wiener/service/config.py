@@ -97,6 +97,9 @@ class ServiceConfig:
         Publish every estimate also as a ROS 2 ``WienerEstimate`` on ``/<plant>/wiener_estimate``.
     foxglove : str or None
         ``HOST:PORT`` of a Foxglove WebSocket server with the plants' channels (``None``: off).
+    zenoh_cfg : list of str
+        ``KEY:VALUE`` Zenoh settings applied last (``--cfg``, as the zenoh examples:
+        ``config.insert_json5(KEY, VALUE)``).
     """
 
     prefix: str = DEFAULT_PREFIX
@@ -128,6 +131,7 @@ class ServiceConfig:
     hold: Any = "auto"
     ros2_out: bool = False
     foxglove: str | None = None
+    zenoh_cfg: list[str] = field(default_factory=list)
 
     #: keys of the ``service`` section of a configuration file
     FILE_KEYS = ("prefix", "plants", "plant", "orders", "every", "record", "rotate_mb", "rotate_s", "rotate_min_s",
@@ -170,6 +174,9 @@ class ServiceConfig:
             raise ConfigError("the zenoh section must be an object")
         Options.from_dict(self.options)  # raises ConfigError for a bad option
         self._validate_interop()
+        if not isinstance(self.zenoh_cfg, list) or not all(isinstance(c, str) for c in self.zenoh_cfg):
+            raise ConfigError("--cfg takes KEY:VALUE strings")
+        self.zenoh_config()  # raises ConfigError for a bad zenoh section or --cfg
         return self
 
     @property
@@ -241,10 +248,22 @@ class ServiceConfig:
             rx.setdefault("max_message_size", self.max_message)
         except AttributeError:  # not an object: zenoh_config reports it
             pass
-        return zenoh_config(base, mode=self.mode, connect=self.connect or None, listen=self.listen or None)
+        zc = zenoh_config(base, mode=self.mode, connect=self.connect or None, listen=self.listen or None)
+        for item in self.zenoh_cfg:
+            k, sep, value = item.partition(":")
+            if not sep or not k.strip():
+                raise ConfigError(f"--cfg {shorten(item, 60)}: expected KEY:VALUE, e.g. 'mode:\"peer\"'")
+            try:
+                zc.insert_json5(k.strip(), value)
+            except Exception as exc:
+                raise ConfigError(f"--cfg {shorten(item, 60)}: {' '.join(str(exc).split())[:120]}") from None
+        return zc
 
 
 _MAX_NESTING = 64
+#: The sections of a service configuration file; in a plain Zenoh configuration file, ours are in OUR_SECTION.
+SECTIONS = ("zenoh", "service", "identifier")
+OUR_SECTION = "online_wiener"
 
 
 def _nesting(text: str) -> int:
@@ -327,11 +346,16 @@ def load_config_file(path: str) -> dict[str, Any]:
         raise ConfigError(f"{path}: invalid JSON5{where}" + (f": {detail[0]}" if detail else "")) from None
     if not isinstance(doc, dict):
         raise ConfigError(f"{path}: the configuration must be a JSON5 object")
-    unknown = sorted(set(doc) - {"zenoh", "service", "identifier"})
-    if unknown:
-        raise ConfigError(f"{path}: unknown section(s) {shorten(', '.join(unknown), 80)} "
-                          "(expected zenoh, service, identifier)")
-    out = {k: doc.get(k) or {} for k in ("zenoh", "service", "identifier")}
+    if not set(doc) <= set(SECTIONS):  # a plain Zenoh configuration, our options in its online_wiener section
+        ours = doc.pop(OUR_SECTION, None) or {}
+        if not isinstance(ours, dict):
+            raise ConfigError(f"{path}: section {OUR_SECTION!r} must be an object")
+        unknown = sorted(set(ours) - {"service", "identifier"})
+        if unknown:
+            raise ConfigError(f"{path}: unknown section(s) {shorten(', '.join(unknown), 80)} in {OUR_SECTION} "
+                              "(expected service, identifier)")
+        doc = {"zenoh": doc, **ours}
+    out = {k: doc.get(k) or {} for k in SECTIONS}
     for k, v in out.items():
         if not isinstance(v, dict):
             raise ConfigError(f"{path}: section {k!r} must be an object")
@@ -341,18 +365,29 @@ def load_config_file(path: str) -> dict[str, Any]:
     return out
 
 
-def config_from_file(path: str | None, **overrides: Any) -> ServiceConfig:
-    """A validated :class:`ServiceConfig` from a file (optional) and overrides (``None`` = not given)."""
+def config_from_file(path: str | None, service_path: str | None = None, **overrides: Any) -> ServiceConfig:
+    """A validated :class:`ServiceConfig` from a file (optional), a service file (optional) and overrides.
+
+    ``path`` is a service configuration file (sections ``zenoh``, ``service``,
+    ``identifier``) or a plain Zenoh configuration with our sections under
+    ``online_wiener``; ``service_path`` a file with the ``service`` and
+    ``identifier`` sections, over those of ``path``.  Overrides ``None`` are not given.
+    """
     cfg = ServiceConfig()
-    if path is not None:
-        doc = load_config_file(path)
+    for i, p in enumerate((path, service_path)):
+        if p is None:
+            continue
+        doc = load_config_file(p)
+        if i == 1 and doc["zenoh"]:
+            raise ConfigError(f"{p}: a service configuration file has the sections service and identifier only")
         svc = dict(doc["service"])
         if "plant" in svc:
             svc["plants"] = svc.pop("plant")
         for k, v in svc.items():
             setattr(cfg, k, v)
-        cfg.options = dict(doc["identifier"])
-        cfg.zenoh = dict(doc["zenoh"])
+        cfg.options = {**cfg.options, **doc["identifier"]}
+        if i == 0:
+            cfg.zenoh = dict(doc["zenoh"])
     names = {f.name for f in fields(ServiceConfig)}
     for k, v in overrides.items():
         if k not in names:

@@ -52,6 +52,8 @@ import time
 from itertools import zip_longest
 from typing import Any, Callable
 
+import zenoh
+
 from .. import __version__
 from ..alignment import Aligner, Gap
 from ..contract import (Message, PayloadError, encode, estimate_message, jsonable, key, parse_control, parse_payload,
@@ -70,7 +72,12 @@ from .queries import QueryServer
 from .recording import ServiceRecording
 from .timed import MessageDecoder, StreamSpec, TimedAligner, TimedInbox, message_time
 
-__all__ = ["IdentifierService", "RESUME_S"]
+__all__ = ["IdentifierService", "RESUME_S", "ESTIMATE_QOS"]
+
+#: How the estimates are published: JSON; dropped rather than blocking the worker when a link is
+#: congested (an estimate is a snapshot, the next one replaces it); above the sample streams' priority.
+ESTIMATE_QOS = {"encoding": zenoh.Encoding.APPLICATION_JSON, "congestion_control": zenoh.CongestionControl.DROP,
+                "priority": zenoh.Priority.DATA_HIGH}
 
 _DRAIN_MESSAGES = 16384  # messages taken from the channels at shutdown
 #: Seconds between two publications of the resume states (only while a standby listens).
@@ -234,7 +241,7 @@ class IdentifierService:
     def _declare_outputs(self, ps: PlantState) -> None:
         """The plant's estimate publisher, liveliness token, ROS 2 publisher and Foxglove channels."""
         cfg, s = self.cfg, self._session
-        ps.pub = s.declare_publisher(key(cfg.prefix, ps.name, "estimate"))
+        ps.pub = s.declare_publisher(key(cfg.prefix, ps.name, "estimate"), **ESTIMATE_QOS)
         ps.token = s.liveliness().declare_token(key(cfg.prefix, ps.name, "alive"))
         if cfg.ros2_out:
             try:
