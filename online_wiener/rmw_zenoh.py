@@ -401,6 +401,10 @@ class Ros2Publisher:
         Where and what: domain id, ``/topic``, ``pkg/msg/Type``, ``RIHS01_...``.
     node, namespace
         The node the publisher belongs to in the ROS 2 graph.
+    congestion_control
+        ``DROP`` (rmw_zenoh's default profile, keep last) or ``BLOCK`` (what
+        rmw_zenoh uses for a keep-all history: a congested link delays messages
+        instead of dropping them).
 
     Attributes
     ----------
@@ -420,7 +424,8 @@ class Ros2Publisher:
     """
 
     def __init__(self, session: Any, domain: int, topic: str, type_name: str, type_hash: str, *,
-                 node: str = "online_wiener", namespace: str = "/") -> None:
+                 node: str = "online_wiener", namespace: str = "/",
+                 congestion_control: Any = zenoh.CongestionControl.DROP) -> None:
         self.key = topic_key(domain, topic, type_name, type_hash)
         zid = str(session.info.zid())
         node_id, entity_id = next(_ids), next(_ids)
@@ -434,7 +439,7 @@ class Ros2Publisher:
         try:
             self._entities.append(session.liveliness().declare_token(self.node_liveliness_key))
             self.publisher = session.declare_publisher(
-                self.key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
+                self.key, congestion_control=congestion_control, reliability=zenoh.Reliability.RELIABLE)
             self._entities.append(self.publisher)
             self._entities.append(session.liveliness().declare_token(self.liveliness_key))
         except Exception as exc:

@@ -20,6 +20,7 @@ import threading
 
 import numpy as np
 import pytest
+import zenoh
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from online_wiener.batch import identify
@@ -58,10 +59,12 @@ def _publish(session, data, store, status, rng):
                                                     "geometry_msgs/msg/Point"))
     ju = rng.uniform(-0.1, 0.1, N) * PERIOD_NS
     jy = rng.uniform(-0.1, 0.1, N) * PERIOD_NS
+    # BLOCK (rmw_zenoh's choice for a keep-all history): on a loaded machine nothing is lost but LOST
+    block = zenoh.CongestionControl.BLOCK
     with Ros2Publisher(session, 0, "/plant/cmd", "std_msgs/msg/Float64", FLOAT64_HASH,
-                       node="plant") as pu, \
+                       node="plant", congestion_control=block) as pu, \
             Ros2Publisher(session, 0, "/plant/state", "geometry_msgs/msg/PointStamped",
-                          POINT_STAMPED_HASH, node="plant") as py:
+                          POINT_STAMPED_HASH, node="plant", congestion_control=block) as py:
         assert wait_matching([pu.publisher, py.publisher], DEADLINE), "the service did not subscribe"
         sent = 0
         for a in range(0, N, BATCH):
@@ -222,7 +225,8 @@ def test_json_command_and_custom_ros2_type_from_a_msg_file(zenoh_router, tmp_pat
     cl = serve_tools.Client(zenoh_router)
     try:
         pu = cl.publisher("lab/rig1/io")
-        with Ros2Publisher(cl.session, 3, "/lab/meas", "lab_msgs/msg/Meas", "RIHS01_" + "0" * 64) as py, \
+        with Ros2Publisher(cl.session, 3, "/lab/meas", "lab_msgs/msg/Meas", "RIHS01_" + "0" * 64,
+                           congestion_control=zenoh.CongestionControl.BLOCK) as py, \
                 Ros2Publisher(cl.session, 3, "/lab/meas", "other_msgs/msg/Unknown", "RIHS01_" + "1" * 64) as other:
             assert wait_matching([pu, py.publisher], DEADLINE)
             pu.put(b"not json")

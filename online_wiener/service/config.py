@@ -354,6 +354,13 @@ def load_config_file(path: str) -> dict[str, Any]:
         if unknown:
             raise ConfigError(f"{path}: unknown section(s) {shorten(', '.join(unknown), 80)} in {OUR_SECTION} "
                               "(expected service, identifier)")
+        try:
+            zenoh.Config.from_json5(json.dumps(doc))
+        except Exception as exc:
+            unknown = sorted(set(doc) - set(SECTIONS))
+            raise ConfigError(f"{path}: unknown section(s) {shorten(', '.join(unknown), 80)} (expected zenoh, service, "
+                              f"identifier), and not a Zenoh configuration either: "
+                              f"{' '.join(str(exc).split())[:160]}") from None
         doc = {"zenoh": doc, **ours}
     out = {k: doc.get(k) or {} for k in SECTIONS}
     for k, v in out.items():
