@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import struct
 import threading
 
 import pytest
@@ -17,8 +16,6 @@ from online_wiener.mcap_io import ESTIMATE_SCHEMA, MODEL_SCHEMA, SAMPLE_SCHEMA, 
 from online_wiener.systems import generate, paper_system
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
-OP_MESSAGE_DATA = 1
-HEADER = struct.Struct("<BIQ")  # opcode, subscription id, log time (ns)
 
 
 def _strict_json(data: bytes):
@@ -61,41 +58,9 @@ class Feeder(threading.Thread):
             self.error = exc
 
 
-async def _client(port, want_topic, n_messages, done):
-    """Connect, check serverInfo and the advertisements, subscribe to ``want_topic``, read messages.
-
-    Calls ``done()`` once it has them, still connected (the test stops the feeder and the server).
-    """
-    # close_timeout: a stopped server does not always answer the closing handshake of a subscribed client
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS,
-                                  open_timeout=10, close_timeout=0.5) as ws:
-        assert ws.subprotocol in SUBPROTOCOLS
-        info = _strict_json(await asyncio.wait_for(ws.recv(), 10))
-        assert info["op"] == "serverInfo" and info["name"] == "online-wiener"
-        channels = {}
-        while want_topic not in channels:
-            msg = await asyncio.wait_for(ws.recv(), 10)
-            assert isinstance(msg, str)
-            op = _strict_json(msg)
-            if op["op"] == "advertise":
-                channels.update({c["topic"]: c for c in op["channels"]})
-        ch = channels[want_topic]
-        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 42, "channelId": ch["id"]}]}))
-        frames = []
-        while len(frames) < n_messages:
-            msg = await asyncio.wait_for(ws.recv(), 10)
-            if isinstance(msg, bytes):
-                op, sub, log_time = HEADER.unpack_from(msg)
-                assert (op, sub) == (OP_MESSAGE_DATA, 42)
-                frames.append((log_time, msg[HEADER.size:]))
-            elif _strict_json(msg)["op"] == "advertise":
-                channels.update({c["topic"]: c for c in _strict_json(msg)["channels"]})
-        await asyncio.to_thread(done)  # the loop keeps serving the connection while the server stops
-        return channels, frames
-
-
 @pytest.mark.integration
-def test_a_websocket_client_receives_plottable_estimates_while_samples_flow():
+def test_a_websocket_client_receives_plottable_estimates_while_samples_flow(foxglove_client):
+    foxglove_read, _ = foxglove_client
     with FoxgloveLive("127.0.0.1:0") as live:
         live.add_plant("line1")
         feeder = Feeder(live, "line1")
@@ -107,7 +72,7 @@ def test_a_websocket_client_receives_plottable_estimates_while_samples_flow():
 
         feeder.start()
         try:
-            channels, frames = asyncio.run(_client(live.port, "/wiener/line1/estimate", 30, done))
+            channels, frames = asyncio.run(foxglove_read(live.port, "/wiener/line1/estimate", 30, done))
         finally:
             done()
         assert feeder.error is None
