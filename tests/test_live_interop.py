@@ -156,6 +156,8 @@ def test_ros2_streams_in_ros2_and_foxglove_out_replay_equal(zenoh_router, tmp_pa
     rec = read_recording(str(files[0]), plant="line1")
     pd = rec.plant("line1")
     assert pd.n == N - 1 and list(pd.seq[LOST - 1:LOST + 1]) == [LOST - 1, LOST + 1]
+    assert rec.meta_json("streams") == {"u": "ros2:/plant/cmd.data", "y": "ros2:/plant/state.point.x",
+                                        "period_ns": PERIOD_NS, "hold": "auto", "ros_domain": 0}
     np.testing.assert_array_equal(pd.u[:LOST], data.u[:LOST])
     np.testing.assert_array_equal(pd.y, np.delete(data.y, LOST))
     p = subprocess.run([sys.executable, "-m", "online_wiener.cli", "replay", str(files[0]), "--compare"],

@@ -140,6 +140,10 @@ class IdentifierService:
             assert cfg.u is not None and cfg.y is not None
             self._specs = {"u": StreamSpec.parse(cfg.u, cfg.domain), "y": StreamSpec.parse(cfg.y, cfg.domain)}
             self._decoder = MessageDecoder(cfg.msg_files)
+            # the recording holds the resampled samples: say where they came from and the grid period
+            cfg.metadata.setdefault("streams", {"u": cfg.u, "y": cfg.y, "period_ns": period_ns(cfg.period),
+                                                "hold": cfg.hold, "ros_domain": cfg.domain})
+            cfg.metadata.setdefault("dt_ns", period_ns(cfg.period))
         if cfg.foxglove is not None:
             self._foxglove = FoxgloveLive(cfg.foxglove, prefix=cfg.prefix)
         if cfg.record is not None:

@@ -138,8 +138,7 @@ class StandbyService(IdentifierService):
                 self._error(exc)
         self._active.add(name)
         s = self._session
-        ps.pub = s.declare_publisher(key(self.cfg.prefix, name, "estimate"))
-        ps.token = s.liveliness().declare_token(key(self.cfg.prefix, name, "alive"))
+        self._declare_outputs(ps)  # publisher, token, ROS 2 publisher and Foxglove channels as the primary's
         if not self._outputs:
             self._outputs = True
             self.queries.declare(s, self.cfg.plants)
