@@ -137,6 +137,7 @@ def test_ros2_streams_in_ros2_and_foxglove_out_replay_equal(zenoh_router, tmp_pa
     assert sent == N - 1
     tp = st["time_pairing"]
     assert st["messages"] == {"u": N - 1, "y": N} and st["rejected"] == 0
+    assert (st["gaps"], st["gap_samples"], st["late"], st["duplicates"]) == (1, 1, 0, 0)  # the grid's counters
     assert tp["time_sources"]["u"]["attachment"] == N - 1 and tp["time_sources"]["y"]["header"] == N
     assert tp["gap_samples"] == 1 and tp["gaps"] == 1 and tp["u_stale"] == 1  # the lost command
     assert tp["max_hold_ns"] is not None

@@ -205,7 +205,7 @@ def test_timed_aligner_bounded_wait_holds_the_silent_stream_and_counts_late_samp
     pairs = [p for p in got if type(p) is not Gap]
     assert [p[0] for p in pairs] == [4] and pairs[0][2] == 4.0 and pairs[0][4] == 0.4
     al.push("y", 60, 0.5, now=0.7)  # its instant was decided: late
-    assert al.late["y"] == 1
+    assert al.late == 1 and al.status()["late"] == {"u": 0, "y": 1}
     al.push("y", 110, 1.0, now=0.8)
     al.push("u", 107 + 10, 10.0, now=0.8)
     al.push("y", 120, 1.1, now=0.8)

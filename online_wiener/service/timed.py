@@ -45,7 +45,7 @@ import zenoh
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
 
-from ..alignment import COUNTERS, Gap
+from ..alignment import Gap
 from ..errors import ConfigError, DataError
 from ..foreign import HEADER_STAMP, stamp_ns
 from ..messagepath import MessagePath
@@ -240,7 +240,7 @@ class TimedAligner:
         self._heard = {"u": 0.0, "y": 0.0}  # monotonic time of the latest sample of each stream
         self._pairs = 0
         self.waits = {"u": 0, "y": 0}
-        self.late = {"u": 0, "y": 0}
+        self._late = {"u": 0, "y": 0}
         self.overflow = {"u": 0, "y": 0}
         self.time_sources = {"u": dict.fromkeys(TIME_SOURCES, 0), "y": dict.fromkeys(TIME_SOURCES, 0)}
         self._held = {"u": -1, "y": -1}  # a wait expired: the stream was taken as known up to here
@@ -265,7 +265,7 @@ class TimedAligner:
                 self._decide_hold()
             return
         if t <= self._held[kind]:
-            self.late[kind] += 1
+            self._late[kind] += 1
             return
         if (res.pending_u if kind == "u" else res.pending_y) >= self.max_pending:
             self.overflow[kind] += 1
@@ -333,20 +333,39 @@ class TimedAligner:
     def pairs(self) -> int:
         return self._pairs
 
-    def __getattr__(self, name: str) -> int:
-        # the Aligner's counters (COUNTERS), read by the service's status
-        if name in COUNTERS:
-            c = self.counts
-            return {"duplicates": c["u_duplicates"] + c["y_duplicates"],
-                    "out_of_order": c["u_out_of_order"] + c["y_out_of_order"],
-                    "late": self.late["u"] + self.late["y"], "unpaired": c["u_superseded"],
-                    "gaps": c["gaps"], "gap_samples": c["gap_samples"], "restarts": 0}[name]
-        raise AttributeError(name)
+    # the Aligner's counters (alignment.COUNTERS), read by the service's status, as the grid counts them
+    @property
+    def duplicates(self) -> int:
+        c = self.counts
+        return c["u_duplicates"] + c["y_duplicates"]
+
+    @property
+    def out_of_order(self) -> int:
+        c = self.counts
+        return c["u_out_of_order"] + c["y_out_of_order"]
+
+    @property
+    def late(self) -> int:
+        return self._late["u"] + self._late["y"]
+
+    @property
+    def unpaired(self) -> int:
+        return self.counts["u_superseded"]
+
+    @property
+    def gaps(self) -> int:
+        return self.counts["gaps"]
+
+    @property
+    def gap_samples(self) -> int:
+        return self.counts["gap_samples"]
+
+    restarts = 0  # a grid never restarts its numbering
 
     def status(self) -> dict[str, Any]:
         """The ``time_pairing`` part of the status: period, hold, every decision counted."""
         return {"period_ns": self.period, "max_hold_ns": self.max_hold, "hold": self.hold,
-                **self.counts, "waits": dict(self.waits), "late": dict(self.late),
+                **self.counts, "waits": dict(self.waits), "late": dict(self._late),
                 "overflow": dict(self.overflow), "time_sources": {k: dict(v) for k, v in self.time_sources.items()}}
 
 
