@@ -369,6 +369,9 @@ class _Run:
                     ident.restart_lags()
                 for c in plan.controls.get(pos, ()):
                     apply_control(ident, c)
+                    if writer is not None:  # the output replays as the input did
+                        t_c = ts[pos - 1] if pos else 0
+                        writer.write_encoded(name, "control", encode({**c, "t": t_c}), c["seq"], t_c)
                 self.est = ident.update_many(u[pos:b + 1], y[pos:b + 1])
                 if writer is not None and self.output_samples:
                     tk = ts[pos : b + 1]

@@ -78,6 +78,11 @@ def test_controls_change_the_identifier_and_replay_reproduces_them(zenoh_router,
     p = subprocess.run([sys.executable, "-m", "online_wiener.cli", "replay", str(files[0]), "--compare"],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout + p.stderr
+    out = tmp_path / "replayed.mcap"
+    p = subprocess.run([sys.executable, "-m", "online_wiener.cli", "replay", str(files[0]), "--output", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert read_recording(str(out), plant="p1").plant("p1").controls == pd.controls
     # independently: the identifier with the same controls between the same samples
     ident = OnlineIdentifier(2, 2, 5)
     ident.update_many(data.u[:1500], data.y[:1500])
