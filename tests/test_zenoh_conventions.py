@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import textwrap
 import threading
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -85,3 +86,13 @@ def test_estimates_are_json_with_the_chosen_qos_and_the_config_file_is_used(zeno
     enc, prio, cc, payload = got[0]
     assert enc == str(zenoh.Encoding.APPLICATION_JSON) and prio == zenoh.Priority.DATA_HIGH
     assert cc == zenoh.CongestionControl.DROP and json.loads(payload)["seq"] == 4
+
+
+def test_the_example_configurations_are_valid():
+    root = Path(__file__).resolve().parents[1] / "services" / "identifier"
+    files = sorted(root.glob("*.example.json5"))
+    assert len(files) >= 3
+    for f in files:
+        config_from_file(str(f))
+    cfg = config_from_file(str(root / "ros2.example.json5"))
+    assert cfg.timed and cfg.ros2_out and cfg.plants == ["line1"] and cfg.options == {"refine": "ml"}
