@@ -422,11 +422,12 @@ def _add_recording_commands(sub: Any) -> None:
 def _cmd_serve(ns: argparse.Namespace) -> int:
     opts = {**_option_pairs(ns.option), **_online_options(ns)}
     cfg = config_from_file(
-        ns.config, prefix=ns.prefix, plants=ns.plant, orders=_orders(ns) if ns.orders is not None else None,
+        ns.config, ns.service_config, zenoh_cfg=ns.cfg, prefix=ns.prefix, plants=ns.plant, orders=_orders(ns) if ns.orders is not None else None,
         every=ns.every, record=ns.record, rotate_mb=ns.rotate_mb, rotate_s=ns.rotate_s, queue=ns.queue,
         window=ns.window, max_wait=ns.max_wait, mode=ns.mode, connect=ns.connect, listen=ns.listen,
         queue_mb=ns.queue_mb, plant_idle=ns.plant_idle, max_plants=ns.max_plants, rotate_min_s=ns.rotate_min_s,
-        options=opts or None)
+        options=opts or None, u=ns.u, y=ns.y, period=ns.period, ros_domain=ns.ros_domain, msg_files=ns.msg_file,
+        hold=ns.hold, ros2_out=ns.ros2_out or None, foxglove=ns.foxglove)
     return serve(cfg, standby=ns.standby)
 
 
@@ -472,7 +473,13 @@ def _add_service_commands(sub: Any) -> None:
                                     "<prefix>/<plant>/estimate, answer <prefix>/<plant>/model and /status. "
                                     "Default: client of a router on tcp/127.0.0.1:7447, multicast scouting off.")
     sv.add_argument("--config", default=None, metavar="FILE.json5",
-                    help="JSON5 file with sections zenoh (passed to Zenoh), service and identifier")
+                    help="JSON5 file with sections zenoh (passed to Zenoh), service and identifier; or a plain "
+                         "Zenoh configuration file with our sections under online_wiener")
+    sv.add_argument("--service-config", default=None, metavar="FILE.json5",
+                    help="JSON5 file with the sections service and identifier (over those of --config)")
+    sv.add_argument("--cfg", action="append", default=None, metavar="KEY:VALUE",
+                    help="Zenoh setting applied last, as config.insert_json5(KEY, VALUE), e.g. 'mode:\"peer\"' "
+                         "(repeatable)"),
     sv.add_argument("--connect", action="append", default=None, metavar="EP",
                     help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
     sv.add_argument("--listen", action="append", default=None, metavar="EP",
@@ -507,6 +514,20 @@ def _add_service_commands(sub: Any) -> None:
                     help="input delay nk of the plants (default 1); 0: y_i depends on u_i")
     sv.add_argument("--option", action="append", metavar="KEY=VALUE",
                     help="identifier option (VALUE is JSON, e.g. --option iv_start=300); repeatable")
+    sv.add_argument("--u", default=None, metavar="SPEC",
+                    help="input stream paired by time: ros2:/topic.field (ROS 2 over rmw_zenoh) or KEYEXPR.field (JSON)")
+    sv.add_argument("--y", default=None, metavar="SPEC", help="output stream paired by time (as --u)")
+    sv.add_argument("--period", type=float, default=None, metavar="S", help="grid period of --u/--y in seconds")
+    sv.add_argument("--hold", default=None, metavar="auto|S|inf",
+                    help="oldest command in force, in seconds (default auto: from the first commands)")
+    sv.add_argument("--ros-domain", type=int, default=None, metavar="N",
+                    help="ROS 2 domain id (default ROS_DOMAIN_ID, else 0)")
+    sv.add_argument("--msg-file", action="append", default=None, metavar="PATH",
+                    help="ROS 2 .msg definition <package>/msg/<Type>.msg of a custom type (repeatable)")
+    sv.add_argument("--ros2-out", action="store_true",
+                    help="publish every estimate also as a ROS 2 WienerEstimate on /<plant>/wiener_estimate")
+    sv.add_argument("--foxglove", default=None, metavar="HOST:PORT",
+                    help="Foxglove WebSocket server with the plants' u, y, estimate and model (127.0.0.1 for a port alone)")
     sv.set_defaults(func=_cmd_serve)
 
     pp = sub.add_parser("plant", help="publish a simulated plant's u/y samples on Zenoh",
