@@ -27,21 +27,24 @@ The criterion
     from its last maximiser afterwards.
 
 The switching rule
-    After every block of ``block`` rows the statistics take the block, and the candidates
-    iterate, **one Newton step per sample** (round robin over the candidates that have not
-    converged).  At the end of the next block (a fixed sample: the decision never depends on
-    when iterations happen to converge) the candidates are *evaluated*: each one whose
-    iterations converged (Newton decrement below ``DEC_STOP``) has its maximised
-    log-likelihood ``L_nk``; one that did not has none (``null``) and cannot be chosen.  The
-    *leader* is the candidate with the largest ``L``.  The reported delay changes from the
-    current ``d`` to the leader ``c`` when ``L_c - L_d > MARGIN`` (a likelihood ratio above
-    ``e^MARGIN``; ``L_d`` counts as ``-inf`` when ``d`` has none) in ``CONFIRM`` consecutive
-    evaluations with the same leader.  With the true delay the gap to a wrong one grows in
-    proportion to the samples (the Kullback-Leibler rate of the wrong model), so the switch
-    comes once and stays; between two delays that explain the data equally well (a ``b``
-    coefficient near zero) the margin keeps the output where it is instead of flapping on
-    noise: with the gap of two equally good candidates of order 1, a ratio of ``e^8`` in
-    three successive evaluations is not reached by chance.
+    After every block of ``block`` rows the statistics take the block and every candidate
+    iterates, **one Newton step per sample**, until its Newton decrement is below ``DEC_STOP``
+    (converged) or after ``MAX_STEPS`` steps (not converged this block).  At the end of the
+    next block (a fixed sample: the decision never depends on when iterations happen to
+    converge) the candidates are *evaluated*: ``L_nk`` is the log-likelihood of candidate
+    ``nk``'s iterate, its maximum when it converged (a lower bound otherwise).  The *leader*
+    is the converged candidate with the largest ``L`` (ties: the smaller delay).  The
+    reported delay changes from the current ``d`` to the leader ``c`` when
+    ``L_c - L_d > MARGIN`` (a likelihood ratio above ``e^MARGIN``; ``L_d = -inf`` before
+    ``d`` has a valid start) in ``CONFIRM`` consecutive evaluations with the same leader;
+    any other evaluation resets the count.  With the true delay the gap to a wrong one grows
+    in proportion to the samples (the Kullback-Leibler rate of the wrong model: thousands
+    after a few thousand samples at the paper's noise), so the switch comes once, within
+    about ``CONFIRM + 1`` blocks of the first clear lead, and stays.  Between two delays that
+    explain the data equally well (``b`` ending in a zero) the gap is a log-likelihood ratio
+    of order 1 wandering with the noise: the margin keeps the output where it is instead of
+    following the leader.  The reported model is the maximiser of the reported delay at the
+    last evaluation in which it converged.
 
 Examples
 --------
@@ -65,7 +68,7 @@ from ..errors import ConfigError, DataError
 from ..likelihood import stats_loglik, stats_newton
 from ..linalg import solve_psd
 from ..model import WienerModel, is_stable, stabilize
-from ..parametrisation import gamma_of, w_size
+from ..parametrisation import gamma_of
 from .refiner import OutputHistogram
 from .sums import array_from, block_weights
 
@@ -99,11 +102,12 @@ class _Candidate:
         self.phi = np.zeros(n_par)
         self.on = False
         self.status = "idle"  # "iterating", "converged", "failed", "idle" (no start yet)
+        self.steps = 0  # Newton steps in this block
         self.base: float | None = None  # log-likelihood of phi on the current statistics
         self.reported: np.ndarray | None = None  # the maximiser of the last evaluation
 
     def state_dict(self) -> dict[str, Any]:
-        return {"nk": self.nk, "phi": self.phi.tolist(), "on": self.on, "status": self.status,
+        return {"nk": self.nk, "phi": self.phi.tolist(), "on": self.on, "status": self.status, "steps": self.steps,
                 "reported": None if self.reported is None else self.reported.tolist()}
 
     def load(self, d: Mapping[str, Any]) -> None:
@@ -112,6 +116,7 @@ class _Candidate:
         self.phi = array_from(d["phi"], self.phi.shape)
         self.on = bool(d["on"])
         self.status = str(d["status"])
+        self.steps = int(d["steps"])
         if self.status not in ("idle", "iterating", "converged", "failed"):
             raise ValueError(f"unknown candidate status {self.status!r}")
         self.reported = None if d["reported"] is None else array_from(d["reported"], self.phi.shape)
@@ -130,8 +135,10 @@ class DelayChoice:
     leader : int or None
         The candidate with the largest log-likelihood at the last evaluation.
     loglik : tuple of (int, float or None)
-        ``(nk, L_nk)`` of the last evaluation, ``None`` for a candidate without a converged
-        maximiser (and before the first evaluation).
+        ``(nk, L_nk)`` of the last evaluation: the log-likelihood of the candidate's iterate, its
+        maximum when it converged; ``None`` before its first valid start.
+    converged : tuple of int
+        The delays whose iterations had converged at the last evaluation (only those can lead).
     streak : int
         Consecutive evaluations in which the leader beat the current delay by more than the margin.
     switches, evaluations, rejected : int
@@ -144,6 +151,7 @@ class DelayChoice:
     delay: int
     leader: int | None
     loglik: tuple[tuple[int, float | None], ...]
+    converged: tuple[int, ...]
     streak: int
     switches: int
     evaluations: int
@@ -155,7 +163,7 @@ class DelayChoice:
         return {
             "n": self.n, "delay": self.delay, "leader": self.leader,
             "delay_loglik": {str(nk): (ll if ll is not None and math.isfinite(ll) else None) for nk, ll in self.loglik},
-            "delay_streak": self.streak, "delay_switches": self.switches, "delay_evaluations": self.evaluations,
+            "delay_converged": list(self.converged), "delay_streak": self.streak, "delay_switches": self.switches, "delay_evaluations": self.evaluations,
             "rejected": self.rejected,
             "model": None if self.model is None else self.model.to_dict(),
         }
@@ -189,6 +197,8 @@ class DelaySearch:
     CONFIRM = 3
     #: Newton decrement at which a candidate's iterations stop
     DEC_STOP = 1e-10
+    #: most Newton steps of a candidate per block (then it counts as not converged until the next)
+    MAX_STEPS = 40
     #: Newton decrement below which a valid step is taken whole
     DEC_TRUST = 1e-4
     #: blocks between looks at the least-squares start (taken if better by 1 in log-likelihood)
@@ -232,6 +242,7 @@ class DelaySearch:
         self._leader: int | None = None
         self._delay = self.start
         self._loglik: dict[int, float | None] = {nk: None for nk in self.delays}
+        self._converged: dict[int, bool] = {nk: False for nk in self.delays}
         self._V = np.zeros((self.block, self._De))
         self._m = 0
         self.S = np.zeros((self._De, self._De))
@@ -324,6 +335,7 @@ class DelaySearch:
                     if ls is not None and (c.base is None or ls > c.base + 1.0):
                         c.phi, c.base, c.on = s, ls, True
             c.status = "iterating" if c.on else "idle"
+            c.steps = 0
 
     def _sub(self, c: _Candidate) -> np.ndarray:
         S = self._subs.get(c.nk)
@@ -367,15 +379,15 @@ class DelaySearch:
         return best
 
     def _step(self) -> None:
-        """One Newton step of the first candidate still iterating (round robin by delay)."""
+        """One Newton step of every candidate still iterating (at most ``MAX_STEPS`` per block)."""
         for c in self._cands:
             if c.status == "iterating":
                 dec = self._newton(c)
-                if dec is None:
+                c.steps += 1
+                if dec is None or (dec >= self.DEC_STOP and c.steps >= self.MAX_STEPS):
                     c.status = "failed"
                 elif dec < self.DEC_STOP:
                     c.status = "converged"
-                return
 
     def _newton(self, c: _Candidate) -> float | None:
         """A damped Newton step of ``c`` (halved until valid and not lower); its Newton decrement."""
@@ -408,12 +420,11 @@ class DelaySearch:
             return
         self._evaluations += 1
         for c in self._cands:
+            self._loglik[c.nk] = c.base
+            self._converged[c.nk] = c.status == "converged"
             if c.status == "converged":
                 c.reported = c.phi.copy()
-                self._loglik[c.nk] = c.base
-            else:
-                self._loglik[c.nk] = None
-        valid = [(ll, nk) for nk, ll in self._loglik.items() if ll is not None]
+        valid = [(ll, nk) for nk, ll in self._loglik.items() if ll is not None and self._converged[nk]]
         if not valid:
             self._leader = None
             self._streak = 0
@@ -442,7 +453,8 @@ class DelaySearch:
             model = WienerModel(a=p[: self.na], b=p[self.na : self.na + self.nb], gamma=gamma_of(p, self.na, self.nb),
                                 delay=self._delay)
         return DelayChoice(n=self._n, delay=self._delay, leader=self._leader,
-                           loglik=tuple((nk, self._loglik[nk]) for nk in self.delays), streak=self._streak,
+                           loglik=tuple((nk, self._loglik[nk]) for nk in self.delays),
+                           converged=tuple(nk for nk in self.delays if self._converged[nk]), streak=self._streak,
                            switches=self._switches, evaluations=self._evaluations, rejected=self._rejected,
                            model=model)
 
@@ -457,6 +469,7 @@ class DelaySearch:
                          "evaluations": self._evaluations, "switches": self._switches, "streak": self._streak,
                          "leader": self._leader, "delay": self._delay, "fill": self._fill},
             "loglik": [self._loglik[nk] for nk in self.delays],
+            "converged": [self._converged[nk] for nk in self.delays],
             "lags": {"ypow": [list(p) for p in self._ypow], "u": list(self._u)},
             "rows": {"m": self._m, "V": self._V[: self._m].tolist()},
             "S": self.S.tolist(), "Nw": self.Nw, "hist": self.hist.state_dict(),
@@ -490,6 +503,10 @@ class DelaySearch:
             if len(lls) != len(s.delays):
                 raise ValueError("log-likelihoods of a wrong length")
             s._loglik = {nk: (None if ll is None else float(ll)) for nk, ll in zip(s.delays, lls)}
+            conv = list(d["converged"])
+            if len(conv) != len(s.delays):
+                raise ValueError("convergence flags of a wrong length")
+            s._converged = {nk: bool(v) for nk, v in zip(s.delays, conv)}
             ypow = d["lags"]["ypow"]
             if len(ypow) != na + 1:
                 raise ValueError("output lags of a wrong length")

@@ -1,0 +1,171 @@
+"""The online delay search: shared statistic, candidates' maximisers, switching rule, state."""
+
+import json
+
+import numpy as np
+import pytest
+
+from online_wiener.batch import identify
+from online_wiener.errors import ConfigError, DataError
+from online_wiener.likelihood import point_powers, stats_loglik
+from online_wiener.model import WienerModel
+from online_wiener.online.delay_search import DelaySearch
+from online_wiener.parametrisation import pack
+from online_wiener.systems import generate, paper_system
+
+NA, NB, R = 2, 2, 5
+
+
+def _per_sample_delays(search: DelaySearch, u: np.ndarray, y: np.ndarray) -> list[int]:
+    return [search.update(float(ui), float(yi)).delay for ui, yi in zip(u, y)]
+
+
+def _rows(u: np.ndarray, y: np.ndarray, na: int, r: int, inputs: list[int], first: int, count: int) -> np.ndarray:
+    """``v_i`` (powers of ``y_{i-k}``, k = 0..na, j = 0..r; then ``u_{i-m}`` for m in inputs) for
+    ``i = first .. first + count - 1``, built from the arrays directly."""
+    i = np.arange(first, first + count)
+    cols = [y[i - k] ** j for k in range(na + 1) for j in range(r + 1)]
+    cols += [u[i - m] for m in inputs]
+    return np.column_stack(cols)
+
+
+def test_the_statistic_is_the_sum_of_the_extended_rows_and_a_candidate_block_its_own_statistic() -> None:
+    d = generate(paper_system(), 1234, 0.025, seed=4, delay=2)
+    lo, hi = 1, 4
+    s = DelaySearch(NA, NB, R, lo, hi, block=50)
+    s.update_many(d.u, d.y)
+    n0 = max(NA, hi + NB - 1)
+    rows = (d.u.size - n0) // 50 * 50  # rows of the completed blocks
+    V = _rows(d.u, d.y, NA, R, list(range(lo, hi + NB)), n0, rows)
+    np.testing.assert_allclose(s.S, V.T @ V, rtol=1e-11, atol=1e-9)
+    assert s.Nw == rows
+    # candidate nk: the statistic of the rows built with its own inputs only
+    nk = 3
+    Vk = _rows(d.u, d.y, NA, R, [nk, nk + 1], n0, rows)
+    P = (NA + 1) * (R + 1)
+    idx = np.concatenate((np.arange(P), P + nk - lo + np.arange(NB)))
+    Sk = s.S[np.ix_(idx, idx)]
+    np.testing.assert_allclose(Sk, Vk.T @ Vk, rtol=1e-11, atol=1e-9)
+    p = pack(paper_system())
+    Yp = point_powers(d.y[n0 : n0 + rows], R)
+    ones = np.ones(rows)
+    direct = stats_loglik(p, Vk.T @ Vk, rows, Yp, ones, NA, NB, R)
+    e = Vk @ np.concatenate((np.outer([1.0, *p[:NA]], [p[NA + NB], 1.0, *p[NA + NB + 1 :]]).ravel(), -p[NA : NA + NB]))
+    gp = 1 + sum(j * p[NA + NB + j - 1] * d.y[n0 : n0 + rows] ** (j - 1) for j in range(2, R + 1))
+    assert direct == pytest.approx(-0.5 * rows * np.log(e @ e / rows) + np.log(gp).sum(), rel=1e-10)
+
+
+@pytest.mark.parametrize("nk", [0, 2, 5])
+def test_settles_on_the_true_delay_from_a_wrong_start_and_switches_once(nk: int) -> None:
+    d = generate(paper_system(), 6000, 0.025, seed=nk + 10, delay=nk)
+    s = DelaySearch(NA, NB, R, 0, 6, start=1)
+    delays = _per_sample_delays(s, d.u, d.y)
+    c = s.choice()
+    assert c.delay == nk and c.leader == nk and c.switches == 1
+    changes = [i for i in range(1, len(delays)) if delays[i] != delays[i - 1]]
+    assert len(changes) == 1 and delays[0] == 1 and delays[-1] == nk
+    # the switch comes CONFIRM evaluations after the first in which the true delay led by the margin
+    assert changes[0] < 1000
+    assert c.model is not None and c.model.delay == nk
+    lls = dict(c.loglik)
+    assert all(lls[k] is not None and lls[nk] - lls[k] > 100 for k in lls if k != nk)
+
+
+def test_a_correct_start_never_switches() -> None:
+    d = generate(paper_system(), 5000, 0.025, seed=21, delay=3)
+    s = DelaySearch(NA, NB, R, 1, 5, start=3)
+    assert set(_per_sample_delays(s, d.u, d.y)) == {3}
+    assert s.choice().switches == 0 and s.choice().evaluations > 40
+
+
+def test_two_equally_good_delays_do_not_flap() -> None:
+    # b = (0.5, 0): delay 2 with b = (0.5, 0) and delay 1 with b = (0, 0.5) are the same model
+    true = WienerModel(a=[-1.2, 0.4], b=[0.5, 0.0], gamma=[0.0, 1.0, 0.0, 0.1], delay=2)
+    d = generate(true, 8000, 0.05, seed=5)
+    s = DelaySearch(2, 2, 3, 0, 3, start=2)
+    leaders, gaps = [], []
+    for i in range(0, d.u.size, 100):
+        c = s.update_many(d.u[i : i + 100], d.y[i : i + 100])
+        ll = dict(c.loglik)
+        if ll[1] is not None and ll[2] is not None:
+            leaders.append(c.leader)
+            gaps.append(ll[1] - ll[2])
+    assert s.choice().delay == 2 and s.choice().switches == 0
+    # the two stay within the margin while the leadership changes: a rule without it would flap
+    assert max(abs(g) for g in gaps) < DelaySearch.MARGIN
+    assert 1 in leaders and 2 in leaders
+
+
+def test_the_maximiser_of_the_reported_delay_is_batch_ml_on_the_same_rows() -> None:
+    d = generate(paper_system(), 8000, 0.025, seed=3, delay=2)
+    s = DelaySearch(NA, NB, R, 0, 4, start=0)
+    c = s.update_many(d.u, d.y)
+    assert c.delay == 2 and c.model is not None
+    n0 = max(NA, 4 + NB - 1)
+    rows = (c.evaluations) * 100  # the statistics of the last evaluation: every block but the last
+    first = n0 - max(NA, NB + 2 - 1)  # batch rows start max(na, nb + nk - 1) samples in
+    res = identify(d.u[first : n0 + rows], d.y[first : n0 + rows], NA, NB, R, method="ml", delay=2)
+    se = res.diagnostics()["se"]
+    se_p = np.concatenate((se["a"], se["b"], se["gamma"][:1], se["gamma"][2:]))
+    # the only difference: log g' summed over the histogram's bins instead of the samples
+    assert np.all(np.abs(pack(c.model) - pack(res.model)) < 0.1 * se_p)
+
+
+def test_state_round_trip_continues_bit_identically_and_splits_do_not_matter() -> None:
+    d = generate(paper_system(), 4000, 0.025, seed=7, delay=4)
+    a = DelaySearch(NA, NB, R, 2, 6, start=2, forgetting=0.9995)
+    a.update_many(d.u[:2345], d.y[:2345])  # mid-block, candidates mid-iteration
+    st = json.loads(json.dumps(a.state_dict(), allow_nan=False))
+    b = DelaySearch.from_state_dict(st)
+    assert b.state_dict() == a.state_dict()
+    ca = a.update_many(d.u[2345:], d.y[2345:])
+    cb = None
+    for ui, yi in zip(d.u[2345:], d.y[2345:]):
+        cb = b.update(float(ui), float(yi))
+    assert ca is not None and cb is not None
+    assert ca.to_dict() == cb.to_dict() and a.state_dict() == b.state_dict()
+    json.dumps(ca.to_dict(), allow_nan=False)
+    assert ca.delay == 4
+
+
+def test_rejected_samples_are_counted_and_restart_the_rows() -> None:
+    d = generate(paper_system(), 700, 0.025, seed=1, delay=1)
+    s = DelaySearch(NA, NB, R, 0, 3, block=50)
+    s.update_many(d.u[:300], d.y[:300])
+    before = s.state_dict()
+    c = s.update(float("nan"), 0.1)
+    assert c.rejected == 1 and c.n == 300
+    for bad in (("x", 0.1), (0.1, True), (1e200, 0.0), (0.0, 1e40)):
+        s.update(*bad)
+    assert s.choice().rejected == 5
+    after = s.state_dict()
+    assert after["S"] == before["S"] and after["rows"] == before["rows"]
+    m = after["rows"]["m"]
+    n0 = max(NA, 3 + NB - 1)
+    s.update_many(d.u[300 : 300 + n0], d.y[300 : 300 + n0])
+    assert s.state_dict()["rows"]["m"] == m  # the lags refill first
+    s.update(float(d.u[300 + n0]), float(d.y[300 + n0]))
+    assert s.state_dict()["rows"]["m"] == m + 1
+    s.restart_lags()
+    s.update_many(d.u[400 : 400 + n0], d.y[400 : 400 + n0])
+    assert s.state_dict()["rows"]["m"] == m + 1
+    with pytest.raises(DataError):
+        s.update_many([1.0, 2.0], [1.0])
+    assert s.update_many([], []) is None
+
+
+@pytest.mark.parametrize("kwargs", [dict(lo=2, hi=1), dict(lo=-1, hi=2), dict(lo=0, hi=2, start=3),
+                                    dict(lo=0, hi=2, forgetting=0.0), dict(lo=0, hi=2, block=0),
+                                    dict(lo=0.5, hi=2), dict(lo=0, hi=True)])
+def test_bad_options_are_config_errors(kwargs: dict) -> None:
+    with pytest.raises(ConfigError):
+        DelaySearch(NA, NB, R, **kwargs)
+
+
+def test_a_bad_state_is_a_config_error() -> None:
+    s = DelaySearch(NA, NB, R, 0, 2)
+    st = s.state_dict()
+    for broken in ({**st, "format": "x"}, {**st, "candidates": st["candidates"][:1]},
+                   {**st, "counters": {**st["counters"], "delay": 7}}, {**st, "S": [[0.0]]}, {}):
+        with pytest.raises(ConfigError):
+            DelaySearch.from_state_dict(broken)
