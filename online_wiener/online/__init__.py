@@ -12,6 +12,7 @@ module                 concept
 ``estimate``           :class:`Estimate`, the immutable snapshot built from named views
 ``state``              the versioned state format and the reader of the first one
 ``identifier``         :class:`OnlineIdentifier`, the conductor
+``delay_search``       :class:`~.delay_search.DelaySearch`, the input delay chosen online
 =====================  ==========================================================
 """
 
