@@ -169,3 +169,17 @@ def test_a_bad_state_is_a_config_error() -> None:
                    {**st, "counters": {**st["counters"], "delay": 7}}, {**st, "S": [[0.0]]}, {}):
         with pytest.raises(ConfigError):
             DelaySearch.from_state_dict(broken)
+
+
+def test_the_choice_before_any_evaluation_and_its_json() -> None:
+    s = DelaySearch(NA, NB, R, 2, 4, start=3)
+    c = s.update(0.1, 0.2)
+    d = c.to_dict()
+    assert d == {"n": 1, "delay": 3, "delay_leader": None, "delay_loglik": {"2": None, "3": None, "4": None},
+                 "delay_converged": [], "delay_streak": 0, "delay_switches": 0, "delay_evaluations": 0,
+                 "rejected": 0, "model": None}
+    data = generate(paper_system(), 1500, 0.025, seed=2, delay=3)
+    d = s.update_many(data.u, data.y).to_dict()
+    json.dumps(d, allow_nan=False)
+    assert d["delay"] == 3 and d["delay_leader"] == 3 and d["model"]["delay"] == 3
+    assert d["delay_converged"] == [2, 3, 4] and all(isinstance(v, float) for v in d["delay_loglik"].values())

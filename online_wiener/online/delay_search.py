@@ -161,7 +161,7 @@ class DelayChoice:
     def to_dict(self) -> dict[str, Any]:
         """JSON-able fields (``json.dumps(..., allow_nan=False)`` safe); the model as its JSON dict."""
         return {
-            "n": self.n, "delay": self.delay, "leader": self.leader,
+            "n": self.n, "delay": self.delay, "delay_leader": self.leader,
             "delay_loglik": {str(nk): (ll if ll is not None and math.isfinite(ll) else None) for nk, ll in self.loglik},
             "delay_converged": list(self.converged), "delay_streak": self.streak, "delay_switches": self.switches, "delay_evaluations": self.evaluations,
             "rejected": self.rejected,
