@@ -109,6 +109,12 @@ def test_the_maximiser_of_the_reported_delay_is_batch_ml_on_the_same_rows() -> N
     se_p = np.concatenate((se["a"], se["b"], se["gamma"][:1], se["gamma"][2:]))
     # the only difference: log g' summed over the histogram's bins instead of the samples
     assert np.all(np.abs(pack(c.model) - pack(res.model)) < 0.1 * se_p)
+    assert c.se is not None and c.sigma2 is not None
+    np.testing.assert_allclose(c.se, se_p, rtol=0.02)
+    assert c.sigma2 == pytest.approx(res.sigma2, rel=1e-3)
+    f = c.estimate_fields()
+    assert f["delay"] == 2 and f["a"] == c.model.a.tolist() and f["se_gamma"][1] == 0.0
+    assert f["se_b"] == list(c.se[NA : NA + NB]) and f["delay_loglik"] == c.to_dict()["delay_loglik"]
 
 
 def test_state_round_trip_continues_bit_identically_and_splits_do_not_matter() -> None:
@@ -183,3 +189,6 @@ def test_the_choice_before_any_evaluation_and_its_json() -> None:
     json.dumps(d, allow_nan=False)
     assert d["delay"] == 3 and d["delay_leader"] == 3 and d["model"]["delay"] == 3
     assert d["delay_converged"] == [2, 3, 4] and all(isinstance(v, float) for v in d["delay_loglik"].values())
+    assert set(DelaySearch(NA, NB, R, 2, 4).choice().estimate_fields()) == {
+        "delay", "delay_leader", "delay_loglik", "delay_converged", "delay_streak", "delay_switches",
+        "delay_evaluations"}

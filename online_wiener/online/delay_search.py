@@ -65,10 +65,10 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from ..errors import ConfigError, DataError
-from ..likelihood import stats_loglik, stats_newton
+from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from ..linalg import solve_psd
 from ..model import WienerModel, is_stable, stabilize
-from ..parametrisation import gamma_of
+from ..parametrisation import gamma_of, w_of
 from .refiner import OutputHistogram
 from .sums import array_from, block_weights
 
@@ -144,7 +144,13 @@ class DelayChoice:
     switches, evaluations, rejected : int
         Changes of the reported delay, evaluations made, samples rejected.
     model : WienerModel or None
-        The maximiser of the reported delay at the last evaluation (with that delay).
+        The maximiser of the reported delay at the last evaluation in which it converged (with
+        that delay).
+    se : tuple of float or None
+        Its standard errors, ``p = (a, b, gamma_0, gamma_2..r)`` order (the inverse information
+        of the statistics it maximises).
+    sigma2 : float or None
+        Its equation-error variance ``w^T S w / N`` on those statistics.
     """
 
     n: int
@@ -157,6 +163,23 @@ class DelayChoice:
     evaluations: int
     rejected: int
     model: WienerModel | None
+    se: tuple[float, ...] | None
+    sigma2: float | None
+
+    def estimate_fields(self) -> dict[str, Any]:
+        """The fields of an estimate message (``Estimate.to_dict`` keys) that the search
+        replaces once it has a model: ``delay, a, b, gamma, sigma2, se_a, se_b, se_gamma``
+        of the reported delay's maximiser, plus every ``delay_*`` field of :meth:`to_dict`
+        (only those before the first model)."""
+        out = {k: v for k, v in self.to_dict().items() if k.startswith("delay")}
+        m = self.model
+        if m is not None:
+            na, nb = m.na, m.nb
+            se: list[float | None] = list(self.se) if self.se is not None else [None] * (na + nb + m.r)
+            out.update({"a": m.a.tolist(), "b": m.b.tolist(), "gamma": m.gamma.tolist(),
+                        "sigma2": self.sigma2 if self.sigma2 is not None and math.isfinite(self.sigma2) else None,
+                        "se_a": se[:na], "se_b": se[na : na + nb], "se_gamma": [se[na + nb], 0.0] + se[na + nb + 1 :]})
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able fields (``json.dumps(..., allow_nan=False)`` safe); the model as its JSON dict."""
@@ -243,6 +266,8 @@ class DelaySearch:
         self._delay = self.start
         self._loglik: dict[int, float | None] = {nk: None for nk in self.delays}
         self._converged: dict[int, bool] = {nk: False for nk in self.delays}
+        self._se: list[float] | None = None  # of the reported model
+        self._sigma2: float | None = None
         self._V = np.zeros((self.block, self._De))
         self._m = 0
         self.S = np.zeros((self._De, self._De))
@@ -442,6 +467,26 @@ class DelaySearch:
                 self._streak = 0
         else:
             self._streak = 0
+        c = self._cands[self._delay - self.lo]
+        if self._converged[self._delay] and c.reported is not None:
+            self._se, self._sigma2 = self._errors(c, c.reported)
+
+    def _errors(self, c: _Candidate, phi: np.ndarray) -> tuple[list[float] | None, float]:
+        """Standard errors (inverse information on the bin means; ``None`` when it is singular)
+        and ``w^T S w / N`` of ``phi``."""
+        na, nb, r = self.na, self.nb, self.r
+        S = self._sub(c)
+        ybar, n = OutputHistogram.means(self.hist.n, self.hist.s)
+        R = stats_information(phi, S, self.Nw, point_powers(ybar, r), n, na, nb, r)
+        se: list[float] | None
+        try:
+            se = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R)))).tolist()
+        except np.linalg.LinAlgError:
+            se = None
+        if se is not None and not all(map(math.isfinite, se)):
+            se = None
+        wv, _ = w_of(phi, na, nb, r)
+        return se, float(wv @ S @ wv) / self.Nw
 
     # --------------------------------------------------------------- snapshot
     def choice(self) -> DelayChoice:
@@ -456,7 +501,8 @@ class DelaySearch:
                            loglik=tuple((nk, self._loglik[nk]) for nk in self.delays),
                            converged=tuple(nk for nk in self.delays if self._converged[nk]), streak=self._streak,
                            switches=self._switches, evaluations=self._evaluations, rejected=self._rejected,
-                           model=model)
+                           model=model, se=None if model is None or self._se is None else tuple(self._se),
+                           sigma2=None if model is None else self._sigma2)
 
     # ------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
@@ -470,6 +516,7 @@ class DelaySearch:
                          "leader": self._leader, "delay": self._delay, "fill": self._fill},
             "loglik": [self._loglik[nk] for nk in self.delays],
             "converged": [self._converged[nk] for nk in self.delays],
+            "se": self._se, "sigma2": self._sigma2,
             "lags": {"ypow": [list(p) for p in self._ypow], "u": list(self._u)},
             "rows": {"m": self._m, "V": self._V[: self._m].tolist()},
             "S": self.S.tolist(), "Nw": self.Nw, "hist": self.hist.state_dict(),
@@ -507,6 +554,8 @@ class DelaySearch:
             if len(conv) != len(s.delays):
                 raise ValueError("convergence flags of a wrong length")
             s._converged = {nk: bool(v) for nk, v in zip(s.delays, conv)}
+            s._se = None if d["se"] is None else [float(v) for v in array_from(d["se"], (na + nb + r,))]
+            s._sigma2 = None if d["sigma2"] is None else float(d["sigma2"])
             ypow = d["lags"]["ypow"]
             if len(ypow) != na + 1:
                 raise ValueError("output lags of a wrong length")
