@@ -155,6 +155,8 @@ def test_rejected_samples_are_counted_and_restart_the_rows() -> None:
     s.restart_lags()
     s.update_many(d.u[400 : 400 + n0], d.y[400 : 400 + n0])
     assert s.state_dict()["rows"]["m"] == m + 1
+    mixed = s.update_many([0.1, "x", None, 0.2], [0.1, 0.2, 0.3, True])
+    assert mixed is not None and mixed.rejected == 8 and mixed.n == 300 + n0 + 1 + n0 + 1
     with pytest.raises(DataError):
         s.update_many([1.0, 2.0], [1.0])
     assert s.update_many([], []) is None

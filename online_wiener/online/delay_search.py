@@ -303,15 +303,33 @@ class DelaySearch:
         return self.choice()
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> DelayChoice | None:
-        """Take a sequence of samples (bit-identical to :meth:`update` on each); ``None`` for empty input."""
-        us = np.asarray(u, dtype=float).reshape(-1).tolist()
-        ys = np.asarray(y, dtype=float).reshape(-1).tolist()
+        """Take a sequence of samples (bit-identical to :meth:`update` on each: a sample that is
+        not a number is rejected); ``None`` for empty input.
+
+        Raises
+        ------
+        DataError
+            If ``u`` and ``y`` differ in length (nothing is taken).
+        """
+        ua, ya = np.asarray(u), np.asarray(y)
+        if ua.dtype.kind in "fiu" and ya.dtype.kind in "fiu":
+            us: list[Any] = ua.astype(float).reshape(-1).tolist()
+            ys: list[Any] = ya.astype(float).reshape(-1).tolist()
+            numeric = True
+        else:
+            us = ua.reshape(-1).tolist() if isinstance(u, np.ndarray) else list(u)
+            ys = ya.reshape(-1).tolist() if isinstance(y, np.ndarray) else list(y)
+            numeric = False
         if len(us) != len(ys):
             raise DataError(f"u and y differ in length ({len(us)} vs {len(ys)})")
         if not us:
             return None
-        for uf, yf in zip(us, ys):
-            self._take(uf, yf)
+        if numeric:
+            for uf, yf in zip(us, ys):
+                self._take(uf, yf)
+        else:
+            for ui, yi in zip(us, ys):
+                self.update(ui, yi)
         return self.choice()
 
     def _take(self, u: float, y: float) -> None:
