@@ -18,8 +18,10 @@
     the exact-likelihood refinement (``refine="ml"``) after every 20th sample.
 ``paper_kalman.mcap``
     the paper system, sigma 0.025, 20 000 samples, seed 3, with the estimates of
-    the Kalman mode (``mode="kalman"``, ``drift=1e-10``, ``noise_var=1e-3``,
-    ``refine=None``: the Kalman estimate itself) after every 20th sample.
+    the Kalman mode (``mode="kalman"``, ``drift=1e-10``, ``noise_var=1e-3``, ``p0=1``,
+    ``refine=None``: the Kalman estimate itself) after every 20th sample.  The prior
+    covariance 1 (not the default 1e4): the covariance-form filter amplifies rounding by
+    about ``p0 / noise_var`` early on (docs/replay-tolerance.md).
 
 With ``--check`` the files are written to a temporary directory and their content
 (metadata but the writer's numeric platform, every sample and every encoded estimate)
@@ -49,7 +51,7 @@ EVERY = 20
 CHANGE_AT = N // 2
 A_AFTER = (-1.5, 0.5339)
 ML_OPTIONS = {"refine": "ml"}
-KALMAN_OPTIONS = {"mode": "kalman", "drift": 1e-10, "noise_var": 1e-3, "refine": None}
+KALMAN_OPTIONS = {"mode": "kalman", "drift": 1e-10, "noise_var": 1e-3, "p0": 1.0, "refine": None}
 
 
 def parameter_change_dataset(seed: int = 1) -> Dataset:
