@@ -645,3 +645,24 @@ def test_console_script_online(csv_file, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["online"] is True
     assert len(trace.read_text().splitlines()) == 1501
+
+
+def test_refined_snapshots_share_one_model_equal_to_their_coefficients(data):
+    """In stage ``ml`` the model of a snapshot is made once per published maximiser: the
+    snapshots between two publications give the same object, equal to a model built from
+    their own ``a``, ``b``, ``gamma`` and delay."""
+    ident = OnlineIdentifier(NA, NB, NR)  # the default: the refinement
+    ident.update_many(data.u[:3000], data.y[:3000])
+    models, seen = [], set()
+    for u, y in zip(data.u[3000:3200], data.y[3000:3200]):
+        est = ident.update(u, y)
+        assert est.stage == "ml"
+        m = est.model
+        ref = WienerModel(a=est.a, b=est.b, gamma=est.gamma, delay=est.delay)
+        assert m.a.tolist() == ref.a.tolist() and m.b.tolist() == ref.b.tolist()
+        assert m.gamma.tolist() == ref.gamma.tolist() and m.delay == ref.delay == 1
+        assert not m.a.flags.writeable and not m.gamma.flags.writeable
+        models.append(m)
+        seen.add(id(est._refined))
+    # one object per published view, several views over 200 samples (a publication per block)
+    assert 2 <= len({id(m) for m in models}) == len(seen)

@@ -215,7 +215,10 @@ class Estimate:
 
     @_lazy
     def model(self) -> WienerModel:
-        """The current :class:`~online_wiener.model.WienerModel`, with the input delay :attr:`delay`."""
+        """The current :class:`~online_wiener.model.WienerModel`, with the input delay :attr:`delay`
+        (in stage ``"ml"`` the one model of the published maximiser, shared by the snapshots)."""
+        if self._refined is not None:
+            return self._refined.model(self._orders[0], self._orders[1], self.delay)
         return WienerModel._trusted(self.a, self.b, self.gamma, delay=self.delay)
 
     def to_dict(self) -> dict[str, Any]:

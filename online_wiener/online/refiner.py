@@ -22,14 +22,14 @@ converged (typically 4-6 samples after a block) it is their maximiser.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from ..linalg import solve_psd
-from ..model import is_stable
+from ..model import WienerModel, is_stable
 from ..parametrisation import w_size
 
 __all__ = ["OutputHistogram", "LikelihoodRefiner", "RefinedView"]
@@ -136,6 +136,19 @@ class RefinedView:
     hs: np.ndarray
     Nw: float
     se: np.ndarray
+    _models: dict[int, WienerModel] = field(default_factory=dict, repr=False, compare=False)
+
+    def model(self, na: int, nb: int, delay: int) -> WienerModel:
+        """The :class:`~online_wiener.model.WienerModel` of ``phi`` with input delay ``delay``,
+        made once per view and shared by every snapshot that holds it (it is immutable): a
+        controller reading ``est.model`` every sample pays for it once per publication."""
+        model = self._models.get(delay)
+        if model is None:
+            k = na + nb
+            phi = self.phi
+            gamma = np.concatenate((phi[k : k + 1], [1.0], phi[k + 1 :]))
+            model = self._models[delay] = WienerModel._trusted(phi[:na].copy(), phi[na:k].copy(), gamma, delay=delay)
+        return model
 
     @classmethod
     def of(cls, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float, na: int, nb: int,
