@@ -4,7 +4,9 @@
 
 Each committed recording is replayed in subprocesses on emulated numeric platforms of this
 machine: OpenBLAS forced to other kernels (``OPENBLAS_CORETYPE``) and numpy's SIMD dispatch
-narrowed (``NPY_DISABLE_CPU_FEATURES``), the two sources of kernel-to-kernel differences.  Every
+narrowed (``NPY_DISABLE_CPU_FEATURES``), the two sources of kernel-to-kernel differences, and the
+refinement's numpy reference in place of its compiled kernels (``ONLINE_WIENER_KERNEL=numpy``,
+:mod:`online_wiener.kernels`: a machine without numba).  Every
 replayed estimate is compared field by field with the recorded one, and the script prints, per
 platform, recording and field group, the largest difference
 
@@ -49,6 +51,10 @@ PLATFORMS: dict[str, dict[str, str]] = {
         "OPENBLAS_CORETYPE": "Sandybridge", "NPY_DISABLE_CPU_FEATURES": _NO_AVX2},
     "SSE machine (blas Nehalem, numpy without AVX2)": {
         "OPENBLAS_CORETYPE": "Nehalem", "NPY_DISABLE_CPU_FEATURES": _NO_AVX2},
+    # the refinement's numpy reference instead of the compiled kernels (a machine without numba)
+    "numpy kernel (no numba)": {"ONLINE_WIENER_KERNEL": "numpy"},
+    "numpy kernel, SSE machine": {
+        "ONLINE_WIENER_KERNEL": "numpy", "OPENBLAS_CORETYPE": "Nehalem", "NPY_DISABLE_CPU_FEATURES": _NO_AVX2},
 }
 
 _CHILD = """
@@ -65,7 +71,8 @@ json.dump({"platform": numeric_platform(), "messages": res.messages}, sys.stdout
 
 def replay_on(path: str, env_extra: dict[str, str]) -> dict[str, Any]:
     """Replay ``path`` in a child process with ``env_extra``; its platform and estimate messages."""
-    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")}
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "ONLINE_WIENER_KERNEL")}
     env.update(env_extra)
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
     out = subprocess.run([sys.executable, "-c", _CHILD, path], env=env, check=True,

@@ -3,8 +3,9 @@
 The same code on the same samples gives bit-identical estimates only on the same numeric
 platform: the BLAS/LAPACK library, its version and the kernel it picked for this CPU
 (OpenBLAS chooses e.g. ``Haswell`` or ``SkylakeX`` at run time), numpy's version and the SIMD
-paths its dispatcher enabled (AVX2, AVX-512, ...), the C library (``libm``), the Python version
-and the CPU architecture.  :func:`numeric_platform` reads all of these; every recording the
+paths its dispatcher enabled (AVX2, AVX-512, ...), the C library (``libm``), the Python version,
+the CPU architecture and the kernel of the refinement's likelihood (``kernel``: ``numpy`` or
+``numba <version>``, :mod:`online_wiener.kernels`).  :func:`numeric_platform` reads all of these; every recording the
 project writes stores it in its metadata (key ``platform``), and ``replay --compare`` uses it to
 decide between exact and tolerant comparison (:mod:`online_wiener.comparison`).
 
@@ -12,7 +13,7 @@ Examples
 --------
 >>> p = numeric_platform()
 >>> sorted(p)
-['blas', 'lapack', 'libc', 'machine', 'numpy', 'python', 'simd']
+['blas', 'kernel', 'lapack', 'libc', 'machine', 'numpy', 'python', 'simd']
 >>> same_platform(p, dict(p))
 True
 >>> same_platform(p, None)
@@ -28,6 +29,8 @@ from typing import Any, Mapping
 import numpy as np
 import threadpoolctl
 
+from . import kernels
+
 try:  # numpy >= 2
     from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 except ImportError:  # pragma: no cover - numpy 1.26
@@ -35,7 +38,7 @@ except ImportError:  # pragma: no cover - numpy 1.26
 
 __all__ = ["numeric_platform", "same_platform", "describe", "differences", "KEYS"]
 
-KEYS = ("numpy", "blas", "lapack", "simd", "libc", "python", "machine")
+KEYS = ("numpy", "blas", "lapack", "simd", "libc", "python", "machine", "kernel")
 
 
 def _blas() -> str:
@@ -75,6 +78,7 @@ def _static() -> dict[str, str]:
         "libc": " ".join(v for v in libc if v) or "unknown",
         "python": platform.python_version(),
         "machine": platform.machine() or "unknown",
+        "kernel": kernels.name(),
     }
 
 
@@ -107,12 +111,12 @@ def describe(p: Mapping[str, Any] | None) -> str:
     'unknown platform'
     >>> describe({"machine": "x86_64", "blas": "openblas 0.3 Haswell", "simd": "X86_V3",
     ...           "numpy": "2.1", "python": "3.11.7"})
-    'x86_64, blas openblas 0.3 Haswell, simd X86_V3, numpy 2.1, python 3.11.7'
+    'x86_64, blas openblas 0.3 Haswell, simd X86_V3, numpy 2.1, python 3.11.7, kernel ?'
     """
     if not isinstance(p, Mapping):
         return "unknown platform"
     return (f"{p.get('machine', '?')}, blas {p.get('blas', '?')}, simd {p.get('simd', '?')}, "
-            f"numpy {p.get('numpy', '?')}, python {p.get('python', '?')}")
+            f"numpy {p.get('numpy', '?')}, python {p.get('python', '?')}, kernel {p.get('kernel', '?')}")
 
 
 def differences(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None) -> list[str]:

@@ -91,7 +91,7 @@ def other_platform(tmp_path_factory) -> Path:
 # ------------------------------------------------------------ the record
 def test_every_recording_the_project_writes_names_its_numeric_platform(tmp_path, capsys):
     here = numeric_platform()
-    assert set(here) == {"numpy", "blas", "lapack", "simd", "libc", "python", "machine"}
+    assert set(here) == {"numpy", "blas", "lapack", "simd", "libc", "python", "machine", "kernel"}
     assert all(isinstance(v, str) and v for v in here.values())
     sim = tmp_path / "sim.mcap"
     write_simulation(sim, generate(paper_system(), 200, 0.025, seed=1), with_estimates=True, seed=1, system="paper")

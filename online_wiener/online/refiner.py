@@ -8,7 +8,9 @@ powers ``y_{i-k}^j`` and inputs ``u_{i-m}``, and ``w`` bilinear in
 ``sum e_i^2 = w^T S w`` with the fixed-size sufficient statistic ``S = sum v_i v_i^T``:
 exact for every ``phi``.  ``sum log g'(y_i)`` is evaluated on a histogram of the outputs
 (:class:`OutputHistogram`).  The formulas are those of :mod:`online_wiener.likelihood`
-(``stats_loglik``, ``stats_scoring``, ``stats_information``).
+(``stats_loglik``, ``stats_scoring``, ``stats_information``, ``stats_newton``), evaluated by the
+compiled kernels of :mod:`online_wiener.kernels` when numba is installed (the numpy functions
+otherwise; the kernel in use is part of the numeric platform).
 
 After every block the statistics take the block (:meth:`LikelihoodRefiner.add_block`,
 O(m D^2) with ``D = (na+1)(r+1) + nb``), and damped scoring steps maximise the likelihood
@@ -27,6 +29,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from .. import kernels
 from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from ..linalg import solve_psd
 from ..model import WienerModel, is_stable
@@ -152,11 +155,15 @@ class RefinedView:
 
     @classmethod
     def of(cls, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float, na: int, nb: int,
-           r: int) -> "RefinedView":
+           r: int, newton: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None) -> "RefinedView":
         """The view of ``phi`` on the statistics, with ``se = sqrt(diag(R^-1))`` (``R``: their
-        information on ``phi``)."""
+        information on ``phi``; with ``newton``, a compiled
+        :func:`~online_wiener.likelihood.stats_newton`, its scoring metric, the same formula)."""
         ybar, n = OutputHistogram.means(hn, hs)
-        R = stats_information(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)
+        if newton is None:
+            R = stats_information(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)
+        else:
+            R = newton(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)[1]
         try:
             se = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
         except np.linalg.LinAlgError:
@@ -221,6 +228,8 @@ class LikelihoodRefiner:
         # (phi, S, histogram counts, log-likelihood) of the last accepted step: a pure function
         # of the state, kept to save its evaluation (not saved: recomputed to the same bits)
         self._accepted: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+        # the kernels of the likelihood and its Newton quantities (online_wiener.kernels)
+        self._compiled = None if kernels.name() == "numpy" else kernels.compiled()
 
     def view(self) -> RefinedView | None:
         """The estimate reported: the maximiser of the last block whose iterations converged
@@ -266,7 +275,8 @@ class LikelihoodRefiner:
         self.pending, self.steps, self.status = True, 0, "iterating"
 
     def _view(self, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float) -> RefinedView:
-        return RefinedView.of(phi, S, hn, hs, Nw, self.na, self.nb, self.r)
+        return RefinedView.of(phi, S, hn, hs, Nw, self.na, self.nb, self.r,
+                              None if self._compiled is None else self._compiled[1])
 
     def _best(self, cands: list[np.ndarray], floor: float) -> np.ndarray | None:
         """The most likely of ``cands`` if its log-likelihood exceeds ``floor``, else ``None``."""
@@ -314,7 +324,10 @@ class LikelihoodRefiner:
         if not (bool(np.all(np.isfinite(phi))) and is_stable(phi[: self.na])):
             return None
         ybar, n = self.hist.points(self.r)
-        return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        if self._compiled is None:
+            return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        ll = self._compiled[0](phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        return None if math.isnan(ll) else ll
 
     def _feasible_towards_identity(self, phi: np.ndarray) -> np.ndarray:
         """``phi`` with ``gamma_2..r`` scaled towards ``g(y) = y`` just enough to be valid again."""
@@ -350,7 +363,8 @@ class LikelihoodRefiner:
                 return None
             self.phi = phi
         ybar, n = self.hist.points(self.r)
-        grad, H, Hn = stats_newton(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        newton = stats_newton if self._compiled is None else self._compiled[1]
+        grad, H, Hn = newton(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
         if not (math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))):
             return None
         step = _newton_step(Hn, grad)
