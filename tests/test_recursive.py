@@ -666,3 +666,16 @@ def test_refined_snapshots_share_one_model_equal_to_their_coefficients(data):
         seen.add(id(est._refined))
     # one object per published view, several views over 200 samples (a publication per block)
     assert 2 <= len({id(m) for m in models}) == len(seen)
+
+
+def test_snapshots_hold_every_field_of_the_estimate_dataclass(data):
+    """The identifier builds its snapshots without the dataclass constructor: every field is
+    set, the snapshot stays frozen, and ``dataclasses.replace`` and ``repr`` work on it."""
+    ident = OnlineIdentifier(NA, NB, NR)
+    est = ident.update_many(data.u[:700], data.y[:700])
+    names = {f.name for f in dataclasses.fields(Estimate)}
+    assert names <= set(vars(est))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        est.n = 3  # type: ignore[misc]
+    again = dataclasses.replace(est)
+    assert same(again, est) and repr(again) == repr(est)

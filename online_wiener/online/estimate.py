@@ -113,6 +113,14 @@ class Estimate:
     _stage2: Stage2View | None = field(repr=False)
     _refined: RefinedView | None = field(repr=False, default=None)
 
+    @classmethod
+    def _of(cls, **fields: Any) -> "Estimate":
+        """The snapshot with every field given, without the frozen dataclass's per-field
+        ``object.__setattr__`` (1.7 us per snapshot against 0.3 us): the identifier's snapshots."""
+        obj = object.__new__(cls)
+        obj.__dict__.update(fields)
+        return obj
+
     @_lazy
     def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:
         """``(theta, d)``: Stage I parameters and ``diag(cov) / sigma2`` (inf when unsolvable)."""

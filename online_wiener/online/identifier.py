@@ -450,7 +450,7 @@ class OnlineIdentifier:
         error = self._error
         if rows.m:
             error = float(rows.Y[rows.m - 1]) - float(rows.X[rows.m - 1] @ self._theta_cur())
-        return Estimate(
+        return Estimate._of(
             n=self._n,
             stage=stage,
             error=error,
