@@ -679,3 +679,50 @@ def test_snapshots_hold_every_field_of_the_estimate_dataclass(data):
         est.n = 3  # type: ignore[misc]
     again = dataclasses.replace(est)
     assert same(again, est) and repr(again) == repr(est)
+
+
+def _block_end(k: int) -> int:
+    """Samples taken when the ``k``-th block (50 rows, from the sample ``max(na, nb)`` on) completes."""
+    return max(NA, NB) + 50 * k
+
+
+@pytest.mark.parametrize("opts", [{}, {"forgetting": 0.995}, {"instruments": "paper"}],
+                         ids=["default", "forgetting", "paper"])
+def test_split_block_step_round_trips_and_splits_bit_identically(data, opts):
+    """The second half of a block step runs on the sample after the block, the refinement's
+    preparation on the next one: a state saved between (or a call of ``update_many`` ending
+    there) continues bit-identically, and per-sample ``update`` gives the same bits."""
+    n = 3400
+    u, y = data.u[:n], data.y[:n]
+    ident = OnlineIdentifier(NA, NB, NR, **opts)  # the default: with the refinement
+    full = [ident.update(ui, yi) for ui, yi in zip(u, y)]
+    assert full[-1].stage == "ml"
+    e = _block_end(60)
+    for split in (_block_end(1), _block_end(1) + 1, e - 1, e, e + 1, e + 2):
+        a = OnlineIdentifier(NA, NB, NR, **opts)
+        a.update_many(u[:split], y[:split])
+        b = OnlineIdentifier.from_state_dict(json.loads(json.dumps(a.state_dict(), allow_nan=False)))
+        assert same(b.estimate(), full[split - 1]) and same(a.estimate(), full[split - 1]), split
+        for k in (split + 1, split + 2, split + 45, n):
+            ea, eb = a.update_many(u[split:k], y[split:k]), b.update_many(u[split:k], y[split:k])
+            assert same(ea, full[k - 1]) and same(eb, full[k - 1]), (split, k)
+            split = k
+
+
+def test_snapshot_after_a_block_includes_the_block_before_its_iv_fold(data):
+    """Right after the sample that completes a block the IV sums have not taken it yet (that is
+    done on the next sample); the snapshot adds its rows, so it includes the same samples as
+    the estimate after the fold: both agree to rounding."""
+    ident = paper_identifier(NA, NB, NR)
+    e = _block_end(40)
+    est = ident.update_many(data.u[:e], data.y[:e])
+    assert est.stage == "iv" and ident._deferred is not None and ident._deferred.Z is not None
+    folded = OnlineIdentifier.from_state_dict(ident.state_dict())
+    folded.freeze()  # finishes the block step without taking a sample
+    assert folded._deferred is None
+    after = folded.estimate()
+    assert after.n == est.n and after.stage == "iv"
+    np.testing.assert_allclose(after.theta, est.theta, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(after.model.gamma, est.model.gamma, rtol=1e-9, atol=1e-12)
+    # and the fold did change the IV sums: the deferred rows were not in them before
+    assert not np.array_equal(folded._stage1.iv.G, ident._stage1.iv.G)

@@ -94,7 +94,7 @@ class Estimate:
     Which samples an estimate includes: ``n`` counts every sample taken.  The Stage I/II
     estimates include every sample up to the current one.  The refined estimate is the
     scoring iterate on the statistics of the blocks (``aux_every`` samples) completed
-    before the current sample, after one step per sample since the last block
+    before the current sample (the statistics take a block on the sample after it), after one step per sample since the last block
     (:mod:`~online_wiener.online.refiner`): it includes the samples up to the
     last completed block, and it is their maximiser a few samples after the block.
     """

@@ -54,11 +54,16 @@ Components (one module each, each owning its state and its ``state_dict``)
     :mod:`~online_wiener.online.estimate` (the snapshot).  :class:`OnlineIdentifier`
     conducts them; :meth:`OnlineIdentifier._end_block` is the block step.
 
-Samples are accumulated in blocks of ``aux_every`` rows; at the end of a block the
-sums take the block as one matrix product, Stage I is solved (O(p^3) once per
-block) and the auxiliary model refreshed.  The Stage I/II estimates include every
-sample up to the current one; the refined estimate includes the samples up to the
-last published block (:mod:`~online_wiener.online.refiner`).  Work per sample is
+Samples are accumulated in blocks of ``aux_every`` rows.  The block step is split over
+three samples so that none carries it whole: the sample that completes a block folds it
+into the LS and Stage II sums as one matrix product, solves LS (O(p^3) once per block) and
+refreshes the auxiliary model; the next sample taken folds it into the IV sums, solves IV,
+updates the residual variance and gives it to the refinement; the one after evaluates the
+refinement's new starting likelihood, and the Newton steps follow one per sample.  The
+Stage I/II estimates include every sample up to the current one (between the two halves a
+snapshot adds the completed block's rows to the IV sums as it adds the unfinished block's);
+the refined estimate includes the samples up to the last published block
+(:mod:`~online_wiener.online.refiner`), published ``MAX_STEPS + 1`` samples after it.  Work per sample is
 O(p^2 + p^3 / aux_every) plus, on the few samples after a block, one scoring step of the
 refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the histogram points);
 memory O(p^2 + aux_every p + H).
@@ -116,6 +121,30 @@ _MAX_ABS = 1e150
 
 _COUNTERS = {"n": int, "nreg": int, "niv": int, "rejected": int, "projections": int, "resets": int,
              "frozen": bool, "iv_on": bool, "error": float}
+
+
+class _Deferred:
+    """A completed block whose second block step (:meth:`OnlineIdentifier._run_deferred`) is
+    due: its rows (views of buffers no longer written), ``Z`` when the IV sums take it, and
+    whether the refinement takes it."""
+
+    __slots__ = ("X", "Z", "Y", "refine")
+
+    def __init__(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, refine: bool) -> None:
+        self.X, self.Z, self.Y, self.refine = X, Z, Y, refine
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"X": self.X.tolist(), "Z": None if self.Z is None else self.Z.tolist(), "Y": self.Y.tolist(),
+                "refine": self.refine}
+
+    @classmethod
+    def from_state_dict(cls, d: Mapping[str, Any], p: int) -> "_Deferred":
+        Y = np.array(d["Y"], dtype=float).reshape(-1)
+        if not 0 < Y.size:
+            raise ValueError("a deferred block has no rows")
+        X = np.array(d["X"], dtype=float).reshape(Y.size, p)
+        Z = None if d["Z"] is None else np.array(d["Z"], dtype=float).reshape(Y.size, p)
+        return cls(X, Z, Y, bool(d["refine"]))
 
 
 class OnlineIdentifier:
@@ -202,11 +231,13 @@ class OnlineIdentifier:
         self._residual = ResidualVariance()
         self._stage2 = Stage2Sums(na, nb, r)
         self._refiner = LikelihoodRefiner(na, nb, r) if opts.refine == "ml" else None
+        self._deferred: _Deferred | None = None
 
     def freeze(self) -> None:
         """Stop adapting: :meth:`update` still computes the prediction error and
         shifts the lag buffers, but no sum changes and ``n`` stays."""
         self._end_block()
+        self._run_deferred()
         self._frozen = True
 
     def unfreeze(self) -> None:
@@ -337,7 +368,13 @@ class OnlineIdentifier:
                 lag = None
                 self._reject()
                 continue
-            if ref is not None and ref.pending and not frozen:
+            if self._deferred is not None:
+                # the second half of the last block step (see _end_block); rows first, so that
+                # the rows of every split see the same estimates
+                self._build(lag, pend_y, pend_u, pend_s)
+                lag = None
+                self._run_deferred()
+            elif ref is not None and ref.pending and not frozen:
                 ref.step()  # the refinement's work of the last block, one step per sample
             s = aux.output(lags, u)
             if lags.fill >= n0:
@@ -392,21 +429,26 @@ class OnlineIdentifier:
 
     # ------------------------------------------------------------------ block
     def _end_block(self) -> None:
-        """The block step: fold the block into the sums, solve Stage I, refine, refresh the
-        auxiliary model, start the IV phase when due."""
+        """The block step, first half (on the sample that completes the block): fold the block
+        into the LS and Stage II sums, solve LS, refresh the auxiliary model, start the IV phase
+        when due.  The second half (:meth:`_run_deferred`: the IV fold and solve, the residual
+        variance, the refinement's statistics) runs on the next sample taken, so that no sample
+        carries the whole block step; until then the snapshots add the block's rows to the IV
+        sums as they add the unfinished block's."""
         rows, m = self._rows, self._rows.m
         if m == 0:
             return
+        self._run_deferred()  # (a block of one row after a freeze)
         X, Y = rows.X[:m], rows.Y[:m]
         self._error = float(Y[m - 1]) - float(X[m - 1] @ self._theta_cur())
         decay, w = block_weights(self._opts.forgetting, m)
-        self._resets += self._stage1.add_block(X, rows.Z[:m] if self._iv_on else None, Y, decay, w)
+        self._resets += self._stage1.add_block(X, None, Y, decay, w)
         if self._iv_on:
             self._resets += self._stage2.add_block(rows.Z2[:m], rows.Q2[:m], decay, w)
-        self._residual.add_block(Y - X @ self._theta_cur(), decay, w)
+        refine = self._refiner is not None and self._iv_on and self._niv >= self._opts.iv_settle
+        self._deferred = _Deferred(X, rows.Z[:m] if self._iv_on and self._stage1.uses_instruments else None, Y,
+                                   refine)
         rows.m = 0
-        if self._refiner is not None and self._iv_on and self._niv >= self._opts.iv_settle:
-            self._refiner.add_block(X, Y, decay, w, self._refiner_starts)
         if self._nreg >= self.p and not self._aux.hold:
             self._projections += self._aux.refresh(self._stage1.linear_theta())
         if not self._iv_on and self._nreg >= self._opts.iv_start:
@@ -414,6 +456,21 @@ class OnlineIdentifier:
             self._iv_on = True
             self._stage1.start_iv()
         rows.renew()  # snapshots keep views of the old buffers
+
+    def _run_deferred(self) -> None:
+        """The second half of the last block step (:meth:`_end_block`), if due."""
+        dfr = self._deferred
+        if dfr is None:
+            return
+        self._deferred = None
+        X, Y = dfr.X, dfr.Y
+        decay, w = block_weights(self._opts.forgetting, Y.size)
+        if dfr.Z is not None:
+            self._resets += self._stage1.add_iv_block(X, dfr.Z, Y, decay, w)
+        self._residual.add_block(Y - X @ self._theta_cur(), decay, w)
+        if dfr.refine:
+            assert self._refiner is not None
+            self._refiner.add_block(X, Y, decay, w, self._refiner_starts)
 
     def _refiner_starts(self) -> list[np.ndarray]:
         """Starting points the refinement may take: the Stage II model (when reported) and
@@ -461,10 +518,22 @@ class OnlineIdentifier:
             frozen=self._frozen,
             delay=self.delay,
             _orders=(self.na, self.nb, self.r),
-            _stage1=self._stage1.view(self._reports_iv(), X, Z, Y, lam),
+            _stage1=self._stage1_view(X, Z, Y),
             _stage2=stage2,
             _refined=self._refiner.view() if refined and self._refiner is not None else None,
         )
+
+    def _stage1_view(self, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None) -> Any:
+        """The Stage I view with the unfinished block's rows, and for IV also those of a block
+        whose IV fold is still due (:meth:`_run_deferred`)."""
+        iv, dfr = self._reports_iv(), self._deferred
+        if iv and dfr is not None and dfr.Z is not None:
+            if X is None:
+                X, Z, Y = dfr.X, dfr.Z, dfr.Y
+            else:
+                assert Z is not None and Y is not None
+                X, Z, Y = (np.concatenate((a, b)) for a, b in ((dfr.X, X), (dfr.Z, Z), (dfr.Y, Y)))
+        return self._stage1.view(iv, X, Z, Y, self._opts.forgetting)
 
     # ------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
@@ -488,6 +557,7 @@ class OnlineIdentifier:
             "residual": self._residual.state_dict(),
             "stage2": self._stage2.state_dict(),
             "refiner": self._refiner.state_dict() if self._refiner is not None else None,
+            "deferred": self._deferred.state_dict() if self._deferred is not None else None,
         }
 
     @classmethod
@@ -513,6 +583,9 @@ class OnlineIdentifier:
             ident._stage2.load(d["stage2"])
             if ident._refiner is not None:
                 ident._refiner = LikelihoodRefiner.from_state_dict(d["refiner"], na, nb, r)
+            # states written before the block step was split have none
+            dfr = d.get("deferred")
+            ident._deferred = None if dfr is None else _Deferred.from_state_dict(dfr, ident.p)
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ConfigError(f"not an OnlineIdentifier state: {exc}") from None
         return ident

@@ -291,8 +291,10 @@ class LikelihoodRefiner:
         """One sample's share of the refinement work (the identifier calls it on every sample
         while ``pending``): a scoring step towards the maximum of the statistics of the
         completed blocks until the Newton decrement ``g^T H^-1 g`` falls below ``DEC_STOP``,
-        then nothing; ``MAX_STEPS`` samples after the block the converged maximiser is
-        published (:meth:`_publish`).
+        then nothing; ``MAX_STEPS`` samples after the statistics took the block the
+        converged maximiser is published (:meth:`_publish`).  The first of these samples only
+        evaluates the new statistics' histogram points and the likelihood the first step starts
+        from (:meth:`_prepare`), so that no sample does that and a step.
 
         A converged iterate is the maximiser to far below its standard error, so it moves
         continuously with the data: no accept/reject decision is taken on a likelihood
@@ -301,7 +303,9 @@ class LikelihoodRefiner:
         fixed sample (not when the iterations happen to converge) keeps the sample at which
         the reported estimate changes independent of the data's last bits too.
         """
-        if self.status == "iterating":
+        if self.steps == 0 and self.status == "iterating":
+            self._prepare()
+        elif self.status == "iterating":
             dec = self.newton()
             if dec is None:
                 self.status = "failed"
@@ -310,6 +314,14 @@ class LikelihoodRefiner:
         self.steps += 1
         if self.steps >= self.MAX_STEPS:
             self._publish()
+
+    def _prepare(self) -> None:
+        """The histogram points of the new statistics and the likelihood of the iterate on
+        them, kept for the first Newton step (a pure function of the state, so a restored
+        refinement that recomputes it gets the same bits)."""
+        ll = self.loglik(self.phi)
+        if ll is not None:
+            self._accepted = (self.phi, self.S, self.hist.n, ll)
 
     def _publish(self) -> None:
         """End of a block's iterations: the maximiser becomes the reported estimate if they

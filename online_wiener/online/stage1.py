@@ -105,6 +105,11 @@ class Stage1(Protocol):
                   w: np.ndarray | None) -> int:
         """One completed block (``Z`` given once the IV phase runs); returns the resets."""
 
+    def add_iv_block(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, decay: float,
+                     w: np.ndarray | None) -> int:
+        """The IV sums' part of a block given to :meth:`add_block` without ``Z``, after it
+        (the identifier's split block step); returns the resets."""
+
     def start_iv(self) -> None:
         """The IV phase starts."""
 
@@ -144,8 +149,12 @@ class RLSStage1:
                   w: np.ndarray | None) -> int:
         resets = self.ls.add_block(self.G0, X, Y, decay, w)
         if Z is not None:
-            resets += self.iv.add_block(self.G0, X, Z, Y, decay, w, self.ls)
+            resets += self.add_iv_block(X, Z, Y, decay, w)
         return resets
+
+    def add_iv_block(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, decay: float,
+                     w: np.ndarray | None) -> int:
+        return self.iv.add_block(self.G0, X, Z, Y, decay, w, self.ls)
 
     def start_iv(self) -> None:
         self.iv.start_from(self.ls.theta)
@@ -218,6 +227,10 @@ class KalmanStage1:
 
     def add_block(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, decay: float,
                   w: np.ndarray | None) -> int:
+        return 0
+
+    def add_iv_block(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, decay: float,
+                     w: np.ndarray | None) -> int:
         return 0
 
     def start_iv(self) -> None:

@@ -13,7 +13,10 @@ since without a version change (a state without them reads as before them): the 
 ``status`` (the iterations of the last block) and ``reported`` (the published maximiser:
 ``{"phi", "current": true}`` when it is the maximiser of the current statistics, else also
 their ``S``, ``Nw``, ``hn``, ``hs``; absent: the saved iterate was the reported estimate, as
-the refinement of that time reported it).
+the refinement of that time reported it), and ``deferred`` (``{"X", "Z", "Y", "refine"}``: a
+completed block whose IV fold, residual variance and refinement statistics are still due,
+saved between the sample that completed it and the next one; ``Z`` null when the IV sums do
+not take it; absent or null: none).
 
 Version 1 (read only): ``"format": "online-wiener/OnlineIdentifier/1"`` with
 ``"version"`` the package version and the identifier's private attributes flattened into
