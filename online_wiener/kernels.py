@@ -212,18 +212,94 @@ def _newton(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
     return grad, H, Hn
 
 
+def _stable(a: np.ndarray, na: int) -> bool:
+    """:func:`~online_wiener.model.is_stable` (radius 1): the Schur-Cohn step-down test."""
+    k = np.empty(na + 1)
+    k[0] = 1.0
+    for m in range(na):
+        if not math.isfinite(a[m]):
+            return False
+        k[m + 1] = a[m]
+    n = na
+    while n > 0:
+        kn = k[n]
+        if not abs(kn) < 1.0:
+            return False
+        d = 1.0 - kn * kn
+        nxt = np.empty(n)
+        for j in range(n):
+            nxt[j] = (k[j] - kn * k[n - j]) / d
+        k = nxt
+        n -= 1
+    return True
+
+
+def _valid_loglik(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray, na: int, nb: int,
+                  r: int) -> float:
+    """The refinement's ``loglik``: NaN unless ``p`` is finite with a stable ``A``, else :func:`_loglik`."""
+    for i in range(p.size):
+        if not math.isfinite(p[i]):
+            return math.nan
+    if not _stable(p, na):
+        return math.nan
+    return _loglik(p, S, N, Yp, n, na, nb, r)
+
+
+def _line_search(phi: np.ndarray, step: np.ndarray, base: float, trust: bool, to_boundary: float,
+                 S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray, na: int, nb: int,
+                 r: int) -> tuple[np.ndarray, float]:
+    """The end of the refinement's Newton step (``LikelihoodRefiner.newton``): the step cut to
+    ``to_boundary`` of the way to ``g' = 0`` at a point, then halved (at most 30 times) until
+    it is valid and, unless ``trust``, does not lower the likelihood ``base``.  Returns the
+    accepted point and its log-likelihood, or NaN as the likelihood when none was accepted."""
+    k = na + nb + 1
+    t_max = math.inf
+    for i in range(Yp.shape[0]):
+        gp = 0.0
+        dgp = 0.0
+        for jj in range(r - 1):
+            gp += Yp[i, jj + 1] * ((jj + 2) * phi[k + jj])
+            dgp += Yp[i, jj + 1] * ((jj + 2) * step[k + jj])
+        gp += 1.0
+        if dgp < 0.0:
+            t = gp / -dgp
+            if t < t_max:
+                t_max = t
+    step = step.copy()
+    if t_max < 1.0 / to_boundary:
+        f = to_boundary * t_max
+        for j in range(step.size):
+            step[j] = f * step[j]
+        trust = False
+    cand = np.empty(phi.size)
+    for _ in range(30):
+        for j in range(phi.size):
+            cand[j] = phi[j] + step[j]
+        ll = _valid_loglik(cand, S, N, Yp, n, na, nb, r)
+        if not math.isnan(ll) and (trust or ll >= base):
+            return cand, ll
+        for j in range(step.size):
+            step[j] = 0.5 * step[j]
+        trust = False
+    return cand, math.nan
+
+
 @functools.lru_cache(maxsize=1)
-def compiled() -> tuple[Callable[..., float], Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]]:
-    """The numba-compiled ``(loglik, newton)`` (compiled on the first call, or read from the
-    on-disk cache).  Raises ``ImportError`` without numba."""
+def compiled() -> tuple[Callable[..., float], Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]],
+                        Callable[..., tuple[np.ndarray, float]]]:
+    """The numba-compiled ``(loglik, newton, line_search)`` (compiled on the first call, or
+    read from the on-disk cache).  Raises ``ImportError`` without numba."""
     import numba  # noqa: PLC0415 - optional; 0.3-0.7 s of imports only the refinement needs
 
     jit = numba.njit(cache=True, fastmath=False, nogil=True)
-    glb: dict[str, Any] = {"_w": jit(_w), "_gprime": jit(_gprime), "_dot2": jit(_dot2), "np": np, "math": math}
-    fns = []
-    for fn in (_loglik, _newton):
-        # the compiled function calls the compiled helpers: rebind them in its globals
+    glb: dict[str, Any] = {"np": np, "math": math}
+
+    def compile_(fn: Callable[..., Any]) -> Any:
+        # a compiled function calls the compiled helpers: rebind them in its globals
         clone = types.FunctionType(fn.__code__, {**fn.__globals__, **glb}, fn.__name__, fn.__defaults__, fn.__closure__)
         clone.__module__, clone.__qualname__ = fn.__module__, fn.__qualname__
-        fns.append(jit(clone))
-    return fns[0], fns[1]
+        return jit(clone)
+
+    for fn in (_w, _gprime, _dot2, _stable, _loglik, _valid_loglik, _newton, _line_search):
+        glb[fn.__name__] = compile_(fn)
+    return glb["_loglik"], glb["_newton"], glb["_line_search"]

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import subprocess
@@ -43,7 +44,7 @@ def _points(rng, phi):
 
 def test_compiled_newton_quantities_agree_with_the_reference(refiner_state):
     phi, S, Nw, ybar, n = refiner_state
-    ll, newton = kernels.compiled()
+    ll, newton, _ = kernels.compiled()
     rng = np.random.default_rng(0)
     for p in _points(rng, phi):
         ref_grad, ref_H, ref_Hn = stats_newton(p, S, Nw, ybar, n, NA, NB, NR)
@@ -63,7 +64,7 @@ def test_compiled_newton_quantities_agree_with_the_reference(refiner_state):
 
 def test_compiled_loglik_is_nan_where_the_reference_is_none(refiner_state):
     phi, S, Nw, ybar, n = refiner_state
-    ll, _ = kernels.compiled()
+    ll, _, _ = kernels.compiled()
     bad = phi.copy()
     bad[NA + NB + 1] = -1e3  # gamma_2 so large that g' < 0 at some data point
     assert stats_loglik(bad, S, Nw, ybar, n, NA, NB, NR) is None
@@ -81,7 +82,7 @@ def test_compiled_kernels_are_exact_on_a_hand_computed_case():
     S = np.eye(D)
     Yp = point_powers(np.array([1.0]), r)  # [1, 1]
     n = np.array([2.0])
-    ll, newton = kernels.compiled()
+    ll, newton, _ = kernels.compiled()
     w = np.array([0.1, 1.0, 0.3, -0.05, -0.5, -0.15, -2.0])  # w_of, see its docstring
     Q = float(w @ w)
     gp = 1.0 + 2 * 0.3  # g'(1)
@@ -90,6 +91,34 @@ def test_compiled_kernels_are_exact_on_a_hand_computed_case():
     ref = stats_newton(p, S, 7.0, Yp, n, na, nb, r)
     for got, want in zip((grad, H, Hn), ref):
         np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-14)
+
+
+def test_compiled_newton_steps_follow_the_reference_steps():
+    """The refinement's Newton steps (gradient, Hessian, step cut at the monotonicity boundary,
+    halvings) with the compiled kernels and with the numpy reference, from the same states: the
+    same decrements and iterates, to rounding."""
+    d = generate(paper_system(), 3000, 0.025, seed=4)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u[:2952], d.y[:2952])  # the block ending at sample 2952 is due
+    ident.update_many(d.u[2952:2954], d.y[2952:2954])  # its fold and its preparation
+    fast = ident._refiner
+    assert fast._compiled is not None and fast.pending and fast.steps == 1
+    ref = copy.deepcopy(fast)
+    ref._compiled = None
+    start = fast.phi.copy()
+    far = start.copy()
+    far[NA + NB + 1 :] *= 0.3  # a start far from the maximum: cut and halved steps
+    for phi0 in (far, start):
+        fast.phi, ref.phi = phi0.copy(), phi0.copy()
+        fast._accepted = ref._accepted = None
+        for _ in range(8):
+            d_fast, d_ref = fast.newton(), ref.newton()
+            assert (d_fast is None) == (d_ref is None)
+            if d_ref is None:
+                break
+            assert abs(d_fast - d_ref) <= 1e-6 * abs(d_ref) + 1e-12
+            np.testing.assert_allclose(fast.phi, ref.phi, rtol=1e-8, atol=1e-10)
+    assert not np.array_equal(far, ref.phi)
 
 
 def _run(kernel: str, code: str) -> dict:

@@ -386,6 +386,14 @@ class LikelihoodRefiner:
         if not math.isfinite(dec):
             return None
         trust = dec < self.DEC_TRUST
+        if self._compiled is not None:  # the same cut and halvings, compiled
+            found, found_ll = self._compiled[2](phi, step, base, trust, self.TO_BOUNDARY, self.S, self.Nw, ybar,
+                                                n, self.na, self.nb, self.r)
+            if math.isnan(found_ll):
+                return None
+            self.phi = found
+            self._accepted = (found, self.S, self.hist.n, found_ll)
+            return dec
         # g' is linear in gamma: stop short of where the step would make it vanish at a point
         k = self.na + self.nb + 1
         jj = np.arange(2, self.r + 1)
