@@ -291,7 +291,9 @@ def compiled() -> tuple[Callable[..., float], Callable[..., tuple[np.ndarray, np
     read from the on-disk cache).  Raises ``ImportError`` without numba."""
     import numba  # noqa: PLC0415 - optional; 0.3-0.7 s of imports only the refinement needs
 
-    jit = numba.njit(cache=True, fastmath=False, nogil=True)
+    # the GIL is kept: a daemon thread released in a compiled frame at interpreter exit would be
+    # unwound through it (pthread_exit) and abort the process
+    jit = numba.njit(cache=True, fastmath=False)
     glb: dict[str, Any] = {"np": np, "math": math}
 
     def compile_(fn: Callable[..., Any]) -> Any:
