@@ -94,7 +94,7 @@ class Estimate:
     Which samples an estimate includes: ``n`` counts every sample taken.  The Stage I/II
     estimates include every sample up to the current one.  The refined estimate is the
     scoring iterate on the statistics of the blocks (``aux_every`` samples) completed
-    before the current sample, after one step per sample since the last block
+    before the current sample (the statistics take a block on the sample after it), after one step per sample since the last block
     (:mod:`~online_wiener.online.refiner`): it includes the samples up to the
     last completed block, and it is their maximiser a few samples after the block.
     """
@@ -112,6 +112,14 @@ class Estimate:
     _stage1: Stage1View = field(repr=False)
     _stage2: Stage2View | None = field(repr=False)
     _refined: RefinedView | None = field(repr=False, default=None)
+
+    @classmethod
+    def _of(cls, **fields: Any) -> "Estimate":
+        """The snapshot with every field given, without the frozen dataclass's per-field
+        ``object.__setattr__`` (1.7 us per snapshot against 0.3 us): the identifier's snapshots."""
+        obj = object.__new__(cls)
+        obj.__dict__.update(fields)
+        return obj
 
     @_lazy
     def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:
@@ -215,7 +223,10 @@ class Estimate:
 
     @_lazy
     def model(self) -> WienerModel:
-        """The current :class:`~online_wiener.model.WienerModel`, with the input delay :attr:`delay`."""
+        """The current :class:`~online_wiener.model.WienerModel`, with the input delay :attr:`delay`
+        (in stage ``"ml"`` the one model of the published maximiser, shared by the snapshots)."""
+        if self._refined is not None:
+            return self._refined.model(self._orders[0], self._orders[1], self.delay)
         return WienerModel._trusted(self.a, self.b, self.gamma, delay=self.delay)
 
     def to_dict(self) -> dict[str, Any]:

@@ -8,7 +8,9 @@ powers ``y_{i-k}^j`` and inputs ``u_{i-m}``, and ``w`` bilinear in
 ``sum e_i^2 = w^T S w`` with the fixed-size sufficient statistic ``S = sum v_i v_i^T``:
 exact for every ``phi``.  ``sum log g'(y_i)`` is evaluated on a histogram of the outputs
 (:class:`OutputHistogram`).  The formulas are those of :mod:`online_wiener.likelihood`
-(``stats_loglik``, ``stats_scoring``, ``stats_information``).
+(``stats_loglik``, ``stats_scoring``, ``stats_information``, ``stats_newton``), evaluated by the
+compiled kernels of :mod:`online_wiener.kernels` when numba is installed (the numpy functions
+otherwise; the kernel in use is part of the numeric platform).
 
 After every block the statistics take the block (:meth:`LikelihoodRefiner.add_block`,
 O(m D^2) with ``D = (na+1)(r+1) + nb``), and damped scoring steps maximise the likelihood
@@ -22,14 +24,15 @@ converged (typically 4-6 samples after a block) it is their maximiser.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from .. import kernels
 from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from ..linalg import solve_psd
-from ..model import is_stable
+from ..model import WienerModel, is_stable
 from ..parametrisation import w_size
 
 __all__ = ["OutputHistogram", "LikelihoodRefiner", "RefinedView"]
@@ -136,14 +139,31 @@ class RefinedView:
     hs: np.ndarray
     Nw: float
     se: np.ndarray
+    _models: dict[int, WienerModel] = field(default_factory=dict, repr=False, compare=False)
+
+    def model(self, na: int, nb: int, delay: int) -> WienerModel:
+        """The :class:`~online_wiener.model.WienerModel` of ``phi`` with input delay ``delay``,
+        made once per view and shared by every snapshot that holds it (it is immutable): a
+        controller reading ``est.model`` every sample pays for it once per publication."""
+        model = self._models.get(delay)
+        if model is None:
+            k = na + nb
+            phi = self.phi
+            gamma = np.concatenate((phi[k : k + 1], [1.0], phi[k + 1 :]))
+            model = self._models[delay] = WienerModel._trusted(phi[:na].copy(), phi[na:k].copy(), gamma, delay=delay)
+        return model
 
     @classmethod
     def of(cls, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float, na: int, nb: int,
-           r: int) -> "RefinedView":
+           r: int, newton: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None) -> "RefinedView":
         """The view of ``phi`` on the statistics, with ``se = sqrt(diag(R^-1))`` (``R``: their
-        information on ``phi``)."""
+        information on ``phi``; with ``newton``, a compiled
+        :func:`~online_wiener.likelihood.stats_newton`, its scoring metric, the same formula)."""
         ybar, n = OutputHistogram.means(hn, hs)
-        R = stats_information(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)
+        if newton is None:
+            R = stats_information(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)
+        else:
+            R = newton(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)[1]
         try:
             se = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
         except np.linalg.LinAlgError:
@@ -208,6 +228,8 @@ class LikelihoodRefiner:
         # (phi, S, histogram counts, log-likelihood) of the last accepted step: a pure function
         # of the state, kept to save its evaluation (not saved: recomputed to the same bits)
         self._accepted: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+        # the kernels of the likelihood and its Newton quantities (online_wiener.kernels)
+        self._compiled = None if kernels.name() == "numpy" else kernels.compiled()
 
     def view(self) -> RefinedView | None:
         """The estimate reported: the maximiser of the last block whose iterations converged
@@ -253,7 +275,8 @@ class LikelihoodRefiner:
         self.pending, self.steps, self.status = True, 0, "iterating"
 
     def _view(self, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float) -> RefinedView:
-        return RefinedView.of(phi, S, hn, hs, Nw, self.na, self.nb, self.r)
+        return RefinedView.of(phi, S, hn, hs, Nw, self.na, self.nb, self.r,
+                              None if self._compiled is None else self._compiled[1])
 
     def _best(self, cands: list[np.ndarray], floor: float) -> np.ndarray | None:
         """The most likely of ``cands`` if its log-likelihood exceeds ``floor``, else ``None``."""
@@ -268,8 +291,10 @@ class LikelihoodRefiner:
         """One sample's share of the refinement work (the identifier calls it on every sample
         while ``pending``): a scoring step towards the maximum of the statistics of the
         completed blocks until the Newton decrement ``g^T H^-1 g`` falls below ``DEC_STOP``,
-        then nothing; ``MAX_STEPS`` samples after the block the converged maximiser is
-        published (:meth:`_publish`).
+        then nothing; ``MAX_STEPS`` samples after the statistics took the block the
+        converged maximiser is published (:meth:`_publish`).  The first of these samples only
+        evaluates the new statistics' histogram points and the likelihood the first step starts
+        from (:meth:`_prepare`), so that no sample does that and a step.
 
         A converged iterate is the maximiser to far below its standard error, so it moves
         continuously with the data: no accept/reject decision is taken on a likelihood
@@ -278,7 +303,9 @@ class LikelihoodRefiner:
         fixed sample (not when the iterations happen to converge) keeps the sample at which
         the reported estimate changes independent of the data's last bits too.
         """
-        if self.status == "iterating":
+        if self.steps == 0 and self.status == "iterating":
+            self._prepare()
+        elif self.status == "iterating":
             dec = self.newton()
             if dec is None:
                 self.status = "failed"
@@ -287,6 +314,14 @@ class LikelihoodRefiner:
         self.steps += 1
         if self.steps >= self.MAX_STEPS:
             self._publish()
+
+    def _prepare(self) -> None:
+        """The histogram points of the new statistics and the likelihood of the iterate on
+        them, kept for the first Newton step (a pure function of the state, so a restored
+        refinement that recomputes it gets the same bits)."""
+        ll = self.loglik(self.phi)
+        if ll is not None:
+            self._accepted = (self.phi, self.S, self.hist.n, ll)
 
     def _publish(self) -> None:
         """End of a block's iterations: the maximiser becomes the reported estimate if they
@@ -301,7 +336,10 @@ class LikelihoodRefiner:
         if not (bool(np.all(np.isfinite(phi))) and is_stable(phi[: self.na])):
             return None
         ybar, n = self.hist.points(self.r)
-        return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        if self._compiled is None:
+            return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        ll = self._compiled[0](phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        return None if math.isnan(ll) else ll
 
     def _feasible_towards_identity(self, phi: np.ndarray) -> np.ndarray:
         """``phi`` with ``gamma_2..r`` scaled towards ``g(y) = y`` just enough to be valid again."""
@@ -337,7 +375,8 @@ class LikelihoodRefiner:
                 return None
             self.phi = phi
         ybar, n = self.hist.points(self.r)
-        grad, H, Hn = stats_newton(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        newton = stats_newton if self._compiled is None else self._compiled[1]
+        grad, H, Hn = newton(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
         if not (math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))):
             return None
         step = _newton_step(Hn, grad)
@@ -347,6 +386,14 @@ class LikelihoodRefiner:
         if not math.isfinite(dec):
             return None
         trust = dec < self.DEC_TRUST
+        if self._compiled is not None:  # the same cut and halvings, compiled
+            found, found_ll = self._compiled[2](phi, step, base, trust, self.TO_BOUNDARY, self.S, self.Nw, ybar,
+                                                n, self.na, self.nb, self.r)
+            if math.isnan(found_ll):
+                return None
+            self.phi = found
+            self._accepted = (found, self.S, self.hist.n, found_ll)
+            return dec
         # g' is linear in gamma: stop short of where the step would make it vanish at a point
         k = self.na + self.nb + 1
         jj = np.arange(2, self.r + 1)
