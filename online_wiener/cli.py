@@ -22,7 +22,7 @@ import numpy as np
 from . import __version__
 from .batch import DEFAULT_STAGE2_INSTRUMENTS, METHODS, min_samples
 from .comparison import DEFAULT_RTOL
-from .contract import jsonable
+from .contract import jsonable, shorten
 from .data import read_csv, write_csv
 from .demo import run_demo
 from .errors import ConfigError, DataError, OnlineWienerError
@@ -342,7 +342,8 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         print(f"online-wiener: comparing within {res.rule.rtol:g} of each field's scale, not byte for byte: "
               f"{res.rule.reason}", file=sys.stderr)
     if ns.json:
-        print(dumps({**res.final.to_dict(), "online": True, **more}))
+        final = {k: v for k, v in res.final_message.items() if k not in ("seq", "t")}  # with the delay search's
+        print(dumps({**final, "online": True, **more}))
     else:
         na, nb, r = res.orders
         m = res.final.model
@@ -419,7 +420,34 @@ def _add_recording_commands(sub: Any) -> None:
 
 
 # ------------------------------------------------------ serve, plant, demo
+def _serve_delay(words: Sequence[str] | None) -> tuple[int | None, list[int] | None]:
+    """``serve --delay NK`` or ``--delay auto LO HI``: ``(nk, None)`` or ``(None, [lo, hi])``."""
+    if words is None:
+        return None, None
+
+    def integer(w: str, what: str) -> int:
+        try:
+            v = int(w)
+        except ValueError:
+            raise DataError(f"--delay: {what} must be an integer >= 0, got {shorten(w, 30)!r}") from None
+        if v < 0:
+            raise DataError(f"--delay: {what} must be an integer >= 0, got {v}")
+        return v
+
+    if words[0] == "auto":
+        if len(words) != 3:
+            raise DataError("--delay auto takes two integers LO HI (the delays searched)")
+        lo, hi = integer(words[1], "LO"), integer(words[2], "HI")
+        if lo > hi:
+            raise DataError(f"--delay auto {lo} {hi}: LO must not exceed HI")
+        return None, [lo, hi]
+    if len(words) != 1:
+        raise DataError("--delay takes NK, or auto LO HI")
+    return integer(words[0], "NK"), None
+
+
 def _cmd_serve(ns: argparse.Namespace) -> int:
+    ns.delay, search = _serve_delay(ns.delay)
     opts = {**_option_pairs(ns.option), **_online_options(ns)}
     cfg = config_from_file(
         ns.config, ns.service_config, zenoh_cfg=ns.cfg, prefix=ns.prefix, plants=ns.plant, orders=_orders(ns) if ns.orders is not None else None,
@@ -427,7 +455,7 @@ def _cmd_serve(ns: argparse.Namespace) -> int:
         window=ns.window, max_wait=ns.max_wait, mode=ns.mode, connect=ns.connect, listen=ns.listen,
         queue_mb=ns.queue_mb, plant_idle=ns.plant_idle, max_plants=ns.max_plants, rotate_min_s=ns.rotate_min_s,
         options=opts or None, u=ns.u, y=ns.y, period=ns.period, ros_domain=ns.ros_domain, msg_files=ns.msg_file,
-        hold=ns.hold, ros2_out=ns.ros2_out or None, foxglove=ns.foxglove)
+        hold=ns.hold, ros2_out=ns.ros2_out or None, foxglove=ns.foxglove, delay_search=search)
     return serve(cfg, standby=ns.standby)
 
 
@@ -510,8 +538,9 @@ def _add_service_commands(sub: Any) -> None:
     sv.add_argument("--forgetting", type=float, default=None, help="identifier forgetting factor lambda")
     sv.add_argument("--refine", choices=["none", "ml"], default=None,
                     help="ml (default): exact-likelihood refinement of the online estimate; none: the paper's 2SIV")
-    sv.add_argument("--delay", type=int, default=None, metavar="NK",
-                    help="input delay nk of the plants (default 1); 0: y_i depends on u_i")
+    sv.add_argument("--delay", nargs="+", default=None, metavar="NK | auto LO HI",
+                    help="input delay nk of the plants (default 1; 0: y_i depends on u_i), or 'auto LO HI': "
+                         "the online delay search over nk = LO..HI (reported first: LO)")
     sv.add_argument("--option", action="append", metavar="KEY=VALUE",
                     help="identifier option (VALUE is JSON, e.g. --option iv_start=300); repeatable")
     sv.add_argument("--u", default=None, metavar="SPEC",

@@ -156,6 +156,20 @@ ESTIMATE_SCHEMA: dict[str, Any] = {
         "rejected": {"type": "integer", "minimum": 0, "description": "samples rejected so far"},
         "projections": {"type": "integer", "minimum": 0, "description": "stability projections so far"},
         "resets": {"type": "integer", "minimum": 0, "description": "estimator resets so far"},
+        "delay_leader": {"type": ["integer", "null"], "minimum": 0,
+                         "description": "online delay search (serve --delay auto LO HI): the candidate delay with "
+                         "the largest log-likelihood at the last evaluation; with the search, delay is the reported "
+                         "delay and a, b, gamma, sigma2, se_a, se_b, se_gamma are its model once it has one"},
+        "delay_loglik": {"type": "object", "additionalProperties": _num_or_null,
+                         "description": "delay search: log-likelihood of each candidate delay (keys: the delays) "
+                         "at the last evaluation; " + _NULLABLE},
+        "delay_converged": {"type": "array", "items": {"type": "integer", "minimum": 0},
+                            "description": "delay search: the delays whose iterations had converged"},
+        "delay_streak": {"type": "integer", "minimum": 0,
+                         "description": "delay search: consecutive evaluations the leader beat the reported delay "
+                         "by more than the margin"},
+        "delay_switches": {"type": "integer", "minimum": 0, "description": "delay search: changes of the reported delay"},
+        "delay_evaluations": {"type": "integer", "minimum": 0, "description": "delay search: evaluations made"},
     },
     "required": ["seq", "t", "n", "stage", "a", "b", "gamma"],
 }
@@ -683,12 +697,15 @@ def sample_payload(seq: int, t: int, value: float) -> bytes:
     return f'{{"seq":{int(seq)},"t":{int(t)},"value":{vs}}}'.encode()
 
 
-def estimate_message(estimate: Any, seq: int, t: int) -> dict[str, Any]:
+def estimate_message(estimate: Any, seq: int, t: int, search: Any = None) -> dict[str, Any]:
     """The estimate message: ``{"seq": seq, "t": t}`` plus ``estimate.to_dict()``.
 
     ``estimate`` is an ``Estimate`` (anything with ``to_dict()``) or a mapping of
     the same fields; ``seq`` and ``t`` given here take precedence.  The values
-    are cleaned (non-finite -> ``None``, numpy -> plain Python).
+    are cleaned (non-finite -> ``None``, numpy -> plain Python).  ``search``, a
+    :class:`~online_wiener.online.delay_search.DelayChoice` (``serve --delay auto``),
+    merges its :meth:`~online_wiener.online.delay_search.DelayChoice.estimate_fields`
+    over the estimate's: the reported delay, its model once it has one, the ``delay_*`` fields.
 
     Examples
     --------
@@ -701,6 +718,8 @@ def estimate_message(estimate: Any, seq: int, t: int) -> dict[str, Any]:
         msg = estimate.to_dict()  # plain JSON values already (None for non-finite)
     else:
         msg = jsonable(estimate.to_dict() if hasattr(estimate, "to_dict") else dict(estimate))
+    if search is not None:
+        msg.update(jsonable(search.estimate_fields()))
     msg["seq"] = int(seq)
     msg["t"] = int(t)
     return msg

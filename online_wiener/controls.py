@@ -10,6 +10,13 @@ replay when it applies a recorded one at the same ``seq``:
 ``set``        :meth:`OnlineIdentifier.set_option` of an option that may change
                live (:attr:`OnlineIdentifier.LIVE_OPTIONS`: ``forgetting``)
 =============  ==============================================================
+
+With the online delay search (``serve --delay auto LO HI``, a
+:class:`~online_wiener.online.delay_search.DelaySearch` next to the identifier):
+``reset`` also resets the search (a new search from its start delay), ``freeze``
+stops feeding it too (the reported delay and model stop moving), ``unfreeze``
+restarts its lags (the samples of the frozen time are a gap for it), ``set
+forgetting`` sets its forgetting factor too.
 """
 
 from __future__ import annotations
@@ -21,8 +28,9 @@ from .errors import ConfigError
 __all__ = ["apply_control"]
 
 
-def apply_control(ident: Any, control: Mapping[str, Any]) -> None:
-    """Apply a parsed control (:func:`online_wiener.contract.parse_control`) to ``ident``.
+def apply_control(ident: Any, control: Mapping[str, Any], search: Any = None) -> None:
+    """Apply a parsed control (:func:`online_wiener.contract.parse_control`) to ``ident``
+    (and to its delay search ``search``, when there is one: see the module notes).
 
     Raises
     ------
@@ -45,6 +53,8 @@ def apply_control(ident: Any, control: Mapping[str, Any]) -> None:
     cmd = control["command"]
     if cmd == "reset":
         ident.reset()
+        if search is not None:
+            search.reset()
     elif cmd == "freeze":
         if ident.frozen:
             raise ConfigError("the identifier is already frozen")
@@ -53,7 +63,11 @@ def apply_control(ident: Any, control: Mapping[str, Any]) -> None:
         if not ident.frozen:
             raise ConfigError("the identifier is not frozen")
         ident.unfreeze()
+        if search is not None:
+            search.restart_lags()
     elif cmd == "set":
         ident.set_option(control["option"], control["value"])
+        if search is not None and control["option"] == "forgetting":
+            search.forgetting = float(control["value"])
     else:
         raise ConfigError(f"unknown command {cmd!r}")

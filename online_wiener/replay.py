@@ -40,9 +40,11 @@ from .errors import ConfigError, DataError, OnlineWienerError, RecordingError
 from .mcap_io import Recorder, make_metadata
 from .mcap_reader import PlantData, Recording, read_recording
 from .numeric_platform import numeric_platform
+from .online.delay_search import DelaySearch
 from .recursive import OnlineIdentifier
 
-__all__ = ["replay", "ReplayResult", "Mismatch", "first_difference", "DEFAULT_EVERY"]
+__all__ = ["replay", "ReplayResult", "Mismatch", "first_difference", "DEFAULT_EVERY", "check_delay_range",
+           "new_delay_search"]
 
 DEFAULT_EVERY = 10
 
@@ -96,6 +98,50 @@ class ReplayResult:
     def rate(self) -> float:
         """Samples per second of the replay loop (read time excluded)."""
         return self.samples / self.seconds if self.seconds > 0 else float("inf")
+
+
+def check_delay_range(value: Any) -> tuple[int, int]:
+    """``[lo, hi]`` of the online delay search (``serve --delay auto LO HI``, the service key and the
+    metadata ``delay_search``) as a pair of integers ``0 <= lo <= hi``.
+
+    Raises
+    ------
+    ConfigError
+        Otherwise, with one line.
+
+    Examples
+    --------
+    >>> check_delay_range([0, 4])
+    (0, 4)
+    >>> check_delay_range([3, 1])
+    Traceback (most recent call last):
+    ...
+    online_wiener.errors.ConfigError: delay_search: LO 3 > HI 1 (give [LO, HI] with 0 <= LO <= HI)
+    """
+    if not isinstance(value, (list, tuple)) or len(value) != 2 or \
+            not all(type(v) is int for v in value):
+        raise ConfigError(f"delay_search must be two integers [LO, HI], got {shorten(str(value), 40)}")
+    lo, hi = value
+    if lo < 0 or hi < 0:
+        raise ConfigError(f"delay_search: delays must be >= 0, got [{lo}, {hi}]")
+    if lo > hi:
+        raise ConfigError(f"delay_search: LO {lo} > HI {hi} (give [LO, HI] with 0 <= LO <= HI)")
+    if hi > 4096:
+        raise ConfigError(f"delay_search: HI must be at most 4096, got {hi}")
+    return lo, hi
+
+
+def new_delay_search(orders: Sequence[int], delays: Sequence[int], options: Mapping[str, Any]) -> DelaySearch:
+    """The online delay search of a plant: candidates ``delays[0]..delays[1]`` with the identifier's orders,
+    reporting first the identifier's ``delay`` option (default ``lo``) and forgetting with its ``forgetting``.
+
+    Raises
+    ------
+    ConfigError
+        For a bad range or a start delay outside it.
+    """
+    lo, hi = check_delay_range(list(delays))
+    return DelaySearch(*orders, lo, hi, start=options.get("delay", lo), forgetting=options.get("forgetting", 1.0))
 
 
 class _Progress:
@@ -165,16 +211,24 @@ class _Start:
     ident: Any  # OnlineIdentifier
     since: int  # samples since the last estimate before the file started
     next_seq: int | None  # the seq the live service expected first (rotated files)
+    search: DelaySearch | None = None  # the online delay search (metadata delay_search)
 
 
 def _start(rec: Recording, plant: str, orders: tuple[int, int, int], opts: dict[str, Any], every: int,
            fresh: bool) -> _Start:
-    """A new identifier, or (a rotated recording, unless ``fresh``) the one of its resume state."""
+    """A new identifier, or (a rotated recording, unless ``fresh``) the one of its resume state; with the
+    metadata ``delay_search``, the delay search likewise (new, or from the resume state's ``search``)."""
+    delays = rec.meta_json("delay_search")
+    search = None if delays is None else new_delay_search(orders, delays, opts)
     resume = None if fresh else _resume_entry(rec, plant)
     if resume is None:
-        return _Start(OnlineIdentifier(*orders, **opts), 0, None)
+        return _Start(OnlineIdentifier(*orders, **opts), 0, None, search)
     try:
         ident = OnlineIdentifier.from_state_dict(resume["state"])
+        if search is not None:
+            if not isinstance(resume.get("search"), dict):
+                raise RecordingError(f"{rec.path}: the resume state of plant {shorten(plant)} has no delay search")
+            search = DelaySearch.from_state_dict(resume["search"])
     except OnlineWienerError:
         raise
     except (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError) as exc:
@@ -182,7 +236,7 @@ def _start(rec: Recording, plant: str, orders: tuple[int, int, int], opts: dict[
                              f"({exc.__class__.__name__})") from None
     if ident.orders != orders:
         raise RecordingError(f"{rec.path}: the resume state has orders {ident.orders}, the metadata {orders}")
-    return _Start(ident, resume["since"] % every, resume.get("next_seq"))
+    return _Start(ident, resume["since"] % every, resume.get("next_seq"), search)
 
 
 @dataclass
@@ -231,7 +285,7 @@ def _writer(rec: Recording, output: str | os.PathLike[str] | None, orders: tuple
     if output is None:
         return None
     md = rec.metadata or {}
-    carry = {k: md[k] for k in ("system", "seed", "sigma", "dt_ns", "truth") if k in md}
+    carry = {k: md[k] for k in ("system", "seed", "sigma", "dt_ns", "truth", "delay_search") if k in md}
     return Recorder(output, metadata=make_metadata(
         orders, opts, source="replay", replayed_from=os.path.basename(rec.path),
         plant=plant, every=every, **carry), prefix=rec.prefix or DEFAULT_PREFIX)
@@ -334,7 +388,8 @@ def replay(
     rule = choose_rule(rec.meta_json("platform"), numeric_platform(), exact=exact, rtol=rtol) if compare else None
     plan = _plan(pdata, every, st.since, st.next_seq, rule)
     writer = _writer(rec, output, orders3, st.ident.options, pdata.plant, every)
-    run = _Run(pdata, st.ident, plan, writer, output_samples, compare, collect, _Progress(pdata.n, progress))
+    run = _Run(pdata, st.ident, plan, writer, output_samples, compare, collect, _Progress(pdata.n, progress),
+               st.search)
     run.go()
     return run.result(rec, orders3, output)
 
@@ -343,8 +398,9 @@ class _Run:
     """The replay loop over the planned segments (emitting, writing and comparing estimates)."""
 
     def __init__(self, pdata: PlantData, ident: Any, plan: _Plan, writer: Recorder | None, output_samples: bool,
-                 compare: bool, collect: bool, bar: _Progress) -> None:
+                 compare: bool, collect: bool, bar: _Progress, search: DelaySearch | None = None) -> None:
         self.pdata, self.ident, self.plan, self.writer = pdata, ident, plan, writer
+        self.search = search
         self.output_samples = output_samples and writer is not None
         self.compare, self.collect, self.bar = compare, collect, bar
         self.seq_list = pdata.seq.tolist()
@@ -357,7 +413,7 @@ class _Run:
         self.seconds = 0.0
 
     def go(self) -> None:
-        pdata, ident, plan, writer = self.pdata, self.ident, self.plan, self.writer
+        pdata, ident, plan, writer, search = self.pdata, self.ident, self.plan, self.writer, self.search
         u, y, ts, seq_list = pdata.u, pdata.y, self.ts, self.seq_list
         u_list, y_list = (u.tolist(), y.tolist()) if self.output_samples else ([], [])
         name = pdata.plant
@@ -367,12 +423,16 @@ class _Run:
                 pos = self.pos
                 if pos in plan.seg_starts:
                     ident.restart_lags()
+                    if search is not None:
+                        search.restart_lags()
                 for c in plan.controls.get(pos, ()):
-                    apply_control(ident, c)
+                    apply_control(ident, c, search)
                     if writer is not None:  # the output replays as the input did
                         t_c = ts[pos - 1] if pos else 0
                         writer.write_encoded(name, "control", encode({**c, "t": t_c}), c["seq"], t_c)
                 self.est = ident.update_many(u[pos:b + 1], y[pos:b + 1])
+                if search is not None and not ident.frozen:  # as the service: frozen, the search stops too
+                    search.update_many(u[pos:b + 1], y[pos:b + 1])
                 if writer is not None and self.output_samples:
                     tk = ts[pos : b + 1]
                     writer.write_pairs(name, seq_list[pos : b + 1], tk, u_list[pos : b + 1], tk, y_list[pos : b + 1])
@@ -392,7 +452,7 @@ class _Run:
     def _emit(self, b: int) -> bool:
         """Emit the estimate after sample ``b``; whether it differs from the recorded one."""
         s = self.seq_list[b]
-        msg = estimate_message(self.est, s, self.ts[b])
+        msg = estimate_message(self.est, s, self.ts[b], self.choice())
         data = encode(msg)
         self.emitted += 1
         if self.writer is not None:
@@ -416,6 +476,10 @@ class _Run:
         self.mismatch = Mismatch(s, diff[0], diff[1], diff[2], tol)
         return True
 
+    def choice(self) -> Any:
+        """The delay search's current choice (``None`` without a search)."""
+        return None if self.search is None else self.search.choice()
+
     def result(self, rec: Recording, orders: tuple[int, int, int],
                output: str | os.PathLike[str] | None) -> ReplayResult:
         n, pos, seq_list, ts = self.pdata.n, self.pos, self.seq_list, self.ts
@@ -426,7 +490,7 @@ class _Run:
             mismatch = Mismatch(missing, "", None, f"the replayed samples end at seq {last} or skip it")
         assert self.est is not None
         final = self.est if pos < n else self.ident.estimate()  # stopped at a mismatch: the one compared
-        final_msg = estimate_message(final, seq_list[pos - 1], ts[pos - 1])
+        final_msg = estimate_message(final, seq_list[pos - 1], ts[pos - 1], self.choice())
         return ReplayResult(plant=self.pdata.plant, orders=orders, options=self.ident.options, samples=pos,
                             final=final, final_message=final_msg, emitted=self.emitted, compared=self.compared,
                             mismatch=mismatch, recording=rec, seconds=self.seconds,

@@ -13,6 +13,7 @@ import zenoh
 from ..contract import DEFAULT_PREFIX, MAX_PAYLOAD_BYTES, check_orders, check_pattern, check_prefix, shorten
 from ..errors import ConfigError, DataError
 from ..recursive import Options
+from ..replay import check_delay_range, new_delay_search
 from ..foxglove_live import parse_address
 from ..rmw_zenoh import domain_id
 from ..ros2_msg import estimate_topic
@@ -97,6 +98,10 @@ class ServiceConfig:
         Publish every estimate also as a ROS 2 ``WienerEstimate`` on ``/<plant>/wiener_estimate``.
     foxglove : str or None
         ``HOST:PORT`` of a Foxglove WebSocket server with the plants' channels (``None``: off).
+    delay_search : [lo, hi] or None
+        The online delay search (``--delay auto LO HI``): one candidate per delay ``lo..hi`` next to
+        each plant's identifier (:class:`~online_wiener.online.delay_search.DelaySearch`); the
+        identifier runs with the ``delay`` option (default ``lo``), which is the delay reported first.
     zenoh_cfg : list of str
         ``KEY:VALUE`` Zenoh settings applied last (``--cfg``, as the zenoh examples:
         ``config.insert_json5(KEY, VALUE)``).
@@ -132,11 +137,13 @@ class ServiceConfig:
     ros2_out: bool = False
     foxglove: str | None = None
     zenoh_cfg: list[str] = field(default_factory=list)
+    delay_search: list[int] | None = None
 
     #: keys of the ``service`` section of a configuration file
     FILE_KEYS = ("prefix", "plants", "plant", "orders", "every", "record", "rotate_mb", "rotate_s", "rotate_min_s",
                  "queue", "queue_mb", "window", "max_wait", "max_plants", "plant_idle", "max_payload",
-                 "u", "y", "period", "ros_domain", "msg_files", "hold", "ros2_out", "foxglove")
+                 "u", "y", "period", "ros_domain", "msg_files", "hold", "ros2_out", "foxglove",
+                 "delay_search")
 
     def validate(self) -> "ServiceConfig":
         """Check every field; raise :class:`ConfigError` with one line otherwise; return self."""
@@ -173,6 +180,11 @@ class ServiceConfig:
         if not isinstance(self.zenoh, dict):
             raise ConfigError("the zenoh section must be an object")
         Options.from_dict(self.options)  # raises ConfigError for a bad option
+        if self.delay_search is not None:
+            lo, _ = check_delay_range(self.delay_search)
+            self.delay_search = list(check_delay_range(self.delay_search))
+            self.options = {**self.options, "delay": self.options.get("delay", lo)}
+            new_delay_search(self.orders, self.delay_search, self.options)  # a start outside the range
         self._validate_interop()
         if not isinstance(self.zenoh_cfg, list) or not all(isinstance(c, str) for c in self.zenoh_cfg):
             raise ConfigError("--cfg takes KEY:VALUE strings")

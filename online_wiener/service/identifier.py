@@ -63,6 +63,7 @@ from ..errors import ConfigError, DataError, OnlineWienerError
 from ..foreign import period_ns
 from ..foxglove_live import FoxgloveLive
 from ..recursive import OnlineIdentifier
+from ..replay import new_delay_search
 from ..rmw_zenoh import Ros2Publisher
 from ..ros2_msg import WIENER_ESTIMATE, WIENER_ESTIMATE_HASH, estimate_cdr, estimate_topic
 from ..transport import BoundedQueue, Inbox, close_session, is_matched, open_session
@@ -235,12 +236,17 @@ class IdentifierService:
         cfg = self.cfg
         aligner: Any = (TimedAligner(period_ns(cfg.period), cfg.max_wait, cfg.hold, cfg.window) if cfg.timed
                         else Aligner(cfg.window, cfg.max_wait))
-        ps = PlantState(name, OnlineIdentifier(*cfg.orders, **cfg.options), aligner, now)
+        ps = PlantState(name, OnlineIdentifier(*cfg.orders, **cfg.options), aligner, now, self._new_search())
         self._declare_outputs(ps)
         self._plants[name] = ps
         if self.recording.was_released(name):  # a new identifier: the file holds the old one's samples
             self.recording.restart(ps, now, self._plants.values(), self._feed_quietly)
         return ps
+
+    def _new_search(self) -> Any:
+        """A new delay search for a plant (``--delay auto LO HI``), or ``None``."""
+        cfg = self.cfg
+        return None if cfg.delay_search is None else new_delay_search(cfg.orders, cfg.delay_search, cfg.options)
 
     def _declare_outputs(self, ps: PlantState) -> None:
         """The plant's estimate publisher, liveliness token, ROS 2 publisher and Foxglove channels."""
@@ -340,7 +346,7 @@ class IdentifierService:
         self._process(ps, now)
         self._feed(ps, publish=False)  # the control applies between the samples fed so far and the next
         try:
-            apply_control(ps.ident, cmd)
+            apply_control(ps.ident, cmd, ps.search)
         except ConfigError as exc:
             return None, {"plant": plant, "error": str(exc)}
         seq = 0 if ps.last_seq is None else ps.last_seq + 1
@@ -483,6 +489,8 @@ class IdentifierService:
             if type(ev) is Gap:
                 self._feed(ps, publish=False)
                 ps.ident.restart_lags()
+                if ps.search is not None:
+                    ps.search.restart_lags()
                 if ev.restart:
                     self.recording.restart(ps, now, self._plants.values(), self._feed_quietly)
                 continue
@@ -513,6 +521,11 @@ class IdentifierService:
                 ps.last_est = ps.ident.update_many(us, ys)
             except Exception as exc:  # the identifier keeps its state on errors; count and go on
                 self._error(exc)
+            if ps.search is not None and not ps.ident.frozen:  # frozen: the search stops too
+                try:
+                    ps.last_choice = ps.search.update_many(us, ys)
+                except Exception as exc:
+                    self._error(exc)
             done = b
         ps.fed += done
         if self._foxglove is not None:
@@ -542,8 +555,12 @@ class IdentifierService:
             return
         if ps.pub is None:  # a standby plant: no output
             return
+        msg: dict[str, Any] | None = None
+        if ps.search is not None:  # the search's delay and model over the identifier's message
+            est = msg = estimate_message(est, seq, t, ps.choice())
         data = self.recording.write_estimate(ps, est, seq, t)
-        msg = estimate_message(est, seq, t) if data is None or ps.ros2 is not None or self._foxglove else None
+        if msg is None and (data is None or ps.ros2 is not None or self._foxglove):
+            msg = estimate_message(est, seq, t)
         if data is None:
             data = encode(msg)
         ps.pub.put(data)
@@ -580,8 +597,7 @@ class IdentifierService:
             if ps.pub is None:
                 continue
             self._feed(ps, publish=False)
-            self._session.put(key(self.cfg.prefix, ps.name, "resume"), encode(
-                {"state": ps.ident.state_dict(), "fed": ps.fed, "since": ps.since, "next_seq": ps.aligner.next_seq}))
+            self._session.put(key(self.cfg.prefix, ps.name, "resume"), encode(ps.resume_state()))
 
     def _finish(self) -> None:
         """Feed what is pending, publish the last estimates, close the recording."""
@@ -605,7 +621,8 @@ class IdentifierService:
         if ps is None or ps.last_est is None:
             return None
         est = ps.last_est
-        d = est.model.to_dict()
+        choice = ps.choice()
+        d = (choice.model if choice is not None and choice.model is not None else est.model).to_dict()
         d.update({"plant": plant, "n": int(est.n), "stage": est.stage, "seq": ps.last_seq, "t": ps.last_t})
         return jsonable(d)
 

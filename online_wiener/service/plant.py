@@ -78,9 +78,11 @@ class Latency:
 class PlantState:
     """Everything the service holds for one plant (worker-thread state)."""
 
-    def __init__(self, name: str, ident: Any, aligner: Aligner, now: float) -> None:
+    def __init__(self, name: str, ident: Any, aligner: Aligner, now: float, search: Any = None) -> None:
         self.name = name
         self.ident = ident
+        self.search = search  # the online delay search (DelaySearch) of --delay auto, or None
+        self.last_choice: Any = None  # its latest DelayChoice
         self.aligner = aligner
         self.pub: Any = None
         self.token: Any = None
@@ -145,4 +147,22 @@ class PlantState:
             "identifier": ({"rejected": est.rejected, "projections": est.projections, "resets": est.resets}
                            if est is not None else None),
         })
+        if self.search is not None:
+            choice = self.choice()
+            d.update({k: v for k, v in choice.to_dict().items() if k.startswith("delay")})
+        return d
+
+    def choice(self) -> Any:
+        """The delay search's latest choice (``None`` without a search)."""
+        if self.search is None:
+            return None
+        return self.last_choice if self.last_choice is not None else self.search.choice()
+
+    def resume_state(self) -> dict[str, Any]:
+        """What a rotated file or a standby resumes this plant from: the identifier's state, ``fed``,
+        ``since``, ``next_seq`` and, with the delay search, its state under ``search``."""
+        d: dict[str, Any] = {"state": self.ident.state_dict(), "fed": self.fed, "since": self.since,
+                             "next_seq": self.aligner.next_seq}
+        if self.search is not None:
+            d["search"] = self.search.state_dict()
         return d

@@ -56,6 +56,8 @@ class ServiceRecording:
         """The ``online-wiener`` metadata of the next file."""
         md = make_metadata(self.cfg.orders, self._options, source="serve", every=self.cfg.every,
                            plants=list(self.cfg.plants), segment=self._index, **self.cfg.metadata)
+        if self.cfg.delay_search is not None:
+            md["delay_search"] = list(self.cfg.delay_search)
         if resume:
             md["resume"] = dict(resume)
         if self.files:
@@ -177,8 +179,7 @@ class ServiceRecording:
         plants = list(plants)
         for ps in plants:
             feed(ps)  # the pending pairs go to the file being closed
-        resume = {p.name: {"state": p.ident.state_dict(), "fed": p.fed, "since": p.since,
-                           "next_seq": p.aligner.next_seq} for p in plants if p.fed}
+        resume = {p.name: p.resume_state() for p in plants if p.fed}
         rec, self.rec = self.rec, None
         self._last_rotation = now
         self._want = None

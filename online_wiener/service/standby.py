@@ -25,6 +25,7 @@ import zenoh
 from ..alignment import Aligner
 from ..contract import key, parse_json, plant_problem, shorten
 from ..errors import ConfigError, DataError
+from ..online.delay_search import DelaySearch
 from ..recursive import OnlineIdentifier
 from ..transport import Inbox, close_session
 from .identifier import IdentifierService
@@ -128,9 +129,12 @@ class StandbyService(IdentifierService):
         entry = self._states.get(name)
         nxt = None
         ps.ident = OnlineIdentifier(*self.cfg.orders, **self.cfg.options)
+        ps.search = self._new_search()
         if entry is not None:
             try:
                 ps.ident = OnlineIdentifier.from_state_dict(entry["state"])
+                if ps.search is not None and isinstance(entry.get("search"), dict):
+                    ps.search = DelaySearch.from_state_dict(entry["search"])
                 ps.fed = int(entry.get("fed", 0))
                 ps.since = int(entry.get("since", 0)) % self.cfg.every
                 nxt = entry.get("next_seq")
@@ -154,6 +158,8 @@ class StandbyService(IdentifierService):
             if prev is not None and pair[0] != prev:
                 self._feed(ps, publish=False)
                 ps.ident.restart_lags()
+                if ps.search is not None:
+                    ps.search.restart_lags()
             prev = pair[0] + 1
             ps.pending.append(pair)
             ps.since += 1

@@ -1,0 +1,128 @@
+"""``online-wiener serve --delay auto LO HI``: the online delay search inside the service.
+
+Real Zenoh sessions through a loopback router (the Service and Client helpers of
+conftest); the plant's data have delay 2, the search covers 0..4 and reports 0 first.
+The expected choices are those of a DelaySearch run offline over the same samples, and the
+recording must replay to the same messages (``replay --compare``).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from online_wiener.contract import batch_payload
+from online_wiener.errors import ConfigError
+from online_wiener.mcap_io import read_recording
+from online_wiener.online.delay_search import DelaySearch
+from online_wiener.replay import replay
+from online_wiener.service import config_from_file
+from online_wiener.systems import generate, paper_system
+from online_wiener.transport import wait_matching
+
+N = 2000
+T0 = 1_000_000_000
+
+
+def _send(pu, py, d, a, b, batch=100):
+    for s in range(a, b, batch):
+        e = min(b, s + batch)
+        pu.put(batch_payload(s, T0 + s * 1000, 1000, [float(v) for v in d.u[s:e]]))
+        py.put(batch_payload(s, T0 + s * 1000, 1000, [float(v) for v in d.y[s:e]]))
+
+
+def _replay_compare(path):
+    p = subprocess.run([sys.executable, "-m", "online_wiener.cli", "replay", str(path), "--compare"],
+                       capture_output=True, text=True, timeout=300)
+    return p.returncode, p.stdout + p.stderr
+
+
+@pytest.mark.integration
+def test_serve_delay_auto_finds_the_delay_reports_it_and_replays_equal(zenoh_router, tmp_path, serve_tools):
+    d = generate(paper_system(), N, 0.025, seed=11, delay=2)
+    recdir = tmp_path / "rec"
+    wait_until = serve_tools.wait_until
+    svc = serve_tools.Service(tmp_path, "--connect", zenoh_router, "--plant", "p1", "--orders", "2", "2", "5", "--every", "10",
+                  "--delay", "auto", "0", "4", "--record", str(recdir), "--rotate-s", "1", "--rotate-min-s", "1")
+    cl = serve_tools.Client(zenoh_router)
+    try:
+        cl.subscribe_estimates("p1")
+        pu, py = cl.publisher("wiener/p1/u"), cl.publisher("wiener/p1/y")
+        assert wait_matching([pu, py], serve_tools.DEADLINE), "the service did not subscribe"
+        st0 = cl.wait_status("p1", lambda s: "delay" in s, "status with the search")
+        assert st0["delay"] == 0 and st0["delay_switches"] == 0 and st0["delay_evaluations"] == 0
+        half = 1000
+        for a in range(0, half, 500):
+            _send(pu, py, d, a, a + 500)
+            cl.wait_status("p1", lambda s, a=a: s["pairs"] == a + 500, f"{a + 500} pairs")
+        first = cl.wait_status("p1", lambda s: s["recording"] is not None, "recording")["recording"]
+        cl.wait_status("p1", lambda s: s["recording"] != first, "a rotation")  # the next file resumes the search
+        for a in range(half, N, 500):
+            _send(pu, py, d, a, a + 500)
+            cl.wait_status("p1", lambda s, a=a: s["pairs"] == a + 500, f"{a + 500} pairs")
+        st = cl.wait_status("p1", lambda s: s["fed"] == N, "all fed")
+        model = next(json.loads(r.ok.payload.to_bytes()) for r in cl.session.get("wiener/p1/model", timeout=3.0)
+                     if r.ok is not None)
+        assert svc.terminate() == 0, svc.log()
+        wait_until(lambda: [m for m in cl.got() if json.loads(m)["n"] == N], what="the last estimate")
+    finally:
+        cl.close()
+        svc.kill()
+    # the search offline over the same samples: the independent expectation
+    search = DelaySearch(2, 2, 5, 0, 4, start=0)
+    want = search.update_many(d.u, d.y)
+    assert want.delay == 2 and want.switches == 1  # the data's delay, one switch from the start 0
+    assert st["delay"] == 2 and st["delay_switches"] == 1 and st["delay_leader"] == 2
+    assert {k: st[k] for k in want.to_dict() if k.startswith("delay")} == \
+        {k: v for k, v in json.loads(json.dumps(want.to_dict())).items() if k.startswith("delay")}
+    assert model["delay"] == 2 and model["b"] == pytest.approx(want.model.b.tolist(), rel=0, abs=0)
+    msgs = [json.loads(m) for m in cl.got()]
+    assert msgs[0]["delay"] == 0 and msgs[0]["delay_switches"] == 0
+    last = msgs[-1]
+    assert last["n"] == N and last["delay"] == 2 and last["delay_switches"] == 1
+    assert last["a"] == want.model.a.tolist() and last["b"] == want.model.b.tolist()
+    assert last["gamma"] == want.model.gamma.tolist()
+    switched = [m["seq"] for m in msgs if m["delay"] == 2]
+    assert switched and all(m["delay"] == 2 for m in msgs if m["seq"] >= switched[0])
+    # recorded with the range, rotated with the search's state, every file replays to the same messages
+    files = sorted(recdir.glob("*.mcap"))
+    assert len(files) >= 2
+    rec0, rec1 = read_recording(files[0]), read_recording(files[1])
+    assert rec0.meta_json("delay_search") == [0, 4] and rec0.options["delay"] == 0
+    assert "search" in rec1.meta_json("resume")["p1"]
+    for f in files:
+        if read_recording(f).plants.get("p1") is None or not read_recording(f).plants["p1"].estimates:
+            continue
+        code, out = _replay_compare(f)
+        assert code == 0 and "all equal" in out, out
+    res = replay(files[-1], compare=True, exact=True, collect=True)
+    assert res.ok and res.compared > 0
+    assert res.messages[-1]["delay"] == 2 and res.messages[-1]["delay_switches"] == 1
+
+
+@pytest.mark.parametrize("args", [["auto", "3", "1"], ["auto", "-1", "2"], ["auto", "0", "x"], ["auto", "1.5", "3"],
+                                  ["auto", "1"], ["auto", "0", "2", "3"], ["two"]])
+def test_serve_bad_delay_auto_is_a_one_line_exit_2(args):
+    p = subprocess.run([sys.executable, "-m", "online_wiener.cli", "serve", "--delay", *args],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert "--delay" in p.stderr
+
+
+def test_delay_search_service_key_and_its_validation(tmp_path):
+    f = tmp_path / "svc.json5"
+    f.write_text("{service: {delay_search: [1, 3]}, identifier: {forgetting: 0.999}}")
+    cfg = config_from_file(str(f))
+    assert cfg.delay_search == [1, 3] and cfg.options["delay"] == 1  # reported first: LO
+    cfg = config_from_file(str(f), options={"delay": 2})
+    assert cfg.options["delay"] == 2
+    for bad, why in (([3, 1], "LO 3 > HI 1"), ([-1, 2], ">= 0"), ([0.5, 2], "two integers"), (["a", 2], "two integers"),
+                     ([1], "two integers"), (True, "two integers")):
+        with pytest.raises(ConfigError, match=why):
+            config_from_file(None, delay_search=bad)
+    with pytest.raises(ConfigError, match="start delay"):
+        config_from_file(None, delay_search=[0, 2], options={"delay": 3})
