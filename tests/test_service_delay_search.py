@@ -126,3 +126,59 @@ def test_delay_search_service_key_and_its_validation(tmp_path):
             config_from_file(None, delay_search=bad)
     with pytest.raises(ConfigError, match="start delay"):
         config_from_file(None, delay_search=[0, 2], options={"delay": 3})
+
+
+@pytest.mark.integration
+def test_controls_act_on_the_delay_search_and_replay_reproduces_them(zenoh_router, tmp_path, serve_tools):
+    d = generate(paper_system(), N, 0.025, seed=5, delay=2)
+    recdir = tmp_path / "rec"
+    svc = serve_tools.Service(tmp_path, "--connect", zenoh_router, "--plant", "p2", "--every", "10",
+                              "--delay", "auto", "1", "3", "--record", str(recdir))
+    cl = serve_tools.Client(zenoh_router)
+    steps = [(800, {"command": "freeze"}), (1000, {"command": "set", "option": "forgetting", "value": 0.9995}),
+             (1000, {"command": "unfreeze"}), (1500, {"command": "reset"})]
+    try:
+        cl.subscribe_estimates("p2")
+        pu, py = cl.publisher("wiener/p2/u"), cl.publisher("wiener/p2/y")
+        assert wait_matching([pu, py], serve_tools.DEADLINE), "the service did not subscribe"
+        sent = 0
+        for at, cmd in steps:
+            if at > sent:
+                _send(pu, py, d, sent, at)
+                sent = at
+                cl.wait_status("p2", lambda s, at=at: s["fed"] == at, f"{at} fed")
+            ok, st = cl.control("p2", json.dumps(cmd))
+            assert ok == "ok", st
+        st_reset = st
+        _send(pu, py, d, sent, N)
+        cl.wait_status("p2", lambda s: s["fed"] == N, "all fed")
+        assert svc.terminate() == 0, svc.log()
+        serve_tools.wait_until(lambda: any(json.loads(m)["seq"] == N - 1 for m in cl.got()), what="last estimate")
+    finally:
+        cl.close()
+        svc.kill()
+    assert st_reset["delay"] == 1 and st_reset["delay_switches"] == 0 and st_reset["delay_evaluations"] == 0
+    live = {json.loads(m)["seq"]: m for m in cl.got()}
+    # independently: the identifier and the search with the controls' documented effects
+    from online_wiener.contract import encode, estimate_message
+    from online_wiener.recursive import OnlineIdentifier
+
+    ident, search = OnlineIdentifier(2, 2, 5, delay=1), DelaySearch(2, 2, 5, 1, 3, start=1)
+    ident.update_many(d.u[:800], d.y[:800])
+    search.update_many(d.u[:800], d.y[:800])
+    ident.freeze()
+    ident.update_many(d.u[800:1000], d.y[800:1000])  # the search is not fed while frozen
+    ident.set_option("forgetting", 0.9995)
+    search.forgetting = 0.9995
+    ident.unfreeze()
+    search.restart_lags()
+    ident.update_many(d.u[1000:1500], d.y[1000:1500])
+    search.update_many(d.u[1000:1500], d.y[1000:1500])
+    ident.reset()
+    search.reset()
+    est = ident.update_many(d.u[1500:], d.y[1500:])
+    choice = search.update_many(d.u[1500:], d.y[1500:])
+    assert encode(estimate_message(est, N - 1, T0 + (N - 1) * 1000, choice)) == live[N - 1]
+    files = sorted(recdir.glob("*.mcap"))
+    code, out = _replay_compare(files[0])
+    assert code == 0 and "all equal" in out, out

@@ -523,7 +523,7 @@ class IdentifierService:
                 self._error(exc)
             if ps.search is not None and not ps.ident.frozen:  # frozen: the search stops too
                 try:
-                    ps.last_choice = ps.search.update_many(us, ys)
+                    ps.search.update_many(us, ys)
                 except Exception as exc:
                     self._error(exc)
             done = b

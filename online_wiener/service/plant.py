@@ -82,7 +82,6 @@ class PlantState:
         self.name = name
         self.ident = ident
         self.search = search  # the online delay search (DelaySearch) of --delay auto, or None
-        self.last_choice: Any = None  # its latest DelayChoice
         self.aligner = aligner
         self.pub: Any = None
         self.token: Any = None
@@ -153,10 +152,8 @@ class PlantState:
         return d
 
     def choice(self) -> Any:
-        """The delay search's latest choice (``None`` without a search)."""
-        if self.search is None:
-            return None
-        return self.last_choice if self.last_choice is not None else self.search.choice()
+        """The delay search's current choice (``None`` without a search)."""
+        return None if self.search is None else self.search.choice()
 
     def resume_state(self) -> dict[str, Any]:
         """What a rotated file or a standby resumes this plant from: the identifier's state, ``fed``,
