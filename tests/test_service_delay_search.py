@@ -182,3 +182,46 @@ def test_controls_act_on_the_delay_search_and_replay_reproduces_them(zenoh_route
     files = sorted(recdir.glob("*.mcap"))
     code, out = _replay_compare(files[0])
     assert code == 0 and "all equal" in out, out
+
+
+@pytest.mark.integration
+def test_a_standby_resumes_the_delay_search_of_a_sigkilled_primary(zenoh_router, tmp_path, serve_tools):
+    from online_wiener.contract import encode, estimate_message
+    from online_wiener.recursive import OnlineIdentifier
+
+    d = generate(paper_system(), N, 0.025, seed=9, delay=2)
+    args = ["--connect", zenoh_router, "--plant", "p3", "--delay", "auto", "0", "4"]
+    (tmp_path / "p").mkdir()
+    (tmp_path / "s").mkdir()
+    primary = serve_tools.Service(tmp_path / "p", *args)
+    standby = serve_tools.Service(tmp_path / "s", *args, "--standby")
+    cl = serve_tools.Client(zenoh_router)
+    states = []
+    try:
+        cl.ents.append(cl.session.declare_subscriber("wiener/p3/resume", lambda s: states.append(
+            json.loads(s.payload.to_bytes()))))
+        cl.subscribe_estimates("p3")
+        pu, py = cl.publisher("wiener/p3/u"), cl.publisher("wiener/p3/y")
+        assert wait_matching([pu, py], serve_tools.DEADLINE), "the service did not subscribe"
+        serve_tools.wait_until(lambda: "standby: no output" in standby.log(), what="the standby up")
+        _send(pu, py, d, 0, N // 2)
+        cl.wait_status("p3", lambda s: s["fed"] == N // 2, "the primary fed the first half")
+        serve_tools.wait_until(lambda: any(st["fed"] == N // 2 for st in states), what="a resume state")
+        assert all("search" in st for st in states)
+        primary.proc.kill()
+        primary.proc.wait(timeout=10)
+        cl.wait_status("p3", lambda s: s["pid"] == standby.proc.pid, "the standby's takeover")
+        _send(pu, py, d, N // 2, N)
+        st = cl.wait_status("p3", lambda s: s["fed"] == N, "every sample fed by the standby")
+        assert standby.terminate() == 0, standby.log()
+        serve_tools.wait_until(lambda: any(json.loads(m)["seq"] == N - 1 for m in cl.got()), what="last estimate")
+    finally:
+        cl.close()
+        primary.kill()
+        standby.kill()
+    assert "state of the primary" in standby.log()
+    ident, search = OnlineIdentifier(2, 2, 5, delay=0), DelaySearch(2, 2, 5, 0, 4, start=0)
+    est, choice = ident.update_many(d.u, d.y), search.update_many(d.u, d.y)
+    assert st["delay"] == choice.delay == 2 and st["delay_switches"] == 1
+    last = [m for m in cl.got() if json.loads(m)["seq"] == N - 1][-1]
+    assert last == encode(estimate_message(est, N - 1, T0 + (N - 1) * 1000, choice))  # as uninterrupted
