@@ -365,13 +365,25 @@ def _float(v: Any) -> float:
     return math.nan if v is None else float(v)
 
 
+def _delay_search_fields(msg: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``delay_*`` fields of an estimate message (the online delay search) as ``WienerEstimate`` fields."""
+    leader = msg.get("delay_leader")
+    loglik = msg.get("delay_loglik") or {}
+    cands = sorted(int(k) for k in loglik)
+    return {"delay_leader": -1 if leader is None else int(leader), "delay_candidates": cands,
+            "delay_loglik": [_float(loglik[str(k)]) for k in cands],
+            "delay_converged": [int(v) for v in msg.get("delay_converged") or ()],
+            **{k: int(msg.get(k) or 0) for k in ("delay_streak", "delay_switches", "delay_evaluations")}}
+
+
 def estimate_cdr(msg: Mapping[str, Any]) -> bytes:
     """The estimate message of the Zenoh/MCAP contract as a CDR ``WienerEstimate``.
 
     ``msg`` has the keys of :func:`online_wiener.mcap_io.estimate_message`
     (``seq``, ``t`` in ns, ``n``, ``stage``, ``delay``, ``a``, ``b``, ``gamma``, ``sigma2``,
-    ``error``, ``se_*``, counters; missing counters and standard errors count as
-    0 and empty, a missing delay as 1).  ``stamp`` is ``t`` split into seconds and nanoseconds; a
+    ``error``, ``se_*``, counters, the ``delay_*`` fields of the delay search; missing
+    counters and standard errors count as 0 and empty, a missing delay as 1, a missing
+    ``delay_leader`` as -1).  ``stamp`` is ``t`` split into seconds and nanoseconds; a
     ``None`` (non-finite) number becomes NaN.
 
     Raises
@@ -384,7 +396,7 @@ def estimate_cdr(msg: Mapping[str, Any]) -> bytes:
     --------
     >>> len(estimate_cdr({"seq": 9, "t": 1_500_000_000, "n": 10, "stage": "ls",
     ...                   "a": [0.5], "b": [1.0], "gamma": [0.0, 1.0]}))
-    148
+    188
     """
     try:
         t = int(msg["t"])
@@ -395,6 +407,7 @@ def estimate_cdr(msg: Mapping[str, Any]) -> bytes:
             **{k: [_float(x) for x in (msg.get(k) or ())] for k in ("a", "b", "gamma", "se_a", "se_b", "se_gamma")},
             "sigma2": _float(msg.get("sigma2")), "error": _float(msg.get("error")),
             **{k: int(msg.get(k) or 0) for k in ("rejected", "projections", "resets")},
+            **_delay_search_fields(msg),
         }
         for k in ("a", "b", "gamma"):
             if k not in msg:

@@ -141,6 +141,24 @@ def test_estimate_cdr_decodes_with_rosbags(store):
     assert (dec.rejected, dec.projections, dec.resets) == (msg["rejected"], msg["projections"], msg["resets"])
 
 
+def test_estimate_cdr_carries_the_delay_search_fields(store):
+    from online_wiener.online.delay_search import DelaySearch
+
+    data = generate(paper_system(), 1500, sigma=0.025, seed=3, delay=2)
+    ident, search = OnlineIdentifier(2, 2, 5, delay=1), DelaySearch(2, 2, 5, 1, 3, start=1)
+    msg = estimate_message(ident.update_many(data.u, data.y), 1499, 1_765_000_000_000_000_000,
+                           search.update_many(data.u, data.y))
+    dec = store.deserialize_cdr(estimate_cdr(msg), WIENER_ESTIMATE)
+    assert (dec.delay, dec.delay_leader, dec.delay_switches) == (msg["delay"], msg["delay_leader"], msg["delay_switches"])
+    assert list(dec.delay_candidates) == [1, 2, 3]
+    assert list(dec.delay_loglik) == [msg["delay_loglik"][k] for k in ("1", "2", "3")]
+    assert list(dec.delay_converged) == msg["delay_converged"]
+    assert (dec.delay_streak, dec.delay_evaluations) == (msg["delay_streak"], msg["delay_evaluations"])
+    assert list(dec.b) == msg["b"]
+    plain = store.deserialize_cdr(estimate_cdr(_live_estimate()), WIENER_ESTIMATE)  # without the search
+    assert (plain.delay_leader, list(plain.delay_candidates), plain.delay_switches) == (-1, [], 0)
+
+
 def test_estimate_cdr_decodes_with_mcap_ros2():
     msg = _live_estimate()
     msg["sigma2"] = None  # a non-finite number: NaN in CDR

@@ -204,6 +204,7 @@ def test_a_standby_resumes_the_delay_search_of_a_sigkilled_primary(zenoh_router,
         pu, py = cl.publisher("wiener/p3/u"), cl.publisher("wiener/p3/y")
         assert wait_matching([pu, py], serve_tools.DEADLINE), "the service did not subscribe"
         serve_tools.wait_until(lambda: "standby: no output" in standby.log(), what="the standby up")
+        cl.wait_status("p3", lambda s: s["pid"] == primary.proc.pid, "the primary up")  # its subscribers too
         _send(pu, py, d, 0, N // 2)
         cl.wait_status("p3", lambda s: s["fed"] == N // 2, "the primary fed the first half")
         serve_tools.wait_until(lambda: any(st["fed"] == N // 2 for st in states), what="a resume state")

@@ -26,3 +26,12 @@ float64 error                  # a-priori prediction error of the last sample
 uint64 rejected                # samples rejected so far
 uint64 projections             # stability projections so far
 uint64 resets                  # estimator resets so far
+
+# the online delay search (serve --delay auto LO HI); without it: -1, empty and 0
+int32 delay_leader             # the candidate delay with the largest log-likelihood (-1: none yet)
+uint32[] delay_candidates      # the candidate delays LO..HI
+float64[] delay_loglik         # their log-likelihoods at the last evaluation (NaN: none yet)
+uint32[] delay_converged       # the delays whose iterations had converged
+uint32 delay_streak            # evaluations the leader beat the reported delay by more than the margin
+uint64 delay_switches          # changes of the reported delay
+uint64 delay_evaluations       # evaluations made
