@@ -226,3 +226,51 @@ def test_a_standby_resumes_the_delay_search_of_a_sigkilled_primary(zenoh_router,
     assert st["delay"] == choice.delay == 2 and st["delay_switches"] == 1
     last = [m for m in cl.got() if json.loads(m)["seq"] == N - 1][-1]
     assert last == encode(estimate_message(est, N - 1, T0 + (N - 1) * 1000, choice))  # as uninterrupted
+
+
+@pytest.mark.integration
+def test_delay_search_on_streams_paired_by_time_with_a_gap_replays_equal(zenoh_router, tmp_path, serve_tools):
+    """``--u/--y`` JSON streams (the timed path): the grid's gap restarts the search's lags as the identifier's."""
+    d = generate(paper_system(), N, 0.025, seed=13, delay=2)
+    period = 1_000_000
+    lost = set(range(1200, 1203))  # measurements never sent: a gap on the grid
+    recdir = tmp_path / "rec"
+    svc = serve_tools.Service(tmp_path, "--connect", zenoh_router, "--plant", "r2", "--u", "lab/r2/cmd.u",
+                              "--y", "lab/r2/meas.y", "--period", "0.001", "--hold", "inf", "--record", str(recdir),
+                              "--delay", "auto", "0", "4")
+    cl = serve_tools.Client(zenoh_router)
+    try:
+        pu, py = cl.publisher("lab/r2/cmd"), cl.publisher("lab/r2/meas")
+        assert wait_matching([pu, py], serve_tools.DEADLINE), "the service did not subscribe"
+        sent_y = 0
+        for a in range(0, N, 500):
+            for i in range(a, a + 500):
+                t = T0 + i * period
+
+                def stamp(t):
+                    return {"sec": t // 10**9, "nanosec": t % 10**9}
+
+                pu.put(json.dumps({"header": {"stamp": stamp(t - period // 3)}, "u": float(d.u[i])}).encode())
+                if i not in lost:
+                    py.put(json.dumps({"header": {"stamp": stamp(t)}, "y": float(d.y[i])}).encode())
+                    sent_y += 1
+            cl.wait_status("r2", lambda s, k=a + 500, m=sent_y: s["messages"]["u"] >= k and s["messages"]["y"] >= m,
+                           f"up to {a + 500}")
+        st = cl.wait_status("r2", lambda s: s["time_pairing"]["samples"] >= N - 1 - len(lost), "grid samples")
+        assert svc.terminate() == 0, svc.log()
+    finally:
+        cl.close()
+        svc.kill()
+    assert st["gaps"] == 1 and st["delay"] == 2 and st["delay_switches"] == 1, st
+    f = sorted(recdir.glob("*.mcap"))[0]
+    pd = read_recording(f, plant="r2").plant("r2")
+    assert list(pd.segment_starts) and pd.estimates[-1]["delay"] == 2
+    # independently: the search over the two gap-free segments, its lags restarted between them
+    search = DelaySearch(2, 2, 5, 0, 4, start=0)
+    search.update_many(d.u[:1200], d.y[:1200])
+    search.restart_lags()
+    choice = search.update_many(pd.u[1200:], pd.y[1200:])
+    assert pd.estimates[-1]["delay_loglik"] == json.loads(json.dumps(choice.to_dict()))["delay_loglik"]
+    assert pd.estimates[-1]["b"] == choice.model.b.tolist()
+    code, out = _replay_compare(f)
+    assert code == 0 and "all equal" in out, out
