@@ -140,9 +140,10 @@ def _plot_parameters(path: str, estimates: list[dict[str, Any]], orders: tuple[i
 
 
 def _final_model(estimates: list[dict[str, Any]]) -> WienerModel:
+    """The model of the last estimate message, with its input delay (recordings without one: 1)."""
     m = estimates[-1]
     try:
-        return WienerModel(a=m["a"], b=m["b"], gamma=m["gamma"])
+        return WienerModel(a=m["a"], b=m["b"], gamma=m["gamma"], delay=m.get("delay", 1))
     except (KeyError, TypeError, ModelError) as exc:
         raise DataError(f"the final estimate is not a usable model: {exc}") from None
 
@@ -155,7 +156,7 @@ def _thin(n: int) -> np.ndarray:
 def _plot_nonlinearity(path: str, pdata: PlantData, model: WienerModel,
                        truth: list[tuple[int, WienerModel]], title: str) -> None:
     a_stable, projected = stabilize(model.a)
-    lin = WienerModel(a=a_stable, b=model.b, gamma=model.gamma)
+    lin = WienerModel(a=a_stable, b=model.b, gamma=model.gamma, delay=model.delay)
     v_hat = lin.linear_output(pdata.u)
     y = pdata.y
     k = _thin(y.size)

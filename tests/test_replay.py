@@ -11,6 +11,7 @@ import pytest
 from mcap.writer import Writer
 
 from online_wiener import cli
+from online_wiener.batch import equation_error
 from online_wiener.mcap_io import (
     SAMPLE_SCHEMA,
     Recorder,
@@ -250,3 +251,20 @@ def test_report_writes_the_three_pngs(small, tmp_path, capsys):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     rc, out, err = run_cli(["report", tmp_path / "missing.mcap", "--output", outdir], capsys)
     assert rc == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_report_uses_the_recorded_delay(tmp_path, capsys):
+    """The residual and nonlinearity panels use the final estimate's model with its delay."""
+    from online_wiener import report
+
+    path = tmp_path / "d3.mcap"
+    rc, out, err = run_cli(["simulate", "--delay", "3", "--samples", "3000", "--sigma", "0.01", "--seed", "2",
+                            "--with-estimates", "--output", path], capsys)
+    assert rc == 0, err
+    est = read_recording(path).plant().estimates
+    model = report._final_model(est)
+    assert model.delay == 3
+    e = equation_error(model, read_recording(path).plant().u, read_recording(path).plant().y)
+    assert float(np.sqrt(np.mean(e ** 2))) < 0.05  # the delay-1 model's residuals are an order larger
+    rc, out, err = run_cli(["report", path, "--output", tmp_path / "rep"], capsys)
+    assert rc == 0, err
