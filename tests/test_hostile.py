@@ -361,9 +361,14 @@ def _bomb_file(path, compression, declared=100, size=1 << 30):
 
 
 def _child_peak_mb(args):
-    """Run the command line in a child; (exit code, stderr, peak RSS of the child in MB)."""
-    code = ("import resource, sys; from online_wiener.cli import main; rc = main(sys.argv[1:]); "
-            "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); sys.exit(rc)")
+    """Run the command line in a child; (exit code, stderr, peak RSS of the child in MB).
+
+    The peak is the child's own VmHWM: ``ru_maxrss`` also keeps the RSS the forking test
+    worker had, which says nothing about the command.
+    """
+    code = ("import sys; from online_wiener.cli import main; rc = main(sys.argv[1:]); "
+            "hwm = [ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM:')][0]; "
+            "print('PEAK', hwm, file=sys.stderr); sys.exit(rc)")
     p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
     lines = p.stderr.splitlines()
     peak = [int(x.split()[1]) for x in lines if x.startswith("PEAK")]
