@@ -50,6 +50,7 @@ from .contract import (
 from .errors import ConfigError
 
 __all__ = [
+    "RingInbox",
     "DEFAULT_PREFIX",
     "DEFAULT_ENDPOINT",
     "MAX_PAYLOAD_BYTES",
@@ -144,7 +145,52 @@ class BoundedQueue:
         self._ev.set()
 
 
-class Inbox:
+class RingInbox:
+    """What every receiver of ring channels shares: the polling wait, emptying and undeclaring.
+
+    Subclasses keep their subscribers in ``self._subs`` as tuples whose last item is the
+    subscriber (:class:`Inbox`, and the time-paired streams of the service).
+    """
+
+    #: seconds between two takes without messages: the shortest while samples flow, the longest when idle
+    POLL_MIN, POLL_MAX = 0.0002, 0.005
+    _subs: list[tuple[Any, ...]]
+
+    def wait(self, idle: float) -> None:
+        """Sleep before the next take when the last one found nothing.
+
+        A ring channel has no blocking wait over several channels, so the
+        worker polls: ``idle`` is the time since messages last came; the sleep
+        is a quarter of it, from :attr:`POLL_MIN` while samples flow up to
+        :attr:`POLL_MAX` when idle (about 1 % of a core).
+        """
+        time.sleep(min(self.POLL_MAX, max(self.POLL_MIN, 0.25 * idle)))
+
+    def discard(self, limit: int = 100_000) -> int:
+        """Empty the channels without reading the payloads; the number of messages (at most ``limit``)."""
+        n = 0
+        for entry in self._subs:
+            sub = entry[-1]
+            while n < limit:
+                try:
+                    if sub.try_recv() is None:
+                        break
+                except Exception:
+                    break
+                n += 1
+        return n
+
+    def undeclare(self) -> None:
+        """Undeclare the subscribers (what their channels still hold is discarded)."""
+        subs, self._subs = self._subs, []
+        for entry in subs:
+            try:
+                entry[-1].undeclare()
+            except Exception:
+                pass
+
+
+class Inbox(RingInbox):
     """The u/y sample streams of a set of plants, received into Zenoh ring channels.
 
     One subscriber per stream and plant pattern, ``<prefix>/<pattern>/u`` and
@@ -194,8 +240,6 @@ class Inbox:
     """
 
     KINDS = ("u", "y")
-    #: seconds between two takes without messages: the shortest while samples flow, the longest when idle
-    POLL_MIN, POLL_MAX = 0.0002, 0.005
 
     def __init__(self, session: Any, prefix: str, patterns: Sequence[str], capacity: int,
                  max_payload: int = MAX_PAYLOAD_BYTES) -> None:
@@ -275,39 +319,6 @@ class Inbox:
                     pl = smp.payload
                     out.append((plant, kind, pl.to_bytes() if len(pl) <= mx else None))
         return out
-
-    def wait(self, idle: float) -> None:
-        """Sleep before the next :meth:`take` when the last one found nothing.
-
-        A ring channel has no blocking wait over several channels, so the
-        worker polls: ``idle`` is the time since messages last came; the sleep
-        is a quarter of it, from :attr:`POLL_MIN` while samples flow up to
-        :attr:`POLL_MAX` when idle (about 1 % of a core).
-        """
-        time.sleep(min(self.POLL_MAX, max(self.POLL_MIN, 0.25 * idle)))
-
-    def discard(self, limit: int = 100_000) -> int:
-        """Empty the channels without reading the payloads; the number of messages (at most ``limit``)."""
-        n = 0
-        for _, _, sub in self._subs:
-            while n < limit:
-                try:
-                    if sub.try_recv() is None:
-                        break
-                except Exception:
-                    break
-                n += 1
-        return n
-
-    def undeclare(self) -> None:
-        """Undeclare the subscribers (what their channels still hold is discarded)."""
-        subs, self._subs = self._subs, []
-        for _, _, sub in subs:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
-
 
 # ---------------------------------------------------------------------- zenoh
 def free_port() -> int:

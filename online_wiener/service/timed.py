@@ -52,6 +52,7 @@ from ..messagepath import MessagePath
 from ..resample import COUNTERS as RESAMPLE_COUNTERS
 from ..resample import Resampler, hold_limit
 from ..rmw_zenoh import AttachmentError, Ros2KeyError, decode_attachment, parse_topic_key, subscription_key
+from ..transport import RingInbox
 
 __all__ = ["StreamSpec", "MessageDecoder", "TimedAligner", "TimedInbox", "message_time", "TIME_SOURCES", "HOLD_PROBE", "parse_hold"]
 
@@ -369,15 +370,13 @@ class TimedAligner:
                 "overflow": dict(self.overflow), "time_sources": {k: dict(v) for k, v in self.time_sources.items()}}
 
 
-class TimedInbox:
+class TimedInbox(RingInbox):
     """The subscribers of the two live streams, received into Zenoh ring channels (as :class:`Inbox`).
 
     :meth:`take` gives ``(plant, kinds, (key, payload, attachment))`` items; ``kinds`` is
     ``"u"``, ``"y"`` or ``"uy"`` when both streams are fields of one topic.
     ``payload`` is ``None`` for a message larger than ``max_payload``.
     """
-
-    POLL_MIN, POLL_MAX = 0.0002, 0.005
 
     def __init__(self, session: Any, plant: str, u: StreamSpec, y: StreamSpec, capacity: int,
                  max_payload: int) -> None:
@@ -414,28 +413,3 @@ class TimedInbox:
                                                smp.attachment)))
         return out
 
-    def wait(self, idle: float) -> None:
-        """Sleep before the next :meth:`take` (see :meth:`online_wiener.transport.Inbox.wait`)."""
-        time.sleep(min(self.POLL_MAX, max(self.POLL_MIN, 0.25 * idle)))
-
-    def discard(self, limit: int = 100_000) -> int:
-        """Empty the channels; the number of messages dropped."""
-        n = 0
-        for _, sub in self._subs:
-            while n < limit:
-                try:
-                    if sub.try_recv() is None:
-                        break
-                except Exception:
-                    break
-                n += 1
-        return n
-
-    def undeclare(self) -> None:
-        """Undeclare the subscribers."""
-        subs, self._subs = self._subs, []
-        for _, sub in subs:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
