@@ -12,10 +12,13 @@ import threading
 import time
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import websockets
 import zenoh
 
+from online_wiener.mcap_io import estimate_message, read_recording
+from online_wiener.recursive import OnlineIdentifier
 from online_wiener.transport import close_session, free_port, loopback_endpoint, open_router, open_session, zenoh_config
 
 DEADLINE = 60.0  # generous: the machine may be loaded
@@ -178,3 +181,31 @@ def zenoh_router():
 def serve_tools():
     """``Service`` (``online-wiener serve`` in a subprocess), ``Client`` (a Zenoh client) and ``wait_until``."""
     return SimpleNamespace(Service=Service, Client=Client, wait_until=wait_until, DEADLINE=DEADLINE)
+
+
+def _ulp_perturbed_estimates(path, seed: int = 0) -> dict[int, dict]:
+    """The recorded estimates of ``path`` recomputed from its samples, each moved by one ulp at random.
+
+    The arithmetic then differs from the recording's at the level of a BLAS kernel's rounding:
+    how the tests make "another platform" without changing the machine's BLAS settings.
+    """
+    rec = read_recording(path)
+    p = rec.plant()
+    rng = np.random.default_rng(seed)
+    u = np.where(rng.random(p.n) < 0.5, np.nextafter(p.u, np.inf), p.u)
+    y = np.where(rng.random(p.n) < 0.5, np.nextafter(p.y, -np.inf), p.y)
+    ident = OnlineIdentifier(*rec.orders, **rec.options)
+    out, pos = {}, 0
+    index = {s: i for i, s in enumerate(p.seq.tolist())}
+    for m in p.estimates:
+        i = index[m["seq"]]
+        est = ident.update_many(u[pos : i + 1], y[pos : i + 1])
+        pos = i + 1
+        out[m["seq"]] = estimate_message(est, m["seq"], m["t"])
+    return out
+
+
+@pytest.fixture(scope="session")
+def ulp_perturbed_estimates():
+    """``f(path, seed=0)``: a recording's estimates recomputed from its samples moved by one ulp."""
+    return _ulp_perturbed_estimates

@@ -19,9 +19,8 @@ from mcap.writer import Writer
 
 from online_wiener import cli
 from online_wiener.comparison import DEFAULT_RTOL, choose_rule, field_scale, tolerant_difference
-from online_wiener.mcap_io import Recorder, encode, estimate_message, make_metadata, read_recording, write_simulation
+from online_wiener.mcap_io import Recorder, encode, make_metadata, read_recording, write_simulation
 from online_wiener.numeric_platform import describe, numeric_platform, same_platform
-from online_wiener.recursive import OnlineIdentifier
 from online_wiener.replay import replay
 from online_wiener.systems import generate, paper_system
 
@@ -61,29 +60,11 @@ def rewrite(src: Path, dst: Path, *, platform=None, edit=None) -> None:
         w.finish()
 
 
-def perturbed_estimates(path: Path, seed: int = 0) -> dict[int, dict]:
-    """The recorded estimates of ``path`` recomputed from its samples moved by one ulp at random."""
-    rec = read_recording(path)
-    p = rec.plant()
-    rng = np.random.default_rng(seed)
-    u = np.where(rng.random(p.n) < 0.5, np.nextafter(p.u, np.inf), p.u)
-    y = np.where(rng.random(p.n) < 0.5, np.nextafter(p.y, -np.inf), p.y)
-    ident = OnlineIdentifier(*rec.orders, **rec.options)
-    out, pos = {}, 0
-    index = {s: i for i, s in enumerate(p.seq.tolist())}
-    for m in p.estimates:
-        i = index[m["seq"]]
-        est = ident.update_many(u[pos : i + 1], y[pos : i + 1])
-        pos = i + 1
-        out[m["seq"]] = estimate_message(est, m["seq"], m["t"])
-    return out
-
-
 @pytest.fixture(scope="module")
-def other_platform(tmp_path_factory) -> Path:
+def other_platform(tmp_path_factory, ulp_perturbed_estimates) -> Path:
     """The paper recording as another platform would have written it (last-bit different estimates)."""
     dst = tmp_path_factory.mktemp("platform") / "other.mcap"
-    est = perturbed_estimates(PAPER)
+    est = ulp_perturbed_estimates(PAPER)
     rewrite(PAPER, dst, platform=OTHER, edit=lambda m: est[m["seq"]])
     return dst
 
@@ -147,10 +128,10 @@ def test_last_bit_differences_pass_the_tolerance_and_fail_exactly(other_platform
     assert rc == 1 and "by more than the tolerance" in err
 
 
-def test_the_perturbation_moves_estimates_as_far_as_kernels_do():
+def test_the_perturbation_moves_estimates_as_far_as_kernels_do(ulp_perturbed_estimates):
     """Measured kernel-to-kernel differences reach 3.3e-6 of the scale (docs/replay-tolerance.md)."""
     rec = read_recording(PAPER).plant().estimates
-    est = perturbed_estimates(PAPER)
+    est = ulp_perturbed_estimates(PAPER)
     worst = max(abs(a - b) / field_scale(f"{k}[{i}]", m, est[m["seq"]])
                 for m in rec for k in ("a", "b", "gamma") for i, (a, b) in enumerate(zip(m[k], est[m["seq"]][k])))
     assert 1e-8 < worst < DEFAULT_RTOL

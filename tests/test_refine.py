@@ -12,7 +12,7 @@ from online_wiener import OnlineIdentifier, mse_index
 from online_wiener.batch import equation_error, identify
 from online_wiener.comparison import DEFAULT_RTOL, field_scale, tolerant_difference
 from online_wiener.likelihood import stats_loglik, stats_newton
-from online_wiener.mcap_io import estimate_message, read_recording
+from online_wiener.mcap_io import read_recording
 from online_wiener.recursive import Options
 from online_wiener.systems import generate, paper_system
 
@@ -124,27 +124,8 @@ def test_freeze_reset_and_bad_samples_with_refinement():
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def ulp_perturbed_estimates(path: Path, seed: int = 0) -> dict[int, dict]:
-    """The recorded estimates of ``path`` recomputed from its samples, each moved by one ulp at
-    random (as ``tests/test_platform.py`` makes another platform's recording)."""
-    rec = read_recording(path)
-    p = rec.plant()
-    rng = np.random.default_rng(seed)
-    u = np.where(rng.random(p.n) < 0.5, np.nextafter(p.u, np.inf), p.u)
-    y = np.where(rng.random(p.n) < 0.5, np.nextafter(p.y, -np.inf), p.y)
-    ident = OnlineIdentifier(*rec.orders, **rec.options)
-    out, pos = {}, 0
-    index = {s: i for i, s in enumerate(p.seq.tolist())}
-    for m in p.estimates:
-        i = index[m["seq"]]
-        est = ident.update_many(u[pos : i + 1], y[pos : i + 1])
-        pos = i + 1
-        out[m["seq"]] = estimate_message(est, m["seq"], m["t"])
-    return out
-
-
 @pytest.mark.parametrize("name", ["paper_sigma0025.mcap", "parameter_change.mcap", "paper_ml.mcap"])
-def test_default_recordings_move_continuously_with_last_bit_changes_of_the_data(name):
+def test_default_recordings_move_continuously_with_last_bit_changes_of_the_data(name, ulp_perturbed_estimates):
     """A 1-ulp change of every input moves every refined estimate by far less than the replay
     tolerance (measured: below 5e-9 of the field's scale; the old damped steps moved it by up
     to 5 %): the tolerant comparison across platforms holds for the default options."""
