@@ -5,13 +5,45 @@ from __future__ import annotations
 import csv
 import math
 import os
-from typing import Iterable
+from contextlib import contextmanager
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
 from .errors import DataError
 
 __all__ = ["read_csv", "write_csv"]
+
+
+@contextmanager
+def open_csv(path: str | os.PathLike[str], columns: Sequence[str]) -> Iterator[tuple[list[str], Iterator[list[str]]]]:
+    """An open CSV file: its header's names (stripped) and the reader of the rows after it.
+
+    The one opening of a CSV file for ``read_csv`` and the timed CSVs of other programs
+    (:func:`online_wiener.foreign.read_csv_series`): a file that cannot be opened, is empty,
+    has no CSV header or lacks one of ``columns`` is a one-line :class:`DataError` naming row 1;
+    the header is shown cut to 80 characters, never whole.
+    """
+    try:
+        fh = open(path, newline="", encoding="utf-8-sig")
+    except OSError as exc:
+        raise DataError(f"{path}: cannot open ({exc.strerror})") from exc
+    with fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise DataError(f"{path}: row 1: empty file (expected a header with columns "
+                            f"{','.join(columns)})") from None
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise DataError(f"{path}: row 1: not a CSV header ({str(exc)[:80]})") from None
+        names = [h.strip() for h in header]
+        missing = [c for c in columns if c not in names]
+        if missing:
+            shown = ",".join(names)
+            shown = shown if len(shown) <= 80 else f"{shown[:80]}... ({len(names)} columns)"
+            raise DataError(f"{path}: row 1: missing column {missing[0][:40]!r} (header is {shown})")
+        yield names, reader
 
 
 def read_csv(path: str | os.PathLike[str], *, min_samples: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -31,24 +63,7 @@ def read_csv(path: str | os.PathLike[str], *, min_samples: int = 1) -> tuple[np.
     >>> read_csv(p)[1].tolist()
     [1.0, 2.0]
     """
-    try:
-        fh = open(path, newline="", encoding="utf-8-sig")
-    except OSError as exc:
-        raise DataError(f"{path}: cannot open ({exc.strerror})") from exc
-    with fh:
-        reader = csv.reader(fh)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise DataError(f"{path}: row 1: empty file (expected a header with columns u,y)") from None
-        except (csv.Error, UnicodeDecodeError) as exc:
-            raise DataError(f"{path}: row 1: not a CSV header ({str(exc)[:80]})") from None
-        names = [h.strip() for h in header]
-        missing = [c for c in ("u", "y") if c not in names]
-        if missing:
-            shown = ",".join(names)
-            shown = shown if len(shown) <= 80 else f"{shown[:80]}... ({len(names)} columns)"
-            raise DataError(f"{path}: row 1: missing column {missing[0]!r} (header is {shown})")
+    with open_csv(path, ("u", "y")) as (names, reader):
         iu, iy = names.index("u"), names.index("y")
         us: list[float] = []
         ys: list[float] = []

@@ -39,6 +39,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 from mcap.reader import make_reader
 
+from .data import open_csv
 from .decoders import DecoderSet, FastPathMiss, cdr_fast_reader, ros_name
 from .errors import DataError
 from .mcap_io import PlantData, Recording
@@ -573,21 +574,7 @@ def read_csv_series(
     """
     path = os.fspath(path)
     rows: list[tuple[int, float | None, float | None]] = []
-    try:
-        fh = open(path, newline="", encoding="utf-8-sig")
-    except OSError as exc:
-        raise DataError(f"{path}: cannot open ({exc.strerror})") from exc
-    with fh:
-        reader = csv.reader(fh)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise DataError(f"{path}: row 1: empty file (expected a header)") from None
-        except (csv.Error, UnicodeDecodeError) as exc:
-            raise DataError(f"{path}: row 1: not a CSV header ({exc})") from None
-        for col in (u, y, time):
-            if col not in header:
-                raise DataError(f"{path}: row 1: no column {col!r} (header is {','.join(header)})")
+    with open_csv(path, (u, y, time)) as (header, reader):
         iu, iy, it = header.index(u), header.index(y), header.index(time)
         row_no = 1
         try:
