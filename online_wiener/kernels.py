@@ -35,7 +35,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["name", "compiled", "ENV"]
+__all__ = ["name", "compiled", "compile_functions", "ENV"]
 
 #: environment variable that forces the numpy reference (value ``numpy``)
 ENV = "ONLINE_WIENER_KERNEL"
@@ -284,12 +284,15 @@ def _line_search(phi: np.ndarray, step: np.ndarray, base: float, trust: bool, to
     return cand, math.nan
 
 
-@functools.lru_cache(maxsize=1)
-def compiled() -> tuple[Callable[..., float], Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]],
-                        Callable[..., tuple[np.ndarray, float]]]:
-    """The numba-compiled ``(loglik, newton, line_search)`` (compiled on the first call, or
-    read from the on-disk cache).  Raises ``ImportError`` without numba."""
-    import numba  # noqa: PLC0415 - optional; 0.3-0.7 s of imports only the refinement needs
+def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
+    """The functions ``fns`` compiled by numba (``nopython``, ``fastmath=False``, cached on disk),
+    by name; each calls the compiled versions of the others (their globals are rebound), so a
+    kernel's helpers come first.  Raises ``ImportError`` without numba.
+
+    The one place the project's kernels are compiled: this module's refinement kernels and
+    those of the per-sample path (:mod:`online_wiener.online.rowkernels`).
+    """
+    import numba  # noqa: PLC0415 - optional; 0.3-0.7 s of imports only the compiled paths need
 
     # the GIL is kept: a daemon thread released in a compiled frame at interpreter exit would be
     # unwound through it (pthread_exit) and abort the process
@@ -302,6 +305,15 @@ def compiled() -> tuple[Callable[..., float], Callable[..., tuple[np.ndarray, np
         clone.__module__, clone.__qualname__ = fn.__module__, fn.__qualname__
         return jit(clone)
 
-    for fn in (_w, _gprime, _dot2, _stable, _loglik, _valid_loglik, _newton, _line_search):
+    for fn in fns:
         glb[fn.__name__] = compile_(fn)
-    return glb["_loglik"], glb["_newton"], glb["_line_search"]
+    return {fn.__name__: glb[fn.__name__] for fn in fns}
+
+
+@functools.lru_cache(maxsize=1)
+def compiled() -> tuple[Callable[..., float], Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]],
+                        Callable[..., tuple[np.ndarray, float]]]:
+    """The numba-compiled ``(loglik, newton, line_search)`` (compiled on the first call, or
+    read from the on-disk cache).  Raises ``ImportError`` without numba."""
+    k = compile_functions((_w, _gprime, _dot2, _stable, _loglik, _valid_loglik, _newton, _line_search))
+    return k["_loglik"], k["_newton"], k["_line_search"]
