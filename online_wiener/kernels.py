@@ -212,14 +212,15 @@ def _newton(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
     return grad, H, Hn
 
 
-def _stable(a: np.ndarray, na: int) -> bool:
-    """:func:`~online_wiener.model.is_stable` (radius 1): the Schur-Cohn step-down test."""
+def _stable(a: np.ndarray, na: int, rho: float = 1.0) -> bool:
+    """:func:`~online_wiener.model.is_stable` of ``a[:na]`` (radius ``rho``): the Schur-Cohn
+    step-down test on ``a_m / rho^m``."""
     k = np.empty(na + 1)
     k[0] = 1.0
     for m in range(na):
         if not math.isfinite(a[m]):
             return False
-        k[m + 1] = a[m]
+        k[m + 1] = a[m] / rho ** (m + 1)
     n = na
     while n > 0:
         kn = k[n]

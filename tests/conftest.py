@@ -209,3 +209,12 @@ def _ulp_perturbed_estimates(path, seed: int = 0) -> dict[int, dict]:
 def ulp_perturbed_estimates():
     """``f(path, seed=0)``: a recording's estimates recomputed from its samples moved by one ulp."""
     return _ulp_perturbed_estimates
+
+
+@pytest.fixture
+def reference_kernel(monkeypatch):
+    """Identifiers made in the test run the numpy reference (as ``ONLINE_WIENER_KERNEL=numpy``),
+    not the compiled kernels."""
+    from online_wiener import kernels
+
+    monkeypatch.setattr(kernels, "name", lambda: "numpy")

@@ -4,7 +4,9 @@
 state format (no ``"version"`` key of the state itself, commit 5b9867b), after 1234 samples of
 ``generate(paper_system(), 3000, 0.025, seed=21)`` with orders (2, 2, 3) and the options in
 ``SETS`` (the first format's defaults had no refinement: ``refine=None`` is explicit in them).
-A restored identifier must continue exactly like a fresh one that saw every sample; the state of
+A restored identifier must continue exactly like a fresh one that saw every sample on the
+arithmetic that wrote the states (the numpy reference, ``reference_kernel``), and within the
+replay tolerance on the compiled kernels; the state of
 the refinement of that time (damped steps after each block, its iterate reported) continues with
 the present one (converged maximisers): the same statistics, so the same estimate a few blocks
 after the cut, within the replay tolerance.
@@ -15,6 +17,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from online_wiener import cli
@@ -40,8 +43,30 @@ def data():
     return generate(paper_system(), 3000, 0.025, seed=21)
 
 
+@pytest.fixture(params=["reference", "compiled"])
+def kernel(request):
+    """``"reference"``: the numpy reference that wrote the states (bit-identical continuation);
+    ``"compiled"``: the kernel in use (the same recursion within the replay tolerance)."""
+    if request.param == "reference":
+        request.getfixturevalue("reference_kernel")
+    return request.param
+
+
+def _close_theta(a, b):
+    """Stage I of two estimates within the replay tolerance, on the scale of the comparison rule:
+    the larger of the value and its standard error."""
+    scale = np.maximum(np.abs(b.theta), b.se_theta)
+    return bool(np.all(np.abs(a.theta - b.theta) <= DEFAULT_RTOL * scale))
+
+
+def _same(a, b, exact):
+    if exact:
+        return a == b
+    return tolerant_difference(a, b, DEFAULT_RTOL) is None
+
+
 @pytest.mark.parametrize("name", sorted(SETS))
-def test_first_format_state_loads_and_continues_bit_identically(name, data):
+def test_first_format_state_loads_and_continues_bit_identically(name, data, kernel):
     state = json.loads((DATA / f"state_v1_{name}.json").read_text())
     assert state["format"] == "online-wiener/OnlineIdentifier/1" and state["version"] == "0.1.0"
     restored = OnlineIdentifier.from_state_dict(state)
@@ -49,15 +74,19 @@ def test_first_format_state_loads_and_continues_bit_identically(name, data):
 
     fresh = OnlineIdentifier(2, 2, 3, **SETS[name])
     fresh.update_many(data.u[:CUT], data.y[:CUT])
+    same = kernel == "reference"
     exact = name != "ml"
     if exact:
-        assert restored.estimate().to_dict() == fresh.estimate().to_dict()
+        assert _same(restored.estimate().to_dict(), fresh.estimate().to_dict(), same)
     stages = set()
     for i, (u, y) in enumerate(zip(data.u[CUT:], data.y[CUT:])):
         a, b = restored.update(u, y), fresh.update(u, y)
-        assert a.theta.tolist() == b.theta.tolist()  # Stage I is the same recursion
+        if same:
+            assert a.theta.tolist() == b.theta.tolist()  # Stage I is the same recursion
+        else:
+            assert _close_theta(a, b), i
         if exact:
-            assert a.to_dict() == b.to_dict()
+            assert _same(a.to_dict(), b.to_dict(), same), i
         elif i >= 200:  # a few blocks after the cut both report the maximiser of the same statistics
             assert tolerant_difference(a.to_dict(), b.to_dict(), DEFAULT_RTOL) is None, i
         stages.add(a.stage)
@@ -108,7 +137,7 @@ def test_golden_recording_of_a_mode_replays_bit_for_bit(name, stage, capsys):
 
 
 @pytest.mark.parametrize("name", ["default", "ml"])
-def test_version_2_state_of_the_unspread_refinement_loads_and_continues(name, data):
+def test_version_2_state_of_the_unspread_refinement_loads_and_continues(name, data, kernel):
     """``tests/data/state_v2_*.json``: version 2 states written at commit aa7f105 (before the
     ``delay`` option and the convergent refinement), orders (2, 2, 5), after 1234 samples of the
     same data; "default" then meant ``refine=None``."""
@@ -119,10 +148,14 @@ def test_version_2_state_of_the_unspread_refinement_loads_and_continues(name, da
     assert restored.options == OnlineIdentifier(2, 2, 5, **opts).options and restored.delay == 1
     fresh = OnlineIdentifier(2, 2, 5, **opts)
     fresh.update_many(data.u[:CUT], data.y[:CUT])
+    same = kernel == "reference"
     for i, (u, y) in enumerate(zip(data.u[CUT:], data.y[CUT:])):
         a, b = restored.update(u, y), fresh.update(u, y)
-        assert a.theta.tolist() == b.theta.tolist()
+        if same:
+            assert a.theta.tolist() == b.theta.tolist()
+        else:
+            assert _close_theta(a, b), i
         if name == "default":
-            assert a.to_dict() == b.to_dict()
+            assert _same(a.to_dict(), b.to_dict(), same), i
         elif i >= 200:  # the refinement of that time reported its iterate; a few blocks later both publish maximisers
             assert a.stage == "ml" and tolerant_difference(a.to_dict(), b.to_dict(), DEFAULT_RTOL) is None, i

@@ -109,8 +109,10 @@ class Estimate:
     frozen: bool
     delay: int
     _orders: tuple[int, int, int] = field(repr=False)
-    _stage1: Stage1View = field(repr=False)
-    _stage2: Stage2View | None = field(repr=False)
+    #: ``(make, args)``: ``make(*args)`` gives the Stage I and Stage II views, made when first
+    #: read from what the identifier captured at the snapshot (references to arrays it
+    #: replaces, never changes)
+    _views: tuple[Any, tuple[Any, ...]] = field(repr=False)
     _refined: RefinedView | None = field(repr=False, default=None)
 
     @classmethod
@@ -120,6 +122,20 @@ class Estimate:
         obj = object.__new__(cls)
         obj.__dict__.update(fields)
         return obj
+
+    @_lazy
+    def _made(self) -> tuple[Stage1View, Stage2View | None]:
+        """The Stage I and Stage II views (made on the first read)."""
+        make, args = self._views
+        return make(*args)
+
+    @property
+    def _stage1(self) -> Stage1View:
+        return self._made[0]
+
+    @property
+    def _stage2(self) -> Stage2View | None:
+        return self._made[1]
 
     @_lazy
     def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:

@@ -107,10 +107,11 @@ from .estimate import Estimate
 from .lags import AuxiliaryModel, BlockRows, LagBuffers
 from .options import Options, matrix_option
 from .refiner import LikelihoodRefiner
+from . import rowkernels
 from .stage1 import KalmanStage1, RLSStage1, Stage1
-from .stage2 import Stage2Sums
+from .stage2 import Stage2Sums, Stage2View
 from .state import FORMAT, VERSION, upgrade
-from .sums import ResidualVariance, block_weights
+from .sums import BlockSums, ResidualVariance, block_weights
 
 __all__ = ["OnlineIdentifier", "Stage"]
 
@@ -124,27 +125,49 @@ _COUNTERS = {"n": int, "nreg": int, "niv": int, "rejected": int, "projections": 
 
 
 class _Deferred:
-    """A completed block whose second block step (:meth:`OnlineIdentifier._run_deferred`) is
-    due: its rows (views of buffers no longer written), ``Z`` when the IV sums take it, and
-    whether the refinement takes it."""
+    """A completed block whose later block steps (:meth:`OnlineIdentifier._run_deferred`) are
+    due, one per sample: first (``phase`` 0) the Stage II fold of ``Z2``, ``Q2`` (when given),
+    the IV fold of ``Z`` (when given) and the residual variance, then (``phase`` 1, when
+    ``refine``) the refinement's statistics.  The rows are views of buffers no longer written;
+    ``sums``: the block's weighted sums when the compiled path kept them
+    (:meth:`BlockRows.sums`).  Never changed once made (snapshots hold it): the next phase is a
+    new object (:meth:`next`)."""
 
-    __slots__ = ("X", "Z", "Y", "refine")
+    __slots__ = ("X", "Z", "Y", "Z2", "Q2", "refine", "sums", "phase")
 
-    def __init__(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, refine: bool) -> None:
-        self.X, self.Z, self.Y, self.refine = X, Z, Y, refine
+    def __init__(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, refine: bool,
+                 sums: BlockSums | None = None, Z2: np.ndarray | None = None, Q2: np.ndarray | None = None,
+                 phase: int = 0) -> None:
+        self.X, self.Z, self.Y, self.refine, self.sums = X, Z, Y, refine, sums
+        self.Z2, self.Q2, self.phase = Z2, Q2, phase
+
+    def next(self) -> "_Deferred | None":
+        """The step after phase 0: the refinement's, or none."""
+        return _Deferred(self.X, None, self.Y, True, phase=1) if self.phase == 0 and self.refine else None
 
     def state_dict(self) -> dict[str, Any]:
-        return {"X": self.X.tolist(), "Z": None if self.Z is None else self.Z.tolist(), "Y": self.Y.tolist(),
-                "refine": self.refine}
+        def rows(a: np.ndarray | None) -> list[list[float]] | None:
+            return None if a is None else a.tolist()
+
+        return {"X": self.X.tolist(), "Z": rows(self.Z), "Y": self.Y.tolist(), "refine": self.refine,
+                "Z2": rows(self.Z2), "Q2": rows(self.Q2), "phase": self.phase}
 
     @classmethod
-    def from_state_dict(cls, d: Mapping[str, Any], p: int) -> "_Deferred":
+    def from_state_dict(cls, d: Mapping[str, Any], p: int, q2: int, r: int) -> "_Deferred":
         Y = np.array(d["Y"], dtype=float).reshape(-1)
         if not 0 < Y.size:
             raise ValueError("a deferred block has no rows")
-        X = np.array(d["X"], dtype=float).reshape(Y.size, p)
-        Z = None if d["Z"] is None else np.array(d["Z"], dtype=float).reshape(Y.size, p)
-        return cls(X, Z, Y, bool(d["refine"]))
+        m = Y.size
+
+        def rows(key: str, n: int) -> np.ndarray | None:
+            v = d.get(key)  # states written before the Stage II fold moved here have no Z2, Q2
+            return None if v is None else np.array(v, dtype=float).reshape(m, n)
+
+        phase = int(d.get("phase", 0))
+        if phase not in (0, 1):
+            raise ValueError(f"unknown deferred block phase {phase}")
+        return cls(np.array(d["X"], dtype=float).reshape(m, p), rows("Z", p), Y, bool(d["refine"]),
+                   Z2=rows("Z2", r), Q2=rows("Q2", q2), phase=phase)
 
 
 class OnlineIdentifier:
@@ -192,6 +215,12 @@ class OnlineIdentifier:
         self._n0 = max(self.na, self.nb + self.delay - 1)  # lags a complete row needs
         self._ylim = _MAX_ABS ** (1.0 / self.r)  # |y|^r <= _MAX_ABS
         self._rows = BlockRows(self.na, self.nb, self.r, self._opts.aux_every, self.delay)
+        # the compiled per-sample path (rowkernels): recursive LS/IV with the simulated instruments
+        self._fast = (rowkernels.available() and self._opts.mode == "rls"
+                      and self._opts.instruments == "simulated")
+        self._dims = np.array([self.na, self.nb, self.r, self.delay, self._n0], dtype=np.int64)
+        self._u1, self._y1 = np.zeros(1), np.zeros(1)
+        self._kernel, self._row_error_of, _ = rowkernels.compiled() if self._fast else (None, None, None)
         self.reset()
 
     # ---------------------------------------------------------------- options
@@ -218,6 +247,8 @@ class OnlineIdentifier:
         self._frozen = False
         self._iv_on = opts.iv_start == 0  # second phase: Stage I IV (rls) and Stage II
         self._error = 0.0
+        # the compiled path's error of the last row (None: to be computed with the estimate in use)
+        self._row_error: float | None = None
         self._lags = LagBuffers(na, nb, self.delay)
         self._aux = AuxiliaryModel(na, nb, opts.rho, self.delay)
         self._rows.m = 0
@@ -262,6 +293,24 @@ class OnlineIdentifier:
             raise ConfigError(f"option {name!r} cannot change while the identifier runs "
                               f"(live: {', '.join(self.LIVE_OPTIONS)})")
         self._opts = Options.from_dict({**self._opts.to_dict(), name: value})
+        self._reaccumulate()
+
+    def _reaccumulate(self) -> None:
+        """The compiled path's block sums anew from the rows (a restored state, a new ``lambda``),
+        those of the unfinished block and of a block whose second step is due."""
+        if not self._fast:
+            return
+        lam, rows, dfr = self._opts.forgetting, self._rows, self._deferred
+        reacc = rowkernels.compiled()[2]
+        reacc(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, lam, self._iv_on)
+        if dfr is not None and (dfr.Z is not None or dfr.Z2 is not None):  # the parts still to be folded
+            m = dfr.Y.size
+            acc = np.zeros(rows.acc.size)
+            Z = np.zeros((m, self.p)) if dfr.Z is None else dfr.Z
+            Q2 = np.zeros((m, rows.Q2.shape[1])) if dfr.Q2 is None else dfr.Q2
+            Z2 = np.zeros((m, self.r)) if dfr.Z2 is None else dfr.Z2
+            reacc(acc, dfr.X, Z, dfr.Y, Q2, Z2, m, lam, True)
+            dfr.sums = rows.sums(acc)
 
     @property
     def frozen(self) -> bool:
@@ -348,7 +397,10 @@ class OnlineIdentifier:
             raise DataError(f"u and y differ in length ({us.size} vs {ys.size})")
         if us.size == 0:
             return None
-        self._take(us.tolist(), ys.tolist())
+        if self._fast and not self._frozen:
+            self._take_fast(np.ascontiguousarray(us), np.ascontiguousarray(ys))
+        else:
+            self._take(us.tolist(), ys.tolist())
         return self.estimate()
 
     def _take_any(self, u: Any, y: Any) -> None:
@@ -362,7 +414,11 @@ class OnlineIdentifier:
         except (TypeError, ValueError):
             self._reject()
             return
-        self._take([u], [y])
+        if self._fast and not self._frozen:
+            self._u1[0], self._y1[0] = u, y
+            self._take_fast(self._u1, self._y1)
+        else:
+            self._take([u], [y])
 
     def _reject(self) -> None:
         self._rejected += 1
@@ -388,11 +444,11 @@ class OnlineIdentifier:
                 self._reject()
                 continue
             if self._deferred is not None:
-                # the second half of the last block step (see _end_block); rows first, so that
+                # the next of the last block's steps (see _end_block); rows first, so that
                 # the rows of every split see the same estimates
                 self._build(lag, pend_y, pend_u, pend_s)
                 lag = None
-                self._run_deferred()
+                self._run_deferred(once=True)
             elif ref is not None and ref.pending and not frozen:
                 ref.step()  # the refinement's work of the last block, one step per sample
             s = aux.output(lags, u)
@@ -417,6 +473,40 @@ class OnlineIdentifier:
                 self._n += 1
             lags.push(y, u, s)
         self._build(lag, pend_y, pend_u, pend_s)
+
+    def _take_fast(self, us: np.ndarray, ys: np.ndarray) -> None:
+        """:meth:`_take` by the compiled per-sample path (:mod:`~online_wiener.online.rowkernels`),
+        which stops where a block step or a refinement step is due."""
+        lags, aux, rows, st1 = self._lags, self._aux, self._rows, self._stage1
+        assert isinstance(st1, RLSStage1)
+        kernel = self._kernel
+        i, skip = 0, False
+        while True:
+            ref = self._refiner
+            due = self._deferred is not None or (ref is not None and ref.pending)
+            i, ev, lags.fill, rows.m, dn, dreg, div, drej, err = kernel(
+                us, ys, i, skip, due, lags.fill, rows.m, self._iv_on, self._niv, self._opts.iv_settle,
+                st1.iv.stable, lags.v, aux.ab, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.acc,
+                self._opts.forgetting, st1.ls.theta, st1.iv.theta, self._dims, _MAX_ABS, self._ylim)
+            self._n += dn
+            self._nreg += dreg
+            self._niv += div
+            self._rejected += drej
+            if dreg:
+                self._row_error = err
+            if ev == rowkernels.END:
+                return
+            if ev == rowkernels.DUE:
+                if self._deferred is not None:
+                    self._run_deferred(once=True)
+                else:
+                    assert ref is not None
+                    ref.step()
+                self._row_error = None
+                skip = True
+            else:
+                self._end_block(err)
+                skip = False
 
     def _build(self, lag: tuple[list[float], list[float], list[float]] | None, ys: list[float],
                us: list[float], ss: list[float]) -> None:
@@ -447,49 +537,58 @@ class OnlineIdentifier:
         ss.clear()
 
     # ------------------------------------------------------------------ block
-    def _end_block(self) -> None:
-        """The block step, first half (on the sample that completes the block): fold the block
-        into the LS and Stage II sums, solve LS, refresh the auxiliary model, start the IV phase
-        when due.  The second half (:meth:`_run_deferred`: the IV fold and solve, the residual
-        variance, the refinement's statistics) runs on the next sample taken, so that no sample
-        carries the whole block step; until then the snapshots add the block's rows to the IV
-        sums as they add the unfinished block's."""
+    def _end_block(self, error: float | None = None) -> None:
+        """The block step, first part (on the sample that completes the block): fold the block
+        into the LS sums, solve LS, refresh the auxiliary model, start the IV phase when due.
+        The next parts (:meth:`_run_deferred`) run one per sample on the next samples taken:
+        the Stage II and IV folds, the IV solve and the residual variance, then the
+        refinement's statistics; so no sample carries the whole block step.  Until they run,
+        the snapshots add the block's rows to the Stage II and IV sums as they add the
+        unfinished block's.  ``error``: the compiled path's prediction error of the block's
+        last row (the reference computes it here)."""
         rows, m = self._rows, self._rows.m
         if m == 0:
             return
         self._run_deferred()  # (a block of one row after a freeze)
         X, Y = rows.X[:m], rows.Y[:m]
-        self._error = float(Y[m - 1]) - float(X[m - 1] @ self._theta_cur())
+        self._error = float(Y[m - 1]) - float(X[m - 1] @ self._theta_cur()) if error is None else error
         decay, w = block_weights(self._opts.forgetting, m)
-        self._resets += self._stage1.add_block(X, None, Y, decay, w)
-        if self._iv_on:
-            self._resets += self._stage2.add_block(rows.Z2[:m], rows.Q2[:m], decay, w)
-        refine = self._refiner is not None and self._iv_on and self._niv >= self._opts.iv_settle
-        self._deferred = _Deferred(X, rows.Z[:m] if self._iv_on and self._stage1.uses_instruments else None, Y,
-                                   refine)
+        sums = rows.sums() if self._fast else None
+        self._resets += self._stage1.add_block(X, None, Y, decay, w, sums)
+        iv = self._iv_on
+        refine = self._refiner is not None and iv and self._niv >= self._opts.iv_settle
+        self._deferred = _Deferred(X, rows.Z[:m] if iv and self._stage1.uses_instruments else None, Y, refine, sums,
+                                   rows.Z2[:m] if iv else None, rows.Q2[:m] if iv else None)
         rows.m = 0
         if self._nreg >= self.p and not self._aux.hold:
             self._projections += self._aux.refresh(self._stage1.linear_theta())
-        if not self._iv_on and self._nreg >= self._opts.iv_start:
+        if not iv and self._nreg >= self._opts.iv_start:
             # start the IV sums (from the prior alone; see the module notes)
             self._iv_on = True
             self._stage1.start_iv()
         rows.renew()  # snapshots keep views of the old buffers
 
-    def _run_deferred(self) -> None:
-        """The second half of the last block step (:meth:`_end_block`), if due."""
-        dfr = self._deferred
-        if dfr is None:
-            return
-        self._deferred = None
-        X, Y = dfr.X, dfr.Y
-        decay, w = block_weights(self._opts.forgetting, Y.size)
-        if dfr.Z is not None:
-            self._resets += self._stage1.add_iv_block(X, dfr.Z, Y, decay, w)
-        self._residual.add_block(Y - X @ self._theta_cur(), decay, w)
-        if dfr.refine:
-            assert self._refiner is not None
-            self._refiner.add_block(X, Y, decay, w, self._refiner_starts)
+    def _run_deferred(self, once: bool = False) -> None:
+        """The due parts of the last block step (:meth:`_end_block`): every one, or with ``once``
+        the next one (phase 0: the Stage II and IV folds, the IV solve, the residual variance;
+        phase 1: the refinement's statistics)."""
+        while self._deferred is not None:
+            dfr = self._deferred
+            self._deferred = dfr.next()
+            X, Y = dfr.X, dfr.Y
+            decay, w = block_weights(self._opts.forgetting, Y.size)
+            if dfr.phase == 0:
+                if dfr.Z2 is not None:
+                    assert dfr.Q2 is not None
+                    self._resets += self._stage2.add_block(dfr.Z2, dfr.Q2, decay, w, dfr.sums)
+                if dfr.Z is not None:
+                    self._resets += self._stage1.add_iv_block(X, dfr.Z, Y, decay, w, dfr.sums)
+                self._residual.add_block(X, Y, self._theta_cur(), decay, w)
+            else:
+                assert self._refiner is not None
+                self._refiner.add_block(X, Y, decay, w, self._refiner_starts)
+            if once:
+                return
 
     def _refiner_starts(self) -> list[np.ndarray]:
         """Starting points the refinement may take: the Stage II model (when reported) and
@@ -516,16 +615,29 @@ class OnlineIdentifier:
         return self._snapshot(self._refined())
 
     def _snapshot(self, refined: bool) -> Estimate:
-        """:meth:`estimate`, with or without the refinement (the Stage I/II estimate it starts from)."""
+        """:meth:`estimate`, with or without the refinement (the Stage I/II estimate it starts from).
+
+        What the Stage I/II views need is captured as references (the sums are replaced, never
+        changed in place; rows below ``m`` are written once and a block step starts new
+        buffers); the views are made when the snapshot is first read (:meth:`_make_views`).
+        """
         stage = self._stage(refined)
-        rows, lam = self._rows, self._opts.forgetting
-        X, Z, Y, Q2, Z2 = rows.views()
+        rows = self._rows
+        m = rows.m
+        iv = self._reports_iv()
+        error = self._error
+        if m:
+            if self._fast:
+                if self._row_error is None:  # the estimate in use changed since the row was made
+                    self._row_error = self._row_error_of(rows.X, rows.Y, m - 1, self._stage1.theta(iv))
+                error = self._row_error
+            else:
+                error = float(rows.Y[m - 1]) - float(rows.X[m - 1] @ self._stage1.theta(iv))
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
-            stage2 = self._stage2.view(Z2, Q2, lam)
-        error = self._error
-        if rows.m:
-            error = float(rows.Y[rows.m - 1]) - float(rows.X[rows.m - 1] @ self._theta_cur())
+            stage2 = self._stage2.G2, self._stage2.S2
+        args = (self._stage1.view_of, self._stage1.capture(iv), iv, self._deferred, m, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2,
+                stage2, self._opts.forgetting)
         return Estimate._of(
             n=self._n,
             stage=stage,
@@ -537,22 +649,34 @@ class OnlineIdentifier:
             frozen=self._frozen,
             delay=self.delay,
             _orders=(self.na, self.nb, self.r),
-            _stage1=self._stage1_view(X, Z, Y),
-            _stage2=stage2,
+            _views=(self._make_views, args),
             _refined=self._refiner.view() if refined and self._refiner is not None else None,
         )
 
-    def _stage1_view(self, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None) -> Any:
-        """The Stage I view with the unfinished block's rows, and for IV also those of a block
-        whose IV fold is still due (:meth:`_run_deferred`)."""
-        iv, dfr = self._reports_iv(), self._deferred
+    @staticmethod
+    def _make_views(view_of: Any, cap: Any, iv: bool, dfr: _Deferred | None, m: int, Xb: np.ndarray, Zb: np.ndarray,
+                    Yb: np.ndarray, Q2b: np.ndarray, Z2b: np.ndarray, stage2: tuple[np.ndarray, np.ndarray] | None,
+                    lam: float) -> tuple[Any, Stage2View | None]:
+        """The Stage I view with the unfinished block's rows (``m`` of the buffers), and for IV
+        also those of a block whose IV fold is still due (:meth:`_run_deferred`), and the Stage II
+        view; from what :meth:`_snapshot` captured only."""
+        X = Z = Y = None
+        if m:
+            X, Z, Y = Xb[:m], Zb[:m], Yb[:m]
         if iv and dfr is not None and dfr.Z is not None:
             if X is None:
                 X, Z, Y = dfr.X, dfr.Z, dfr.Y
             else:
                 assert Z is not None and Y is not None
                 X, Z, Y = (np.concatenate((a, b)) for a, b in ((dfr.X, X), (dfr.Z, Z), (dfr.Y, Y)))
-        return self._stage1.view(iv, X, Z, Y, self._opts.forgetting)
+        view2 = None
+        if stage2 is not None:
+            Z2, Q2 = (Z2b[:m], Q2b[:m]) if m else (None, None)
+            if dfr is not None and dfr.Z2 is not None:
+                assert dfr.Q2 is not None
+                Z2, Q2 = (dfr.Z2, dfr.Q2) if Z2 is None else (np.concatenate((dfr.Z2, Z2)), np.concatenate((dfr.Q2, Q2)))
+            view2 = Stage2View(stage2[0], stage2[1], Z2, Q2, lam)
+        return view_of(cap, X, Z, Y, lam), view2
 
     # ------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
@@ -604,7 +728,9 @@ class OnlineIdentifier:
                 ident._refiner = LikelihoodRefiner.from_state_dict(d["refiner"], na, nb, r)
             # states written before the block step was split have none
             dfr = d.get("deferred")
-            ident._deferred = None if dfr is None else _Deferred.from_state_dict(dfr, ident.p)
+            ident._deferred = None if dfr is None else _Deferred.from_state_dict(
+                dfr, ident.p, ident._rows.Q2.shape[1], r)
+            ident._reaccumulate()
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ConfigError(f"not an OnlineIdentifier state: {exc}") from None
         return ident

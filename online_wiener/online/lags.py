@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..model import is_stable, stabilize
 from .stage2 import stage2_row_length
-from .sums import array_from
+from .sums import BlockSums, array_from, compiled_folds
 
 __all__ = ["pows", "LagBuffers", "AuxiliaryModel", "BlockRows"]
 
@@ -45,48 +45,59 @@ def _floats(value: Any, n: int, what: str) -> list[float]:
 class LagBuffers:
     """Past values, newest first; ``fill`` counts the samples since the last restart.
 
-    Plain lists: cheaper than small arrays for per-sample shifting.
+    One array ``v = [y, u, s, st]`` (``y``, ``u``, ``s``, ``st`` are views of it), shifted in
+    place: the compiled per-sample path (:mod:`~online_wiener.online.rowkernels`) works on the
+    same array.
     """
 
     def __init__(self, na: int, nb: int, delay: int = 1) -> None:
         self.na, self.nb, self.delay = na, nb, delay
         self.nu = delay + nb - 1  # past inputs kept
-        self.restart()
+        n1, nu = na + 1, self.nu
+        self.v = np.zeros(3 * n1 + nu)
+        self.y = self.v[:n1]                          # y_{i-1}..y_{i-1-na}
+        self.u = self.v[n1 : n1 + nu]                 # u_{i-1}..u_{i-nk-nb+1}
+        self.s = self.v[n1 + nu : 2 * n1 + nu]        # s^_{i-1}..s^_{i-1-na}
+        self.st = self.v[2 * n1 + nu :]               # s~_{i-1}..s~_{i-1-na} (Stage II "paper" instruments)
+        self.fill = 0
 
     def restart(self) -> None:
         """Forget the past (a gap or a rejected sample): the next ``max(na, nb)`` samples refill
         the buffers; the auxiliary simulation restarts from rest."""
-        na = self.na
         self.fill = 0
-        self.y = [0.0] * (na + 1)    # y_{i-1}..y_{i-1-na}
-        self.u = [0.0] * self.nu     # u_{i-1}..u_{i-nk-nb+1}
-        self.s = [0.0] * (na + 1)    # s^_{i-1}..s^_{i-1-na}
-        self.st = [0.0] * (na + 1)   # s~_{i-1}..s~_{i-1-na} (Stage II "paper" instruments)
+        self.v[:] = 0.0
 
     def push(self, y: float, u: float, s: float) -> None:
         """Sample ``i`` (and its ``s^_i``) becomes the newest lag."""
-        self.y.pop()
-        self.y.insert(0, y)
-        self.s.pop()
-        self.s.insert(0, s)
+        self.y[1:] = self.y[:-1].copy()
+        self.y[0] = y
+        self.s[1:] = self.s[:-1].copy()
+        self.s[0] = s
         if self.nu:
-            self.u.pop()
-            self.u.insert(0, u)
+            self.u[1:] = self.u[:-1].copy()
+            self.u[0] = u
         self.fill += 1
+
+    def push_st(self, st: float) -> None:
+        """``s~_i`` (41) becomes the newest lag of the paper's Stage II instruments."""
+        self.st[1:] = self.st[:-1].copy()
+        self.st[0] = st
 
     def oldest_first(self) -> tuple[list[float], list[float], list[float]]:
         """``(y_{i-na}..y_{i-1}, u_{i-L}..u_{i-1}, s^_{i-na}..s^_{i-1})`` before sample ``i``."""
         na = self.na
-        return self.y[na - 1 :: -1], self.u[::-1], self.s[na - 1 :: -1]
+        return self.y[na - 1 :: -1].tolist(), self.u[::-1].tolist(), self.s[na - 1 :: -1].tolist()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"fill": self.fill, "y": list(self.y), "u": list(self.u), "s": list(self.s), "st": list(self.st)}
+        return {"fill": self.fill, "y": self.y.tolist(), "u": self.u.tolist(), "s": self.s.tolist(),
+                "st": self.st.tolist()}
 
     def load(self, d: Mapping[str, Any]) -> None:
         na = self.na
         self.fill = int(d["fill"])
-        self.y, self.s, self.st = (_floats(d[k], na + 1, k) for k in ("y", "s", "st"))
-        self.u = _floats(d["u"], self.nu, "u")
+        for k in ("y", "s", "st"):
+            getattr(self, k)[:] = _floats(d[k], na + 1, k)
+        self.u[:] = _floats(d["u"], self.nu, "u")
 
 
 class AuxiliaryModel:
@@ -100,17 +111,21 @@ class AuxiliaryModel:
 
     def __init__(self, na: int, nb: int, rho: float, delay: int = 1) -> None:
         self.na, self.nb, self.rho, self.delay = na, nb, rho, delay
-        self.a = [0.0] * na
-        self.b = [0.0] * nb
         self.hold = False
+        self._set([0.0] * na, [0.0] * nb)
+
+    def _set(self, a: list[float], b: list[float]) -> None:
+        """New coefficient lists, and ``ab = [a, b]`` for the compiled path."""
+        self.a, self.b = a, b
+        self.ab = np.array(a + b, dtype=float)
 
     def output(self, lags: LagBuffers, u: float) -> float:
         """``s^_i`` from ``u_{i-nk}..`` (``u = u_i``, used when ``nk = 0``) and ``s^_{i-1}..``."""
         s = 0.0
-        ins = lags.u if self.delay else [u] + lags.u
+        ins = lags.u.tolist() if self.delay else [u] + lags.u.tolist()
         for bm, um in zip(self.b, ins[max(self.delay - 1, 0) :]):
             s += bm * um
-        for am, sm in zip(self.a, lags.s):
+        for am, sm in zip(self.a, lags.s.tolist()):
             s -= am * sm
         return s
 
@@ -119,7 +134,8 @@ class AuxiliaryModel:
             raise ConfigError(f"auxiliary model needs {self.na} + {self.nb} finite coefficients")
         if not is_stable(a, self.rho):
             raise ConfigError(f"auxiliary A must be stable within radius {self.rho}")
-        self.a, self.b, self.hold = a.tolist(), b.tolist(), bool(hold)
+        self._set(a.tolist(), b.tolist())
+        self.hold = bool(hold)
 
     def refresh(self, theta: np.ndarray) -> int:
         """Take the linear part of ``theta`` (22); 1 when ``A`` had to be projected, else 0.
@@ -132,17 +148,18 @@ class AuxiliaryModel:
         na, nb = self.na, self.nb
         a, b = theta[:na].copy(), theta[na : na + nb].copy()
         projected = 0
-        if not is_stable(a, self.rho):
+        k = compiled_folds()
+        if not (is_stable(a, self.rho) if k is None else k["stable"](a, na, self.rho)):
             a, _ = stabilize(a, self.rho)
             projected = 1
-        self.a, self.b = a.tolist(), b.tolist()
+        self._set(a.tolist(), b.tolist())
         return projected
 
     def state_dict(self) -> dict[str, Any]:
         return {"a": list(self.a), "b": list(self.b), "hold": self.hold}
 
     def load(self, d: Mapping[str, Any]) -> None:
-        self.a, self.b = _floats(d["a"], self.na, "a"), _floats(d["b"], self.nb, "b")
+        self._set(_floats(d["a"], self.na, "a"), _floats(d["b"], self.nb, "b"))
         self.hold = bool(d["hold"])
 
 
@@ -157,6 +174,9 @@ class BlockRows:
         self.size = size
         self.p = na + nb + 1 + (r - 1) * (na + 1)
         self.m = 0
+        q2 = stage2_row_length(na, nb, r)
+        sizes = [self.p * self.p, self.p, self.p * self.p, self.p, self.p * self.p, r * q2, r * r]
+        self._offsets = tuple(int(v) for v in np.cumsum([0] + sizes[:-1]))
         self._gathers: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
         self._coef_key: tuple[Any, ...] | None = None
         self._coef = np.empty(0)
@@ -164,12 +184,19 @@ class BlockRows:
         self.renew()
 
     def renew(self) -> None:
-        K, p = self.size, self.p
+        K, p, r = self.size, self.p, self.r
+        q2 = stage2_row_length(self.na, self.nb, r)
         self.X = np.zeros((K, p))
         self.Z = np.zeros((K, p))
         self.Y = np.zeros(K)
-        self.Q2 = np.zeros((K, stage2_row_length(self.na, self.nb, self.r)))
-        self.Z2 = np.zeros((K, self.r))
+        self.Q2 = np.zeros((K, q2))
+        self.Z2 = np.zeros((K, r))
+        # the block's weighted sums, kept row by row by the compiled path (rowkernels._accumulate)
+        self.acc = np.zeros(3 * p * p + 2 * p + r * q2 + r * r)
+
+    def sums(self, acc: np.ndarray | None = None) -> BlockSums:
+        """The block's weighted sums in :attr:`acc` (or in ``acc``), kept by the compiled path."""
+        return BlockSums(self.acc if acc is None else acc, *self._offsets)
 
     def _gather(self, k: int, parts: str) -> tuple[np.ndarray, np.ndarray]:
         """Index and sign arrays that build ``k`` rows of the ``parts`` (``x``, ``z``, ``q``, and
@@ -285,9 +312,8 @@ class BlockRows:
         st = 0.0
         for xv, tv in zip(self.X[m, : na + nb].tolist(), theta[: na + nb].tolist()):
             st += xv * tv
-        lags.st.pop()
-        lags.st.insert(0, st)
-        wp = [pows(v, r) for v in lags.st]
+        lags.push_st(st)
+        wp = [pows(v, r) for v in lags.st.tolist()]
         c = [1.0] + aux_a
         zb = [0.0] * r
         zb[0] = sum(c)

@@ -15,7 +15,7 @@ from typing import Any, Mapping, Protocol
 
 import numpy as np
 
-from .sums import IVSums, LSSums, add_rows, array_from
+from .sums import BlockSums, IVSums, LSSums, add_rows, array_from
 
 __all__ = ["Stage1", "Stage1View", "InformationView", "KalmanView", "RLSStage1", "KalmanStage1"]
 
@@ -102,19 +102,24 @@ class Stage1(Protocol):
         """One row; returns the resets it caused."""
 
     def add_block(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, decay: float,
-                  w: np.ndarray | None) -> int:
-        """One completed block (``Z`` given once the IV phase runs); returns the resets."""
+                  w: np.ndarray | None, sums: BlockSums | None = None) -> int:
+        """One completed block (``Z`` given once the IV phase runs); returns the resets.
+        ``sums``: the block's weighted sums when the compiled path kept them."""
 
     def add_iv_block(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, decay: float,
-                     w: np.ndarray | None) -> int:
+                     w: np.ndarray | None, sums: BlockSums | None = None) -> int:
         """The IV sums' part of a block given to :meth:`add_block` without ``Z``, after it
         (the identifier's split block step); returns the resets."""
 
     def start_iv(self) -> None:
         """The IV phase starts."""
 
-    def view(self, iv: bool, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
-             lam: float) -> Stage1View: ...
+    def capture(self, iv: bool) -> Any:
+        """What a snapshot keeps now of the estimate (LS, or IV when ``iv``) for :meth:`view_of`."""
+
+    def view_of(self, cap: Any, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
+                lam: float) -> Stage1View:
+        """The view of a :meth:`capture` with the rows of the unfinished block."""
 
     def state_dict(self) -> dict[str, Any]: ...
 
@@ -146,24 +151,28 @@ class RLSStage1:
         return 0
 
     def add_block(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, decay: float,
-                  w: np.ndarray | None) -> int:
-        resets = self.ls.add_block(self.G0, X, Y, decay, w)
+                  w: np.ndarray | None, sums: BlockSums | None = None) -> int:
+        resets = self.ls.add_block(self.G0, X, Y, decay, w, sums)
         if Z is not None:
-            resets += self.add_iv_block(X, Z, Y, decay, w)
+            resets += self.add_iv_block(X, Z, Y, decay, w, sums)
         return resets
 
     def add_iv_block(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, decay: float,
-                     w: np.ndarray | None) -> int:
-        return self.iv.add_block(self.G0, X, Z, Y, decay, w, self.ls)
+                     w: np.ndarray | None, sums: BlockSums | None = None) -> int:
+        return self.iv.add_block(self.G0, X, Z, Y, decay, w, self.ls, sums)
 
     def start_iv(self) -> None:
         self.iv.start_from(self.ls.theta)
 
-    def view(self, iv: bool, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
-             lam: float) -> InformationView:
-        if iv:
-            return InformationView(self.iv.G, self.iv.h, self.iv.Szz, self.iv.theta, X, Z, Y, lam, self.G0)
-        return InformationView(self.ls.G, self.ls.h, None, self.ls.theta, X, X, Y, lam, self.G0)
+    def capture(self, iv: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+        """``(G, h, Szz, theta)`` of IV or LS (``Szz`` None): arrays replaced, never changed in place."""
+        s = self.iv if iv else self.ls
+        return s.G, s.h, self.iv.Szz if iv else None, s.theta
+
+    def view_of(self, cap: tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray], X: np.ndarray | None,
+                Z: np.ndarray | None, Y: np.ndarray | None, lam: float) -> InformationView:
+        G, h, Szz, theta = cap
+        return InformationView(G, h, Szz, theta, X, Z if Szz is not None else X, Y, lam, self.G0)
 
     def state_dict(self) -> dict[str, Any]:
         return {"ls": self.ls.state_dict(), "iv": self.iv.state_dict()}
@@ -226,19 +235,23 @@ class KalmanStage1:
         return 0
 
     def add_block(self, X: np.ndarray, Z: np.ndarray | None, Y: np.ndarray, decay: float,
-                  w: np.ndarray | None) -> int:
+                  w: np.ndarray | None, sums: BlockSums | None = None) -> int:
         return 0
 
     def add_iv_block(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, decay: float,
-                     w: np.ndarray | None) -> int:
+                     w: np.ndarray | None, sums: BlockSums | None = None) -> int:
         return 0
 
     def start_iv(self) -> None:
         pass
 
-    def view(self, iv: bool, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
-             lam: float) -> KalmanView:
+    def capture(self, iv: bool) -> KalmanView:
+        """The view itself (``P`` is scaled in place: copied now)."""
         return KalmanView(self.kf.x[:, 0].copy(), np.diagonal(self.kf.P) / self.noise_var)
+
+    def view_of(self, cap: KalmanView, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
+                lam: float) -> KalmanView:
+        return cap
 
     def state_dict(self) -> dict[str, Any]:
         return {"x": self.kf.x[:, 0].tolist(), "P": self.kf.P.tolist()}

@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..linalg import STAGE2_MAX_COND, finite
-from .sums import add_rows, array_from
+from .sums import BlockSums, add_rows, array_from, compiled_folds
 
 __all__ = ["Stage2Sums", "Stage2View", "stage2_row_length", "std_errors"]
 
@@ -77,12 +77,20 @@ class Stage2Sums:
         self.G2 = np.zeros((r, stage2_row_length(na, nb, r)))
         self.S2 = np.zeros((r, r))
 
-    def add_block(self, Z2: np.ndarray, Q2: np.ndarray, decay: float, w: np.ndarray | None) -> int:
-        """Fold a block in; 1 (sums restarted from zero) when they are not finite, else 0."""
-        Z2w = Z2 if w is None else Z2 * w[:, None]
-        G2 = decay * self.G2 + Z2w.T @ Q2
-        S2 = decay * self.S2 + Z2w.T @ Z2
-        if finite(G2, S2):
+    def add_block(self, Z2: np.ndarray, Q2: np.ndarray, decay: float, w: np.ndarray | None,
+                  sums: BlockSums | None = None) -> int:
+        """Fold a block in; 1 (sums restarted from zero) when they are not finite, else 0.  With
+        ``sums`` (the block's weighted sums kept by the compiled path) the compiled combination."""
+        if sums is None:
+            Z2w = Z2 if w is None else Z2 * w[:, None]
+            G2 = decay * self.G2 + Z2w.T @ Q2
+            S2 = decay * self.S2 + Z2w.T @ Z2
+            fin = finite(G2, S2)
+        else:
+            k = compiled_folds()
+            assert k is not None
+            G2, S2, fin = k["stage2_step"](self.G2, self.S2, sums.acc, sums.Z2Q2, sums.Z2Z2, decay)
+        if fin:
             self.G2, self.S2 = G2, S2
             return 0
         self.G2, self.S2 = np.zeros_like(G2), np.zeros_like(S2)

@@ -1,0 +1,253 @@
+"""The compiled per-sample path of the online identifier: validity, the auxiliary model, the
+lag buffers and the rows of the block, for a run of samples in one call.
+
+:func:`take` does, sample after sample, what the identifier's reference loop
+(:meth:`~online_wiener.online.identifier.OnlineIdentifier._take` with
+:meth:`~online_wiener.online.lags.BlockRows.build`) does: it rejects a bad sample (restarting
+the lags), simulates the auxiliary output ``s^_i`` (34), writes the Stage I regressor ``x_i``
+(18)-(23), and once the IV phase runs the instruments ``z_i`` (35), the Stage II row ``q_i``
+(43) and its instruments ``z-bar_i`` (44), then shifts the lags.  It stops where the
+identifier has work to do: before a sample that carries a block step or a refinement step
+(:data:`DUE`) and after the sample that completes a block (:data:`BLOCK`).
+
+Each row is also added to the block's weighted sums (:func:`_accumulate`), so that the block
+step only combines them with the information sums: the work of folding a block is spread over
+its samples.  The rows are the reference builder's to the bit: powers by repeated multiplication, rows by
+copies and sign changes, ``z-bar`` summed in the reference's order.  The prediction error of
+the last row is a fixed-order dot product (the reference's goes through BLAS).  Compiled by
+numba (:func:`online_wiener.kernels.compile_functions`, no FMA contraction, no BLAS); the
+identifier uses it only with numba (the kernel in use, :func:`online_wiener.kernels.name`),
+for the recursive LS/IV Stage I with the simulated Stage II instruments.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable
+
+import numpy as np
+
+from .. import kernels
+
+__all__ = ["compiled", "END", "DUE", "BLOCK", "available"]
+
+#: :func:`take` consumed every sample
+END = 0
+#: the sample at the returned index has a block or refinement step due (not consumed)
+DUE = 1
+#: the sample before the returned index completed a block
+BLOCK = 2
+
+
+def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
+                m: int, lam: float, iv_on: bool) -> None:
+    """Row ``m`` into the block's weighted sums ``acc`` (:meth:`~online_wiener.online.lags.BlockRows.sums`):
+    ``T <- lambda T + z_m v_m^T`` for ``X^T X``, ``X^T Y`` and, in the IV phase, ``Z^T X``,
+    ``Z^T Y``, ``Z^T Z``, ``Z2^T Q2``, ``Z2^T Z2``; after the block's ``m`` rows each sum is
+    ``sum_k lambda^(m-1-k) z_k v_k^T``, the block's part of (24), (36), (48)."""
+    p = X.shape[1]
+    q2 = Q2.shape[1]
+    r = Z2.shape[1]
+    otl = p * p
+    oti = otl + p + p * p
+    osz = oti + p
+    ot2 = osz + p * p
+    os2 = ot2 + r * q2
+    if lam != 1.0:
+        used = os2 + r * r if iv_on else otl + p
+        for k in range(used):
+            acc[k] = lam * acc[k]
+    y = Y[m]
+    for a in range(p):
+        xa = X[m, a]
+        for b in range(p):
+            acc[a * p + b] += xa * X[m, b]
+        acc[otl + a] += xa * y
+    if iv_on:
+        oTi = otl + p
+        for a in range(p):
+            za = Z[m, a]
+            for b in range(p):
+                acc[oTi + a * p + b] += za * X[m, b]
+                acc[osz + a * p + b] += za * Z[m, b]
+            acc[oti + a] += za * y
+        for a in range(r):
+            za = Z2[m, a]
+            for b in range(q2):
+                acc[ot2 + a * q2 + b] += za * Q2[m, b]
+            for b in range(r):
+                acc[os2 + a * r + b] += za * Z2[m, b]
+
+
+def _reaccumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
+                  m: int, lam: float, iv_on: bool) -> None:
+    """``acc`` of the first ``m`` rows anew (a restored state, a changed ``lambda``)."""
+    for k in range(acc.shape[0]):
+        acc[k] = 0.0
+    for k in range(m):
+        _accumulate(acc, X, Z, Y, Q2, Z2, k, lam, iv_on)
+
+
+def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, fill: int, m: int,
+          iv_on: bool, niv: int, iv_settle: int, iv_stable: bool, lagv: np.ndarray, ab: np.ndarray,
+          X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
+          sums: np.ndarray, lam: float, th_ls: np.ndarray, th_iv: np.ndarray, dims: np.ndarray, umax: float,
+          ylim: float) -> tuple[int, int, int, int, int, int, int, int, float]:
+    """Samples ``us[i0:], ys[i0:]`` until the end, a due step or a completed block.
+
+    ``dims = [na, nb, r, nk, n0]``; ``lagv = [y_{i-1}..y_{i-1-na}, u_{i-1}..u_{i-nk-nb+1},
+    s^_{i-1}..s^_{i-1-na}, s~..]`` (:class:`~online_wiener.online.lags.LagBuffers`);
+    ``ab = [a, b]`` of the auxiliary model; each row is added to the block's sums ``sums``
+    (:func:`_accumulate`, forgetting ``lam``).  ``skip_first``: the first valid sample's due step
+    was just done.  Returns ``(i, event, fill, m, n added, rows added, IV rows added, rejected
+    added, error)``; ``error`` is the prediction error of the last row written (NaN if none),
+    against the LS or IV estimate as the identifier's stage rule picks it.
+    """
+    na, nb, r, nk, n0 = dims[0], dims[1], dims[2], dims[3], dims[4]
+    nu = nk + nb - 1
+    p = na + nb + 1 + (r - 1) * (na + 1)
+    K = X.shape[0]
+    oy, ou, os_ = 0, na + 1, na + 1 + nu
+    n_add = 0
+    nreg_add = 0
+    niv_add = 0
+    rej_add = 0
+    error = np.nan
+    py = np.empty((na + 1, r))  # y_{i-mm}^j (j = 1..r)
+    ps = np.empty((na + 1, r))  # s^_{i-mm}^j
+    i = i0
+    first = skip_first
+    while i < us.shape[0]:
+        u = us[i]
+        y = ys[i]
+        if not (abs(u) <= umax and abs(y) <= ylim):  # also false for NaN
+            rej_add += 1
+            fill = 0
+            for k in range(lagv.shape[0]):
+                lagv[k] = 0.0
+            i += 1
+            continue
+        if due and not first:
+            return i, DUE, fill, m, n_add, nreg_add, niv_add, rej_add, error
+        first = False
+        # auxiliary output s^_i (34), in the order of AuxiliaryModel.output
+        s = 0.0
+        if nk == 0:
+            if nb > 0:
+                s += ab[na] * u
+            for mm in range(1, nb):
+                s += ab[na + mm] * lagv[ou + mm - 1]
+        else:
+            for mm in range(nb):
+                s += ab[na + mm] * lagv[ou + nk - 1 + mm]
+        for mm in range(na):
+            s -= ab[mm] * lagv[os_ + mm]
+        block = False
+        if fill >= n0:
+            for mm in range(na + 1):
+                v = y if mm == 0 else lagv[oy + mm - 1]
+                w = s if mm == 0 else lagv[os_ + mm - 1]
+                py[mm, 0] = v
+                ps[mm, 0] = w
+                for j in range(1, r):
+                    py[mm, j] = py[mm, j - 1] * v
+                    ps[mm, j] = ps[mm, j - 1] * w
+            # x_i (22): -y_{i-mm}, u_{i-nk-mm+1}, -1, -y_{i-mm}^j
+            for mm in range(1, na + 1):
+                X[m, mm - 1] = -py[mm, 0]
+            for mm in range(1, nb + 1):
+                lag = nk + mm - 1  # u_{i-lag}
+                X[m, na + mm - 1] = u if lag == 0 else lagv[ou + lag - 1]
+            X[m, na + nb] = -1.0
+            col = na + nb + 1
+            for j in range(1, r):
+                for mm in range(na + 1):
+                    X[m, col] = -py[mm, j]
+                    col += 1
+            Y[m] = y
+            if iv_on:
+                # z_i (35): the same with s^ for y and +1
+                for mm in range(1, na + 1):
+                    Z[m, mm - 1] = -ps[mm, 0]
+                for mm in range(nb):
+                    Z[m, na + mm] = X[m, na + mm]
+                Z[m, na + nb] = 1.0
+                col = na + nb + 1
+                for j in range(1, r):
+                    for mm in range(na + 1):
+                        Z[m, col] = -ps[mm, j]
+                        col += 1
+                # q_i (43): 1 (na + 1 times), y_{i-mm}^j, x~_i, y_i
+                col = 0
+                for mm in range(na + 1):
+                    Q2[m, col] = 1.0
+                    col += 1
+                for j in range(1, r):
+                    for mm in range(na + 1):
+                        Q2[m, col] = py[mm, j]
+                        col += 1
+                for k in range(na + nb):
+                    Q2[m, col] = X[m, k]
+                    col += 1
+                Q2[m, col] = y
+                # z-bar_i (44): sum c, then sum_mm c_mm s^_{i-mm}^j, c = [1, a]
+                acc = 0.0
+                acc += 1.0
+                for mm in range(na):
+                    acc += ab[mm]
+                Z2[m, 0] = acc
+                for j in range(1, r):
+                    acc = ps[0, j] * 1.0
+                    for mm in range(1, na + 1):
+                        acc += ps[mm, j] * ab[mm - 1]
+                    Z2[m, j] = acc
+            _accumulate(sums, X, Z, Y, Q2, Z2, m, lam, iv_on)
+            nreg_add += 1
+            if iv_on:
+                niv_add += 1
+            use_iv = iv_on and niv + niv_add >= iv_settle and iv_stable
+            th = th_iv if use_iv else th_ls
+            acc = 0.0
+            for k in range(p):
+                acc += X[m, k] * th[k]
+            error = y - acc
+            m += 1
+            block = m == K
+        n_add += 1
+        # the sample becomes the newest lag
+        for k in range(na, 0, -1):
+            lagv[oy + k] = lagv[oy + k - 1]
+            lagv[os_ + k] = lagv[os_ + k - 1]
+        lagv[oy] = y
+        lagv[os_] = s
+        if nu > 0:
+            for k in range(nu - 1, 0, -1):
+                lagv[ou + k] = lagv[ou + k - 1]
+            lagv[ou] = u
+        fill += 1
+        i += 1
+        if block:
+            return i, BLOCK, fill, m, n_add, nreg_add, niv_add, rej_add, error
+    return i, END, fill, m, n_add, nreg_add, niv_add, rej_add, error
+
+
+def _row_error(X: np.ndarray, Y: np.ndarray, m: int, th: np.ndarray) -> float:
+    """``Y[m] - X[m] . th`` in the order of :func:`_take`."""
+    acc = 0.0
+    for k in range(X.shape[1]):
+        acc += X[m, k] * th[k]
+    return Y[m] - acc
+
+
+def available() -> bool:
+    """Whether the compiled path is in use (numba installed and not disabled)."""
+    return kernels.name() != "numpy"
+
+
+@functools.lru_cache(maxsize=1)
+def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, int, float]], Callable[..., float],
+                        Callable[..., None]]:
+    """The compiled ``(take, row_error, reaccumulate)`` (:func:`_take`, :func:`_row_error`,
+    :func:`_reaccumulate`); numba required (:func:`available`)."""
+    k = kernels.compile_functions((_accumulate, _reaccumulate, _take, _row_error))
+    return k["_take"], k["_row_error"], k["_reaccumulate"]

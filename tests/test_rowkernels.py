@@ -1,0 +1,201 @@
+"""The compiled per-sample path (online_wiener.online.rowkernels) and the compiled block folds
+(online_wiener.online.sums) against the numpy reference."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from online_wiener.comparison import DEFAULT_RTOL, tolerant_difference
+from online_wiener.online import rowkernels
+from online_wiener.online.lags import AuxiliaryModel, BlockRows, LagBuffers
+from online_wiener.online.sums import _combine, _decayed, _residual, _solve, block_weights, compiled_folds
+from online_wiener.recursive import OnlineIdentifier
+from online_wiener.systems import generate, paper_system
+
+pytest.importorskip("numba")
+
+UMAX, YLIM = 1e150, 1e30
+
+
+def _reference_rows(na, nb, r, nk, K, us, ys, a, b, iv_on):
+    """Rows and lags of the reference loop (LagBuffers, AuxiliaryModel.output, BlockRows.build)."""
+    lags, aux, rows = LagBuffers(na, nb, nk), AuxiliaryModel(na, nb, 0.999, nk), BlockRows(na, nb, r, K, nk)
+    aux.seed(np.array(a), np.array(b), True)
+    n0 = max(na, nb + nk - 1)
+    for u, y in zip(us, ys):
+        if not (abs(u) <= UMAX and abs(y) <= YLIM):
+            lags.restart()
+            continue
+        s = aux.output(lags, u)
+        if lags.fill >= n0 and rows.m < K:
+            rows.build(lags.oldest_first(), [y], [u], [s], "xzq" if iv_on else "x", aux.a if iv_on else None)
+        lags.push(y, u, s)
+    return lags, rows
+
+
+def _kernel_rows(na, nb, r, nk, K, us, ys, a, b, iv_on):
+    take = rowkernels.compiled()[0]
+    lags, aux, rows = LagBuffers(na, nb, nk), AuxiliaryModel(na, nb, 0.999, nk), BlockRows(na, nb, r, K, nk)
+    aux.seed(np.array(a), np.array(b), True)
+    dims = np.array([na, nb, r, nk, max(na, nb + nk - 1)], dtype=np.int64)
+    th = np.zeros(rows.p)
+    i = 0
+    while i < us.size:
+        i, ev, lags.fill, rows.m, *_ = take(us, ys, i, False, False, lags.fill, rows.m, iv_on, 0, 0, True, lags.v,
+                                            aux.ab, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.acc, 1.0, th, th,
+                                            dims, UMAX, YLIM)
+        if ev == rowkernels.BLOCK:  # the reference fills one block; stop writing rows as it does
+            rest = us[i:].copy(), ys[i:].copy()
+            for u, y in zip(*rest):  # the lags go on
+                if not (abs(u) <= UMAX and abs(y) <= YLIM):
+                    lags.restart()
+                    continue
+                s = aux.output(lags, u)
+                lags.push(y, u, s)
+            break
+    return lags, rows
+
+
+@pytest.mark.parametrize("na,nb,r,nk", [(2, 2, 5, 1), (1, 1, 2, 0), (3, 2, 3, 3), (2, 3, 4, 0), (1, 4, 2, 2)])
+@pytest.mark.parametrize("iv_on", [False, True])
+def test_compiled_rows_are_the_reference_rows_to_the_bit(na, nb, r, nk, iv_on):
+    rng = np.random.default_rng(na * 100 + nb * 10 + r + nk)
+    n, K = 120, 60
+    us, ys = rng.normal(size=n), rng.normal(size=n) * 3.0
+    us[17], ys[40] = np.nan, np.inf  # rejections restart the lags
+    a = [0.3 / (m + 1) for m in range(na)]
+    b = [1.0 + 0.1 * m for m in range(nb)]
+    ref_lags, ref = _reference_rows(na, nb, r, nk, K, us, ys, a, b, iv_on)
+    got_lags, got = _kernel_rows(na, nb, r, nk, K, us, ys, a, b, iv_on)
+    assert got.m == ref.m > 0 and got_lags.fill == ref_lags.fill
+    assert got_lags.v.tobytes() == ref_lags.v.tobytes()
+    parts = ("X", "Y", "Z", "Q2", "Z2") if iv_on else ("X", "Y")
+    for name in parts:
+        assert getattr(got, name)[: ref.m].tobytes() == getattr(ref, name)[: ref.m].tobytes(), name
+
+
+def test_block_sums_kept_row_by_row_agree_with_the_numpy_reference():
+    """The rows' weighted sums of the compiled path (rowkernels._accumulate) against the weighted
+    products of the reference fold, for a full and a partial block, with and without forgetting."""
+    na, nb, r, nk, K = 2, 2, 5, 1, 50
+    rng = np.random.default_rng(8)
+    _, reacc = rowkernels.compiled()[0], rowkernels.compiled()[2]
+    rows = BlockRows(na, nb, r, K, nk)
+    m = 37
+    for name in ("X", "Z", "Q2", "Z2"):
+        getattr(rows, name)[:m] = rng.normal(size=(m, getattr(rows, name).shape[1]))
+    rows.Y[:m] = rng.normal(size=m)
+    X, Z, Y, Q2, Z2 = (getattr(rows, n)[:m] for n in ("X", "Z", "Y", "Q2", "Z2"))
+    for lam in (1.0, 0.97):
+        reacc(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, lam, True)
+        bs = rows.sums()
+        _, w = block_weights(lam, m)
+        w = np.ones(m) if w is None else w
+        p, q2 = rows.p, Q2.shape[1]
+        want = {"XX": (X * w[:, None]).T @ X, "XY": (X * w[:, None]).T @ Y, "ZX": (Z * w[:, None]).T @ X,
+                "ZY": (Z * w[:, None]).T @ Y, "ZZ": (Z * w[:, None]).T @ Z, "Z2Q2": (Z2 * w[:, None]).T @ Q2,
+                "Z2Z2": (Z2 * w[:, None]).T @ Z2}
+        shapes = {"XX": (p, p), "XY": (p,), "ZX": (p, p), "ZY": (p,), "ZZ": (p, p), "Z2Q2": (r, q2), "Z2Z2": (r, r)}
+        for key, ref in want.items():
+            o = getattr(bs, key)
+            got = bs.acc[o : o + ref.size].reshape(shapes[key])
+            assert np.allclose(got, ref, rtol=1e-12, atol=1e-12), (lam, key)
+    reacc(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, 1.0, False)  # before the IV phase: LS only
+    assert not rows.acc[rows.sums().ZX :].any()
+
+
+def test_compiled_block_steps_agree_with_the_numpy_reference():
+    rng = np.random.default_rng(5)
+    m, p = 50, 17
+    X, Z, Y = rng.normal(size=(m, p)), rng.normal(size=(m, p)), rng.normal(size=m)
+    G = X.T @ X + np.eye(p)
+    h, G0, theta = rng.normal(size=p), np.eye(p) * 1e-4, rng.normal(size=p)
+    T, t = Z.T @ X, Z.T @ Y
+    acc = np.concatenate((T.ravel(), t))
+    for decay in (1.0, 0.9):
+        Gk, hk = _combine(G, h, G0, theta, acc, 0, p * p, decay, False)
+        assert np.allclose(Gk, decay * G + (1 - decay) * G0 + T, rtol=1e-14, atol=1e-14)
+        assert np.allclose(hk, decay * h + (1 - decay) * (G0 @ theta) + t, rtol=1e-13, atol=1e-13)
+        Gs, _ = _combine(G, h, G0, theta, acc, 0, p * p, decay, True)
+        assert np.array_equal(Gs, Gs.T) and np.allclose(Gs, 0.5 * (Gk + Gk.T), rtol=1e-14, atol=1e-14)
+        assert np.allclose(_decayed(G, acc, 0, decay), decay * G + T, rtol=1e-14, atol=1e-14)
+    res = Y - X @ theta
+    wsum, rss = _residual(X, Y, theta, np.empty(0))
+    assert wsum == m and rss == pytest.approx(float(res @ res), rel=1e-12)
+    w = 0.99 ** np.arange(m - 1, -1, -1.0)
+    assert _residual(X, Y, theta, w)[1] == pytest.approx(float((w * res) @ res), rel=1e-12)
+    x, ok = _solve(G, h)
+    assert ok and np.allclose(x, np.linalg.solve(G, h), rtol=1e-10, atol=1e-12)
+    for singular in (np.zeros((3, 3)), np.array([[1.0, 2.0], [2.0, 4.0]]), np.full((2, 2), np.nan)):
+        assert not _solve(singular, np.ones(singular.shape[0]))[1]
+    k = compiled_folds()
+    assert k is not None
+    Gn, hn, xn, okn, fin = k["ls_step"](G, h, G0, theta, np.concatenate(((X.T @ X).ravel(), X.T @ Y)), 0, p * p, 1.0)
+    assert okn and fin and np.allclose(xn, np.linalg.solve(Gn, hn), rtol=1e-10, atol=1e-12)
+    assert not k["ls_step"](G * np.inf, h, G0, theta, acc, 0, p * p, 1.0)[4]  # non-finite sums are reported
+    # the compiled loops compute the bits of the same loops interpreted (no FMA contraction)
+    for name, loops, args in (("combine", _combine, (G, h, G0, theta, acc, 0, p * p, 0.9, True)),
+                              ("solve", _solve, (G, h)), ("residual", _residual, (X, Y, theta, w)),
+                              ("decayed", _decayed, (G, acc, 0, 0.9))):
+        got, want = k[name](*args), loops(*args)
+        for g_, w_ in zip(got if isinstance(got, tuple) else (got,), want if isinstance(want, tuple) else (want,)):
+            assert np.asarray(g_).tobytes() == np.asarray(w_).tobytes(), name
+
+
+OPTION_SETS = {
+    "default": {},
+    "paper_iv": {"refine": None},
+    "forgetting": {"forgetting": 0.998, "refine": None},
+    "delay0": {"delay": 0},
+    "delay3": {"delay": 3, "refine": None},
+}
+
+
+@pytest.fixture(scope="module")
+def paper_data():
+    d = generate(paper_system(), 6000, 0.025, seed=11)
+    u, y = d.u.copy(), d.y.copy()
+    y[1000], u[2500], y[4100] = np.nan, np.inf, 1e300  # rejected samples
+    return u, y
+
+
+@pytest.mark.parametrize("name", sorted(OPTION_SETS))
+def test_compiled_identifier_agrees_with_the_reference_within_the_replay_tolerance(name, paper_data, request):
+    u, y = paper_data
+    opts = OPTION_SETS[name]
+    fast = OnlineIdentifier(2, 2, 5, **opts)
+    assert fast._fast
+    fast_est = [fast.update_many(u[i : i + 500], y[i : i + 500]).to_dict() for i in range(0, u.size, 500)]
+    request.getfixturevalue("reference_kernel")
+    ref = OnlineIdentifier(2, 2, 5, **opts)
+    assert not ref._fast
+    ref_est = [ref.update_many(u[i : i + 500], y[i : i + 500]).to_dict() for i in range(0, u.size, 500)]
+    assert fast_est[-1]["rejected"] == 3
+    for i, (a, b) in enumerate(zip(fast_est, ref_est)):
+        assert a["stage"] == b["stage"] and a["n"] == b["n"], i
+        if i >= 4:  # past the start of IV and the refinement
+            assert tolerant_difference(a, b, DEFAULT_RTOL) is None, (i, tolerant_difference(a, b, DEFAULT_RTOL))
+
+
+@pytest.mark.parametrize("path", ["compiled", "reference"])
+def test_update_update_many_and_a_restored_state_give_the_same_bits_on_either_path(path, paper_data, request):
+    if path == "reference":
+        request.getfixturevalue("reference_kernel")
+    u, y = paper_data[0][:3200], paper_data[1][:3200]
+    one = OnlineIdentifier(2, 2, 5)
+    assert one._fast == (path == "compiled")
+    by_one = [one.update(a, b).to_dict() for a, b in zip(u, y)]
+    rng = np.random.default_rng(2)
+    cuts = np.sort(rng.choice(np.arange(1, u.size), 60, replace=False))
+    many = OnlineIdentifier(2, 2, 5)
+    last = 0
+    for c in [*cuts, u.size]:
+        est = many.update_many(u[last:c], y[last:c])
+        assert est.to_dict() == by_one[c - 1], c
+        if c in cuts[::10]:  # a state round trip mid-stream
+            many = OnlineIdentifier.from_state_dict(json.loads(json.dumps(many.state_dict())))
+        last = c
+    assert by_one[-1]["stage"] == "ml"
