@@ -480,7 +480,7 @@ class OnlineIdentifier:
         lags, aux, rows, st1 = self._lags, self._aux, self._rows, self._stage1
         assert isinstance(st1, RLSStage1)
         kernel = self._kernel
-        i, skip = 0, False
+        i, skip, worked, N = 0, False, False, us.shape[0]
         while True:
             ref = self._refiner
             due = self._deferred is not None or (ref is not None and ref.pending)
@@ -495,7 +495,10 @@ class OnlineIdentifier:
             if dreg:
                 self._row_error = err
             if ev == rowkernels.END:
+                if not worked:
+                    rows.prepare()  # the next block's buffers, on a call without a block step
                 return
+            worked = True
             if ev == rowkernels.DUE:
                 if self._deferred is not None:
                     self._run_deferred(once=True)
@@ -507,6 +510,8 @@ class OnlineIdentifier:
             else:
                 self._end_block(err)
                 skip = False
+                if i == N:
+                    return
 
     def _build(self, lag: tuple[list[float], list[float], list[float]] | None, ys: list[float],
                us: list[float], ss: list[float]) -> None:

@@ -146,14 +146,14 @@ class AuxiliaryModel:
         estimate back into its own instruments.
         """
         na, nb = self.na, self.nb
-        a, b = theta[:na].copy(), theta[na : na + nb].copy()
-        projected = 0
         k = compiled_folds()
-        if not (is_stable(a, self.rho) if k is None else k["stable"](a, na, self.rho)):
-            a, _ = stabilize(a, self.rho)
-            projected = 1
-        self._set(a.tolist(), b.tolist())
-        return projected
+        if is_stable(theta[:na], self.rho) if k is None else k["stable"](theta, na, self.rho):
+            ab = theta[: na + nb].copy()
+            self.a, self.b, self.ab = ab[:na].tolist(), ab[na:].tolist(), ab
+            return 0
+        a, _ = stabilize(theta[:na].copy(), self.rho)
+        self._set(a.tolist(), theta[na : na + nb].tolist())
+        return 1
 
     def state_dict(self) -> dict[str, Any]:
         return {"a": list(self.a), "b": list(self.b), "hold": self.hold}
@@ -181,18 +181,26 @@ class BlockRows:
         self._coef_key: tuple[Any, ...] | None = None
         self._coef = np.empty(0)
         self._coef_of: list[float] | None = None
+        self._spare: tuple[np.ndarray, ...] | None = None
         self.renew()
 
     def renew(self) -> None:
+        """New buffers for the next block: the ones :meth:`prepare` made, else made now."""
+        spare = self._spare if self._spare is not None else self._buffers()
+        self._spare = None
+        # acc: the block's weighted sums, kept row by row by the compiled path (rowkernels._accumulate)
+        self.X, self.Z, self.Y, self.Q2, self.Z2, self.acc = spare
+
+    def prepare(self) -> None:
+        """Make the buffers of the next block ahead (on a sample with no block step)."""
+        if self._spare is None:
+            self._spare = self._buffers()
+
+    def _buffers(self) -> tuple[np.ndarray, ...]:
         K, p, r = self.size, self.p, self.r
         q2 = stage2_row_length(self.na, self.nb, r)
-        self.X = np.zeros((K, p))
-        self.Z = np.zeros((K, p))
-        self.Y = np.zeros(K)
-        self.Q2 = np.zeros((K, q2))
-        self.Z2 = np.zeros((K, r))
-        # the block's weighted sums, kept row by row by the compiled path (rowkernels._accumulate)
-        self.acc = np.zeros(3 * p * p + 2 * p + r * q2 + r * r)
+        return (np.zeros((K, p)), np.zeros((K, p)), np.zeros(K), np.zeros((K, q2)), np.zeros((K, r)),
+                np.zeros(3 * p * p + 2 * p + r * q2 + r * r))
 
     def sums(self, acc: np.ndarray | None = None) -> BlockSums:
         """The block's weighted sums in :attr:`acc` (or in ``acc``), kept by the compiled path."""
