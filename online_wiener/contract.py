@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections import OrderedDict
 from typing import Any, Iterable, Mapping, NamedTuple, Sequence
 
 import numpy as np
@@ -695,6 +696,48 @@ def sample_payload(seq: int, t: int, value: float) -> bytes:
     v = float(value)
     vs = repr(v) if math.isfinite(v) else "null"
     return f'{{"seq":{int(seq)},"t":{int(t)},"value":{vs}}}'.encode()
+
+
+#: the encoded model fields of recent published maximisers (Estimate.model_key -> fragments)
+_MODEL_FIELDS = ("a", "b", "gamma", "se_a", "se_b", "se_gamma")
+_FRAGMENTS: "OrderedDict[int, tuple[object, dict[str, str]]]" = OrderedDict()
+_FRAGMENTS_MAX = 256
+
+
+def _json_number(x: float) -> str:
+    return repr(x) if math.isfinite(x) else "null"
+
+
+def estimate_payload(estimate: Any, seq: int, t: int) -> bytes:
+    """``encode(estimate_message(estimate, seq, t))``, the same bytes, with the model fields of an
+    :class:`~online_wiener.recursive.Estimate` encoded once per published maximiser
+    (:attr:`~online_wiener.recursive.Estimate.model_key`): what a publisher of every sample's
+    estimate pays per message is then its counters, ``error`` and ``sigma2``.
+
+    Examples
+    --------
+    >>> from online_wiener.recursive import OnlineIdentifier
+    >>> est = OnlineIdentifier(1, 1, 2).update(0.5, 0.1)
+    >>> estimate_payload(est, 7, 7000) == encode(estimate_message(est, 7, 7000))
+    True
+    """
+    key = estimate.model_key if isinstance(estimate, Estimate) else None
+    if key is None:
+        return encode(estimate_message(estimate, seq, t))
+    cached = _FRAGMENTS.get(id(key))
+    if cached is None or cached[0] is not key:
+        d = estimate.to_dict()
+        cached = (key, {k: _ENCODER.encode(d[k]) for k in _MODEL_FIELDS})
+        _FRAGMENTS[id(key)] = cached
+        if len(_FRAGMENTS) > _FRAGMENTS_MAX:
+            _FRAGMENTS.popitem(last=False)
+    f = cached[1]
+    e = estimate
+    return (f'{{"a":{f["a"]},"b":{f["b"]},"delay":{int(e.delay)},"error":{_json_number(e.error)},'
+            f'"gamma":{f["gamma"]},"n":{int(e.n)},"projections":{int(e.projections)},'
+            f'"rejected":{int(e.rejected)},"resets":{int(e.resets)},"se_a":{f["se_a"]},"se_b":{f["se_b"]},'
+            f'"se_gamma":{f["se_gamma"]},"seq":{int(seq)},"sigma2":{_json_number(e.sigma2)},'
+            f'"stage":{_ENCODER.encode(e.stage)},"t":{int(t)}}}').encode()
 
 
 def estimate_message(estimate: Any, seq: int, t: int, search: Any = None) -> dict[str, Any]:

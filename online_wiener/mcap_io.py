@@ -82,6 +82,7 @@ from .contract import (
     check_prefix,
     encode,
     estimate_message,
+    estimate_payload,
     jsonable,
     sample_payload,
     topic,
@@ -495,7 +496,7 @@ class Recorder:
         :func:`estimate_message`).
         """
         seq, t = self._checked(seq, t)
-        data = encode(estimate_message(estimate, seq, t))
+        data = estimate_payload(estimate, seq, t)
         lt = time.time_ns() if log_time is None else int(log_time)
         with _GUARD:
             self._writer.add_message(self._channel(plant, "estimate"), log_time=lt, data=data, publish_time=t,

@@ -3,12 +3,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
 from online_wiener.comparison import DEFAULT_RTOL, tolerant_difference
+from online_wiener.contract import encode, estimate_message, estimate_payload
 from online_wiener.online import rowkernels
 from online_wiener.online.lags import AuxiliaryModel, BlockRows, LagBuffers
 from online_wiener.online.sums import _combine, _decayed, _residual, _solve, block_weights, compiled_folds
@@ -199,3 +201,22 @@ def test_update_update_many_and_a_restored_state_give_the_same_bits_on_either_pa
             many = OnlineIdentifier.from_state_dict(json.loads(json.dumps(many.state_dict())))
         last = c
     assert by_one[-1]["stage"] == "ml"
+
+
+def test_estimate_payload_is_the_encoded_estimate_message_of_every_stage(paper_data):
+    """The service's and the recorder's estimate bytes (model fields encoded once per published
+    maximiser) are those of ``encode(estimate_message(...))``, for every stage and non-finite values."""
+    u, y = paper_data
+    ident = OnlineIdentifier(2, 2, 5)
+    keys, stages = set(), set()
+    for i in range(0, 4200, 7):
+        est = ident.update_many(u[i : i + 7], y[i : i + 7])
+        assert estimate_payload(est, i, 1000 * i) == encode(estimate_message(est, i, 1000 * i)), i
+        stages.add(est.stage)
+        if est.model_key is not None:
+            keys.add(id(est.model_key))
+    assert stages == {"warming", "ls", "iv", "ml"} and len(keys) > 10
+    # non-finite per-sample fields become null
+    odd = dataclasses.replace(est, sigma2=float("nan"), error=float("-inf"))
+    assert est.stage == "ml" and b'"sigma2":null' in estimate_payload(odd, 1, 2)
+    assert estimate_payload(odd, 1, 2) == encode(estimate_message(odd, 1, 2))

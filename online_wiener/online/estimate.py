@@ -237,6 +237,13 @@ class Estimate:
         """Standard errors of ``gamma`` (0 for the fixed ``gamma_1``)."""
         return np.array(self._solution[1])
 
+    @property
+    def model_key(self) -> object | None:
+        """An object shared by the estimates whose ``a``, ``b``, ``gamma`` and standard errors are
+        the same (stage ``"ml"``: one per published maximiser), ``None`` when they may differ from
+        one estimate to the next; lets a publisher encode them once per published maximiser."""
+        return self._refined
+
     @_lazy
     def model(self) -> WienerModel:
         """The current :class:`~online_wiener.model.WienerModel`, with the input delay :attr:`delay`

@@ -23,7 +23,7 @@ for the recursive LS/IV Stage I with the simulated Stage II instruments.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
@@ -179,7 +179,7 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
                         col += 1
                 # q_i (43): 1 (na + 1 times), y_{i-mm}^j, x~_i, y_i
                 col = 0
-                for mm in range(na + 1):
+                for _ in range(na + 1):
                     Q2[m, col] = 1.0
                     col += 1
                 for j in range(1, r):

@@ -152,6 +152,9 @@ def _residual(X: np.ndarray, Y: np.ndarray, theta: np.ndarray, w: np.ndarray) ->
     return wsum, rss
 
 
+_stable = kernels._stable  # the compiled Schur-Cohn test (online_wiener.model.is_stable)
+
+
 def _finite(x: np.ndarray) -> bool:
     """:func:`~online_wiener.linalg.finite` of one array: its sum is finite."""
     acc = 0.0

@@ -56,8 +56,8 @@ import zenoh
 
 from .. import __version__
 from ..alignment import Aligner, Gap
-from ..contract import (Message, PayloadError, encode, estimate_message, jsonable, key, parse_control, parse_payload,
-                        shorten)
+from ..contract import (Message, PayloadError, encode, estimate_message, estimate_payload, jsonable, key,
+                        parse_control, parse_payload, shorten)
 from ..controls import apply_control
 from ..errors import ConfigError, DataError, OnlineWienerError
 from ..foreign import period_ns
@@ -559,10 +559,10 @@ class IdentifierService:
         if ps.search is not None:  # the search's delay and model over the identifier's message
             est = msg = estimate_message(est, seq, t, ps.choice())
         data = self.recording.write_estimate(ps, est, seq, t)
-        if msg is None and (data is None or ps.ros2 is not None or self._foxglove):
+        if msg is None and (ps.ros2 is not None or self._foxglove):
             msg = estimate_message(est, seq, t)
         if data is None:
-            data = encode(msg)
+            data = encode(msg) if msg is not None else estimate_payload(est, seq, t)
         ps.pub.put(data)
         if ps.ros2 is not None:
             try:
