@@ -391,16 +391,18 @@ class OnlineIdentifier:
             for ui, yi in zip(ul, yl):
                 self._take_any(ui, yi)
             return self.estimate()
-        us = np.asarray(ua, dtype=float).reshape(-1)
-        ys = np.asarray(ya, dtype=float).reshape(-1)
-        if us.size != ys.size:
-            raise DataError(f"u and y differ in length ({us.size} vs {ys.size})")
-        if us.size == 0:
+        if ua.dtype != np.float64 or ua.ndim != 1:
+            ua = np.asarray(ua, dtype=float).reshape(-1)
+        if ya.dtype != np.float64 or ya.ndim != 1:
+            ya = np.asarray(ya, dtype=float).reshape(-1)
+        if ua.size != ya.size:
+            raise DataError(f"u and y differ in length ({ua.size} vs {ya.size})")
+        if ua.size == 0:
             return None
         if self._fast and not self._frozen:
-            self._take_fast(np.ascontiguousarray(us), np.ascontiguousarray(ys))
+            self._take_fast(np.ascontiguousarray(ua), np.ascontiguousarray(ya))
         else:
-            self._take(us.tolist(), ys.tolist())
+            self._take(ua.tolist(), ya.tolist())
         return self.estimate()
 
     def _take_any(self, u: Any, y: Any) -> None:
