@@ -6,7 +6,9 @@ scoring metric and exact negative Hessian (:func:`online_wiener.likelihood.stats
 :func:`online_wiener.likelihood.stats_newton`, the reference).  On the small matrices
 involved (``D = (na+1)(r+1) + nb`` = 20, 17 parameters, about a thousand histogram points)
 numpy's per-call overhead is most of their cost; :func:`compiled` gives the
-same formulas as fixed-order loops compiled by numba (``nopython``, ``fastmath=False``:
+same formulas, and the rest of the refinement's per-sample work (the statistics fold of a block,
+the histogram points, the Newton direction by an equilibrated Cholesky solve, the line search
+points, the published standard errors), as fixed-order loops compiled by numba (``nopython``, ``fastmath=False``:
 no reassociation, no FMA contraction, no BLAS), cached on disk (``cache=True``) so a process
 compiles them once per machine.
 
@@ -31,11 +33,11 @@ import importlib.util
 import math
 import os
 import types
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-__all__ = ["name", "compiled", "compile_functions", "ENV"]
+__all__ = ["name", "compiled", "compile_functions", "Refinement", "ENV"]
 
 #: environment variable that forces the numpy reference (value ``numpy``)
 ENV = "ONLINE_WIENER_KERNEL"
@@ -139,9 +141,149 @@ def _loglik(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
     return -0.5 * N * math.log(Q / N) + lj
 
 
+def _kappa_n(gam: np.ndarray, Yp: np.ndarray, n: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """``kappa_ji = j ybar_i^(j-1) / g'(ybar_i)`` (``j = 2..r``, rows; points in columns) and
+    ``kappa_ji n_i`` (:func:`~online_wiener.likelihood._kappa`), with ``g'`` as :func:`_gprime`
+    sums it and ``j / g'`` as ``j (1 / g')``: one division per point, within an ulp of the
+    reference's quotient."""
+    npts = Yp.shape[0]
+    jg = np.empty(r)
+    for j in range(1, r + 1):
+        jg[j - 1] = j * gam[j]
+    dg = np.empty(npts)  # 1 / g'
+    for i in range(npts):
+        dgi = 0.0
+        for j in range(r):
+            dgi += Yp[i, j] * jg[j]
+        dg[i] = 1.0 / dgi
+    kappa = np.empty((r - 1, npts))
+    kn = np.empty((r - 1, npts))
+    for jj in range(r - 1):
+        kap, knj, jf = kappa[jj], kn[jj], float(jj + 2)
+        for i in range(npts):
+            kij = Yp[i, jj + 1] * (jf * dg[i])
+            kap[i] = kij
+            knj[i] = kij * n[i]
+    return kappa, kn
+
+
+def _row_sums(x: np.ndarray) -> np.ndarray:
+    """``sum_i x_ji`` per row, each over the columns in order; four rows per pass, in
+    independent accumulators (the latency of one addition per term is hidden, no sum is
+    reassociated)."""
+    q, npts = x.shape
+    out = np.empty(q)
+    for c0 in range(0, q, 4):
+        x0, x1, x2, x3 = x[c0], x[min(c0 + 1, q - 1)], x[min(c0 + 2, q - 1)], x[min(c0 + 3, q - 1)]
+        a0 = a1 = a2 = a3 = 0.0
+        for i in range(npts):
+            a0 += x0[i]
+            a1 += x1[i]
+            a2 += x2[i]
+            a3 += x3[i]
+        out[c0] = a0
+        for t, a in ((1, a1), (2, a2), (3, a3)):
+            if c0 + t < q:
+                out[c0 + t] = a
+    return out
+
+
+def _cross_sums(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``sum_i x_ji y_ki`` for ``j <= k``, each over the columns in order (four entries per pass,
+    as :func:`_row_sums`), mirrored to ``k < j``: the symmetric ``x^T y`` of ``x = kappa n``,
+    ``y = kappa`` (the reference's lower triangle sums ``(kappa_k n) kappa_j`` instead: the same
+    to rounding)."""
+    q, npts = x.shape
+    nq = q * (q + 1) // 2
+    rows = np.empty(nq, dtype=np.int64)
+    cols = np.empty(nq, dtype=np.int64)
+    e = 0
+    for j in range(q):
+        for kk in range(j, q):
+            rows[e] = j
+            cols[e] = kk
+            e += 1
+    out = np.empty((q, q))
+    for e0 in range(0, nq, 4):
+        e1, e2, e3 = min(e0 + 1, nq - 1), min(e0 + 2, nq - 1), min(e0 + 3, nq - 1)
+        x0, y0 = x[rows[e0]], y[cols[e0]]
+        x1, y1 = x[rows[e1]], y[cols[e1]]
+        x2, y2 = x[rows[e2]], y[cols[e2]]
+        x3, y3 = x[rows[e3]], y[cols[e3]]
+        a0 = a1 = a2 = a3 = 0.0
+        for i in range(npts):
+            a0 += x0[i] * y0[i]
+            a1 += x1[i] * y1[i]
+            a2 += x2[i] * y2[i]
+            a3 += x3[i] * y3[i]
+        for ee, a in ((e0, a0), (e1, a1), (e2, a2), (e3, a3)):
+            out[rows[ee], cols[ee]] = a
+            out[cols[ee], rows[ee]] = a
+    return out
+
+
+def _kappa_sums(gam: np.ndarray, Yp: np.ndarray, n: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``log g'`` parts of the gradient and the information: ``sum_i kappa_ji n_i`` and the
+    symmetric ``sum_i (kappa_ji n_i) kappa_ki`` (:func:`_kappa_n`, :func:`_cross_sums`), each
+    over the points in order.
+
+    For ``2 <= r <= 5`` in one pass with every accumulator in a register (the missing powers
+    as zeros: they add exact zeros), else by :func:`_kappa_n`, :func:`_row_sums` and
+    :func:`_cross_sums`; the two give the same bits."""
+    if r < 2 or r > 5:
+        kappa, kn = _kappa_n(gam, Yp, n, r)
+        return _row_sums(kn), _cross_sums(kn, kappa)
+    jg = np.zeros(5)
+    for j in range(1, r + 1):
+        jg[j - 1] = j * gam[j]
+    jg0, jg1, jg2, jg3, jg4 = jg[0], jg[1], jg[2], jg[3], jg[4]
+    h00 = h01 = h02 = h03 = h11 = h12 = h13 = h22 = h23 = h33 = 0.0
+    g0 = g1 = g2 = g3 = 0.0
+    for i in range(Yp.shape[0]):
+        y1 = Yp[i, 1]
+        y2 = Yp[i, 2] if r > 2 else 0.0
+        y3 = Yp[i, 3] if r > 3 else 0.0
+        y4 = Yp[i, 4] if r > 4 else 0.0
+        dgi = (((0.0 + Yp[i, 0] * jg0) + y1 * jg1) + y2 * jg2) + y3 * jg3
+        if r > 4:
+            dgi = dgi + y4 * jg4
+        inv = 1.0 / dgi
+        k0 = y1 * (2.0 * inv)
+        k1 = y2 * (3.0 * inv)
+        k2 = y3 * (4.0 * inv)
+        k3 = y4 * (5.0 * inv)
+        ni = n[i]
+        a0 = k0 * ni
+        a1 = k1 * ni
+        a2 = k2 * ni
+        a3 = k3 * ni
+        g0 += a0
+        g1 += a1
+        g2 += a2
+        g3 += a3
+        h00 += a0 * k0
+        h01 += a0 * k1
+        h02 += a0 * k2
+        h03 += a0 * k3
+        h11 += a1 * k1
+        h12 += a1 * k2
+        h13 += a1 * k3
+        h22 += a2 * k2
+        h23 += a2 * k3
+        h33 += a3 * k3
+    g4 = np.array((g0, g1, g2, g3))
+    H4 = np.array(((h00, h01, h02, h03), (h01, h11, h12, h13), (h02, h12, h22, h23), (h03, h13, h23, h33)))
+    return g4[: r - 1].copy(), H4[: r - 1, : r - 1].copy()
+
+
 def _newton(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray, na: int, nb: int,
             r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`~online_wiener.likelihood.stats_newton`: ``(grad, H, Hn)``."""
+    """:func:`~online_wiener.likelihood.stats_newton`: ``(grad, H, Hn)``.
+
+    Every sum runs over its terms in the reference's order (points, rows of ``S``), one
+    accumulator per entry; the loops are nested so that the accumulators of several entries
+    advance together, which hides the latency of the additions without reassociating a sum.
+    """
     D = (na + 1) * (r + 1) + nb
     P = na + nb + r
     k = na + nb + 1
@@ -161,12 +303,9 @@ def _newton(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
     for a in range(D):
         Sw[a] = _dot2(S[a], wv)
     Q = _dot2(wv, Sw)
-    dg = _gprime(gam, Yp, r)
-    npts = dg.size
-    kappa = np.empty((npts, r - 1))
-    for i in range(npts):
-        for jj in range(r - 1):
-            kappa[i, jj] = Yp[i, jj + 1] * ((jj + 2) / dg[i])
+    # the log g' part: kappa_ij = j ybar_i^(j-1) / g'(ybar_i) (j = 2..r), its sum weighted by n
+    # (gradient) and kappa^T diag(n) kappa (information)
+    gk, HK = _kappa_sums(gam, Yp, n, r)
     s = N / Q
     gq = np.empty(P)
     for col in range(P):
@@ -176,30 +315,26 @@ def _newton(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
         gq[col] = -s * acc
     grad = gq.copy()
     for jj in range(r - 1):
-        acc = 0.0
-        for i in range(npts):
-            acc += kappa[i, jj] * n[i]
-        grad[k + jj] += acc
-    SJ = np.empty((D, P))
+        grad[k + jj] += gk[jj]
+    SJ = np.zeros((D, P))
     for a in range(D):
-        for col in range(P):
-            acc = 0.0
-            for b in range(D):
-                acc += S[a, b] * J[b, col]
-            SJ[a, col] = acc
+        for b in range(D):
+            sab = S[a, b]
+            for col in range(P):
+                SJ[a, col] += sab * J[b, col]
+    JSJ = np.zeros((P, P))
+    for c1 in range(P):
+        for a in range(D):
+            jac = J[a, c1]
+            for c2 in range(P):
+                JSJ[c1, c2] += jac * SJ[a, c2]
     H = np.empty((P, P))
     for c1 in range(P):
         for c2 in range(P):
-            acc = 0.0
-            for a in range(D):
-                acc += J[a, c1] * SJ[a, c2]
-            H[c1, c2] = s * acc
+            H[c1, c2] = s * JSJ[c1, c2]
     for j1 in range(r - 1):
         for j2 in range(r - 1):
-            acc = 0.0
-            for i in range(npts):
-                acc += (kappa[i, j1] * n[i]) * kappa[i, j2]
-            H[k + j1, k + j2] += acc
+            H[k + j1, k + j2] += HK[j1, j2]
     M = np.zeros((P, P))
     for mm in range(1, na + 1):
         for col in range(r):
@@ -245,13 +380,10 @@ def _valid_loglik(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.
     return _loglik(p, S, N, Yp, n, na, nb, r)
 
 
-def _line_search(phi: np.ndarray, step: np.ndarray, base: float, trust: bool, to_boundary: float,
-                 S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray, na: int, nb: int,
-                 r: int) -> tuple[np.ndarray, float]:
-    """The end of the refinement's Newton step (``LikelihoodRefiner.newton``): the step cut to
-    ``to_boundary`` of the way to ``g' = 0`` at a point, then halved (at most 30 times) until
-    it is valid and, unless ``trust``, does not lower the likelihood ``base``.  Returns the
-    accepted point and its log-likelihood, or NaN as the likelihood when none was accepted."""
+def _cut(phi: np.ndarray, step: np.ndarray, trust: bool, to_boundary: float, Yp: np.ndarray, na: int, nb: int,
+         r: int) -> tuple[np.ndarray, bool]:
+    """The refinement's step cut to ``to_boundary`` of the way to ``g' = 0`` at a point (``g'``
+    is linear in ``gamma``); a cut step is not trusted (``LikelihoodRefiner`` notes)."""
     k = na + nb + 1
     t_max = math.inf
     for i in range(Yp.shape[0]):
@@ -271,17 +403,263 @@ def _line_search(phi: np.ndarray, step: np.ndarray, base: float, trust: bool, to
         for j in range(step.size):
             step[j] = f * step[j]
         trust = False
+    return step, trust
+
+
+def _halvings(phi: np.ndarray, step: np.ndarray, base: float, trust: bool, tries: int, S: np.ndarray, N: float,
+              Yp: np.ndarray, n: np.ndarray, na: int, nb: int,
+              r: int) -> tuple[bool, np.ndarray, float, np.ndarray, bool]:
+    """At most ``tries`` points of the refinement's line search: ``phi + step``, accepted when
+    valid and, unless ``trust``, not below the likelihood ``base``, else the step halved (and no
+    longer trusted).  Returns ``(accepted, point, its log-likelihood, step, trust)``: the step
+    and trust to go on with when nothing was accepted."""
     cand = np.empty(phi.size)
-    for _ in range(30):
+    step = step.copy()
+    for _ in range(tries):
         for j in range(phi.size):
             cand[j] = phi[j] + step[j]
         ll = _valid_loglik(cand, S, N, Yp, n, na, nb, r)
         if not math.isnan(ll) and (trust or ll >= base):
-            return cand, ll
+            return True, cand, ll, step, trust
         for j in range(step.size):
             step[j] = 0.5 * step[j]
         trust = False
-    return cand, math.nan
+    return False, cand, math.nan, step, trust
+
+
+def _cholesky(A: np.ndarray, tol: float) -> tuple[bool, np.ndarray, np.ndarray]:
+    """Cholesky factor ``L`` of the equilibrated ``C = A / (d d^T)``, ``d = sqrt(|diag A|)``
+    (its lower triangle is read, as LAPACK's ``eigh`` reads it), and ``d``; ``False`` when an
+    entry of ``d`` is zero or a pivot (``L_jj^2``) is not above ``tol``.
+
+    ``C`` has a unit diagonal when ``A``'s is positive, so ``1 <= lambda_max(C) <= P``; every
+    pivot lies between ``lambda_min(C)`` and 1 (the ``j``-th is ``1 / (C_(1..j)^-1)_jj``).  The
+    pivot test is therefore implied by ``lambda_min(C) > tol`` and implies that ``C`` is
+    positive definite with no pivot below ``tol`` of its diagonal."""
+    P = A.shape[0]
+    d = np.empty(P)
+    L = np.zeros((P, P))
+    for i in range(P):
+        d[i] = math.sqrt(abs(A[i, i]))
+        if not d[i] > 0.0:  # also NaN
+            return False, L, d
+    for j in range(P):
+        for i in range(j, P):
+            acc = A[i, j] / (d[i] * d[j])
+            for m in range(j):
+                acc -= L[i, m] * L[j, m]
+            if i == j:
+                if not acc > tol:
+                    return False, L, d
+                L[j, j] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    return True, L, d
+
+
+def _cholesky_solve(L: np.ndarray, d: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``A^-1 b`` from :func:`_cholesky`'s factors: ``x = (L L^T)^-1 (b / d) / d``."""
+    P = b.size
+    z = np.empty(P)
+    for i in range(P):
+        acc = b[i] / d[i]
+        for m in range(i):
+            acc -= L[i, m] * z[m]
+        z[i] = acc / L[i, i]
+    x = np.empty(P)
+    for i in range(P - 1, -1, -1):
+        acc = z[i]
+        for m in range(i + 1, P):
+            acc -= L[m, i] * x[m]
+        x[i] = acc / L[i, i]
+    for i in range(P):
+        x[i] = x[i] / d[i]
+    return x
+
+
+def _direction(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray, na: int, nb: int, r: int,
+               pd_tol: float, dec_trust: float, to_boundary: float
+               ) -> tuple[int, np.ndarray, float, bool, np.ndarray, np.ndarray]:
+    """The direction of the refinement's Newton step from ``p`` (``LikelihoodRefiner``'s solve
+    phase): ``Hn^-1 grad`` when the negative Hessian passes :func:`_cholesky`'s pivot test at
+    ``pd_tol``, else ``H^-1 grad`` (the scoring metric) when it does; its decrement
+    ``dec = grad^T step``, ``trust = dec < dec_trust``, and the step cut by :func:`_cut`.
+
+    Returns ``(code, step, dec, trust, grad, H)``: code 0 with the step; 1 when the Newton
+    quantities or the decrement are not finite (no valid step); 2 when neither matrix passed
+    the test (the caller solves with ``H`` by the minimum-norm eigen-solve and cuts)."""
+    grad, H, Hn = _newton(p, S, N, Yp, n, na, nb, r)
+    P = grad.size
+    for i in range(P):
+        if not math.isfinite(grad[i]):
+            return 1, grad, math.nan, False, grad, H
+        for j in range(P):
+            if not math.isfinite(Hn[i, j]):
+                return 1, grad, math.nan, False, grad, H
+    ok, L, d = _cholesky(Hn, pd_tol)
+    if not ok:
+        ok, L, d = _cholesky(H, pd_tol)
+        if not ok:
+            return 2, grad, math.nan, False, grad, H
+    step = _cholesky_solve(L, d, grad)
+    dec = 0.0
+    for i in range(P):
+        dec += grad[i] * step[i]
+    if not math.isfinite(dec):
+        return 1, step, dec, False, grad, H
+    step, trust = _cut(p, step, dec < dec_trust, to_boundary, Yp, na, nb, r)
+    return 0, step, dec, trust, grad, H
+
+
+def _bin_points(hn: np.ndarray, hs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Means and counts of the occupied bins (``OutputHistogram.means``)."""
+    m = 0
+    for b in range(hn.size):
+        if hn[b] > 0.0:
+            m += 1
+    ybar = np.empty(m)
+    cnt = np.empty(m)
+    m = 0
+    for b in range(hn.size):
+        if hn[b] > 0.0:
+            ybar[m] = hs[b] / hn[b]
+            cnt[m] = hn[b]
+            m += 1
+    return ybar, cnt
+
+
+def _powers(y: np.ndarray, r: int) -> np.ndarray:
+    """:func:`~online_wiener.likelihood.point_powers`: ``[y^0 .. y^(r-1)]`` by repeated products."""
+    Yp = np.empty((y.size, r))
+    for i in range(y.size):
+        Yp[i, 0] = 1.0
+        if r > 1:
+            Yp[i, 1] = y[i]
+        for j in range(2, r):
+            Yp[i, j] = Yp[i, j - 1] * y[i]
+    return Yp
+
+
+def _points(hn: np.ndarray, hs: np.ndarray, r: int, grid: int, barrier: float) -> tuple[np.ndarray, np.ndarray]:
+    """``OutputHistogram.points``: the powers of the bin means and of ``grid`` points spaced as
+    ``numpy.linspace`` spaces them over their range, and their weights (counts, ``barrier``)."""
+    ybar, cnt = _bin_points(hn, hs)
+    m = ybar.size
+    y = np.empty(m + grid)
+    w = np.empty(m + grid)
+    for i in range(m):
+        y[i] = ybar[i]
+        w[i] = cnt[i]
+    lo, hi = ybar[0], ybar[m - 1]
+    delta = hi - lo
+    step = delta / (grid - 1)
+    for i in range(grid):
+        if step == 0.0:
+            y[m + i] = (i / (grid - 1)) * delta + lo
+        else:
+            y[m + i] = i * step + lo
+        w[m + i] = barrier
+    if grid > 1:
+        y[m + grid - 1] = hi
+    return _powers(y, r), w
+
+
+def _information_se(p: np.ndarray, S: np.ndarray, N: float, hn: np.ndarray, hs: np.ndarray, na: int, nb: int,
+                    r: int) -> tuple[bool, np.ndarray]:
+    """Standard errors ``sqrt(diag(R^-1))`` of the refinement's published estimate (``R``: the
+    information of :func:`_newton` on the bin means, ``RefinedView.of``), through the Cholesky
+    factor of the equilibrated ``R``: ``diag(R^-1)_i = sum_k (L^-1)_ki^2 / d_i^2``.  ``False``
+    when ``R`` is not numerically positive definite (the caller inverts it as the reference does)."""
+    ybar, cnt = _bin_points(hn, hs)
+    R = _newton(p, S, N, _powers(ybar, r), cnt, na, nb, r)[1]
+    P = p.size
+    ok, L, d = _cholesky(R, 0.0)
+    se = np.empty(P)
+    if not ok:
+        return False, se
+    Li = np.zeros((P, P))  # L^-1, lower triangular
+    for j in range(P):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, P):
+            acc = 0.0
+            for m in range(j, i):
+                acc += L[i, m] * Li[m, j]
+            Li[i, j] = -acc / L[i, i]
+    for i in range(P):
+        acc = 0.0
+        for kk in range(i, P):
+            acc += Li[kk, i] * Li[kk, i]
+        se[i] = math.sqrt(acc) / d[i]
+    return True, se
+
+
+def _fold(X: np.ndarray, Y: np.ndarray, wt: np.ndarray, decay: float, S: np.ndarray, Nw: float, hn: np.ndarray,
+          hs: np.ndarray, origin: float, delta: float, na: int, nb: int,
+          r: int) -> tuple[np.ndarray, float, bool, np.ndarray, np.ndarray]:
+    """A block into the refinement's statistics (``LikelihoodRefiner.add_block``): the rows
+    ``v_i`` of the Stage I rows ``X`` (22) and outputs ``Y``, ``S <- decay S + sum_i wt_i v_i v_i^T``
+    (each entry summed over the rows in order), ``Nw <- decay Nw + sum wt`` and, when every
+    output falls in the histogram's bins, its counts and sums (``OutputHistogram.add``, the
+    same sums as ``numpy.bincount``'s).  Returns ``(S, Nw, in_range, counts, sums)``."""
+    m = Y.size
+    D = (na + 1) * (r + 1) + nb
+    k0 = na + nb + 1
+    V = np.empty((m, D))
+    for i in range(m):
+        for mm in range(na + 1):
+            base = mm * (r + 1)
+            V[i, base] = 1.0
+            V[i, base + 1] = Y[i] if mm == 0 else -X[i, mm - 1]
+            for j in range(2, r + 1):
+                V[i, base + j] = -X[i, k0 + (j - 2) * (na + 1) + mm]
+        for mm in range(nb):
+            V[i, (na + 1) * (r + 1) + mm] = X[i, na + mm]
+    acc = np.zeros((D, D))
+    for i in range(m):
+        for a in range(D):
+            va = V[i, a] * wt[i]
+            for b in range(D):
+                acc[a, b] += va * V[i, b]
+    S2 = np.empty((D, D))
+    for a in range(D):
+        for b in range(D):
+            S2[a, b] = decay * S[a, b] + acc[a, b]
+    wsum = 0.0
+    for i in range(m):
+        wsum += wt[i]
+    N2 = decay * Nw + wsum
+    B = hn.size
+    idx = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        t = np.floor((Y[i] - origin) / delta) if delta > 0.0 else -1.0
+        if not (t >= 0.0 and t < B):
+            return S2, N2, False, hn, hs
+        idx[i] = int(t)
+    cn = np.zeros(B)
+    cs = np.zeros(B)
+    for i in range(m):
+        cn[idx[i]] += wt[i]
+        cs[idx[i]] += wt[i] * Y[i]
+    n2 = np.empty(B)
+    s2 = np.empty(B)
+    for b in range(B):
+        n2[b] = decay * hn[b] + cn[b]
+        s2[b] = decay * hs[b] + cs[b]
+    return S2, N2, True, n2, s2
+
+
+class Refinement(NamedTuple):
+    """The compiled kernels of the refinement (:func:`compiled`)."""
+
+    loglik: Callable[..., float]
+    newton: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]
+    valid_loglik: Callable[..., float]
+    cut: Callable[..., tuple[np.ndarray, bool]]
+    halvings: Callable[..., tuple[bool, np.ndarray, float, np.ndarray, bool]]
+    direction: Callable[..., tuple[int, np.ndarray, float, bool, np.ndarray, np.ndarray]]
+    points: Callable[..., tuple[np.ndarray, np.ndarray]]
+    information_se: Callable[..., tuple[bool, np.ndarray]]
+    fold: Callable[..., tuple[np.ndarray, float, bool, np.ndarray, np.ndarray]]
 
 
 def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
@@ -311,9 +689,11 @@ def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
 
 
 @functools.lru_cache(maxsize=1)
-def compiled() -> tuple[Callable[..., float], Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]],
-                        Callable[..., tuple[np.ndarray, float]]]:
-    """The numba-compiled ``(loglik, newton, line_search)`` (compiled on the first call, or
-    read from the on-disk cache).  Raises ``ImportError`` without numba."""
-    k = compile_functions((_w, _gprime, _dot2, _stable, _loglik, _valid_loglik, _newton, _line_search))
-    return k["_loglik"], k["_newton"], k["_line_search"]
+def compiled() -> Refinement:
+    """The numba-compiled kernels of the refinement (compiled on the first call, or read from
+    the on-disk cache).  Raises ``ImportError`` without numba."""
+    k = compile_functions((_w, _gprime, _dot2, _stable, _loglik, _valid_loglik, _kappa_n, _row_sums, _cross_sums, _kappa_sums,
+                           _newton, _cut, _halvings, _cholesky, _cholesky_solve, _direction, _bin_points, _powers,
+                           _points, _information_se, _fold))
+    return Refinement(k["_loglik"], k["_newton"], k["_valid_loglik"], k["_cut"], k["_halvings"], k["_direction"],
+                      k["_points"], k["_information_se"], k["_fold"])

@@ -44,7 +44,8 @@ def _points(rng, phi):
 
 def test_compiled_newton_quantities_agree_with_the_reference(refiner_state):
     phi, S, Nw, ybar, n = refiner_state
-    ll, newton, _ = kernels.compiled()
+    k = kernels.compiled()
+    ll, newton = k.loglik, k.newton
     rng = np.random.default_rng(0)
     for p in _points(rng, phi):
         ref_grad, ref_H, ref_Hn = stats_newton(p, S, Nw, ybar, n, NA, NB, NR)
@@ -64,7 +65,7 @@ def test_compiled_newton_quantities_agree_with_the_reference(refiner_state):
 
 def test_compiled_loglik_is_nan_where_the_reference_is_none(refiner_state):
     phi, S, Nw, ybar, n = refiner_state
-    ll, _, _ = kernels.compiled()
+    ll = kernels.compiled().loglik
     bad = phi.copy()
     bad[NA + NB + 1] = -1e3  # gamma_2 so large that g' < 0 at some data point
     assert stats_loglik(bad, S, Nw, ybar, n, NA, NB, NR) is None
@@ -82,7 +83,7 @@ def test_compiled_kernels_are_exact_on_a_hand_computed_case():
     S = np.eye(D)
     Yp = point_powers(np.array([1.0]), r)  # [1, 1]
     n = np.array([2.0])
-    ll, newton, _ = kernels.compiled()
+    ll, newton = kernels.compiled().loglik, kernels.compiled().newton
     w = np.array([0.1, 1.0, 0.3, -0.05, -0.5, -0.15, -2.0])  # w_of, see its docstring
     Q = float(w @ w)
     gp = 1.0 + 2 * 0.3  # g'(1)
@@ -94,9 +95,10 @@ def test_compiled_kernels_are_exact_on_a_hand_computed_case():
 
 
 def test_compiled_newton_steps_follow_the_reference_steps():
-    """The refinement's Newton steps (gradient, Hessian, step cut at the monotonicity boundary,
-    halvings) with the compiled kernels and with the numpy reference, from the same states: the
-    same decrements and iterates, to rounding."""
+    """The refinement's Newton steps (gradient, Hessian, the compiled Cholesky solve against the
+    reference's eigen-solve, the step cut at the monotonicity boundary, halvings), phase by
+    phase with the compiled kernels and with the numpy reference from the same states: the same
+    phases, decrements and iterates, to rounding."""
     d = generate(paper_system(), 3000, 0.025, seed=4)
     ident = OnlineIdentifier(NA, NB, NR)
     ident.update_many(d.u[:2952], d.y[:2952])  # the block ending at sample 2952 is due
@@ -107,18 +109,28 @@ def test_compiled_newton_steps_follow_the_reference_steps():
     ref._compiled = None
     start = fast.phi.copy()
     far = start.copy()
-    far[NA + NB + 1 :] *= 0.3  # a start far from the maximum: cut and halved steps
-    for phi0 in (far, start):
-        fast.phi, ref.phi = phi0.copy(), phi0.copy()
-        fast._accepted = ref._accepted = None
-        for _ in range(8):
-            d_fast, d_ref = fast.newton(), ref.newton()
-            assert (d_fast is None) == (d_ref is None)
-            if d_ref is None:
+    far[NA + NB + 1 :] *= 0.3  # a start far from the maximum: steps cut at the boundary
+    for phi0, phases in ((far, 16), (start, 30)):
+        for r in (fast, ref):
+            r.phi, r._accepted, r._cands, r._line = phi0.copy(), None, [], None
+            r.steps, r.status, r.phase = 0, "iterating", "solve"
+        for _ in range(phases):
+            fast.step()
+            ref.step()
+            assert (fast.phase, fast.status) == (ref.phase, ref.status)
+            if ref.status == "failed":
                 break
-            assert abs(d_fast - d_ref) <= 1e-6 * abs(d_ref) + 1e-12
             np.testing.assert_allclose(fast.phi, ref.phi, rtol=1e-8, atol=1e-10)
-    assert not np.array_equal(far, ref.phi)
+            if ref._line is not None:
+                d_fast, d_ref = fast._line[2], ref._line[2]
+                assert abs(d_fast - d_ref) <= 1e-6 * abs(d_ref) + 1e-12
+                # the step against its largest entry (the solves' rounding, amplified by the
+                # condition of the Hessian, reaches its small entries) and, near the maximum,
+                # the iterates' tolerance (the score there is rounding)
+                assert np.max(np.abs(fast._line[0] - ref._line[0])) <= 1e-6 * np.max(np.abs(ref._line[0])) + 1e-10
+        if phi0 is far:
+            assert not np.array_equal(far, ref.phi)
+    assert ref.status == fast.status == "converged"  # from the iterate, within 30 phases
 
 
 def _run(kernel: str, code: str) -> dict:

@@ -58,7 +58,8 @@ def test_first_format_state_loads_and_continues_bit_identically(name, data):
         assert a.theta.tolist() == b.theta.tolist()  # Stage I is the same recursion
         if exact:
             assert a.to_dict() == b.to_dict()
-        elif i >= 200:  # a few blocks after the cut both report the maximiser of the same statistics
+        elif i >= 300:  # a few blocks after the cut both report the maximiser of the same statistics
+            # (the restored iterate is far from it: its steps, two samples each, take five blocks)
             assert tolerant_difference(a.to_dict(), b.to_dict(), DEFAULT_RTOL) is None, i
         stages.add(a.stage)
     # the state is past warming, in the stage its options lead to

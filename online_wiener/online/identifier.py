@@ -59,7 +59,7 @@ three samples so that none carries it whole: the sample that completes a block f
 into the LS and Stage II sums as one matrix product, solves LS (O(p^3) once per block) and
 refreshes the auxiliary model; the next sample taken folds it into the IV sums, solves IV,
 updates the residual variance and gives it to the refinement; the one after evaluates the
-refinement's new starting likelihood, and the Newton steps follow one per sample.  The
+refinement's new starting likelihood, and the phases of its scoring steps follow one per sample.  The
 Stage I/II estimates include every sample up to the current one (between the two halves a
 snapshot adds the completed block's rows to the IV sums as it adds the unfinished block's);
 the refined estimate includes the samples up to the last published block
@@ -96,7 +96,7 @@ True
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Literal, Mapping
+from typing import Any, Callable, Iterable, Literal, Mapping
 
 import numpy as np
 
@@ -394,7 +394,7 @@ class OnlineIdentifier:
                 lag = None
                 self._run_deferred()
             elif ref is not None and ref.pending and not frozen:
-                ref.step()  # the refinement's work of the last block, one step per sample
+                ref.step()  # the refinement's work of the last block, one phase per sample
             s = aux.output(lags, u)
             if lags.fill >= n0:
                 if lag is None:
@@ -491,17 +491,21 @@ class OnlineIdentifier:
             assert self._refiner is not None
             self._refiner.add_block(X, Y, decay, w, self._refiner_starts)
 
-    def _refiner_starts(self) -> list[np.ndarray]:
-        """Starting points the refinement may take: the Stage II model (when reported) and
-        the LS-type linear part with ``g(y) = y``."""
+    def _refiner_starts(self) -> list[Callable[[], np.ndarray]]:
+        """Starting points the refinement may take, as of this block: the Stage II model (when
+        reported; solved when the refinement calls for it) and the LS-type linear part with
+        ``g(y) = y``."""
         na, nb, r = self.na, self.nb, self.r
-        cands = []
+        cands: list[Callable[[], np.ndarray]] = []
         est = self._snapshot(refined=False)
         if est.stage == "iv":
-            mod = est.model
-            cands.append(np.concatenate((mod.a, mod.b, [mod.gamma[0]], mod.gamma[2:])))
+            def stage2() -> np.ndarray:
+                mod = est.model
+                return np.concatenate((mod.a, mod.b, [mod.gamma[0]], mod.gamma[2:]))
+            cands.append(stage2)
         t = self._stage1.linear_theta()
-        cands.append(np.concatenate((t[:na], t[na : na + nb], np.zeros(r))))
+        ls = np.concatenate((t[:na], t[na : na + nb], np.zeros(r)))
+        cands.append(lambda: ls)
         return cands
 
     # --------------------------------------------------------------- snapshot

@@ -14,15 +14,27 @@ otherwise; the kernel in use is part of the numeric platform).
 
 After every block the statistics take the block (:meth:`LikelihoodRefiner.add_block`,
 O(m D^2) with ``D = (na+1)(r+1) + nb``), and damped scoring steps maximise the likelihood
-from the current estimate, **one step per sample** over the next samples
-(:meth:`LikelihoodRefiner.step`) until the Newton decrement is below ``DEC_STOP``: no call
-does the work of all the steps.  So the refined estimate at sample ``i`` is the iterate on
-the statistics of the blocks completed before ``i``, after the steps taken since; once
-converged (typically 4-6 samples after a block) it is their maximiser.
+from the current estimate until the Newton decrement is below ``DEC_STOP``, spread over the
+next samples **one phase per sample** (:meth:`LikelihoodRefiner.step`): the histogram points
+and the starting likelihood; on the first block and every ``RESTART_EVERY`` blocks one
+candidate start per sample; then per step its Newton quantities and direction on one sample
+and its line search (``SEARCH_TRIES`` points) on the next.  No call does the work of two
+phases.  The converged maximiser is published on the ``MAX_STEPS``-th sample after the
+statistics took the block, a sample that does nothing else.  So the refined estimate at sample
+``i`` is the maximiser of the statistics of the blocks completed up to ``MAX_STEPS + 1``
+samples before ``i`` (the last block whose iterations converged by then); a converged
+iterate typically takes 7-11 samples after its block.
+
+With the compiled kernels (numba) every phase is one or two kernel calls: the statistics fold
+(:func:`~online_wiener.kernels._fold`), the points, the likelihood, the Newton direction with
+an equilibrated Cholesky solve (:func:`~online_wiener.kernels._direction`: a pivot test stands
+for the reference's eigenvalue test, :func:`~online_wiener.kernels._cholesky`), the line search
+points and the published standard errors (:func:`~online_wiener.kernels._information_se`).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
@@ -97,21 +109,25 @@ class OutputHistogram:
         n = n_all[mask]
         return s_all[mask] / n, n
 
-    def points(self, r: int) -> tuple[np.ndarray, np.ndarray]:
+    def points(self, r: int, kernel: kernels.Refinement | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Where ``log g'`` is summed, as their powers up to ``r - 1``
         (:func:`~online_wiener.likelihood.point_powers`) and weights: the bin means (weights:
         their counts) and a grid over their range with a tiny weight.
 
         The grid is a log barrier: it keeps ``g`` monotone on the whole interval of the data,
         also in gaps without data (the paper's ``g' = (y - 1)^4`` leaves one around ``y = 1``),
-        at a cost of ``GRID * BARRIER`` samples' worth of weight.  Computed once per histogram.
+        at a cost of ``GRID * BARRIER`` samples' worth of weight.  Computed once per histogram,
+        by ``kernel.points`` when given (the same values: the same products and quotients).
         """
         cached = self._pts
         if cached is not None and cached[0] is self.n and cached[1] is self.s:
             return cached[2]
-        ybar, n = self.means(self.n, self.s)
-        grid = np.linspace(ybar[0], ybar[-1], self.GRID)
-        pts = point_powers(np.concatenate((ybar, grid)), r), np.concatenate((n, np.full(grid.size, self.BARRIER)))
+        if kernel is not None:
+            pts = kernel.points(self.n, self.s, r, self.GRID, self.BARRIER)
+        else:
+            ybar, n = self.means(self.n, self.s)
+            grid = np.linspace(ybar[0], ybar[-1], self.GRID)
+            pts = point_powers(np.concatenate((ybar, grid)), r), np.concatenate((n, np.full(grid.size, self.BARRIER)))
         self._pts = (self.n, self.s, pts)
         return pts
 
@@ -155,19 +171,27 @@ class RefinedView:
 
     @classmethod
     def of(cls, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float, na: int, nb: int,
-           r: int, newton: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None) -> "RefinedView":
+           r: int, kernel: kernels.Refinement | None = None) -> "RefinedView":
         """The view of ``phi`` on the statistics, with ``se = sqrt(diag(R^-1))`` (``R``: their
-        information on ``phi``; with ``newton``, a compiled
-        :func:`~online_wiener.likelihood.stats_newton`, its scoring metric, the same formula)."""
-        ybar, n = OutputHistogram.means(hn, hs)
-        if newton is None:
-            R = stats_information(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)
-        else:
-            R = newton(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)[1]
-        try:
-            se = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
-        except np.linalg.LinAlgError:
-            se = np.full(R.shape[0], np.inf)
+        information on ``phi`` on the bin means).  With ``kernel`` (the compiled kernels) ``R``
+        is :func:`~online_wiener.likelihood.stats_newton`'s scoring metric (the same formula) and
+        ``diag(R^-1)`` comes from the Cholesky factor of the equilibrated ``R``
+        (``kernel.information_se``); the reference inverts ``R`` (also the kernel's fallback
+        when ``R`` is not numerically positive definite)."""
+        se = None
+        if kernel is not None:
+            ok, se_k = kernel.information_se(phi, S, Nw, hn, hs, na, nb, r)
+            se = se_k if ok else None
+        if se is None:
+            ybar, n = OutputHistogram.means(hn, hs)
+            if kernel is None:
+                R = stats_information(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)
+            else:
+                R = kernel.newton(phi, S, Nw, point_powers(ybar, r), n, na, nb, r)[1]
+            try:
+                se = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
+            except np.linalg.LinAlgError:
+                se = np.full(R.shape[0], np.inf)
         phi = phi.copy()
         phi.setflags(write=False)
         se.setflags(write=False)
@@ -176,7 +200,9 @@ class RefinedView:
 
 def _newton_step(Hn: np.ndarray, grad: np.ndarray) -> np.ndarray | None:
     """``Hn^-1 grad`` (equilibrated eigen-solve) when the negative Hessian ``Hn`` is positive
-    definite (its equilibrated eigenvalues above ``1e-10`` of the largest), else ``None``."""
+    definite (its equilibrated eigenvalues above ``1e-10`` of the largest), else ``None``: the
+    reference of the compiled solve, whose test on the Cholesky pivots of the same equilibrated
+    matrix (:func:`~online_wiener.kernels._cholesky`) accepts every matrix this one accepts."""
     d = np.sqrt(np.abs(np.diag(Hn)))
     if not d.all():
         return None
@@ -196,6 +222,10 @@ class LikelihoodRefiner:
     on them again.  The first steps (and a restart every ``RESTART_EVERY`` blocks) start from
     the best of the current estimate and the candidates the identifier offers (the Stage II
     model, the LS linear part with ``g(y) = y``).
+
+    The work after a block is done in phases, one per sample (:meth:`step`): the histogram
+    points and the likelihood of the iterate; one candidate start; the Newton quantities and
+    the direction of a step; up to ``SEARCH_TRIES`` points of its line search.
     """
 
     #: blocks between looks at the identifier's candidate starting points
@@ -209,8 +239,18 @@ class LikelihoodRefiner:
     DEC_STOP = 1e-12
     #: fraction of the way to ``g' = 0`` a step may go
     TO_BOUNDARY = 0.9
-    #: most scoring steps per block
-    MAX_STEPS = 40
+    #: samples (phases) after the statistics took a block at which its maximiser is published
+    MAX_STEPS = 45
+    #: points of a line search (halvings of the step) before a step fails
+    MAX_TRIES = 30
+    #: points of a line search per sample
+    SEARCH_TRIES = 1
+    #: pivot test of the compiled Newton solve (:func:`~online_wiener.kernels._cholesky`): the
+    #: pivots of the equilibrated matrix above this, where the reference asks the same of its
+    #: eigenvalues relative to the largest (:func:`_newton_step`)
+    PD_TOL = 1e-10
+    #: what a sample of the iterations does next
+    PHASES = ("points", "candidates", "solve", "search")
 
     def __init__(self, na: int, nb: int, r: int) -> None:
         self.na, self.nb, self.r = na, nb, r
@@ -221,9 +261,17 @@ class LikelihoodRefiner:
         self.S = np.zeros((D, D))
         self.Nw = 0.0
         self.hist = OutputHistogram()
-        self.pending = False  # scoring steps due on the statistics of the completed blocks
+        self.pending = False  # work due on the statistics of the completed blocks
         self.steps = 0        # samples since the last block
         self.status = "iterating"  # of this block's iterations: "iterating", "converged", "failed"
+        self.phase = "points"  # of the next sample's work (PHASES)
+        # candidate starts still to evaluate (each gives its phi when called: the identifier's
+        # snapshot at the block, solved on the sample that evaluates it), and the most likely
+        # so far with its log-likelihood (the floor it must exceed while none is)
+        self._cands: list[Callable[[], np.ndarray]] = []
+        self._choice: tuple[np.ndarray | None, float] = (None, -math.inf)
+        # the step under line search: (step, base log-likelihood, decrement, trusted, points tried)
+        self._line: tuple[np.ndarray, float, float, bool, int] | None = None
         self.reported: RefinedView | None = None
         # (phi, S, histogram counts, log-likelihood) of the last accepted step: a pure function
         # of the state, kept to save its evaluation (not saved: recomputed to the same bits)
@@ -252,49 +300,58 @@ class LikelihoodRefiner:
         return V
 
     def add_block(self, X: np.ndarray, Y: np.ndarray, decay: float, w: np.ndarray | None,
-                  starts: Callable[[], list[np.ndarray]]) -> None:
-        """Fold a completed block in and choose where the scoring steps (:meth:`step`) start;
-        ``starts()`` gives the candidate starting points other than the current estimate."""
+                  starts: Callable[[], list[Callable[[], np.ndarray]]]) -> None:
+        """Fold a completed block in: ``S <- decay S + sum_i w_i v_i v_i^T``, ``Nw`` and the
+        histogram (compiled: :func:`~online_wiener.kernels._fold`), and start its iterations.
+        On the first block and every ``RESTART_EVERY`` blocks ``starts()`` gives the candidate
+        starting points other than the current estimate, each as a function giving it; they
+        are evaluated on the following samples (:meth:`step`), one per sample."""
         self._publish()  # the previous block's iterations end here at the latest
-        V = self._statistic_rows(X, Y)
-        Vw = V if w is None else V * w[:, None]
-        self.S = decay * self.S + Vw.T @ V
-        self.Nw = decay * self.Nw + (float(Y.size) if w is None else float(w.sum()))
-        self.hist.add(Y, decay, w)
+        k = self._compiled
+        if k is None:
+            V = self._statistic_rows(X, Y)
+            Vw = V if w is None else V * w[:, None]
+            self.S = decay * self.S + Vw.T @ V
+            self.Nw = decay * self.Nw + (float(Y.size) if w is None else float(w.sum()))
+            self.hist.add(Y, decay, w)
+        else:
+            h = self.hist
+            wt = np.ones(Y.size) if w is None else w
+            self.S, self.Nw, inside, hn, hs = k.fold(X, Y, wt, decay, self.S, self.Nw, h.n, h.s, h.origin, h.delta,
+                                                     self.na, self.nb, self.r)
+            if inside:
+                h.n, h.s = hn, hs
+            else:  # the first block, or outputs outside the bins: the histogram widens
+                h.add(Y, decay, w)
         self.blocks += 1
-        if not self.on:
-            start = self._best(starts(), -math.inf)
-            if start is None:
-                return
-            self.phi, self.on = start, True
-        elif self.blocks % self.RESTART_EVERY == 0:
-            here = self.loglik(self.phi)
-            start = self._best(starts(), -math.inf if here is None else here + self.SWITCH_MARGIN)
-            if start is not None:
-                self.phi = start
-        self.pending, self.steps, self.status = True, 0, "iterating"
+        self._cands = starts() if not self.on or self.blocks % self.RESTART_EVERY == 0 else []
+        self._line = None
+        self.pending, self.steps, self.status, self.phase = True, 0, "iterating", "points"
 
     def _view(self, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float) -> RefinedView:
-        return RefinedView.of(phi, S, hn, hs, Nw, self.na, self.nb, self.r,
-                              None if self._compiled is None else self._compiled[1])
-
-    def _best(self, cands: list[np.ndarray], floor: float) -> np.ndarray | None:
-        """The most likely of ``cands`` if its log-likelihood exceeds ``floor``, else ``None``."""
-        start, best = None, floor
-        for phi in cands:
-            ll = self.loglik(phi)
-            if ll is not None and ll > best:
-                start, best = phi, ll
-        return start
+        return RefinedView.of(phi, S, hn, hs, Nw, self.na, self.nb, self.r, self._compiled)
 
     def step(self) -> None:
         """One sample's share of the refinement work (the identifier calls it on every sample
-        while ``pending``): a scoring step towards the maximum of the statistics of the
-        completed blocks until the Newton decrement ``g^T H^-1 g`` falls below ``DEC_STOP``,
-        then nothing; ``MAX_STEPS`` samples after the statistics took the block the
-        converged maximiser is published (:meth:`_publish`).  The first of these samples only
-        evaluates the new statistics' histogram points and the likelihood the first step starts
-        from (:meth:`_prepare`), so that no sample does that and a step.
+        while ``pending``), one phase of the iterations towards the maximum of the statistics
+        of the completed blocks, in this order:
+
+        ``"points"``
+            the histogram points of the new statistics and the likelihood of the iterate on
+            them (:meth:`_prepare`);
+        ``"candidates"``
+            on the first block and every ``RESTART_EVERY`` blocks, one candidate start per
+            sample; the most likely replaces the iterate when it gains ``SWITCH_MARGIN``
+            (:meth:`_candidate`);
+        ``"solve"``
+            the Newton quantities and the direction of a damped scoring step (:meth:`_solve`);
+        ``"search"``
+            ``SEARCH_TRIES`` points of its line search (:meth:`_search`), until one is accepted
+            (then ``"solve"`` again) or ``MAX_TRIES`` failed;
+
+        until the Newton decrement ``g^T H^-1 g`` of an accepted step falls below
+        ``DEC_STOP``, then nothing.  The ``MAX_STEPS``-th of these samples publishes the
+        converged maximiser (:meth:`_publish`) and does nothing else.
 
         A converged iterate is the maximiser to far below its standard error, so it moves
         continuously with the data: no accept/reject decision is taken on a likelihood
@@ -303,25 +360,55 @@ class LikelihoodRefiner:
         fixed sample (not when the iterations happen to converge) keeps the sample at which
         the reported estimate changes independent of the data's last bits too.
         """
-        if self.steps == 0 and self.status == "iterating":
-            self._prepare()
-        elif self.status == "iterating":
-            dec = self.newton()
-            if dec is None:
-                self.status = "failed"
-            elif dec < self.DEC_STOP:
-                self.status = "converged"
         self.steps += 1
         if self.steps >= self.MAX_STEPS:
             self._publish()
+        elif self.status == "iterating":
+            if self.phase == "points":
+                self._prepare()
+            elif self.phase == "candidates":
+                self._candidate()
+            elif self.phase == "solve":
+                self._solve()
+            else:
+                self._search()
+
+    def _points(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.hist.points(self.r, self._compiled)
 
     def _prepare(self) -> None:
         """The histogram points of the new statistics and the likelihood of the iterate on
         them, kept for the first Newton step (a pure function of the state, so a restored
-        refinement that recomputes it gets the same bits)."""
-        ll = self.loglik(self.phi)
+        refinement that recomputes it gets the same bits); the floor of the candidates."""
+        self._points()
+        ll = self.loglik(self.phi) if self.on else None
         if ll is not None:
             self._accepted = (self.phi, self.S, self.hist.n, ll)
+        if self._cands:
+            self._choice = (None, -math.inf if ll is None else ll + self.SWITCH_MARGIN)
+            self.phase = "candidates"
+        else:
+            self.phase = "solve"
+
+    def _candidate(self) -> None:
+        """One candidate start: kept when it is the most likely so far above the floor; after
+        the last, the most likely becomes the iterate (the refinement starts with the first
+        one; with none valid it waits for the next block)."""
+        phi = np.asarray(self._cands.pop(0)(), dtype=float)
+        ll = self.loglik(phi)
+        if ll is not None and ll > self._choice[1]:
+            self._choice = (phi, ll)
+        if self._cands:
+            return
+        start, ll = self._choice
+        self._choice = (None, -math.inf)
+        if start is not None:
+            self.phi, self.on = start, True
+            self._accepted = (start, self.S, self.hist.n, ll)
+        elif not self.on:
+            self.pending = False
+            return
+        self.phase = "solve"
 
     def _publish(self) -> None:
         """End of a block's iterations: the maximiser becomes the reported estimate if they
@@ -333,13 +420,14 @@ class LikelihoodRefiner:
     def loglik(self, phi: np.ndarray) -> float | None:
         """Profile log-likelihood (up to a constant) on the statistics; ``None`` if invalid
         (not finite, ``A`` unstable, ``g' <= 0`` at a point)."""
+        ybar, n = self._points()
+        k = self._compiled
+        if k is not None:
+            ll = k.valid_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+            return None if math.isnan(ll) else ll
         if not (bool(np.all(np.isfinite(phi))) and is_stable(phi[: self.na])):
             return None
-        ybar, n = self.hist.points(self.r)
-        if self._compiled is None:
-            return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
-        ll = self._compiled[0](phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
-        return None if math.isnan(ll) else ll
+        return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
 
     def _feasible_towards_identity(self, phi: np.ndarray) -> np.ndarray:
         """``phi`` with ``gamma_2..r`` scaled towards ``g(y) = y`` just enough to be valid again."""
@@ -357,10 +445,11 @@ class LikelihoodRefiner:
         phi[k:] *= lo
         return phi
 
-    def newton(self) -> float | None:
-        """One damped Newton step from ``phi`` (the exact Hessian where it is negative definite,
-        else the scoring metric: the information); its Newton decrement ``g^T H^-1 g`` (twice
-        the predicted gain), ``None`` when no valid step exists."""
+    def _solve(self) -> None:
+        """The direction of a damped Newton step from ``phi``: the exact Hessian's where it is
+        negative definite, else the scoring metric's (the information); cut short of where it
+        would make ``g'`` vanish at a point; its Newton decrement ``g^T H^-1 g`` (twice the
+        predicted gain).  The iterations fail when no valid direction exists."""
         phi = self.phi
         cached = self._accepted
         if cached is not None and cached[0] is phi and cached[1] is self.S and cached[2] is self.hist.n:
@@ -372,11 +461,36 @@ class LikelihoodRefiner:
             phi = self._feasible_towards_identity(phi)
             base = self.loglik(phi)
             if base is None:
-                return None
+                self.status = "failed"
+                return
             self.phi = phi
-        ybar, n = self.hist.points(self.r)
-        newton = stats_newton if self._compiled is None else self._compiled[1]
-        grad, H, Hn = newton(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
+        line = self._direction(phi)
+        if line is None:
+            self.status = "failed"
+            return
+        step, dec, trust = line
+        self._line = (step, base, dec, trust, 0)
+        self.phase = "search"
+
+    def _direction(self, phi: np.ndarray) -> tuple[np.ndarray, float, bool] | None:
+        """``(step, decrement, trusted)`` of :meth:`_solve`, ``None`` when not finite."""
+        ybar, n = self._points()
+        na, nb, r = self.na, self.nb, self.r
+        k = self._compiled
+        if k is not None:
+            code, step, dec, trust, grad, H = k.direction(phi, self.S, self.Nw, ybar, n, na, nb, r, self.PD_TOL,
+                                                          self.DEC_TRUST, self.TO_BOUNDARY)
+            if code == 0:
+                return step, dec, trust
+            if code == 1:
+                return None
+            step = solve_psd(H, grad)  # neither matrix passed the pivot test: the reference's solve
+            dec = float(grad @ step)
+            if not math.isfinite(dec):
+                return None
+            step, trust = k.cut(phi, step, dec < self.DEC_TRUST, self.TO_BOUNDARY, ybar, na, nb, r)
+            return step, dec, trust
+        grad, H, Hn = stats_newton(phi, self.S, self.Nw, ybar, n, na, nb, r)
         if not (math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))):
             return None
         step = _newton_step(Hn, grad)
@@ -386,37 +500,59 @@ class LikelihoodRefiner:
         if not math.isfinite(dec):
             return None
         trust = dec < self.DEC_TRUST
-        if self._compiled is not None:  # the same cut and halvings, compiled
-            found, found_ll = self._compiled[2](phi, step, base, trust, self.TO_BOUNDARY, self.S, self.Nw, ybar,
-                                                n, self.na, self.nb, self.r)
-            if math.isnan(found_ll):
-                return None
-            self.phi = found
-            self._accepted = (found, self.S, self.hist.n, found_ll)
-            return dec
         # g' is linear in gamma: stop short of where the step would make it vanish at a point
-        k = self.na + self.nb + 1
-        jj = np.arange(2, self.r + 1)
-        gp = ybar[:, 1:] @ (jj * phi[k:]) + 1.0
-        dgp = ybar[:, 1:] @ (jj * step[k:])
+        kk = na + nb + 1
+        jj = np.arange(2, r + 1)
+        gp = ybar[:, 1:] @ (jj * phi[kk:]) + 1.0
+        dgp = ybar[:, 1:] @ (jj * step[kk:])
         falling = dgp < 0
         if falling.any():
             t_max = float(np.min(gp[falling] / -dgp[falling]))
             if t_max < 1.0 / self.TO_BOUNDARY:
                 step = (self.TO_BOUNDARY * t_max) * step
                 trust = False
-        for _ in range(30):
-            cand = phi + step
-            ll = self.loglik(cand)
-            if ll is not None and (trust or ll >= base):
-                self.phi = cand
-                self._accepted = (cand, self.S, self.hist.n, ll)
-                return dec
-            step = 0.5 * step
-            trust = False
-        return None
+        return step, dec, trust
+
+    def _search(self) -> None:
+        """Up to ``SEARCH_TRIES`` points of the line search of the step of :meth:`_solve`:
+        ``phi + step``, accepted when valid and, unless trusted, not less likely than ``phi``;
+        else the step is halved.  An accepted step with a decrement below ``DEC_STOP`` ends the
+        iterations (converged); ``MAX_TRIES`` points without one end them (failed)."""
+        assert self._line is not None
+        step, base, dec, trust, tried = self._line
+        phi = self.phi
+        tries = min(self.SEARCH_TRIES, self.MAX_TRIES - tried)
+        k = self._compiled
+        if k is not None:
+            ybar, n = self._points()
+            found, cand, ll, step, trust = k.halvings(phi, step, base, trust, tries, self.S, self.Nw, ybar, n,
+                                                      self.na, self.nb, self.r)
+        else:
+            found = False
+            for _ in range(tries):
+                cand = phi + step
+                ll_c = self.loglik(cand)
+                if ll_c is not None and (trust or ll_c >= base):
+                    found, ll = True, ll_c
+                    break
+                step = 0.5 * step
+                trust = False
+        if found:
+            self.phi = cand
+            self._accepted = (cand, self.S, self.hist.n, ll)
+            self._line = None
+            self.phase = "solve"
+            if dec < self.DEC_STOP:
+                self.status = "converged"
+        elif tried + tries >= self.MAX_TRIES:
+            self._line = None
+            self.status = "failed"
+        else:
+            self._line = (step, base, dec, trust, tried + tries)
 
     def state_dict(self) -> dict[str, Any]:
+        """The state; the candidate starts still due are written as their points (each solved
+        here: the same bits as when the sample that evaluates it solves it)."""
         rep = self.reported
         reported: dict[str, Any] | None = None
         if rep is not None:
@@ -424,15 +560,25 @@ class LikelihoodRefiner:
             reported = {"phi": rep.phi.tolist(), "current": current}
             if not current:  # the statistics of an earlier block
                 reported.update(S=rep.S.tolist(), Nw=rep.Nw, hn=rep.hn.tolist(), hs=rep.hs.tolist())
+        start, floor = self._choice
+        line = None
+        if self._line is not None:
+            step, base, dec, trust, tried = self._line
+            line = {"step": step.tolist(), "base": base, "dec": dec, "trust": trust, "tried": tried}
         return {"reported": reported, "on": self.on, "blocks": self.blocks, "phi": self.phi.tolist(), "S": self.S.tolist(),
                 "Nw": self.Nw, "hist": self.hist.state_dict(), "pending": self.pending, "steps": self.steps,
-                "status": self.status}
+                "status": self.status, "phase": self.phase,
+                "candidates": [np.asarray(c(), dtype=float).tolist() for c in self._cands],
+                "choice": {"phi": None if start is None else start.tolist(),
+                           "ll": floor if math.isfinite(floor) else None},
+                "line": line}
 
     @classmethod
     def from_state_dict(cls, d: Mapping[str, Any], na: int, nb: int, r: int) -> "LikelihoodRefiner":
         ref = cls(na, nb, r)
+        P = ref.phi.size
         ref.on, ref.blocks = bool(d["on"]), int(d["blocks"])
-        ref.phi = np.array(d["phi"], dtype=float).reshape(ref.phi.shape)
+        ref.phi = np.array(d["phi"], dtype=float).reshape(P)
         ref.S = np.array(d["S"], dtype=float).reshape(ref.S.shape)
         ref.Nw = float(d["Nw"])
         ref.hist = OutputHistogram.from_state_dict(d["hist"])
@@ -441,11 +587,28 @@ class LikelihoodRefiner:
         ref.status = str(d.get("status", "iterating"))
         if ref.status not in ("iterating", "converged", "failed"):
             raise ValueError(f"unknown refinement status {ref.status!r}")
+        # states written before the phases: the first sample after a block prepared, the
+        # others took a whole step
+        ref.phase = str(d.get("phase", "points" if ref.steps == 0 else "solve"))
+        if ref.phase not in cls.PHASES:
+            raise ValueError(f"unknown refinement phase {ref.phase!r}")
+        ref._cands = [functools.partial(np.array, np.array(c, dtype=float).reshape(P))
+                      for c in d.get("candidates", [])]
+        choice = d.get("choice") or {}
+        start, floor = choice.get("phi"), choice.get("ll")
+        ref._choice = (None if start is None else np.array(start, dtype=float).reshape(P),
+                       -math.inf if floor is None else float(floor))
+        line = d.get("line")
+        if line is not None:
+            ref._line = (np.array(line["step"], dtype=float).reshape(P), float(line["base"]), float(line["dec"]),
+                         bool(line["trust"]), int(line["tried"]))
+        if ref.phase == "candidates" and not ref._cands or ref.phase == "search" and ref._line is None:
+            raise ValueError(f"refinement phase {ref.phase!r} without its state")
         rep = d.get("reported", _LEGACY)
         if rep is _LEGACY:  # a state of the unspread refinement reported its iterate
             rep = {"phi": d["phi"], "current": True} if ref.on else None
         if rep is not None:
-            phi = np.array(rep["phi"], dtype=float).reshape(ref.phi.shape)
+            phi = np.array(rep["phi"], dtype=float).reshape(P)
             if rep["current"]:
                 ref.reported = ref._view(phi, ref.S, ref.hist.n, ref.hist.s, ref.Nw)
             else:
