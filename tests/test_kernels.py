@@ -14,7 +14,7 @@ import pytest
 
 from online_wiener import kernels
 from online_wiener.comparison import DEFAULT_RTOL
-from online_wiener.likelihood import point_powers, stats_loglik, stats_newton
+from online_wiener.likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from online_wiener.numeric_platform import numeric_platform
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
@@ -131,6 +131,114 @@ def test_compiled_newton_steps_follow_the_reference_steps():
         if phi0 is far:
             assert not np.array_equal(far, ref.phi)
     assert ref.status == fast.status == "converged"  # from the iterate, within 30 phases
+
+
+def test_compiled_and_reference_refinements_agree_on_a_short_run():
+    """Two identifiers on the same 5000 samples, one refining with the compiled kernels and one
+    with the numpy reference: the same stage on every sample, and refined estimates within
+    1e-6 of their standard errors (measured: 1e-8), the standard errors within 1e-8 relative
+    (measured: 3e-10)."""
+    d = generate(paper_system(), 5000, 0.025, seed=7)
+    fast, ref = OnlineIdentifier(NA, NB, NR), OnlineIdentifier(NA, NB, NR)
+    ref._refiner._compiled = None
+    assert fast._refiner._compiled is not None
+    refined = 0
+    for u, y in zip(d.u, d.y):
+        a, b = fast.update(u, y), ref.update(u, y)
+        assert a.stage == b.stage
+        if a.stage != "ml":
+            continue
+        refined += 1
+        for key, se in (("a", "se_a"), ("b", "se_b"), ("gamma", "se_gamma")):
+            s = getattr(b, se)
+            assert np.all(np.abs(getattr(a, key) - getattr(b, key)) <= 1e-6 * s)
+            assert np.all(np.abs(getattr(a, se) - s) <= 1e-8 * s)
+    assert refined > 4000
+
+
+def test_compiled_points_match_the_reference_bit_for_bit():
+    d = generate(paper_system(), 4000, 0.025, seed=3)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u, d.y)
+    hist = ident._refiner.hist
+    hist._pts = None
+    want = hist.points(NR)
+    hist._pts = None
+    got = hist.points(NR, kernels.compiled())
+    assert all(np.array_equal(g, w) for g, w in zip(got, want))
+    assert got[0].shape[0] == int((hist.n > 0).sum()) + hist.GRID
+
+
+def test_compiled_fold_matches_the_reference():
+    """The statistics fold of a block: ``S`` within rounding of the numpy products, the
+    histogram counts and sums to the bit (the same sums as numpy.bincount), outputs outside
+    the bins reported, with or without weights."""
+    d = generate(paper_system(), 4000, 0.025, seed=3)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u, d.y)
+    ref = copy.deepcopy(ident._refiner)
+    ref._compiled = None
+    X, Y = ident._rows.X[:40].copy(), d.y[3000:3040].copy()
+    k = kernels.compiled()
+    for w in (None, 0.999 ** np.arange(40.0)[::-1]):
+        h = ref.hist
+        wt = np.ones(Y.size) if w is None else w
+        S, Nw, inside, hn, hs = k.fold(X, Y, wt, 0.9, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta, NA, NB, NR)
+        V = ref._statistic_rows(X, Y)
+        want_S = 0.9 * ref.S + (V * wt[:, None]).T @ V
+        assert np.max(np.abs(S - want_S)) <= 1e-13 * np.max(np.abs(want_S))
+        assert Nw == pytest.approx(0.9 * ref.Nw + wt.sum(), rel=1e-15)
+        assert inside
+        want = copy.deepcopy(h)
+        want.add(Y, 0.9, w)
+        assert np.array_equal(hn, want.n) and np.array_equal(hs, want.s)
+    far = Y + 1e3 * h.delta * h.BINS
+    assert not k.fold(X, far, wt, 0.9, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta, NA, NB, NR)[2]
+
+
+def test_compiled_cholesky_solve_and_its_pivot_test():
+    """The equilibrated Cholesky solve against numpy's on a positive definite matrix with
+    scales from 1e-6 to 1e6; rejected: an indefinite matrix, a zero diagonal, an equilibrated
+    pivot below the tolerance; the rejected ones are also rejected by the reference's
+    eigenvalue test (the pivot test accepts all it accepts)."""
+    from online_wiener.online.refiner import _newton_step  # noqa: PLC0415 - the reference of the test
+
+    fns = kernels.compile_functions((kernels._cholesky, kernels._cholesky_solve))
+    chol, solve = fns["_cholesky"], fns["_cholesky_solve"]
+    rng = np.random.default_rng(1)
+    Q = np.linalg.qr(rng.standard_normal((9, 9)))[0]
+    D = np.diag(10.0 ** np.linspace(-6, 6, 9))
+    A = D @ (Q @ np.diag(np.linspace(0.1, 3.0, 9)) @ Q.T) @ D
+    b = rng.standard_normal(9)
+    ok, L, d = chol(A, 1e-10)
+    assert ok
+    x = solve(L, d, b)
+    want = np.linalg.solve(A, b)
+    assert np.max(np.abs((x - want) * np.diag(D))) <= 1e-12 * np.max(np.abs(want * np.diag(D)))
+    np.testing.assert_allclose(x, _newton_step(A, b), rtol=1e-9)
+    indefinite = A.copy()
+    indefinite[4, 4] = -indefinite[4, 4]
+    zero = A.copy()
+    zero[2, 2] = 0.0
+    near = np.array([[1.0, 1.0 - 1e-12], [1.0 - 1e-12, 1.0]])  # pivot 2e-12
+    for bad in (indefinite, zero, near):
+        assert not chol(bad, 1e-10)[0]
+        assert _newton_step(bad, np.ones(bad.shape[0])) is None
+
+
+def test_compiled_standard_errors_match_the_inverse_of_the_information(refiner_state):
+    d = generate(paper_system(), 4000, 0.025, seed=3)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u, d.y)
+    ref = ident._refiner
+    from online_wiener.online.refiner import OutputHistogram  # noqa: PLC0415
+
+    ybar, n = OutputHistogram.means(ref.hist.n, ref.hist.s)
+    R = stats_information(ref.phi, ref.S, ref.Nw, point_powers(ybar, NR), n, NA, NB, NR)
+    want = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
+    ok, se = kernels.compiled().information_se(ref.phi, ref.S, ref.Nw, ref.hist.n, ref.hist.s, NA, NB, NR)
+    assert ok
+    np.testing.assert_allclose(se, want, rtol=1e-8)
 
 
 def _run(kernel: str, code: str) -> dict:

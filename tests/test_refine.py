@@ -11,6 +11,7 @@ import pytest
 from online_wiener import OnlineIdentifier, mse_index
 from online_wiener.batch import equation_error, identify
 from online_wiener.comparison import DEFAULT_RTOL, field_scale, tolerant_difference
+from online_wiener.errors import ConfigError
 from online_wiener.likelihood import stats_loglik, stats_newton
 from online_wiener.mcap_io import read_recording
 from online_wiener.recursive import Options
@@ -96,6 +97,75 @@ def test_paths_and_state_round_trip_are_bit_identical():
     assert ea.stage == "ml"
     assert ea.to_dict() == ec.to_dict()
     assert json.dumps(a.state_dict()) == json.dumps(c.state_dict())
+
+
+def _round_trip(ident: OnlineIdentifier) -> OnlineIdentifier:
+    return OnlineIdentifier.from_state_dict(json.loads(json.dumps(ident.state_dict(), allow_nan=False)))
+
+
+def test_state_round_trip_in_every_phase_is_bit_identical():
+    """A state saved on any sample around the first refined block (the fold, the points, the
+    candidate starts, directions, line searches with a halving) and around a restart block
+    continues exactly like the run that was not saved."""
+    d = generate(TRUTH, 3000, 0.02, seed=5)
+    u_all, y_all = d.u[:1500], d.y[:1500]
+    whole = OnlineIdentifier(2, 2, 5, refine="ml")
+    phases = {}
+    for i, (u, y) in enumerate(zip(u_all, y_all)):
+        whole.update(u, y)
+        ref = whole._refiner
+        phases[i + 1] = (ref.phase if ref.pending else None, ref._line is not None and ref._line[4] > 0)
+    cuts = [n for n in range(395, 445)] + [n for n in range(1348, 1362)]
+    seen = {phases[n][0] for n in cuts}
+    assert {"points", "candidates", "solve", "search", None} <= seen
+    assert any(phases[n][1] for n in cuts)  # a line search that halved its step
+    want = json.dumps(whole.state_dict(), allow_nan=False)
+    for n in cuts:
+        part = OnlineIdentifier(2, 2, 5, refine="ml")
+        part.update_many(u_all[:n], y_all[:n])
+        restored = _round_trip(part)
+        restored.update_many(u_all[n:], y_all[n:])
+        assert json.dumps(restored.state_dict(), allow_nan=False) == want, n
+
+
+def test_state_written_before_the_phases_continues_identically():
+    """A refinement state without the phase entries (written before them) takes the phase its
+    ``steps`` imply: the points on the sample after the fold, a direction on the others."""
+    d = generate(TRUTH, 1200, 0.02, seed=5)
+    whole = OnlineIdentifier(2, 2, 5, refine="ml")
+    whole.update_many(d.u, d.y)
+    want = whole.estimate().to_dict()
+    cuts = {}
+    part = OnlineIdentifier(2, 2, 5, refine="ml")
+    for n in range(600, 700):
+        part.update(d.u[n - 1], d.y[n - 1]) if n > 600 else part.update_many(d.u[:n], d.y[:n])
+        ref = part._refiner
+        if ref.pending and ref.steps == 0:
+            cuts.setdefault("fold", n)
+        elif ref.pending and ref.phase == "solve" and ref.steps > 2 and ref.status == "iterating":
+            cuts.setdefault("solve", n)
+    assert set(cuts) == {"fold", "solve"}
+    for n in cuts.values():
+        part = OnlineIdentifier(2, 2, 5, refine="ml")
+        part.update_many(d.u[:n], d.y[:n])
+        state = json.loads(json.dumps(part.state_dict(), allow_nan=False))
+        for key in ("phase", "candidates", "choice", "line"):
+            del state["refiner"][key]
+        restored = OnlineIdentifier.from_state_dict(state)
+        assert restored.update_many(d.u[n:], d.y[n:]).to_dict() == want
+
+
+def test_damaged_refinement_phase_is_a_config_error():
+    d = generate(TRUTH, 460, 0.02, seed=5)
+    ident = OnlineIdentifier(2, 2, 5, refine="ml")
+    ident.update_many(d.u, d.y)
+    state = json.loads(json.dumps(ident.state_dict(), allow_nan=False))
+    for change in ({"phase": "stepping"}, {"phase": "search", "line": None}, {"phase": "candidates", "candidates": []},
+                   {"candidates": [[0.0]]}):
+        bad = json.loads(json.dumps(state))
+        bad["refiner"].update(change)
+        with pytest.raises(ConfigError):
+            OnlineIdentifier.from_state_dict(bad)
 
 
 def test_freeze_reset_and_bad_samples_with_refinement():
