@@ -130,15 +130,45 @@ def _loglik(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
     for a in range(D):
         Sw[a] = _dot2(S[a], wv)
     Q = _dot2(wv, Sw)
-    dg = _gprime(gam, Yp, r)
     if not Q > 0.0:
         return math.nan
-    lj = 0.0
-    for i in range(dg.size):
-        if not dg[i] > 0.0:
-            return math.nan
-        lj += n[i] * math.log(dg[i])
+    lj = _log_jacobian(gam, Yp, n, r)
+    if math.isnan(lj):
+        return math.nan
     return -0.5 * N * math.log(Q / N) + lj
+
+
+def _log_jacobian(gam: np.ndarray, Yp: np.ndarray, n: np.ndarray, r: int) -> float:
+    """``sum_i n_i log g'(ybar_i)`` over the points in order, ``g'`` as :func:`_gprime` sums it;
+    NaN when ``g' <= 0`` at a point.  For ``r <= 5`` with the coefficients in registers (the
+    missing powers as exact zeros), the same bits."""
+    if r > 5:
+        dg = _gprime(gam, Yp, r)
+        lj = 0.0
+        for i in range(dg.size):
+            if not dg[i] > 0.0:
+                return math.nan
+            lj += n[i] * math.log(dg[i])
+        return lj
+    jg = np.zeros(5)
+    for j in range(1, r + 1):
+        jg[j - 1] = j * gam[j]
+    jg0, jg1, jg2, jg3, jg4 = jg[0], jg[1], jg[2], jg[3], jg[4]
+    lj = 0.0
+    for i in range(Yp.shape[0]):
+        dgi = 0.0 + Yp[i, 0] * jg0
+        if r > 1:
+            dgi = dgi + Yp[i, 1] * jg1
+        if r > 2:
+            dgi = dgi + Yp[i, 2] * jg2
+        if r > 3:
+            dgi = dgi + Yp[i, 3] * jg3
+        if r > 4:
+            dgi = dgi + Yp[i, 4] * jg4
+        if not dgi > 0.0:
+            return math.nan
+        lj += n[i] * math.log(dgi)
+    return lj
 
 
 def _kappa_n(gam: np.ndarray, Yp: np.ndarray, n: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
@@ -385,16 +415,21 @@ def _cut(phi: np.ndarray, step: np.ndarray, trust: bool, to_boundary: float, Yp:
     """The refinement's step cut to ``to_boundary`` of the way to ``g' = 0`` at a point (``g'``
     is linear in ``gamma``); a cut step is not trusted (``LikelihoodRefiner`` notes)."""
     k = na + nb + 1
+    cg = np.empty(r - 1)  # (j + 2) gamma_(j+2) and the same of the step
+    cs = np.empty(r - 1)
+    for jj in range(r - 1):
+        cg[jj] = (jj + 2) * phi[k + jj]
+        cs[jj] = (jj + 2) * step[k + jj]
     t_max = math.inf
     for i in range(Yp.shape[0]):
         gp = 0.0
         dgp = 0.0
         for jj in range(r - 1):
-            gp += Yp[i, jj + 1] * ((jj + 2) * phi[k + jj])
-            dgp += Yp[i, jj + 1] * ((jj + 2) * step[k + jj])
-        gp += 1.0
+            yj = Yp[i, jj + 1]
+            gp += yj * cg[jj]
+            dgp += yj * cs[jj]
         if dgp < 0.0:
-            t = gp / -dgp
+            t = (gp + 1.0) / -dgp
             if t < t_max:
                 t_max = t
     step = step.copy()
@@ -630,21 +665,28 @@ def _fold(X: np.ndarray, Y: np.ndarray, wt: np.ndarray, decay: float, S: np.ndar
     N2 = decay * Nw + wsum
     B = hn.size
     idx = np.empty(m, dtype=np.int64)
+    lo, hi = B, -1
     for i in range(m):
         t = np.floor((Y[i] - origin) / delta) if delta > 0.0 else -1.0
         if not (t >= 0.0 and t < B):
             return S2, N2, False, hn, hs
         idx[i] = int(t)
-    cn = np.zeros(B)
-    cs = np.zeros(B)
+        lo = min(lo, idx[i])
+        hi = max(hi, idx[i])
+    span = hi - lo + 1
+    cn = np.zeros(span)  # the block's sums per bin over the bins it touches (elsewhere zero)
+    cs = np.zeros(span)
     for i in range(m):
-        cn[idx[i]] += wt[i]
-        cs[idx[i]] += wt[i] * Y[i]
+        cn[idx[i] - lo] += wt[i]
+        cs[idx[i] - lo] += wt[i] * Y[i]
     n2 = np.empty(B)
     s2 = np.empty(B)
     for b in range(B):
-        n2[b] = decay * hn[b] + cn[b]
-        s2[b] = decay * hs[b] + cs[b]
+        n2[b] = decay * hn[b]
+        s2[b] = decay * hs[b]
+    for b in range(span):
+        n2[lo + b] = n2[lo + b] + cn[b]
+        s2[lo + b] = s2[lo + b] + cs[b]
     return S2, N2, True, n2, s2
 
 
@@ -692,8 +734,8 @@ def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
 def compiled() -> Refinement:
     """The numba-compiled kernels of the refinement (compiled on the first call, or read from
     the on-disk cache).  Raises ``ImportError`` without numba."""
-    k = compile_functions((_w, _gprime, _dot2, _stable, _loglik, _valid_loglik, _kappa_n, _row_sums, _cross_sums, _kappa_sums,
-                           _newton, _cut, _halvings, _cholesky, _cholesky_solve, _direction, _bin_points, _powers,
-                           _points, _information_se, _fold))
+    k = compile_functions((_w, _gprime, _dot2, _stable, _log_jacobian, _loglik, _valid_loglik, _kappa_n, _row_sums,
+                           _cross_sums, _kappa_sums, _newton, _cut, _halvings, _cholesky, _cholesky_solve, _direction,
+                           _bin_points, _powers, _points, _information_se, _fold))
     return Refinement(k["_loglik"], k["_newton"], k["_valid_loglik"], k["_cut"], k["_halvings"], k["_direction"],
                       k["_points"], k["_information_se"], k["_fold"])

@@ -15,15 +15,15 @@ otherwise; the kernel in use is part of the numeric platform).
 After every block the statistics take the block (:meth:`LikelihoodRefiner.add_block`,
 O(m D^2) with ``D = (na+1)(r+1) + nb``), and damped scoring steps maximise the likelihood
 from the current estimate until the Newton decrement is below ``DEC_STOP``, spread over the
-next samples **one phase per sample** (:meth:`LikelihoodRefiner.step`): the histogram points
-and the starting likelihood; on the first block and every ``RESTART_EVERY`` blocks one
+next samples **one phase per sample** (:meth:`LikelihoodRefiner.step`): the histogram points;
+the starting likelihood; on the first block and every ``RESTART_EVERY`` blocks one
 candidate start per sample; then per step its Newton quantities and direction on one sample
 and its line search (``SEARCH_TRIES`` points) on the next.  No call does the work of two
 phases.  The converged maximiser is published on the ``MAX_STEPS``-th sample after the
 statistics took the block, a sample that does nothing else.  So the refined estimate at sample
 ``i`` is the maximiser of the statistics of the blocks completed up to ``MAX_STEPS + 1``
 samples before ``i`` (the last block whose iterations converged by then); a converged
-iterate typically takes 7-11 samples after its block.
+iterate typically takes 8-12 samples after its block.
 
 With the compiled kernels (numba) every phase is one or two kernel calls: the statistics fold
 (:func:`~online_wiener.kernels._fold`), the points, the likelihood, the Newton direction with
@@ -224,7 +224,7 @@ class LikelihoodRefiner:
     model, the LS linear part with ``g(y) = y``).
 
     The work after a block is done in phases, one per sample (:meth:`step`): the histogram
-    points and the likelihood of the iterate; one candidate start; the Newton quantities and
+    points; the likelihood of the iterate; one candidate start; the Newton quantities and
     the direction of a step; up to ``SEARCH_TRIES`` points of its line search.
     """
 
@@ -250,7 +250,7 @@ class LikelihoodRefiner:
     #: eigenvalues relative to the largest (:func:`_newton_step`)
     PD_TOL = 1e-10
     #: what a sample of the iterations does next
-    PHASES = ("points", "candidates", "solve", "search")
+    PHASES = ("points", "base", "candidates", "solve", "search")
 
     def __init__(self, na: int, nb: int, r: int) -> None:
         self.na, self.nb, self.r = na, nb, r
@@ -273,6 +273,9 @@ class LikelihoodRefiner:
         # the step under line search: (step, base log-likelihood, decrement, trusted, points tried)
         self._line: tuple[np.ndarray, float, float, bool, int] | None = None
         self.reported: RefinedView | None = None
+        # the view of the converged maximiser, made on the sample after convergence for the
+        # publication (a pure function of the state: not saved, made again when restored)
+        self._ready: RefinedView | None = None
         # (phi, S, histogram counts, log-likelihood) of the last accepted step: a pure function
         # of the state, kept to save its evaluation (not saved: recomputed to the same bits)
         self._accepted: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
@@ -337,8 +340,9 @@ class LikelihoodRefiner:
         of the completed blocks, in this order:
 
         ``"points"``
-            the histogram points of the new statistics and the likelihood of the iterate on
-            them (:meth:`_prepare`);
+            the histogram points of the new statistics;
+        ``"base"``
+            the likelihood of the iterate on them (:meth:`_prepare`);
         ``"candidates"``
             on the first block and every ``RESTART_EVERY`` blocks, one candidate start per
             sample; the most likely replaces the iterate when it gains ``SWITCH_MARGIN``
@@ -350,8 +354,9 @@ class LikelihoodRefiner:
             (then ``"solve"`` again) or ``MAX_TRIES`` failed;
 
         until the Newton decrement ``g^T H^-1 g`` of an accepted step falls below
-        ``DEC_STOP``, then nothing.  The ``MAX_STEPS``-th of these samples publishes the
-        converged maximiser (:meth:`_publish`) and does nothing else.
+        ``DEC_STOP``; the next sample makes the view of the converged maximiser (its standard
+        errors), the following ones nothing.  The ``MAX_STEPS``-th of these samples publishes
+        it (:meth:`_publish`) and does nothing else.
 
         A converged iterate is the maximiser to far below its standard error, so it moves
         continuously with the data: no accept/reject decision is taken on a likelihood
@@ -365,6 +370,9 @@ class LikelihoodRefiner:
             self._publish()
         elif self.status == "iterating":
             if self.phase == "points":
+                self._points()
+                self.phase = "base"
+            elif self.phase == "base":
                 self._prepare()
             elif self.phase == "candidates":
                 self._candidate()
@@ -372,15 +380,16 @@ class LikelihoodRefiner:
                 self._solve()
             else:
                 self._search()
+        elif self.status == "converged" and self._ready is None:
+            self._ready = self._view(self.phi, self.S, self.hist.n, self.hist.s, self.Nw)
 
     def _points(self) -> tuple[np.ndarray, np.ndarray]:
         return self.hist.points(self.r, self._compiled)
 
     def _prepare(self) -> None:
-        """The histogram points of the new statistics and the likelihood of the iterate on
-        them, kept for the first Newton step (a pure function of the state, so a restored
-        refinement that recomputes it gets the same bits); the floor of the candidates."""
-        self._points()
+        """The likelihood of the iterate on the new statistics, kept for the first Newton step
+        (a pure function of the state, so a restored refinement that recomputes it gets the
+        same bits); the floor of the candidates."""
         ll = self.loglik(self.phi) if self.on else None
         if ll is not None:
             self._accepted = (self.phi, self.S, self.hist.n, ll)
@@ -414,7 +423,10 @@ class LikelihoodRefiner:
         """End of a block's iterations: the maximiser becomes the reported estimate if they
         converged (else the last one stays)."""
         if self.pending and self.status == "converged":
-            self.reported = self._view(self.phi, self.S, self.hist.n, self.hist.s, self.Nw)
+            ready = self._ready
+            self.reported = ready if ready is not None else self._view(self.phi, self.S, self.hist.n, self.hist.s,
+                                                                        self.Nw)
+        self._ready = None
         self.pending = False
 
     def loglik(self, phi: np.ndarray) -> float | None:
@@ -493,9 +505,10 @@ class LikelihoodRefiner:
         grad, H, Hn = stats_newton(phi, self.S, self.Nw, ybar, n, na, nb, r)
         if not (math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))):
             return None
-        step = _newton_step(Hn, grad)
-        if step is None:  # the Hessian is not negative definite here: the scoring metric
-            step = solve_psd(H, grad)  # the equilibrated eigen-solve: an ascent direction (dec >= 0)
+        newton_step = _newton_step(Hn, grad)
+        # where the Hessian is not negative definite: the scoring metric, by the equilibrated
+        # eigen-solve (an ascent direction, dec >= 0)
+        step = solve_psd(H, grad) if newton_step is None else newton_step
         dec = float(grad @ step)
         if not math.isfinite(dec):
             return None
