@@ -346,18 +346,21 @@ def _newton(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
     grad = gq.copy()
     for jj in range(r - 1):
         grad[k + jj] += gk[jj]
+    # S J and J^T (S J) over the nonzero entries of J only (a term 0 * x adds an exact zero)
     SJ = np.zeros((D, P))
-    for a in range(D):
-        for b in range(D):
-            sab = S[a, b]
-            for col in range(P):
-                SJ[a, col] += sab * J[b, col]
+    for b in range(D):
+        for col in range(P):
+            jbc = J[b, col]
+            if jbc != 0.0:
+                for a in range(D):
+                    SJ[a, col] += S[a, b] * jbc
     JSJ = np.zeros((P, P))
     for c1 in range(P):
         for a in range(D):
             jac = J[a, c1]
-            for c2 in range(P):
-                JSJ[c1, c2] += jac * SJ[a, c2]
+            if jac != 0.0:
+                for c2 in range(P):
+                    JSJ[c1, c2] += jac * SJ[a, c2]
     H = np.empty((P, P))
     for c1 in range(P):
         for c2 in range(P):

@@ -34,8 +34,8 @@ Exact-likelihood refinement (``refine="ml"``, the default)
     Once Stage II has settled, the exact log-likelihood (``docs/paper-notes.md``, "The
     likelihood") is maximised on fixed-size sufficient statistics
     (:class:`~online_wiener.online.refiner.LikelihoodRefiner`): the statistics take each
-    block at its end, and the scoring steps are spread one per sample over the samples that
-    follow; the converged maximiser is published at a fixed sample after its block.  The
+    block at its end, and the scoring steps are spread in phases, one per sample, over the samples
+    that follow; the converged maximiser is published at a fixed sample after its block.  The
     output has stage ``"ml"`` from the first published maximiser.  ``refine=None`` is the
     paper's two-stage IV estimator (the refinement's warm start).
 
@@ -64,8 +64,8 @@ Stage I/II estimates include every sample up to the current one (between the two
 snapshot adds the completed block's rows to the IV sums as it adds the unfinished block's);
 the refined estimate includes the samples up to the last published block
 (:mod:`~online_wiener.online.refiner`), published ``MAX_STEPS + 1`` samples after it.  Work per sample is
-O(p^2 + p^3 / aux_every) plus, on the few samples after a block, one scoring step of the
-refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the histogram points);
+O(p^2 + p^3 / aux_every) plus, on the few samples after a block, one phase of a scoring step of
+the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the histogram points);
 memory O(p^2 + aux_every p + H).
 
 Forgetting (``lambda < 1``) weights sample ``i`` by ``lambda^(n - i)`` in every
