@@ -16,10 +16,11 @@ After every block the statistics take the block (:meth:`LikelihoodRefiner.add_bl
 O(m D^2) with ``D = (na+1)(r+1) + nb``), and damped scoring steps maximise the likelihood
 from the current estimate until the Newton decrement is below ``DEC_STOP``, spread over the
 next samples **one phase per sample** (:meth:`LikelihoodRefiner.step`): the histogram points;
-the starting likelihood; on the first block and every ``RESTART_EVERY`` blocks one
-candidate start per sample; then per step its Newton quantities and direction on one sample
-and its line search (``SEARCH_TRIES`` points) on the next.  No call does the work of two
-phases.  The converged maximiser is published on the ``MAX_STEPS``-th sample after the
+the starting likelihood; on the first block and every ``RESTART_EVERY`` blocks the candidate
+starts, each solved on one sample and evaluated on the next; then per step its Newton
+quantities and direction on one sample and its line search (``SEARCH_TRIES`` points) on the
+next; after convergence the view of the maximiser (its standard errors).  No call does the
+work of two phases.  The converged maximiser is published on the ``MAX_STEPS``-th sample after the
 statistics took the block, a sample that does nothing else.  So the refined estimate at sample
 ``i`` is the maximiser of the statistics of the blocks completed up to ``MAX_STEPS + 1``
 samples before ``i`` (the last block whose iterations converged by then); a converged
@@ -224,7 +225,7 @@ class LikelihoodRefiner:
     model, the LS linear part with ``g(y) = y``).
 
     The work after a block is done in phases, one per sample (:meth:`step`): the histogram
-    points; the likelihood of the iterate; one candidate start; the Newton quantities and
+    points; the likelihood of the iterate; a candidate start's solve, then its likelihood; the Newton quantities and
     the direction of a step; up to ``SEARCH_TRIES`` points of its line search.
     """
 
@@ -270,6 +271,7 @@ class LikelihoodRefiner:
         # so far with its log-likelihood (the floor it must exceed while none is)
         self._cands: list[Callable[[], np.ndarray]] = []
         self._choice: tuple[np.ndarray | None, float] = (None, -math.inf)
+        self._cand: np.ndarray | None = None  # the next candidate, solved, its likelihood due
         # the step under line search: (step, base log-likelihood, decrement, trusted, points tried)
         self._line: tuple[np.ndarray, float, float, bool, int] | None = None
         self.reported: RefinedView | None = None
@@ -344,9 +346,9 @@ class LikelihoodRefiner:
         ``"base"``
             the likelihood of the iterate on them (:meth:`_prepare`);
         ``"candidates"``
-            on the first block and every ``RESTART_EVERY`` blocks, one candidate start per
-            sample; the most likely replaces the iterate when it gains ``SWITCH_MARGIN``
-            (:meth:`_candidate`);
+            on the first block and every ``RESTART_EVERY`` blocks, the candidate starts, each
+            solved on one sample and its likelihood on the next; the most likely replaces the
+            iterate when it gains ``SWITCH_MARGIN`` (:meth:`_candidate`);
         ``"solve"``
             the Newton quantities and the direction of a damped scoring step (:meth:`_solve`);
         ``"search"``
@@ -400,10 +402,14 @@ class LikelihoodRefiner:
             self.phase = "solve"
 
     def _candidate(self) -> None:
-        """One candidate start: kept when it is the most likely so far above the floor; after
-        the last, the most likely becomes the iterate (the refinement starts with the first
-        one; with none valid it waits for the next block)."""
-        phi = np.asarray(self._cands.pop(0)(), dtype=float)
+        """Half of a candidate start: solve it (the point the identifier gives, a Stage II
+        solve), or, on the next sample, its likelihood: kept when it is the most likely so far
+        above the floor.  After the last, the most likely becomes the iterate (the refinement
+        starts with the first one; with none valid it waits for the next block)."""
+        if self._cand is None:
+            self._cand = np.asarray(self._cands.pop(0)(), dtype=float)
+            return
+        phi, self._cand = self._cand, None
         ll = self.loglik(phi)
         if ll is not None and ll > self._choice[1]:
             self._choice = (phi, ll)
@@ -582,6 +588,7 @@ class LikelihoodRefiner:
                 "Nw": self.Nw, "hist": self.hist.state_dict(), "pending": self.pending, "steps": self.steps,
                 "status": self.status, "phase": self.phase,
                 "candidates": [np.asarray(c(), dtype=float).tolist() for c in self._cands],
+                "candidate": None if self._cand is None else self._cand.tolist(),
                 "choice": {"phi": None if start is None else start.tolist(),
                            "ll": floor if math.isfinite(floor) else None},
                 "line": line}
@@ -607,6 +614,8 @@ class LikelihoodRefiner:
             raise ValueError(f"unknown refinement phase {ref.phase!r}")
         ref._cands = [functools.partial(np.array, np.array(c, dtype=float).reshape(P))
                       for c in d.get("candidates", [])]
+        cand = d.get("candidate")
+        ref._cand = None if cand is None else np.array(cand, dtype=float).reshape(P)
         choice = d.get("choice") or {}
         start, floor = choice.get("phi"), choice.get("ll")
         ref._choice = (None if start is None else np.array(start, dtype=float).reshape(P),
@@ -615,7 +624,8 @@ class LikelihoodRefiner:
         if line is not None:
             ref._line = (np.array(line["step"], dtype=float).reshape(P), float(line["base"]), float(line["dec"]),
                          bool(line["trust"]), int(line["tried"]))
-        if ref.phase == "candidates" and not ref._cands or ref.phase == "search" and ref._line is None:
+        if (ref.phase == "candidates" and not ref._cands and ref._cand is None
+                or ref.phase == "search" and ref._line is None):
             raise ValueError(f"refinement phase {ref.phase!r} without its state")
         rep = d.get("reported", _LEGACY)
         if rep is _LEGACY:  # a state of the unspread refinement reported its iterate
