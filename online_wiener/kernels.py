@@ -413,6 +413,71 @@ def _valid_loglik(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.
     return _loglik(p, S, N, Yp, n, na, nb, r)
 
 
+def _monotone(gam: np.ndarray, Yp: np.ndarray, r: int) -> bool:
+    """``g' > 0`` at every point, ``g'`` summed as :func:`_log_jacobian` sums it (the same
+    decision as its NaN)."""
+    if r > 5:
+        dg = _gprime(gam, Yp, r)
+        for i in range(dg.size):
+            if not dg[i] > 0.0:
+                return False
+        return True
+    jg = np.zeros(5)
+    for j in range(1, r + 1):
+        jg[j - 1] = j * gam[j]
+    jg0, jg1, jg2, jg3, jg4 = jg[0], jg[1], jg[2], jg[3], jg[4]
+    for i in range(Yp.shape[0]):
+        dgi = 0.0 + Yp[i, 0] * jg0
+        if r > 1:
+            dgi = dgi + Yp[i, 1] * jg1
+        if r > 2:
+            dgi = dgi + Yp[i, 2] * jg2
+        if r > 3:
+            dgi = dgi + Yp[i, 3] * jg3
+        if r > 4:
+            dgi = dgi + Yp[i, 4] * jg4
+        if not dgi > 0.0:
+            return False
+    return True
+
+
+def _valid(p: np.ndarray, S: np.ndarray, Yp: np.ndarray, na: int, nb: int, r: int) -> bool:
+    """Whether :func:`_valid_loglik` is a number at ``p`` (finite, ``A`` stable, ``w^T S w > 0``,
+    ``g' > 0`` at the points), without its logarithms."""
+    for i in range(p.size):
+        if not math.isfinite(p[i]):
+            return False
+    if not _stable(p, na):
+        return False
+    D = (na + 1) * (r + 1) + nb
+    wv, gam, c = np.empty(D), np.empty(r + 1), np.empty(na + 1)
+    _w(p, na, nb, r, wv, gam, c)
+    Sw = np.empty(D)
+    for a in range(D):
+        Sw[a] = _dot2(S[a], wv)
+    if not _dot2(wv, Sw) > 0.0:
+        return False
+    return _monotone(gam, Yp, r)
+
+
+def _bisect_identity(phi: np.ndarray, lo: float, hi: float, count: int, S: np.ndarray, Yp: np.ndarray, na: int,
+                     nb: int, r: int) -> tuple[float, float]:
+    """``count`` steps of the refinement's bisection for the scale of ``gamma_2..r`` towards
+    ``g(y) = y`` that makes ``phi`` valid again (``LikelihoodRefiner``): the midpoint of
+    ``[lo, hi]`` becomes ``lo`` where the scaled point is valid (:func:`_valid`), else ``hi``."""
+    k = na + nb + 1
+    cand = np.empty(phi.size)
+    for _ in range(count):
+        mid = 0.5 * (lo + hi)
+        for j in range(phi.size):
+            cand[j] = phi[j] * mid if j >= k else phi[j]
+        if _valid(cand, S, Yp, na, nb, r):
+            lo = mid
+        else:
+            hi = mid
+    return lo, hi
+
+
 def _cut(phi: np.ndarray, step: np.ndarray, trust: bool, to_boundary: float, Yp: np.ndarray, na: int, nb: int,
          r: int) -> tuple[np.ndarray, bool]:
     """The refinement's step cut to ``to_boundary`` of the way to ``g' = 0`` at a point (``g'``
@@ -705,6 +770,7 @@ class Refinement(NamedTuple):
     points: Callable[..., tuple[np.ndarray, np.ndarray]]
     information_se: Callable[..., tuple[bool, np.ndarray]]
     fold: Callable[..., tuple[np.ndarray, float, bool, np.ndarray, np.ndarray]]
+    bisect_identity: Callable[..., tuple[float, float]]
 
 
 def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
@@ -739,6 +805,7 @@ def compiled() -> Refinement:
     the on-disk cache).  Raises ``ImportError`` without numba."""
     k = compile_functions((_w, _gprime, _dot2, _stable, _log_jacobian, _loglik, _valid_loglik, _kappa_n, _row_sums,
                            _cross_sums, _kappa_sums, _newton, _cut, _halvings, _cholesky, _cholesky_solve, _direction,
-                           _bin_points, _powers, _points, _information_se, _fold))
+                           _bin_points, _powers, _points, _information_se, _fold, _monotone, _valid,
+                           _bisect_identity))
     return Refinement(k["_loglik"], k["_newton"], k["_valid_loglik"], k["_cut"], k["_halvings"], k["_direction"],
-                      k["_points"], k["_information_se"], k["_fold"])
+                      k["_points"], k["_information_se"], k["_fold"], k["_bisect_identity"])

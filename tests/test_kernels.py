@@ -156,6 +156,31 @@ def test_compiled_and_reference_refinements_agree_on_a_short_run():
     assert refined > 4000
 
 
+def test_compiled_pull_towards_identity_follows_the_reference():
+    """The bisection that scales ``gamma_2..r`` towards ``g(y) = y`` where new data fall at
+    ``g' <= 0`` (sample 456 of these data), compiled and with the reference, from the same
+    state: the same phases and a scaled iterate within 1e-9 (the validity tests of the two
+    differ at the boundary by the rounding of ``g'``); it is valid, the unscaled one is not."""
+    d = generate(paper_system(), 30000, 0.01, seed=2)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u[:456], d.y[:456])
+    fast = ident._refiner
+    assert fast.phase == "identity" and fast._toward[3] == 0
+    ref = copy.deepcopy(fast)
+    ref._compiled = None
+    start = fast._toward[0]
+    while fast.phase == "identity":
+        fast.step()
+        ref.step()
+        assert (fast.phase, fast.status) == (ref.phase, ref.status)
+    assert fast.status == "iterating" and fast.phase == "solve"
+    np.testing.assert_allclose(fast.phi, ref.phi, rtol=1e-9, atol=1e-12)
+    k = NA + NB + 1
+    scale = fast.phi[k:] / start[k:]
+    assert np.allclose(scale, scale[0]) and 0.0 < scale[0] < 1.0
+    assert fast.loglik(fast.phi) is not None and fast.loglik(start) is None
+
+
 def test_compiled_points_match_the_reference_bit_for_bit():
     d = generate(paper_system(), 4000, 0.025, seed=3)
     ident = OnlineIdentifier(NA, NB, NR)

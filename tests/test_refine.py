@@ -128,6 +128,32 @@ def test_state_round_trip_in_every_phase_is_bit_identical():
         assert json.dumps(restored.state_dict(), allow_nan=False) == want, n
 
 
+def test_pull_towards_identity_is_spread_over_samples_and_round_trips():
+    """New data where the iterate's ``g' <= 0`` (here on the third refined block): the bisection
+    towards ``g(y) = y`` takes ``BISECT_PER_SAMPLE`` steps per sample, the scaled iterate is
+    valid, and a state saved on any of those samples continues exactly."""
+    d = generate(TRUTH, 30000, 0.01, seed=2)
+    u_all, y_all = d.u[:700], d.y[:700]
+    whole = OnlineIdentifier(2, 2, 5, refine="ml")
+    ref = whole._refiner
+    done = {}
+    for i, (u, y) in enumerate(zip(u_all, y_all)):
+        whole.update(u, y)
+        if ref.pending and ref.phase == "identity":
+            done[i + 1] = ref._toward[3]
+    per, total = ref.BISECT_PER_SAMPLE, ref.BISECT_STEPS
+    first = range(456, 456 + -(-total // per) + 1)  # its bisection samples, then its likelihood's
+    assert min(done) == 456 and 455 not in done and first[-1] + 1 not in done
+    assert [done[n] for n in first] == [min(total, per * j) for j in range(len(first))]
+    want = json.dumps(whole.state_dict(), allow_nan=False)
+    for n in range(454, 468):
+        part = OnlineIdentifier(2, 2, 5, refine="ml")
+        part.update_many(u_all[:n], y_all[:n])
+        restored = _round_trip(part)
+        restored.update_many(u_all[n:], y_all[n:])
+        assert json.dumps(restored.state_dict(), allow_nan=False) == want, n
+
+
 def test_state_written_before_the_phases_continues_identically():
     """A refinement state without the phase entries (written before them) takes the phase its
     ``steps`` imply: the points on the sample after the fold, a direction on the others."""

@@ -19,12 +19,16 @@ next samples **one phase per sample** (:meth:`LikelihoodRefiner.step`): the hist
 the starting likelihood; on the first block and every ``RESTART_EVERY`` blocks the candidate
 starts, each solved on one sample and evaluated on the next; then per step its Newton
 quantities and direction on one sample and its line search (``SEARCH_TRIES`` points) on the
-next; after convergence the view of the maximiser (its standard errors).  No call does the
-work of two phases.  The converged maximiser is published on the ``MAX_STEPS``-th sample after the
-statistics took the block, a sample that does nothing else.  So the refined estimate at sample
-``i`` is the maximiser of the statistics of the blocks completed up to ``MAX_STEPS + 1``
-samples before ``i`` (the last block whose iterations converged by then); a converged
-iterate typically takes 8-12 samples after its block.
+next; where new data fall where ``g' <= 0``, the bisection that pulls the nonlinearity towards
+``g(y) = y`` (``BISECT_PER_SAMPLE`` steps per sample); after convergence the view of the
+maximiser (its standard errors).  No call does the work of two phases.
+
+The statistics take a block on the sample after its last one, and its converged maximiser is
+published ``MAX_STEPS`` samples later, on a sample that does nothing else (or when the next
+block is taken, if that comes first).  So the refined estimate at sample ``i`` is the
+maximiser of the statistics of the blocks whose last sample is at least ``MAX_STEPS + 1``
+samples before ``i`` (``aux_every + 1`` when blocks are shorter), up to the last whose
+iterations converged; the iterations typically converge 8-12 samples after the block.
 
 With the compiled kernels (numba) every phase is one or two kernel calls: the statistics fold
 (:func:`~online_wiener.kernels._fold`), the points, the likelihood, the Newton direction with
@@ -250,8 +254,11 @@ class LikelihoodRefiner:
     #: pivots of the equilibrated matrix above this, where the reference asks the same of its
     #: eigenvalues relative to the largest (:func:`_newton_step`)
     PD_TOL = 1e-10
+    #: bisection steps of the pull of ``gamma_2..r`` towards ``g(y) = y``, and per sample
+    BISECT_STEPS = 40
+    BISECT_PER_SAMPLE = 6
     #: what a sample of the iterations does next
-    PHASES = ("points", "base", "candidates", "solve", "search")
+    PHASES = ("points", "base", "candidates", "solve", "search", "identity")
 
     def __init__(self, na: int, nb: int, r: int) -> None:
         self.na, self.nb, self.r = na, nb, r
@@ -272,6 +279,8 @@ class LikelihoodRefiner:
         self._cands: list[Callable[[], np.ndarray]] = []
         self._choice: tuple[np.ndarray | None, float] = (None, -math.inf)
         self._cand: np.ndarray | None = None  # the next candidate, solved, its likelihood due
+        # the pull towards g(y) = y under bisection: (phi, lo, hi, bisection steps done)
+        self._toward: tuple[np.ndarray, float, float, int] | None = None
         # the step under line search: (step, base log-likelihood, decrement, trusted, points tried)
         self._line: tuple[np.ndarray, float, float, bool, int] | None = None
         self.reported: RefinedView | None = None
@@ -354,6 +363,10 @@ class LikelihoodRefiner:
         ``"search"``
             ``SEARCH_TRIES`` points of its line search (:meth:`_search`), until one is accepted
             (then ``"solve"`` again) or ``MAX_TRIES`` failed;
+        ``"identity"``
+            when new data fall where ``g' <= 0`` at the iterate: ``BISECT_PER_SAMPLE`` steps of
+            the bisection that scales ``gamma_2..r`` towards ``g(y) = y``, then the likelihood of
+            the scaled point (:meth:`_towards_identity`), then ``"solve"``;
 
         until the Newton decrement ``g^T H^-1 g`` of an accepted step falls below
         ``DEC_STOP``; the next sample makes the view of the converged maximiser (its standard
@@ -380,8 +393,10 @@ class LikelihoodRefiner:
                 self._candidate()
             elif self.phase == "solve":
                 self._solve()
-            else:
+            elif self.phase == "search":
                 self._search()
+            else:
+                self._towards_identity()
         elif self.status == "converged" and self._ready is None:
             self._ready = self._view(self.phi, self.S, self.hist.n, self.hist.s, self.Nw)
 
@@ -447,21 +462,41 @@ class LikelihoodRefiner:
             return None
         return stats_loglik(phi, self.S, self.Nw, ybar, n, self.na, self.nb, self.r)
 
-    def _feasible_towards_identity(self, phi: np.ndarray) -> np.ndarray:
-        """``phi`` with ``gamma_2..r`` scaled towards ``g(y) = y`` just enough to be valid again."""
+    def _towards_identity(self) -> None:
+        """``BISECT_PER_SAMPLE`` steps of the bisection for the largest scale (to
+        ``2^-BISECT_STEPS``) of ``gamma_2..r`` towards ``g(y) = y`` at which the iterate is valid
+        again; after the last, the scaled iterate and its likelihood (the iterations fail when it
+        is not valid)."""
+        assert self._toward is not None
+        phi, lo, hi, done = self._toward
         k = self.na + self.nb + 1
-        lo, hi = 0.0, 1.0
-        for _ in range(40):
-            mid = 0.5 * (lo + hi)
-            cand = phi.copy()
-            cand[k:] *= mid
-            if self.loglik(cand) is None:
-                hi = mid
+        if done < self.BISECT_STEPS:
+            count = min(self.BISECT_PER_SAMPLE, self.BISECT_STEPS - done)
+            kern = self._compiled
+            if kern is not None:
+                ybar, _ = self._points()
+                lo, hi = kern.bisect_identity(phi, lo, hi, count, self.S, ybar, self.na, self.nb, self.r)
             else:
-                lo = mid
+                for _ in range(count):
+                    mid = 0.5 * (lo + hi)
+                    cand = phi.copy()
+                    cand[k:] *= mid
+                    if self.loglik(cand) is None:
+                        hi = mid
+                    else:
+                        lo = mid
+            self._toward = (phi, lo, hi, done + count)
+            return
+        self._toward = None
         phi = phi.copy()
         phi[k:] *= lo
-        return phi
+        base = self.loglik(phi)
+        if base is None:
+            self.status = "failed"
+            return
+        self.phi = phi
+        self._accepted = (phi, self.S, self.hist.n, base)
+        self.phase = "solve"
 
     def _solve(self) -> None:
         """The direction of a damped Newton step from ``phi``: the exact Hessian's where it is
@@ -476,12 +511,9 @@ class LikelihoodRefiner:
             base = self.loglik(phi)
         if base is None:
             # new data where g' <= 0: pull the nonlinearity towards g(y) = y just far enough
-            phi = self._feasible_towards_identity(phi)
-            base = self.loglik(phi)
-            if base is None:
-                self.status = "failed"
-                return
-            self.phi = phi
+            self._toward = (phi, 0.0, 1.0, 0)
+            self.phase = "identity"
+            return
         line = self._direction(phi)
         if line is None:
             self.status = "failed"
@@ -580,6 +612,10 @@ class LikelihoodRefiner:
             if not current:  # the statistics of an earlier block
                 reported.update(S=rep.S.tolist(), Nw=rep.Nw, hn=rep.hn.tolist(), hs=rep.hs.tolist())
         start, floor = self._choice
+        toward = None
+        if self._toward is not None:
+            phi_t, lo, hi, done = self._toward
+            toward = {"phi": phi_t.tolist(), "lo": lo, "hi": hi, "done": done}
         line = None
         if self._line is not None:
             step, base, dec, trust, tried = self._line
@@ -591,7 +627,7 @@ class LikelihoodRefiner:
                 "candidate": None if self._cand is None else self._cand.tolist(),
                 "choice": {"phi": None if start is None else start.tolist(),
                            "ll": floor if math.isfinite(floor) else None},
-                "line": line}
+                "line": line, "toward": toward}
 
     @classmethod
     def from_state_dict(cls, d: Mapping[str, Any], na: int, nb: int, r: int) -> "LikelihoodRefiner":
@@ -620,12 +656,16 @@ class LikelihoodRefiner:
         start, floor = choice.get("phi"), choice.get("ll")
         ref._choice = (None if start is None else np.array(start, dtype=float).reshape(P),
                        -math.inf if floor is None else float(floor))
+        toward = d.get("toward")
+        if toward is not None:
+            ref._toward = (np.array(toward["phi"], dtype=float).reshape(P), float(toward["lo"]), float(toward["hi"]),
+                           int(toward["done"]))
         line = d.get("line")
         if line is not None:
             ref._line = (np.array(line["step"], dtype=float).reshape(P), float(line["base"]), float(line["dec"]),
                          bool(line["trust"]), int(line["tried"]))
         if (ref.phase == "candidates" and not ref._cands and ref._cand is None
-                or ref.phase == "search" and ref._line is None):
+                or ref.phase == "search" and ref._line is None or ref.phase == "identity" and ref._toward is None):
             raise ValueError(f"refinement phase {ref.phase!r} without its state")
         rep = d.get("reported", _LEGACY)
         if rep is _LEGACY:  # a state of the unspread refinement reported its iterate
