@@ -580,38 +580,108 @@ def _cholesky_solve(L: np.ndarray, d: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
+def _psd_solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`~online_wiener.linalg.solve_psd`: the minimum-norm ``M^-1 b`` of a positive
+    semi-definite ``M`` by the equilibrated eigen-solve (eigenvalues above ``1e-13`` of the
+    largest kept), the eigenvectors by cyclic Jacobi rotations of its lower triangle (as
+    LAPACK's ``eigh`` reads it; Rutishauser's formulas, sweeps until no rotation changes the
+    matrix, at most 60)."""
+    P = b.size
+    d = np.empty(P)
+    for i in range(P):
+        d[i] = math.sqrt(abs(M[i, i]))
+        if d[i] == 0.0:
+            d[i] = 1.0
+    A = np.empty((P, P))
+    for i in range(P):
+        for j in range(i + 1):
+            A[i, j] = M[i, j] / (d[i] * d[j])
+            A[j, i] = A[i, j]
+    V = np.zeros((P, P))
+    for i in range(P):
+        V[i, i] = 1.0
+    for _ in range(60):
+        rotated = False
+        for p in range(P - 1):
+            for q in range(p + 1, P):
+                apq = A[p, q]
+                if apq == 0.0 or abs(apq) <= 1e-300:
+                    continue
+                app, aqq = A[p, p], A[q, q]
+                if abs(apq) <= 1e-18 * math.sqrt(abs(app * aqq)):
+                    A[p, q] = A[q, p] = 0.0
+                    continue
+                theta = (aqq - app) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                sn = t * c
+                rotated = True
+                for k in range(P):
+                    akp, akq = A[k, p], A[k, q]
+                    A[k, p] = c * akp - sn * akq
+                    A[k, q] = sn * akp + c * akq
+                for k in range(P):
+                    apk, aqk = A[p, k], A[q, k]
+                    A[p, k] = c * apk - sn * aqk
+                    A[q, k] = sn * apk + c * aqk
+                A[p, q] = A[q, p] = 0.0
+                for k in range(P):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p] = c * vkp - sn * vkq
+                    V[k, q] = sn * vkp + c * vkq
+        if not rotated:
+            break
+    wmax = -math.inf
+    for i in range(P):
+        wmax = max(wmax, A[i, i])
+    x = np.zeros(P)
+    for j in range(P):
+        w = A[j, j]
+        if not w > 1e-13 * wmax:
+            continue
+        acc = 0.0
+        for i in range(P):
+            acc += V[i, j] * (b[i] / d[i])
+        coef = acc / w
+        for i in range(P):
+            x[i] += V[i, j] * coef
+    for i in range(P):
+        x[i] = x[i] / d[i]
+    return x
+
+
 def _direction(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray, na: int, nb: int, r: int,
                pd_tol: float, dec_trust: float, to_boundary: float
-               ) -> tuple[int, np.ndarray, float, bool, np.ndarray, np.ndarray]:
+               ) -> tuple[int, np.ndarray, float, bool]:
     """The direction of the refinement's Newton step from ``p`` (``LikelihoodRefiner``'s solve
     phase): ``Hn^-1 grad`` when the negative Hessian passes :func:`_cholesky`'s pivot test at
-    ``pd_tol``, else ``H^-1 grad`` (the scoring metric) when it does; its decrement
+    ``pd_tol``, else ``H^-1 grad`` (the scoring metric): by Cholesky when it passes the test,
+    else by the minimum-norm eigen-solve (:func:`_psd_solve`); its decrement
     ``dec = grad^T step``, ``trust = dec < dec_trust``, and the step cut by :func:`_cut`.
 
-    Returns ``(code, step, dec, trust, grad, H)``: code 0 with the step; 1 when the Newton
-    quantities or the decrement are not finite (no valid step); 2 when neither matrix passed
-    the test (the caller solves with ``H`` by the minimum-norm eigen-solve and cuts)."""
+    Returns ``(code, step, dec, trust)``: code 0 with the step; 1 when the Newton quantities
+    or the decrement are not finite (no valid step)."""
     grad, H, Hn = _newton(p, S, N, Yp, n, na, nb, r)
     P = grad.size
     for i in range(P):
         if not math.isfinite(grad[i]):
-            return 1, grad, math.nan, False, grad, H
+            return 1, grad, math.nan, False
         for j in range(P):
             if not math.isfinite(Hn[i, j]):
-                return 1, grad, math.nan, False, grad, H
+                return 1, grad, math.nan, False
     ok, L, d = _cholesky(Hn, pd_tol)
     if not ok:
         ok, L, d = _cholesky(H, pd_tol)
-        if not ok:
-            return 2, grad, math.nan, False, grad, H
-    step = _cholesky_solve(L, d, grad)
+    step = _cholesky_solve(L, d, grad) if ok else _psd_solve(H, grad)
     dec = 0.0
     for i in range(P):
         dec += grad[i] * step[i]
     if not math.isfinite(dec):
-        return 1, step, dec, False, grad, H
+        return 1, step, dec, False
     step, trust = _cut(p, step, dec < dec_trust, to_boundary, Yp, na, nb, r)
-    return 0, step, dec, trust, grad, H
+    return 0, step, dec, trust
 
 
 def _bin_points(hn: np.ndarray, hs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -764,9 +834,8 @@ class Refinement(NamedTuple):
     loglik: Callable[..., float]
     newton: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]
     valid_loglik: Callable[..., float]
-    cut: Callable[..., tuple[np.ndarray, bool]]
     halvings: Callable[..., tuple[bool, np.ndarray, float, np.ndarray, bool]]
-    direction: Callable[..., tuple[int, np.ndarray, float, bool, np.ndarray, np.ndarray]]
+    direction: Callable[..., tuple[int, np.ndarray, float, bool]]
     points: Callable[..., tuple[np.ndarray, np.ndarray]]
     information_se: Callable[..., tuple[bool, np.ndarray]]
     fold: Callable[..., tuple[np.ndarray, float, bool, np.ndarray, np.ndarray]]
@@ -804,8 +873,8 @@ def compiled() -> Refinement:
     """The numba-compiled kernels of the refinement (compiled on the first call, or read from
     the on-disk cache).  Raises ``ImportError`` without numba."""
     k = compile_functions((_w, _gprime, _dot2, _stable, _log_jacobian, _loglik, _valid_loglik, _kappa_n, _row_sums,
-                           _cross_sums, _kappa_sums, _newton, _cut, _halvings, _cholesky, _cholesky_solve, _direction,
-                           _bin_points, _powers, _points, _information_se, _fold, _monotone, _valid,
+                           _cross_sums, _kappa_sums, _newton, _cut, _halvings, _cholesky, _cholesky_solve, _psd_solve,
+                           _direction, _bin_points, _powers, _points, _information_se, _fold, _monotone, _valid,
                            _bisect_identity))
-    return Refinement(k["_loglik"], k["_newton"], k["_valid_loglik"], k["_cut"], k["_halvings"], k["_direction"],
+    return Refinement(k["_loglik"], k["_newton"], k["_valid_loglik"], k["_halvings"], k["_direction"],
                       k["_points"], k["_information_se"], k["_fold"], k["_bisect_identity"])

@@ -15,6 +15,7 @@ import pytest
 from online_wiener import kernels
 from online_wiener.comparison import DEFAULT_RTOL
 from online_wiener.likelihood import point_powers, stats_information, stats_loglik, stats_newton
+from online_wiener.linalg import solve_psd
 from online_wiener.numeric_platform import numeric_platform
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
@@ -249,6 +250,23 @@ def test_compiled_cholesky_solve_and_its_pivot_test():
     for bad in (indefinite, zero, near):
         assert not chol(bad, 1e-10)[0]
         assert _newton_step(bad, np.ones(bad.shape[0])) is None
+
+
+def test_compiled_minimum_norm_solve_matches_the_reference():
+    """The direction's last resort (neither matrix passes the pivot test): the equilibrated
+    eigen-solve by Jacobi rotations against ``linalg.solve_psd`` (numpy's ``eigh``) on
+    positive semi-definite matrices of rank 9, 7 and 5 with scales from 1e-4 to 1e4: the same
+    minimum-norm solution to 1e-12 of its largest entry."""
+    psd = kernels.compile_functions((kernels._psd_solve,))["_psd_solve"]
+    rng = np.random.default_rng(2)
+    for rank in (9, 7, 5):
+        Q = np.linalg.qr(rng.standard_normal((9, 9)))[0]
+        w = np.concatenate((rng.uniform(0.1, 3.0, rank), np.zeros(9 - rank)))
+        D = np.diag(10.0 ** rng.uniform(-4, 4, 9))
+        M = D @ (Q * w) @ Q.T @ D
+        b = rng.standard_normal(9)
+        want = solve_psd(M, b)
+        assert np.max(np.abs(psd(M, b) - want)) <= 1e-12 * np.max(np.abs(want))
 
 
 def test_compiled_standard_errors_match_the_inverse_of_the_information(refiner_state):

@@ -528,18 +528,9 @@ class LikelihoodRefiner:
         na, nb, r = self.na, self.nb, self.r
         k = self._compiled
         if k is not None:
-            code, step, dec, trust, grad, H = k.direction(phi, self.S, self.Nw, ybar, n, na, nb, r, self.PD_TOL,
-                                                          self.DEC_TRUST, self.TO_BOUNDARY)
-            if code == 0:
-                return step, dec, trust
-            if code == 1:
-                return None
-            step = solve_psd(H, grad)  # neither matrix passed the pivot test: the reference's solve
-            dec = float(grad @ step)
-            if not math.isfinite(dec):
-                return None
-            step, trust = k.cut(phi, step, dec < self.DEC_TRUST, self.TO_BOUNDARY, ybar, na, nb, r)
-            return step, dec, trust
+            code, step, dec, trust = k.direction(phi, self.S, self.Nw, ybar, n, na, nb, r, self.PD_TOL, self.DEC_TRUST,
+                                                 self.TO_BOUNDARY)
+            return (step, dec, trust) if code == 0 else None
         grad, H, Hn = stats_newton(phi, self.S, self.Nw, ybar, n, na, nb, r)
         if not (math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))):
             return None
