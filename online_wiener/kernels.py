@@ -1,16 +1,19 @@
-"""Compiled kernels of the online refinement's Newton step, and which kernel is in use.
+"""Compiled kernels of the online refinement, and which kernel is in use.
 
-The refinement (:mod:`online_wiener.online.refiner`) evaluates, several times per sample
-after a block, the profile log-likelihood on the sufficient statistics and its gradient,
-scoring metric and exact negative Hessian (:func:`online_wiener.likelihood.stats_loglik`,
-:func:`online_wiener.likelihood.stats_newton`, the reference).  On the small matrices
-involved (``D = (na+1)(r+1) + nb`` = 20, 17 parameters, about a thousand histogram points)
-numpy's per-call overhead is most of their cost; :func:`compiled` gives the
-same formulas, and the rest of the refinement's per-sample work (the statistics fold of a block,
-the histogram points, the Newton direction by an equilibrated Cholesky solve, the line search
-points, the published standard errors), as fixed-order loops compiled by numba (``nopython``, ``fastmath=False``:
-no reassociation, no FMA contraction, no BLAS), cached on disk (``cache=True``) so a process
-compiles them once per machine.
+The refinement (:mod:`online_wiener.online.refiner`) evaluates, on the samples after a block,
+the profile log-likelihood on the sufficient statistics and its gradient, scoring metric and
+exact negative Hessian (:func:`online_wiener.likelihood.stats_loglik`,
+:func:`online_wiener.likelihood.stats_newton`, the reference).  On the small matrices involved
+(``D = (na+1)(r+1) + nb`` = 20, 9 parameters and about a thousand histogram points for the
+paper's system) numpy's per-call overhead is most of their cost; :func:`compiled` gives the
+same formulas, and the rest of the refinement's per-sample work (the statistics fold of a
+block, the histogram points, the Newton direction by an equilibrated Cholesky solve, the line
+search points, the published standard errors), as fixed-order loops compiled by numba
+(``nopython``, ``fastmath=False``: no reassociation, no FMA contraction, no BLAS), cached on
+disk (``cache=True``) so a process compiles them once per machine.  The loops over the points
+keep several sums' accumulators advancing together (each sum still in its own order): their
+cost is arithmetic, about 11 us for the Newton quantities and 7 us for the likelihood of the
+paper's system on a Rocket Lake Xeon core.
 
 numba is optional (``pip install -e '.[fast]'``).  Without it, or with the environment
 variable ``ONLINE_WIENER_KERNEL=numpy``, the refinement uses the numpy reference.  The two agree within
