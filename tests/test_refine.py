@@ -154,6 +154,22 @@ def test_pull_towards_identity_is_spread_over_samples_and_round_trips():
         assert json.dumps(restored.state_dict(), allow_nan=False) == want, n
 
 
+def test_blocks_shorter_than_the_phases_publish_nothing_and_leave_stage_two_as_it_is():
+    """``aux_every = 6``: each block drops the previous block's unfinished phases (here the
+    candidate starts and the first steps); no iterations converge within a block, so nothing is
+    published and the estimate is the two-stage IV one, as without the refinement."""
+    d = generate(TRUTH, 3000, 0.02, seed=5)
+    ml = OnlineIdentifier(2, 2, 5, refine="ml", aux_every=6)
+    iv = OnlineIdentifier(2, 2, 5, refine=None, aux_every=6)
+    for u, y in zip(d.u, d.y):
+        a, b = ml.update(u, y), iv.update(u, y)
+        assert a.stage == b.stage != "ml"
+        assert a.to_dict() == b.to_dict()
+    assert b.stage == "iv" and ml._refiner.blocks > 400 and ml._refiner.reported is None
+    restored = _round_trip(ml)
+    assert restored.update_many(d.u[:500], d.y[:500]).to_dict() == ml.update_many(d.u[:500], d.y[:500]).to_dict()
+
+
 def test_state_written_before_the_phases_continues_identically():
     """A refinement state without the phase entries (written before them) takes the phase its
     ``steps`` imply: the points on the sample after the fold, a direction on the others."""

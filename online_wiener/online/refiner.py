@@ -228,9 +228,7 @@ class LikelihoodRefiner:
     the best of the current estimate and the candidates the identifier offers (the Stage II
     model, the LS linear part with ``g(y) = y``).
 
-    The work after a block is done in phases, one per sample (:meth:`step`): the histogram
-    points; the likelihood of the iterate; a candidate start's solve, then its likelihood; the Newton quantities and
-    the direction of a step; up to ``SEARCH_TRIES`` points of its line search.
+    The work after a block is done in phases of bounded cost, one per sample (:meth:`step`).
     """
 
     #: blocks between looks at the identifier's candidate starting points
@@ -338,8 +336,9 @@ class LikelihoodRefiner:
             else:  # the first block, or outputs outside the bins: the histogram widens
                 h.add(Y, decay, w)
         self.blocks += 1
+        # the previous block's unfinished work is dropped (with blocks shorter than its phases)
         self._cands = starts() if not self.on or self.blocks % self.RESTART_EVERY == 0 else []
-        self._line = None
+        self._cand, self._choice, self._line, self._toward = None, (None, -math.inf), None, None
         self.pending, self.steps, self.status, self.phase = True, 0, "iterating", "points"
 
     def _view(self, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float) -> RefinedView:
