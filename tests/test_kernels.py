@@ -14,7 +14,8 @@ import pytest
 
 from online_wiener import kernels
 from online_wiener.comparison import DEFAULT_RTOL
-from online_wiener.likelihood import point_powers, stats_loglik, stats_newton
+from online_wiener.likelihood import point_powers, stats_information, stats_loglik, stats_newton
+from online_wiener.linalg import solve_psd
 from online_wiener.numeric_platform import numeric_platform
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
@@ -44,7 +45,8 @@ def _points(rng, phi):
 
 def test_compiled_newton_quantities_agree_with_the_reference(refiner_state):
     phi, S, Nw, ybar, n = refiner_state
-    ll, newton, _ = kernels.compiled()
+    k = kernels.compiled()
+    ll, newton = k.loglik, k.newton
     rng = np.random.default_rng(0)
     for p in _points(rng, phi):
         ref_grad, ref_H, ref_Hn = stats_newton(p, S, Nw, ybar, n, NA, NB, NR)
@@ -64,7 +66,7 @@ def test_compiled_newton_quantities_agree_with_the_reference(refiner_state):
 
 def test_compiled_loglik_is_nan_where_the_reference_is_none(refiner_state):
     phi, S, Nw, ybar, n = refiner_state
-    ll, _, _ = kernels.compiled()
+    ll = kernels.compiled().loglik
     bad = phi.copy()
     bad[NA + NB + 1] = -1e3  # gamma_2 so large that g' < 0 at some data point
     assert stats_loglik(bad, S, Nw, ybar, n, NA, NB, NR) is None
@@ -82,7 +84,7 @@ def test_compiled_kernels_are_exact_on_a_hand_computed_case():
     S = np.eye(D)
     Yp = point_powers(np.array([1.0]), r)  # [1, 1]
     n = np.array([2.0])
-    ll, newton, _ = kernels.compiled()
+    ll, newton = kernels.compiled().loglik, kernels.compiled().newton
     w = np.array([0.1, 1.0, 0.3, -0.05, -0.5, -0.15, -2.0])  # w_of, see its docstring
     Q = float(w @ w)
     gp = 1.0 + 2 * 0.3  # g'(1)
@@ -94,9 +96,10 @@ def test_compiled_kernels_are_exact_on_a_hand_computed_case():
 
 
 def test_compiled_newton_steps_follow_the_reference_steps():
-    """The refinement's Newton steps (gradient, Hessian, step cut at the monotonicity boundary,
-    halvings) with the compiled kernels and with the numpy reference, from the same states: the
-    same decrements and iterates, to rounding."""
+    """The refinement's Newton steps (gradient, Hessian, the compiled Cholesky solve against the
+    reference's eigen-solve, the step cut at the monotonicity boundary, halvings), phase by
+    phase with the compiled kernels and with the numpy reference from the same states: the same
+    phases, decrements and iterates, to rounding."""
     d = generate(paper_system(), 3000, 0.025, seed=4)
     ident = OnlineIdentifier(NA, NB, NR)
     ident.update_many(d.u[:2952], d.y[:2952])  # the block ending at sample 2952 is due
@@ -107,18 +110,178 @@ def test_compiled_newton_steps_follow_the_reference_steps():
     ref._compiled = None
     start = fast.phi.copy()
     far = start.copy()
-    far[NA + NB + 1 :] *= 0.3  # a start far from the maximum: cut and halved steps
-    for phi0 in (far, start):
-        fast.phi, ref.phi = phi0.copy(), phi0.copy()
-        fast._accepted = ref._accepted = None
-        for _ in range(8):
-            d_fast, d_ref = fast.newton(), ref.newton()
-            assert (d_fast is None) == (d_ref is None)
-            if d_ref is None:
+    far[NA + NB + 1 :] *= 0.3  # a start far from the maximum: steps cut at the boundary
+    for phi0, phases in ((far, 16), (start, 30)):
+        for r in (fast, ref):
+            r.phi, r._accepted, r._cands, r._line = phi0.copy(), None, [], None
+            r.steps, r.status, r.phase = 0, "iterating", "solve"
+        for _ in range(phases):
+            fast.step()
+            ref.step()
+            assert (fast.phase, fast.status) == (ref.phase, ref.status)
+            if ref.status == "failed":
                 break
-            assert abs(d_fast - d_ref) <= 1e-6 * abs(d_ref) + 1e-12
             np.testing.assert_allclose(fast.phi, ref.phi, rtol=1e-8, atol=1e-10)
-    assert not np.array_equal(far, ref.phi)
+            if ref._line is not None:
+                d_fast, d_ref = fast._line[2], ref._line[2]
+                assert abs(d_fast - d_ref) <= 1e-6 * abs(d_ref) + 1e-12
+                # the step against its largest entry (the solves' rounding, amplified by the
+                # condition of the Hessian, reaches its small entries) and, near the maximum,
+                # the iterates' tolerance (the score there is rounding)
+                assert np.max(np.abs(fast._line[0] - ref._line[0])) <= 1e-6 * np.max(np.abs(ref._line[0])) + 1e-10
+        if phi0 is far:
+            assert not np.array_equal(far, ref.phi)
+    assert ref.status == fast.status == "converged"  # from the iterate, within 30 phases
+
+
+def test_compiled_and_reference_refinements_agree_on_a_short_run():
+    """Two identifiers on the same 5000 samples, one refining with the compiled kernels and one
+    with the numpy reference: the same stage on every sample, and refined estimates within
+    1e-6 of their standard errors (measured: 1e-8), the standard errors within 1e-8 relative
+    (measured: 3e-10)."""
+    d = generate(paper_system(), 5000, 0.025, seed=7)
+    fast, ref = OnlineIdentifier(NA, NB, NR), OnlineIdentifier(NA, NB, NR)
+    ref._refiner._compiled = None
+    assert fast._refiner._compiled is not None
+    refined = 0
+    for u, y in zip(d.u, d.y):
+        a, b = fast.update(u, y), ref.update(u, y)
+        assert a.stage == b.stage
+        if a.stage != "ml":
+            continue
+        refined += 1
+        for key, se in (("a", "se_a"), ("b", "se_b"), ("gamma", "se_gamma")):
+            s = getattr(b, se)
+            assert np.all(np.abs(getattr(a, key) - getattr(b, key)) <= 1e-6 * s)
+            assert np.all(np.abs(getattr(a, se) - s) <= 1e-8 * s)
+    assert refined > 4000
+
+
+def test_compiled_pull_towards_identity_follows_the_reference():
+    """The bisection that scales ``gamma_2..r`` towards ``g(y) = y`` where new data fall at
+    ``g' <= 0`` (sample 456 of these data), compiled and with the reference, from the same
+    state: the same phases and a scaled iterate within 1e-9 (the validity tests of the two
+    differ at the boundary by the rounding of ``g'``); it is valid, the unscaled one is not."""
+    d = generate(paper_system(), 30000, 0.01, seed=2)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u[:456], d.y[:456])
+    fast = ident._refiner
+    assert fast.phase == "identity" and fast._toward[3] == 0
+    ref = copy.deepcopy(fast)
+    ref._compiled = None
+    start = fast._toward[0]
+    while fast.phase == "identity":
+        fast.step()
+        ref.step()
+        assert (fast.phase, fast.status) == (ref.phase, ref.status)
+    assert fast.status == "iterating" and fast.phase == "solve"
+    np.testing.assert_allclose(fast.phi, ref.phi, rtol=1e-9, atol=1e-12)
+    k = NA + NB + 1
+    scale = fast.phi[k:] / start[k:]
+    assert np.allclose(scale, scale[0]) and 0.0 < scale[0] < 1.0
+    assert fast.loglik(fast.phi) is not None and fast.loglik(start) is None
+
+
+def test_compiled_points_match_the_reference_bit_for_bit():
+    d = generate(paper_system(), 4000, 0.025, seed=3)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u, d.y)
+    hist = ident._refiner.hist
+    hist._pts = None
+    want = hist.points(NR)
+    hist._pts = None
+    got = hist.points(NR, kernels.compiled())
+    assert all(np.array_equal(g, w) for g, w in zip(got, want))
+    assert got[0].shape[0] == int((hist.n > 0).sum()) + hist.GRID
+
+
+def test_compiled_fold_matches_the_reference():
+    """The statistics fold of a block: ``S`` within rounding of the numpy products, the
+    histogram counts and sums to the bit (the same sums as numpy.bincount), outputs outside
+    the bins reported, with or without weights."""
+    d = generate(paper_system(), 4000, 0.025, seed=3)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u, d.y)
+    ref = copy.deepcopy(ident._refiner)
+    ref._compiled = None
+    X, Y = ident._rows.X[:40].copy(), d.y[3000:3040].copy()
+    k = kernels.compiled()
+    for w in (None, 0.999 ** np.arange(40.0)[::-1]):
+        h = ref.hist
+        wt = np.ones(Y.size) if w is None else w
+        S, Nw, inside, hn, hs = k.fold(X, Y, wt, 0.9, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta, NA, NB, NR)
+        V = ref._statistic_rows(X, Y)
+        want_S = 0.9 * ref.S + (V * wt[:, None]).T @ V
+        assert np.max(np.abs(S - want_S)) <= 1e-13 * np.max(np.abs(want_S))
+        assert Nw == pytest.approx(0.9 * ref.Nw + wt.sum(), rel=1e-15)
+        assert inside
+        want = copy.deepcopy(h)
+        want.add(Y, 0.9, w)
+        assert np.array_equal(hn, want.n) and np.array_equal(hs, want.s)
+    far = Y + 1e3 * h.delta * h.BINS
+    assert not k.fold(X, far, wt, 0.9, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta, NA, NB, NR)[2]
+
+
+def test_compiled_cholesky_solve_and_its_pivot_test():
+    """The equilibrated Cholesky solve against numpy's on a positive definite matrix with
+    scales from 1e-6 to 1e6; rejected: an indefinite matrix, a zero diagonal, an equilibrated
+    pivot below the tolerance; the rejected ones are also rejected by the reference's
+    eigenvalue test (the pivot test accepts all it accepts)."""
+    from online_wiener.online.refiner import _newton_step  # noqa: PLC0415 - the reference of the test
+
+    fns = kernels.compile_functions((kernels._cholesky, kernels._cholesky_solve))
+    chol, solve = fns["_cholesky"], fns["_cholesky_solve"]
+    rng = np.random.default_rng(1)
+    Q = np.linalg.qr(rng.standard_normal((9, 9)))[0]
+    D = np.diag(10.0 ** np.linspace(-6, 6, 9))
+    A = D @ (Q @ np.diag(np.linspace(0.1, 3.0, 9)) @ Q.T) @ D
+    b = rng.standard_normal(9)
+    ok, L, d = chol(A, 1e-10)
+    assert ok
+    x = solve(L, d, b)
+    want = np.linalg.solve(A, b)
+    assert np.max(np.abs((x - want) * np.diag(D))) <= 1e-12 * np.max(np.abs(want * np.diag(D)))
+    np.testing.assert_allclose(x, _newton_step(A, b), rtol=1e-9)
+    indefinite = A.copy()
+    indefinite[4, 4] = -indefinite[4, 4]
+    zero = A.copy()
+    zero[2, 2] = 0.0
+    near = np.array([[1.0, 1.0 - 1e-12], [1.0 - 1e-12, 1.0]])  # pivot 2e-12
+    for bad in (indefinite, zero, near):
+        assert not chol(bad, 1e-10)[0]
+        assert _newton_step(bad, np.ones(bad.shape[0])) is None
+
+
+def test_compiled_minimum_norm_solve_matches_the_reference():
+    """The direction's last resort (neither matrix passes the pivot test): the equilibrated
+    eigen-solve by Jacobi rotations against ``linalg.solve_psd`` (numpy's ``eigh``) on
+    positive semi-definite matrices of rank 9, 7 and 5 with scales from 1e-4 to 1e4: the same
+    minimum-norm solution to 1e-12 of its largest entry."""
+    psd = kernels.compile_functions((kernels._psd_solve,))["_psd_solve"]
+    rng = np.random.default_rng(2)
+    for rank in (9, 7, 5):
+        Q = np.linalg.qr(rng.standard_normal((9, 9)))[0]
+        w = np.concatenate((rng.uniform(0.1, 3.0, rank), np.zeros(9 - rank)))
+        D = np.diag(10.0 ** rng.uniform(-4, 4, 9))
+        M = D @ (Q * w) @ Q.T @ D
+        b = rng.standard_normal(9)
+        want = solve_psd(M, b)
+        assert np.max(np.abs(psd(M, b) - want)) <= 1e-12 * np.max(np.abs(want))
+
+
+def test_compiled_standard_errors_match_the_inverse_of_the_information(refiner_state):
+    d = generate(paper_system(), 4000, 0.025, seed=3)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u, d.y)
+    ref = ident._refiner
+    from online_wiener.online.refiner import OutputHistogram  # noqa: PLC0415
+
+    ybar, n = OutputHistogram.means(ref.hist.n, ref.hist.s)
+    R = stats_information(ref.phi, ref.S, ref.Nw, point_powers(ybar, NR), n, NA, NB, NR)
+    want = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R))))
+    ok, se = kernels.compiled().information_se(ref.phi, ref.S, ref.Nw, ref.hist.n, ref.hist.s, NA, NB, NR)
+    assert ok
+    np.testing.assert_allclose(se, want, rtol=1e-8)
 
 
 def _run(kernel: str, code: str) -> dict:

@@ -34,8 +34,8 @@ Exact-likelihood refinement (``refine="ml"``, the default)
     Once Stage II has settled, the exact log-likelihood (``docs/paper-notes.md``, "The
     likelihood") is maximised on fixed-size sufficient statistics
     (:class:`~online_wiener.online.refiner.LikelihoodRefiner`): the statistics take each
-    block at its end, and the scoring steps are spread one per sample over the samples that
-    follow; the converged maximiser is published at a fixed sample after its block.  The
+    block at its end, and the scoring steps are spread in phases, one per sample, over the samples
+    that follow; the converged maximiser is published at a fixed sample after its block.  The
     output has stage ``"ml"`` from the first published maximiser.  ``refine=None`` is the
     paper's two-stage IV estimator (the refinement's warm start).
 
@@ -59,13 +59,13 @@ three samples so that none carries it whole: the sample that completes a block f
 into the LS and Stage II sums as one matrix product, solves LS (O(p^3) once per block) and
 refreshes the auxiliary model; the next sample taken folds it into the IV sums, solves IV,
 updates the residual variance and gives it to the refinement; the one after evaluates the
-refinement's new starting likelihood, and the Newton steps follow one per sample.  The
+refinement's new starting likelihood, and the phases of its scoring steps follow one per sample.  The
 Stage I/II estimates include every sample up to the current one (between the two halves a
 snapshot adds the completed block's rows to the IV sums as it adds the unfinished block's);
 the refined estimate includes the samples up to the last published block
 (:mod:`~online_wiener.online.refiner`), published ``MAX_STEPS + 1`` samples after it.  Work per sample is
-O(p^2 + p^3 / aux_every) plus, on the few samples after a block, one scoring step of the
-refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the histogram points);
+O(p^2 + p^3 / aux_every) plus, on the few samples after a block, one phase of a scoring step of
+the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the histogram points);
 memory O(p^2 + aux_every p + H).
 
 Forgetting (``lambda < 1``) weights sample ``i`` by ``lambda^(n - i)`` in every
@@ -96,7 +96,7 @@ True
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Literal, Mapping
+from typing import Any, Callable, Iterable, Literal, Mapping
 
 import numpy as np
 
@@ -452,7 +452,7 @@ class OnlineIdentifier:
                 lag = None
                 self._run_deferred(once=True)
             elif ref is not None and ref.pending and not frozen:
-                ref.step()  # the refinement's work of the last block, one step per sample
+                ref.step()  # the refinement's work of the last block, one phase per sample
             s = aux.output(lags, u)
             if lags.fill >= n0:
                 if lag is None:
@@ -597,17 +597,21 @@ class OnlineIdentifier:
             if once:
                 return
 
-    def _refiner_starts(self) -> list[np.ndarray]:
-        """Starting points the refinement may take: the Stage II model (when reported) and
-        the LS-type linear part with ``g(y) = y``."""
+    def _refiner_starts(self) -> list[Callable[[], np.ndarray]]:
+        """Starting points the refinement may take, as of this block: the Stage II model (when
+        reported; solved when the refinement calls for it) and the LS-type linear part with
+        ``g(y) = y``."""
         na, nb, r = self.na, self.nb, self.r
-        cands = []
+        cands: list[Callable[[], np.ndarray]] = []
         est = self._snapshot(refined=False)
         if est.stage == "iv":
-            mod = est.model
-            cands.append(np.concatenate((mod.a, mod.b, [mod.gamma[0]], mod.gamma[2:])))
+            def stage2() -> np.ndarray:
+                mod = est.model
+                return np.concatenate((mod.a, mod.b, [mod.gamma[0]], mod.gamma[2:]))
+            cands.append(stage2)
         t = self._stage1.linear_theta()
-        cands.append(np.concatenate((t[:na], t[na : na + nb], np.zeros(r))))
+        ls = np.concatenate((t[:na], t[na : na + nb], np.zeros(r)))
+        cands.append(lambda: ls)
         return cands
 
     # --------------------------------------------------------------- snapshot
