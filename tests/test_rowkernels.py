@@ -220,3 +220,35 @@ def test_estimate_payload_is_the_encoded_estimate_message_of_every_stage(paper_d
     odd = dataclasses.replace(est, sigma2=float("nan"), error=float("-inf"))
     assert est.stage == "ml" and b'"sigma2":null' in estimate_payload(odd, 1, 2)
     assert estimate_payload(odd, 1, 2) == encode(estimate_message(odd, 1, 2))
+
+
+def _signatures():
+    from online_wiener import kernels
+    from online_wiener.online.sums import _compiled_folds
+
+    disp = {**{f"refinement.{n}": d for n, d in kernels.compiled()._asdict().items()},
+            **{f"rows.{i}": d for i, d in enumerate(rowkernels.compiled())},
+            **{f"sums.{n}": d for n, d in _compiled_folds().items()}}
+    return {name: tuple(d.signatures) for name, d in disp.items()}
+
+
+def test_no_kernel_is_compiled_after_the_warm_up(paper_data):
+    """Every kernel a sample can reach is in the process once an identifier exists
+    (rowkernels.warm_up): no sample of any option set waits for a compilation."""
+    OnlineIdentifier(2, 2, 5)
+    before = _signatures()
+    u, y = paper_data
+    for opts in ({}, {"delay": 0}, {"delay": 3, "forgetting": 0.995}, {"aux_every": 37}, {"refine": None}):
+        ident = OnlineIdentifier(2, 2, 5, **opts)
+        ident.update_many(u[:2500], y[:2500])
+        for a, b in zip(u[2500:2700], y[2500:2700]):
+            ident.update(a, b)
+        ident.set_option("forgetting", 0.999)
+        ident.update_many(u[2700:3000], y[2700:3000])
+        ident = OnlineIdentifier.from_state_dict(json.loads(json.dumps(ident.state_dict())))
+        ident.freeze()
+        ident.update_many(u[3000:3100], y[3000:3100])
+        ident.unfreeze()
+        ident.update_many(u[3100:4500], y[3100:4500])
+    assert _signatures() == before
+    assert all(len(s) == 1 for name, s in before.items() if not name.startswith("sums.") or s), before

@@ -221,6 +221,8 @@ class OnlineIdentifier:
         self._dims = np.array([self.na, self.nb, self.r, self.delay, self._n0], dtype=np.int64)
         self._u1, self._y1 = np.zeros(1), np.zeros(1)
         self._kernel, self._row_error_of, _ = rowkernels.compiled() if self._fast else (None, None, None)
+        if self._fast:
+            rowkernels.warm_up()
         self.reset()
 
     # ---------------------------------------------------------------- options
