@@ -177,8 +177,9 @@ def test_compiled_identifier_agrees_with_the_reference_within_the_replay_toleran
     ref_est = [ref.update_many(u[i : i + 500], y[i : i + 500]).to_dict() for i in range(0, u.size, 500)]
     assert fast_est[-1]["rejected"] == 3
     for i, (a, b) in enumerate(zip(fast_est, ref_est)):
-        assert a["stage"] == b["stage"] and a["n"] == b["n"], i
-        if i >= 4:  # past the start of IV and the refinement
+        assert a["n"] == b["n"] and a["rejected"] == b["rejected"], i
+        if i >= 4:  # past the start of IV and of the refinement (whose first publication may come a block apart)
+            assert a["stage"] == b["stage"], i
             assert tolerant_difference(a, b, DEFAULT_RTOL) is None, (i, tolerant_difference(a, b, DEFAULT_RTOL))
 
 
@@ -252,3 +253,20 @@ def test_no_kernel_is_compiled_after_the_warm_up(paper_data):
         ident.update_many(u[3100:4500], y[3100:4500])
     assert _signatures() == before
     assert all(len(s) == 1 for name, s in before.items() if not name.startswith("sums.") or s), before
+
+
+def test_the_refinements_stage_ii_start_is_the_snapshots_model_without_its_standard_errors(paper_data):
+    from online_wiener.online.stage2 import Stage2View
+
+    u, y = paper_data
+    ident = OnlineIdentifier(2, 2, 5, refine=None)
+    for stop in (450, 1310, 2777, 5003):
+        est = ident.update_many(u[ident.estimate().n : stop], y[ident.estimate().n : stop])
+        m = est.model
+        want = np.concatenate((m.a, m.b, [m.gamma[0]], m.gamma[2:]))
+        scale = np.concatenate((est.se_a, est.se_b, [est.se_gamma[0]], est.se_gamma[2:]))
+        assert est.stage in ("ls", "iv")
+        assert np.all(np.abs(est._point() - want) <= 1e-6 * scale), stop
+    # a singular Stage II system gives no gamma (the snapshot then reads gamma off theta, (20)/(38))
+    view = Stage2View(np.zeros((5, 20)), np.zeros((5, 5)), None, None, 1.0)
+    assert view.point(np.ones(17), 2, 2, 5) is None and view.solve(np.ones(17), 1.0, 2, 2, 5) is None

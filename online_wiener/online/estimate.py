@@ -237,6 +237,18 @@ class Estimate:
         """Standard errors of ``gamma`` (0 for the fixed ``gamma_1``)."""
         return np.array(self._solution[1])
 
+    def _point(self) -> np.ndarray:
+        """``(a, b, gamma_0, gamma_2..r)`` without any standard error: the refinement's starting
+        point from this snapshot (:meth:`Stage1View.point`, :meth:`Stage2View.point`)."""
+        na, nb, r = self._orders
+        if self._refined is not None:
+            return self._refined.phi.copy()
+        theta = self._stage1.point()
+        gamma = None if self._stage2 is None else self._stage2.point(theta, na, nb, r)
+        if gamma is None:
+            gamma = gamma_direct(theta, na, nb, r)[0].tolist()
+        return np.concatenate((theta[: na + nb], [gamma[0]], gamma[2:]))
+
     @property
     def model_key(self) -> object | None:
         """An object shared by the estimates whose ``a``, ``b``, ``gamma`` and standard errors are

@@ -607,10 +607,7 @@ class OnlineIdentifier:
         cands: list[Callable[[], np.ndarray]] = []
         est = self._snapshot(refined=False)
         if est.stage == "iv":
-            def stage2() -> np.ndarray:
-                mod = est.model
-                return np.concatenate((mod.a, mod.b, [mod.gamma[0]], mod.gamma[2:]))
-            cands.append(stage2)
+            cands.append(est._point)
         t = self._stage1.linear_theta()
         ls = np.concatenate((t[:na], t[na : na + nb], np.zeros(r)))
         cands.append(lambda: ls)

@@ -15,7 +15,7 @@ from typing import Any, Mapping, Protocol
 
 import numpy as np
 
-from .sums import BlockSums, IVSums, LSSums, add_rows, array_from
+from .sums import BlockSums, IVSums, LSSums, add_rows, array_from, compiled_folds
 
 __all__ = ["Stage1", "Stage1View", "InformationView", "KalmanView", "RLSStage1", "KalmanStage1"]
 
@@ -25,6 +25,9 @@ class Stage1View(Protocol):
 
     def solve(self) -> tuple[np.ndarray, np.ndarray]:
         """``(theta, d)``: the parameters (22) and ``diag(cov) / sigma2`` (inf when unsolvable)."""
+
+    def point(self) -> np.ndarray:
+        """The parameters (22) alone (cheaper when no standard error is needed)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,7 +48,8 @@ class InformationView:
     lam: float
     G0: np.ndarray
 
-    def solve(self) -> tuple[np.ndarray, np.ndarray]:
+    def _with_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``(G, h, Szz)`` with the rows of the unfinished block added."""
         G, h, Szz, fallback = self.G, self.h, self.Szz, self.fallback
         X, Z, Y, lam = self.X, self.Z, self.Y, self.lam
         if X is not None:
@@ -57,6 +61,11 @@ class InformationView:
                 h = h + keep * (self.G0 @ fallback)
             if Szz is not None:
                 Szz = add_rows(Szz, Z, Z, lam)
+        return G, h, Szz
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray]:
+        G, h, Szz = self._with_rows()
+        fallback = self.fallback
         try:
             Ginv = np.linalg.inv(G)
         except np.linalg.LinAlgError:
@@ -69,6 +78,16 @@ class InformationView:
                 return theta, ((Ginv @ Szz) * Ginv).sum(axis=1)  # diag(G^-1 Szz G^-T)
         return fallback, np.full(fallback.size, np.inf)
 
+    def point(self) -> np.ndarray:
+        """The parameters alone, without their covariance: the compiled LU solve when the
+        compiled kernels are in use (a starting point of the refinement), else :meth:`solve`'s."""
+        k = compiled_folds()
+        if k is None:
+            return self.solve()[0]
+        G, h, _ = self._with_rows()
+        theta, ok = k["solve"](G, h)
+        return theta if ok else self.fallback
+
 
 @dataclass(frozen=True, slots=True)
 class KalmanView:
@@ -79,6 +98,9 @@ class KalmanView:
 
     def solve(self) -> tuple[np.ndarray, np.ndarray]:
         return self.theta, self.pdiag
+
+    def point(self) -> np.ndarray:
+        return self.theta
 
 
 class Stage1(Protocol):

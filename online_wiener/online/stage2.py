@@ -11,12 +11,14 @@ would give with the current linear part.  The sign of (45)-(48) is the corrected
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from .. import kernels
 from ..linalg import STAGE2_MAX_COND, finite
 from .sums import BlockSums, add_rows, array_from, compiled_folds
 
@@ -34,6 +36,75 @@ def std_errors(sigma2: float, d: np.ndarray) -> list[float]:
     return [math.sqrt(abs(sigma2 * v)) for v in d.tolist()]
 
 
+def _point(G2: np.ndarray, theta: np.ndarray, na: int, nb: int, r: int,
+           max_cond: float) -> tuple[np.ndarray, bool]:
+    """``theta_2`` of (48) (:meth:`Stage2View.solve` without its standard errors): ``M``, the
+    right-hand side, ``M^-1`` by Gauss-Jordan with partial pivoting, the same conditioning test."""
+    k = r * (na + 1)
+    M = np.empty((r, r))
+    rhs = np.empty(r)
+    for i in range(r):
+        for j in range(r):
+            acc = 0.0
+            for m in range(na + 1):
+                acc += G2[i, j * (na + 1) + m] * (1.0 if m == 0 else theta[m - 1])
+            M[i, j] = acc
+        acc = 0.0
+        for j in range(na + nb):
+            acc += G2[i, k + j] * theta[j]
+        rhs[i] = G2[i, G2.shape[1] - 1] - acc
+    A = M.copy()
+    inv = np.eye(r)
+    out = np.zeros(r)
+    for c in range(r):
+        piv = c
+        for i in range(c + 1, r):
+            if abs(A[i, c]) > abs(A[piv, c]):
+                piv = i
+        if not abs(A[piv, c]) > 0.0:
+            return out, False
+        for j in range(r):
+            t = A[c, j]
+            A[c, j] = A[piv, j]
+            A[piv, j] = t
+            t = inv[c, j]
+            inv[c, j] = inv[piv, j]
+            inv[piv, j] = t
+        d = A[c, c]
+        for j in range(r):
+            A[c, j] = A[c, j] / d
+            inv[c, j] = inv[c, j] / d
+        for i in range(r):
+            if i != c:
+                f = A[i, c]
+                if f != 0.0:
+                    for j in range(r):
+                        A[i, j] -= f * A[c, j]
+                        inv[i, j] -= f * inv[c, j]
+    mmax = 0.0
+    imax = 0.0
+    for i in range(r):
+        for j in range(r):
+            mmax = max(mmax, abs(M[i, j]))
+            imax = max(imax, abs(inv[i, j]))
+    if not mmax * imax * r < max_cond:
+        return out, False
+    for i in range(r):
+        acc = 0.0
+        for j in range(r):
+            acc += inv[i, j] * rhs[j]
+        out[i] = -acc
+        if not math.isfinite(out[i]):
+            return out, False
+    return out, True
+
+
+@functools.lru_cache(maxsize=1)
+def compiled_point() -> Callable[..., tuple[np.ndarray, bool]]:
+    """:func:`_point`, compiled (numba required)."""
+    return kernels.compile_functions((_point,))["_point"]
+
+
 @dataclass(frozen=True, slots=True)
 class Stage2View:
     """The Stage II sums at a snapshot and the rows of the unfinished block (``None``: none)."""
@@ -44,14 +115,30 @@ class Stage2View:
     Q2: np.ndarray | None
     lam: float
 
-    def solve(self, theta: np.ndarray, sigma2: float, na: int, nb: int,
-              r: int) -> tuple[list[float], list[float]] | None:
-        """``(gamma, se_gamma)`` from (48) with the Stage I ``theta``; ``None`` when the system is
-        singular or too badly conditioned (:data:`~online_wiener.linalg.STAGE2_MAX_COND`)."""
+    def _with_rows(self) -> tuple[np.ndarray, np.ndarray]:
         G2, S2 = self.G2, self.S2
         if self.Z2 is not None:
             assert self.Q2 is not None
             G2, S2 = add_rows(G2, self.Z2, self.Q2, self.lam), add_rows(S2, self.Z2, self.Z2, self.lam)
+        return G2, S2
+
+    def point(self, theta: np.ndarray, na: int, nb: int, r: int) -> list[float] | None:
+        """``gamma`` of (48) without its standard errors (the compiled :func:`_point` when the
+        compiled kernels are in use, else :meth:`solve`'s); ``None`` as :meth:`solve`."""
+        if compiled_folds() is None:
+            solved = self.solve(theta, 0.0, na, nb, r)
+            return None if solved is None else solved[0]
+        theta2, ok = compiled_point()(self._with_rows()[0], theta, na, nb, r, STAGE2_MAX_COND)
+        if not ok:
+            return None
+        t2 = theta2.tolist()
+        return [t2[0], 1.0] + t2[1:]
+
+    def solve(self, theta: np.ndarray, sigma2: float, na: int, nb: int,
+              r: int) -> tuple[list[float], list[float]] | None:
+        """``(gamma, se_gamma)`` from (48) with the Stage I ``theta``; ``None`` when the system is
+        singular or too badly conditioned (:data:`~online_wiener.linalg.STAGE2_MAX_COND`)."""
+        G2, S2 = self._with_rows()
         k = r * (na + 1)
         c = np.array([1.0] + theta[:na].tolist())
         M = G2[:, :k].reshape(r, r, na + 1) @ c
