@@ -159,12 +159,12 @@ def test_compiled_and_reference_refinements_agree_on_a_short_run():
 
 def test_compiled_pull_towards_identity_follows_the_reference():
     """The bisection that scales ``gamma_2..r`` towards ``g(y) = y`` where new data fall at
-    ``g' <= 0`` (sample 456 of these data), compiled and with the reference, from the same
+    ``g' <= 0`` (sample 457 of these data), compiled and with the reference, from the same
     state: the same phases and a scaled iterate within 1e-9 (the validity tests of the two
     differ at the boundary by the rounding of ``g'``); it is valid, the unscaled one is not."""
     d = generate(paper_system(), 30000, 0.01, seed=2)
     ident = OnlineIdentifier(NA, NB, NR)
-    ident.update_many(d.u[:456], d.y[:456])
+    ident.update_many(d.u[:457], d.y[:457])
     fast = ident._refiner
     assert fast.phase == "identity" and fast._toward[3] == 0
     ref = copy.deepcopy(fast)

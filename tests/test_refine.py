@@ -142,11 +142,12 @@ def test_pull_towards_identity_is_spread_over_samples_and_round_trips():
         if ref.pending and ref.phase == "identity":
             done[i + 1] = ref._toward[3]
     per, total = ref.BISECT_PER_SAMPLE, ref.BISECT_STEPS
-    first = range(456, 456 + -(-total // per) + 1)  # its bisection samples, then its likelihood's
-    assert min(done) == 456 and 455 not in done and first[-1] + 1 not in done
+    start = 457  # the block's statistics are taken two samples after the block, the steps follow
+    first = range(start, start + -(-total // per) + 1)  # its bisection samples, then its likelihood's
+    assert min(done) == start and start - 1 not in done and first[-1] + 1 not in done
     assert [done[n] for n in first] == [min(total, per * j) for j in range(len(first))]
     want = json.dumps(whole.state_dict(), allow_nan=False)
-    for n in range(454, 468):
+    for n in range(start - 2, start + 12):
         part = OnlineIdentifier(2, 2, 5, refine="ml")
         part.update_many(u_all[:n], y_all[:n])
         restored = _round_trip(part)
