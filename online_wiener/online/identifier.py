@@ -220,7 +220,10 @@ class OnlineIdentifier:
                       and self._opts.instruments == "simulated")
         self._dims = np.array([self.na, self.nb, self.r, self.delay, self._n0], dtype=np.int64)
         self._u1, self._y1 = np.zeros(1), np.zeros(1)
-        self._kernel, self._row_error_of, _ = rowkernels.compiled() if self._fast else (None, None, None)
+        self._kernel: Any = None
+        self._row_error_of: Any = None
+        if self._fast:
+            self._kernel, self._row_error_of, _ = rowkernels.compiled()
         if self._fast:
             rowkernels.warm_up()
         self.reset()
@@ -681,10 +684,14 @@ class OnlineIdentifier:
                 X, Z, Y = (np.concatenate((a, b)) for a, b in ((dfr.X, X), (dfr.Z, Z), (dfr.Y, Y)))
         view2 = None
         if stage2 is not None:
-            Z2, Q2 = (Z2b[:m], Q2b[:m]) if m else (None, None)
+            Z2: np.ndarray | None = Z2b[:m] if m else None
+            Q2: np.ndarray | None = Q2b[:m] if m else None
             if dfr is not None and dfr.Z2 is not None:
                 assert dfr.Q2 is not None
-                Z2, Q2 = (dfr.Z2, dfr.Q2) if Z2 is None else (np.concatenate((dfr.Z2, Z2)), np.concatenate((dfr.Q2, Q2)))
+                if Z2 is None or Q2 is None:
+                    Z2, Q2 = dfr.Z2, dfr.Q2
+                else:
+                    Z2, Q2 = np.concatenate((dfr.Z2, Z2)), np.concatenate((dfr.Q2, Q2))
             view2 = Stage2View(stage2[0], stage2[1], Z2, Q2, lam)
         return view_of(cap, X, Z, Y, lam), view2
 
