@@ -141,6 +141,29 @@ def _loglik(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
     return -0.5 * N * math.log(Q / N) + lj
 
 
+def _jg(gam: np.ndarray, r: int) -> np.ndarray:
+    """``[j gamma_j]`` (j = 1..r, r <= 5), zeros after: the coefficients of ``g'``."""
+    jg = np.zeros(5)
+    for j in range(1, r + 1):
+        jg[j - 1] = j * gam[j]
+    return jg
+
+
+def _gprime_at(Yp: np.ndarray, i: int, r: int, jg0: float, jg1: float, jg2: float, jg3: float,
+               jg4: float) -> float:
+    """``g'`` at point ``i`` (``r <= 5``) from :func:`_jg`, summed in :func:`_gprime`'s order."""
+    dgi = 0.0 + Yp[i, 0] * jg0
+    if r > 1:
+        dgi = dgi + Yp[i, 1] * jg1
+    if r > 2:
+        dgi = dgi + Yp[i, 2] * jg2
+    if r > 3:
+        dgi = dgi + Yp[i, 3] * jg3
+    if r > 4:
+        dgi = dgi + Yp[i, 4] * jg4
+    return dgi
+
+
 def _log_jacobian(gam: np.ndarray, Yp: np.ndarray, n: np.ndarray, r: int) -> float:
     """``sum_i n_i log g'(ybar_i)`` over the points in order, ``g'`` as :func:`_gprime` sums it;
     NaN when ``g' <= 0`` at a point.  For ``r <= 5`` with the coefficients in registers (the
@@ -153,21 +176,11 @@ def _log_jacobian(gam: np.ndarray, Yp: np.ndarray, n: np.ndarray, r: int) -> flo
                 return math.nan
             lj += n[i] * math.log(dg[i])
         return lj
-    jg = np.zeros(5)
-    for j in range(1, r + 1):
-        jg[j - 1] = j * gam[j]
+    jg = _jg(gam, r)
     jg0, jg1, jg2, jg3, jg4 = jg[0], jg[1], jg[2], jg[3], jg[4]
     lj = 0.0
     for i in range(Yp.shape[0]):
-        dgi = 0.0 + Yp[i, 0] * jg0
-        if r > 1:
-            dgi = dgi + Yp[i, 1] * jg1
-        if r > 2:
-            dgi = dgi + Yp[i, 2] * jg2
-        if r > 3:
-            dgi = dgi + Yp[i, 3] * jg3
-        if r > 4:
-            dgi = dgi + Yp[i, 4] * jg4
+        dgi = _gprime_at(Yp, i, r, jg0, jg1, jg2, jg3, jg4)
         if not dgi > 0.0:
             return math.nan
         lj += n[i] * math.log(dgi)
@@ -266,9 +279,7 @@ def _kappa_sums(gam: np.ndarray, Yp: np.ndarray, n: np.ndarray, r: int) -> tuple
     if r < 2 or r > 5:
         kappa, kn = _kappa_n(gam, Yp, n, r)
         return _row_sums(kn), _cross_sums(kn, kappa)
-    jg = np.zeros(5)
-    for j in range(1, r + 1):
-        jg[j - 1] = j * gam[j]
+    jg = _jg(gam, r)
     jg0, jg1, jg2, jg3, jg4 = jg[0], jg[1], jg[2], jg[3], jg[4]
     h00 = h01 = h02 = h03 = h11 = h12 = h13 = h22 = h23 = h33 = 0.0
     g0 = g1 = g2 = g3 = 0.0
@@ -426,21 +437,10 @@ def _monotone(gam: np.ndarray, Yp: np.ndarray, r: int) -> bool:
             if not dg[i] > 0.0:
                 return False
         return True
-    jg = np.zeros(5)
-    for j in range(1, r + 1):
-        jg[j - 1] = j * gam[j]
+    jg = _jg(gam, r)
     jg0, jg1, jg2, jg3, jg4 = jg[0], jg[1], jg[2], jg[3], jg[4]
     for i in range(Yp.shape[0]):
-        dgi = 0.0 + Yp[i, 0] * jg0
-        if r > 1:
-            dgi = dgi + Yp[i, 1] * jg1
-        if r > 2:
-            dgi = dgi + Yp[i, 2] * jg2
-        if r > 3:
-            dgi = dgi + Yp[i, 3] * jg3
-        if r > 4:
-            dgi = dgi + Yp[i, 4] * jg4
-        if not dgi > 0.0:
+        if not _gprime_at(Yp, i, r, jg0, jg1, jg2, jg3, jg4) > 0.0:
             return False
     return True
 
@@ -876,8 +876,8 @@ def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
 def compiled() -> Refinement:
     """The numba-compiled kernels of the refinement (compiled on the first call, or read from
     the on-disk cache).  Raises ``ImportError`` without numba."""
-    k = compile_functions((_w, _gprime, _dot2, _stable, _log_jacobian, _loglik, _valid_loglik, _kappa_n, _row_sums,
-                           _cross_sums, _kappa_sums, _newton, _cut, _halvings, _cholesky, _cholesky_solve, _psd_solve,
+    k = compile_functions((_w, _gprime, _dot2, _stable, _jg, _gprime_at, _log_jacobian, _loglik, _valid_loglik,
+                           _kappa_n, _row_sums, _cross_sums, _kappa_sums, _newton, _cut, _halvings, _cholesky, _cholesky_solve, _psd_solve,
                            _direction, _bin_points, _powers, _points, _information_se, _fold, _monotone, _valid,
                            _bisect_identity))
     return Refinement(k["_loglik"], k["_newton"], k["_valid_loglik"], k["_halvings"], k["_direction"],

@@ -224,7 +224,6 @@ class OnlineIdentifier:
         self._row_error_of: Any = None
         if self._fast:
             self._kernel, self._row_error_of, _ = rowkernels.compiled()
-        if self._fast:
             rowkernels.warm_up()
         self.reset()
 
