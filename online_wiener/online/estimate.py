@@ -93,10 +93,9 @@ class Estimate:
 
     Which samples an estimate includes: ``n`` counts every sample taken.  The Stage I/II
     estimates include every sample up to the current one.  The refined estimate is the
-    scoring iterate on the statistics of the blocks (``aux_every`` samples) completed
-    before the current sample (the statistics take a block on the sample after it), after one step per sample since the last block
-    (:mod:`~online_wiener.online.refiner`): it includes the samples up to the
-    last completed block, and it is their maximiser a few samples after the block.
+    published maximiser of the statistics of the blocks (``aux_every`` samples) whose last
+    sample is at least ``MAX_STEPS + 2`` samples back (the statistics take a block two samples
+    after it; the scoring phases follow one per sample; :mod:`~online_wiener.online.refiner`).
     """
 
     n: int

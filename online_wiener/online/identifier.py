@@ -54,19 +54,21 @@ Components (one module each, each owning its state and its ``state_dict``)
     :mod:`~online_wiener.online.estimate` (the snapshot).  :class:`OnlineIdentifier`
     conducts them; :meth:`OnlineIdentifier._end_block` is the block step.
 
-Samples are accumulated in blocks of ``aux_every`` rows.  The block step is split over
-three samples so that none carries it whole: the sample that completes a block folds it
-into the LS and Stage II sums as one matrix product, solves LS (O(p^3) once per block) and
-refreshes the auxiliary model; the next sample taken folds it into the IV sums, solves IV,
-updates the residual variance and gives it to the refinement; the one after evaluates the
-refinement's new starting likelihood, and the phases of its scoring steps follow one per sample.  The
-Stage I/II estimates include every sample up to the current one (between the two halves a
-snapshot adds the completed block's rows to the IV sums as it adds the unfinished block's);
-the refined estimate includes the samples up to the last published block
-(:mod:`~online_wiener.online.refiner`), published ``MAX_STEPS + 1`` samples after it.  Work per sample is
-O(p^2 + p^3 / aux_every) plus, on the few samples after a block, one phase of a scoring step of
-the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the histogram points);
-memory O(p^2 + aux_every p + H).
+Samples are accumulated in blocks of ``aux_every`` rows.  With the compiled kernels
+(:mod:`~online_wiener.online.rowkernels`) each sample's rows are also added to the block's
+weighted sums as they are made, so the block step only combines sums; it is split over three
+samples so that none carries it whole: the sample that completes a block combines its LS sums,
+solves LS (O(p^3) once per block) and refreshes the auxiliary model; the next sample taken
+folds the block into the Stage II and IV sums, solves IV and updates the residual variance;
+the one after gives the block to the refinement, whose phases follow one per sample.  The
+Stage I/II estimates include every sample up to the current one (until a fold has run a
+snapshot adds the completed block's rows to the sums it reads, as it adds the unfinished
+block's); the refined estimate includes the samples up to the last published block
+(:mod:`~online_wiener.online.refiner`), published ``MAX_STEPS + 2`` samples after it.  Work per
+sample is O(p^2) plus, on the three samples of a block step, O(p^3), and on the samples after
+it one phase of the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the
+histogram points); memory O(p^2 + aux_every p + H).  Without numba the numpy reference does
+the same steps on the same samples, folding each block's rows as matrix products.
 
 Forgetting (``lambda < 1``) weights sample ``i`` by ``lambda^(n - i)`` in every
 sum and forgets *towards the prior*: ``G <- lambda^m G + (1 - lambda^m) G0 + ...``

@@ -23,11 +23,12 @@ next; where new data fall where ``g' <= 0``, the bisection that pulls the nonlin
 ``g(y) = y`` (``BISECT_PER_SAMPLE`` steps per sample); after convergence the view of the
 maximiser (its standard errors).  No call does the work of two phases.
 
-The statistics take a block on the sample after its last one, and its converged maximiser is
-published ``MAX_STEPS`` samples later, on a sample that does nothing else (or when the next
-block is taken, if that comes first).  So the refined estimate at sample ``i`` is the
-maximiser of the statistics of the blocks whose last sample is at least ``MAX_STEPS + 1``
-samples before ``i`` (``aux_every + 1`` when blocks are shorter), up to the last whose
+The statistics take a block on the second sample after its last one (the first carries the
+identifier's Stage II and IV folds), and its converged maximiser is published ``MAX_STEPS``
+samples later, on a sample that does nothing else (or when the next block is taken, if that
+comes first).  So the refined estimate at sample ``i`` is the maximiser of the statistics of
+the blocks whose last sample is at least ``MAX_STEPS + 2`` samples before ``i``
+(``aux_every + 2`` when blocks are shorter), up to the last whose
 iterations converged; the iterations typically converge 8-12 samples after the block.
 
 With the compiled kernels (numba) every phase is one or two kernel calls: the statistics fold
