@@ -282,3 +282,26 @@ def test_newton_hessian_of_the_statistics_matches_finite_differences():
     assert np.max(np.abs(g_num - grad)) < 1e-4 * np.max(np.abs(grad))
     assert np.max(np.abs(H_num - Hn)) < 1e-3 * scale
     assert np.max(np.abs(H_num - H)) > 1e-2 * scale  # the scoring metric is not the Hessian here
+
+
+def test_a_histogram_of_the_former_4096_bins_loads_as_the_1024_bins_of_the_same_data(monkeypatch):
+    """States written with 4096 bins: merged four by four on loading, they are the histogram that
+    1024 bins of four times the width give on the same data; other sizes are refused."""
+    from online_wiener.online.refiner import OutputHistogram
+
+    rng = np.random.default_rng(4)
+    blocks = [rng.normal(size=50) * (1 + k) for k in range(6)]  # widening data: bins merge
+    now = OutputHistogram()
+    for Y in blocks:
+        now.add(Y, 0.99, 0.99 ** np.arange(49, -1, -1.0))
+    monkeypatch.setattr(OutputHistogram, "BINS", 4096)
+    old = OutputHistogram()
+    for Y in blocks:
+        old.add(Y, 0.99, 0.99 ** np.arange(49, -1, -1.0))
+    state = json.loads(json.dumps(old.state_dict()))
+    monkeypatch.setattr(OutputHistogram, "BINS", 1024)
+    loaded = OutputHistogram.from_state_dict(state)
+    assert loaded.delta == now.delta and loaded.origin == now.origin
+    assert np.allclose(loaded.n, now.n, rtol=1e-12, atol=1e-12) and np.allclose(loaded.s, now.s, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError):
+        OutputHistogram.from_state_dict({**state, "n": state["n"][:2048], "s": state["s"][:2048]})

@@ -67,7 +67,7 @@ class OutputHistogram:
     """
 
     #: histogram bins of the output for the log-Jacobian term of the likelihood
-    BINS = 4096
+    BINS = 1024
     #: points and weight of the barrier that keeps ``g' > 0`` between the data
     GRID = 256
     BARRIER = 1e-3
@@ -141,11 +141,23 @@ class OutputHistogram:
         return {"n": self.n.tolist(), "s": self.s.tolist(), "delta": self.delta, "origin": self.origin}
 
     @classmethod
+    def merged(cls, n: Any, s: Any) -> tuple[np.ndarray, np.ndarray, int]:
+        """Counts and sums of a state as ``BINS`` bins, and how many old bins make one: states
+        written with the former 4096 bins are merged four by four, as if binned
+        with the same origin and four times the width from the start."""
+        n, s = np.array(n, dtype=float).reshape(-1), np.array(s, dtype=float).reshape(-1)
+        k = n.size // cls.BINS
+        if k not in (1, 4) or n.size != k * cls.BINS or s.size != n.size:
+            raise ValueError(f"a histogram of {n.size} bins")
+        if k > 1:
+            n, s = n.reshape(cls.BINS, k).sum(axis=1), s.reshape(cls.BINS, k).sum(axis=1)
+        return n, s, k
+
+    @classmethod
     def from_state_dict(cls, d: Mapping[str, Any]) -> "OutputHistogram":
         h = cls()
-        h.n = np.array(d["n"], dtype=float).reshape(cls.BINS)
-        h.s = np.array(d["s"], dtype=float).reshape(cls.BINS)
-        h.delta, h.origin = float(d["delta"]), float(d["origin"])
+        h.n, h.s, k = cls.merged(d["n"], d["s"])
+        h.delta, h.origin = float(d["delta"]) * k, float(d["origin"])
         return h
 
 
@@ -666,10 +678,7 @@ class LikelihoodRefiner:
             if rep["current"]:
                 ref.reported = ref._view(phi, ref.S, ref.hist.n, ref.hist.s, ref.Nw)
             else:
-                B = OutputHistogram.BINS
-                hn, hs = (np.array(rep[k], dtype=float).reshape(-1) for k in ("hn", "hs"))
-                if hn.size != B or hs.size != B:
-                    raise ValueError("reported histogram has a wrong size")
+                hn, hs, _ = OutputHistogram.merged(rep["hn"], rep["hs"])
                 ref.reported = ref._view(phi, np.array(rep["S"], dtype=float).reshape(ref.S.shape), hn, hs,
                                          float(rep["Nw"]))
         return ref
