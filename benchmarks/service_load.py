@@ -2,7 +2,8 @@
 
 Phases (each ``--seconds`` long, default 30): single-sample messages at 1, 5
 and 10 kHz, and batch messages (``--batch`` samples each, default 100) at
-100 000 samples/s.  Topology: a Zenoh router (subprocess), the service
+100 000 samples/s (``batch``) and at 200 000 samples/s (``batch200k``, the target of a
+batched service).  Topology: a Zenoh router (subprocess), the service
 (subprocess, client of the router, a fresh process per phase), this process
 (client) publishing u/y with congestion control BLOCK, and a probe process
 (client) subscribing to the estimates.  All on loopback, multicast scouting off.
@@ -31,7 +32,7 @@ bare echo process in place of the service (the same receive path,
 :class:`online_wiener.transport.Inbox`, and a parse of each ``y``, but no
 identifier): the share of the latency that is transport and scheduling.
 
-Run: ``.venv/bin/python benchmarks/service_load.py [--seconds 30] [--every K] [--phases 1k,5k,10k,batch]
+Run: ``.venv/bin/python benchmarks/service_load.py [--seconds 30] [--every K] [--phases 1k,5k,10k,batch,batch200k]
 [--record DIR] [--baseline]`` (the recording files of a phase are removed after it).
 """
 
@@ -258,7 +259,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=100, help="samples per batch message (default 100)")
     ap.add_argument("--queue", type=int, default=65536, help="capacity of each service receive channel in messages")
     ap.add_argument("--drain", type=float, default=60.0, help="max seconds to wait for the backlog (default 60)")
-    ap.add_argument("--phases", default="1k,5k,10k,batch", help="comma list of 1k,5k,10k,batch")
+    ap.add_argument("--phases", default="1k,5k,10k,batch", help="comma list of 1k,5k,10k,batch,batch200k")
     ap.add_argument("--record", metavar="DIR", default=None,
                     help="run the service with --record DIR (MCAP recording of every sample and estimate)")
     ap.add_argument("--every", type=int, default=10,
@@ -270,7 +271,7 @@ def main(argv=None) -> int:
     ns = ap.parse_args(argv)
     k1 = ns.every
     phases = {"1k": (1000.0, 1, k1), "5k": (5000.0, 1, k1), "10k": (10000.0, 1, k1),
-              "batch": (100000.0, ns.batch, ns.batch)}
+              "batch": (100000.0, ns.batch, ns.batch), "batch200k": (200000.0, ns.batch, ns.batch)}
     todo = [p.strip() for p in ns.phases.split(",") if p.strip()]
     for p in todo:
         if p not in phases:
