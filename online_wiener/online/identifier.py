@@ -491,11 +491,16 @@ class OnlineIdentifier:
         i, skip, worked, N = 0, False, False, us.shape[0]
         while True:
             ref = self._refiner
-            due = self._deferred is not None or (ref is not None and ref.pending)
-            i, ev, lags.fill, rows.m, dn, dreg, div, drej, err = kernel(
-                us, ys, i, skip, due, lags.fill, rows.m, self._iv_on, self._niv, self._opts.iv_settle,
+            # samples that may be taken before one has a step due: none with a block step due,
+            # the refinement's idle steps (only counted), or no limit
+            free = 0 if self._deferred is not None else ref.idle() if ref is not None and ref.pending else -1
+            i, ev, lags.fill, rows.m, dn, dreg, div, drej, err, taken = kernel(
+                us, ys, i, skip, free, lags.fill, rows.m, self._iv_on, self._niv, self._opts.iv_settle,
                 st1.iv.stable, lags.v, aux.ab, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.acc,
                 self._opts.forgetting, st1.ls.theta, st1.iv.theta, self._dims, _MAX_ABS, self._ylim)
+            if taken:
+                assert ref is not None
+                ref.skip(taken)
             self._n += dn
             self._nreg += dreg
             self._niv += div

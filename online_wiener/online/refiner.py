@@ -412,6 +412,20 @@ class LikelihoodRefiner:
         elif self.status == "converged" and self._ready is None:
             self._ready = self._view(self.phi, self.S, self.hist.n, self.hist.s, self.Nw)
 
+    def idle(self) -> int:
+        """How many of the next :meth:`step` calls only count their sample: the block's
+        iterations have ended (converged with the view made, or failed) and the publication
+        sample is not yet reached; 0 while there is work or at the publication."""
+        if not self.pending or self.status == "iterating" or (self.status == "converged" and self._ready is None):
+            return 0
+        return max(0, self.MAX_STEPS - 1 - self.steps)
+
+    def skip(self, k: int) -> None:
+        """``k <= idle()`` calls of :meth:`step` at once (what they do: count the samples)."""
+        if not 0 <= k <= self.idle():
+            raise ValueError(f"cannot skip {k} steps ({self.idle()} idle)")
+        self.steps += k
+
     def _points(self) -> tuple[np.ndarray, np.ndarray]:
         return self.hist.points(self.r, self._compiled)
 

@@ -88,19 +88,21 @@ def _reaccumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, 
         _accumulate(acc, X, Z, Y, Q2, Z2, k, lam, iv_on)
 
 
-def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, fill: int, m: int,
+def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, free: int, fill: int, m: int,
           iv_on: bool, niv: int, iv_settle: int, iv_stable: bool, lagv: np.ndarray, ab: np.ndarray,
           X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
           sums: np.ndarray, lam: float, th_ls: np.ndarray, th_iv: np.ndarray, dims: np.ndarray, umax: float,
-          ylim: float) -> tuple[int, int, int, int, int, int, int, int, float]:
+          ylim: float) -> tuple[int, int, int, int, int, int, int, int, float, int]:
     """Samples ``us[i0:], ys[i0:]`` until the end, a due step or a completed block.
 
     ``dims = [na, nb, r, nk, n0]``; ``lagv = [y_{i-1}..y_{i-1-na}, u_{i-1}..u_{i-nk-nb+1},
     s^_{i-1}..s^_{i-1-na}, s~..]`` (:class:`~online_wiener.online.lags.LagBuffers`);
     ``ab = [a, b]`` of the auxiliary model; each row is added to the block's sums ``sums``
     (:func:`_accumulate`, forgetting ``lam``).  ``skip_first``: the first valid sample's due step
-    was just done.  Returns ``(i, event, fill, m, n added, rows added, IV rows added, rejected
-    added, error)``; ``error`` is the prediction error of the last row written (NaN if none),
+    was just done.  ``free``: how many valid samples (after that first one) may be taken before
+    one has a step due (-1: none has); ``free > 0`` are the refinement's idle steps.  Returns
+    ``(i, event, fill, m, n added, rows added, IV rows added, rejected added, error, free
+    samples taken)``; ``error`` is the prediction error of the last row written (NaN if none),
     against the LS or IV estimate as the identifier's stage rule picks it.
     """
     na, nb, r, nk, n0 = dims[0], dims[1], dims[2], dims[3], dims[4]
@@ -117,6 +119,7 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
     ps = np.empty((na + 1, r))  # s^_{i-mm}^j
     i = i0
     first = skip_first
+    taken = 0
     while i < us.shape[0]:
         u = us[i]
         y = ys[i]
@@ -127,8 +130,10 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
                 lagv[k] = 0.0
             i += 1
             continue
-        if due and not first:
-            return i, DUE, fill, m, n_add, nreg_add, niv_add, rej_add, error
+        if not first and free >= 0:
+            if taken >= free:
+                return i, DUE, fill, m, n_add, nreg_add, niv_add, rej_add, error, taken
+            taken += 1
         first = False
         # auxiliary output s^_i (34), in the order of AuxiliaryModel.output
         s = 0.0
@@ -227,8 +232,8 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
         fill += 1
         i += 1
         if block:
-            return i, BLOCK, fill, m, n_add, nreg_add, niv_add, rej_add, error
-    return i, END, fill, m, n_add, nreg_add, niv_add, rej_add, error
+            return i, BLOCK, fill, m, n_add, nreg_add, niv_add, rej_add, error, taken
+    return i, END, fill, m, n_add, nreg_add, niv_add, rej_add, error, taken
 
 
 def _row_error(X: np.ndarray, Y: np.ndarray, m: int, th: np.ndarray) -> float:
@@ -287,7 +292,7 @@ def available() -> bool:
 
 
 @functools.lru_cache(maxsize=1)
-def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, int, float]], Callable[..., float],
+def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, int, float, int]], Callable[..., float],
                         Callable[..., None]]:
     """The compiled ``(take, row_error, reaccumulate)`` (:func:`_take`, :func:`_row_error`,
     :func:`_reaccumulate`); numba required (:func:`available`)."""
