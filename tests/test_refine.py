@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -305,3 +306,24 @@ def test_a_histogram_of_the_former_4096_bins_loads_as_the_1024_bins_of_the_same_
     assert np.allclose(loaded.n, now.n, rtol=1e-12, atol=1e-12) and np.allclose(loaded.s, now.s, rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError):
         OutputHistogram.from_state_dict({**state, "n": state["n"][:2048], "s": state["s"][:2048]})
+
+
+def test_idle_steps_are_counted_at_once_as_one_by_one():
+    """Once a block's iterations have ended, the steps until the publication only count samples:
+    ``skip(k)`` is ``k`` calls of ``step()`` (the compiled path takes those samples without
+    calling it); more than the idle steps is refused."""
+    d = generate(TRUTH, 3000, 0.02, seed=7)
+    ident = OnlineIdentifier(2, 2, 5)
+    ident.update_many(d.u[:1500], d.y[:1500])
+    ref = ident._refiner
+    while ref.idle() == 0:
+        ident.update(d.u[ident.estimate().n], d.y[ident.estimate().n])
+    k = ref.idle()
+    assert k == ref.MAX_STEPS - 1 - ref.steps and ref.pending and ref.status != "iterating"
+    one, many = copy.deepcopy(ref), copy.deepcopy(ref)
+    for _ in range(k):
+        one.step()
+    many.skip(k)
+    assert json.dumps(one.state_dict()) == json.dumps(many.state_dict()) and many.idle() == 0
+    with pytest.raises(ValueError):
+        copy.deepcopy(ref).skip(k + 1)
