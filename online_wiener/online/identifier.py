@@ -378,8 +378,12 @@ class OnlineIdentifier:
         rejected (counted in ``rejected``), leaves every estimate untouched and
         restarts the lag buffers.
         """
-        self._take_any(u, y)
-        return self.estimate()
+        if self._fast and not self._frozen and isinstance(u, float) and isinstance(y, float):
+            self._u1[0], self._y1[0] = u, y  # a float (or numpy float64) pair: straight to the compiled path
+            self._take_fast(self._u1, self._y1)
+        else:
+            self._take_any(u, y)
+        return self._snapshot(self._refiner is not None and self._refiner.reported is not None)
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> Estimate | None:
         """Take a sequence of samples; return the estimate after the last one.
@@ -640,36 +644,36 @@ class OnlineIdentifier:
         changed in place; rows below ``m`` are written once and a block step starts new
         buffers); the views are made when the snapshot is first read (:meth:`_make_views`).
         """
-        stage = self._stage(refined)
-        rows = self._rows
+        rows, st1 = self._rows, self._stage1
         m = rows.m
         iv = self._reports_iv()
+        stage: Stage = "warming" if self._nreg < self.p else "ml" if refined else "iv" if iv else "ls"
         error = self._error
         if m:
             if self._fast:
                 if self._row_error is None:  # the estimate in use changed since the row was made
-                    self._row_error = self._row_error_of(rows.X, rows.Y, m - 1, self._stage1.theta(iv))
+                    self._row_error = self._row_error_of(rows.X, rows.Y, m - 1, st1.theta(iv))
                 error = self._row_error
             else:
-                error = float(rows.Y[m - 1]) - float(rows.X[m - 1] @ self._stage1.theta(iv))
+                error = float(rows.Y[m - 1]) - float(rows.X[m - 1] @ st1.theta(iv))
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             stage2 = self._stage2.G2, self._stage2.S2
-        args = (self._stage1.view_of, self._stage1.capture(iv), iv, self._deferred, m, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2,
+        args = (st1.view_of, st1.capture(iv), iv, self._deferred, m, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2,
                 stage2, self._opts.forgetting)
         return Estimate._of(
             n=self._n,
             stage=stage,
             error=error,
-            sigma2=float(self._residual.sigma2),
+            sigma2=self._residual.sigma2,
             rejected=self._rejected,
             projections=self._projections,
             resets=self._resets,
             frozen=self._frozen,
             delay=self.delay,
-            _orders=(self.na, self.nb, self.r),
+            _orders=self.orders,
             _views=(self._make_views, args),
-            _refined=self._refiner.view() if refined and self._refiner is not None else None,
+            _refined=self._refiner.reported if refined and self._refiner is not None else None,
         )
 
     @staticmethod
