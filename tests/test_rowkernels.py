@@ -46,7 +46,7 @@ def _kernel_rows(na, nb, r, nk, K, us, ys, a, b, iv_on):
     th = np.zeros(rows.p)
     i = 0
     while i < us.size:
-        i, ev, lags.fill, rows.m, *_ = take(us, ys, i, False, -1, lags.fill, rows.m, iv_on, 0, 0, True, lags.v,
+        i, ev, lags.fill, rows.m, *_ = take(us, ys, i, False, False, False, lags.fill, rows.m, iv_on, 0, 0, True, lags.v,
                                             aux.ab, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.acc, 1.0, th, th,
                                             dims, UMAX, YLIM)
         if ev == rowkernels.BLOCK:  # the reference fills one block; stop writing rows as it does

@@ -495,16 +495,16 @@ class OnlineIdentifier:
         i, skip, worked, N = 0, False, False, us.shape[0]
         while True:
             ref = self._refiner
-            # samples that may be taken before one has a step due: none with a block step due,
-            # the refinement's idle steps (only counted), or no limit
-            free = 0 if self._deferred is not None else ref.idle() if ref is not None and ref.pending else -1
-            i, ev, lags.fill, rows.m, dn, dreg, div, drej, err, taken = kernel(
-                us, ys, i, skip, free, lags.fill, rows.m, self._iv_on, self._niv, self._opts.iv_settle,
-                st1.iv.stable, lags.v, aux.ab, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.acc,
-                self._opts.forgetting, st1.ls.theta, st1.iv.theta, self._dims, _MAX_ABS, self._ylim)
-            if taken:
+            # a block step due stops the call before its sample; the refinement's phases of the
+            # samples taken are counted and run when it returns
+            i, ev, lags.fill, rows.m, dn, dreg, div, drej, err, counted = kernel(
+                us, ys, i, skip, self._deferred is not None, ref is not None and ref.pending, lags.fill, rows.m,
+                self._iv_on, self._niv, self._opts.iv_settle, st1.iv.stable, lags.v, aux.ab, rows.X, rows.Z, rows.Y,
+                rows.Q2, rows.Z2, rows.acc, self._opts.forgetting, st1.ls.theta, st1.iv.theta, self._dims, _MAX_ABS,
+                self._ylim)
+            if counted:
                 assert ref is not None
-                ref.skip(taken)
+                ref.advance(counted)
             self._n += dn
             self._nreg += dreg
             self._niv += div
@@ -517,11 +517,7 @@ class OnlineIdentifier:
                 return
             worked = True
             if ev == rowkernels.DUE:
-                if self._deferred is not None:
-                    self._run_deferred(once=True)
-                else:
-                    assert ref is not None
-                    ref.step()
+                self._run_deferred(once=True)
                 self._row_error = None
                 skip = True
             else:

@@ -426,6 +426,19 @@ class LikelihoodRefiner:
             raise ValueError(f"cannot skip {k} steps ({self.idle()} idle)")
         self.steps += k
 
+    def advance(self, k: int) -> None:
+        """The :meth:`step` calls of ``k`` samples while :attr:`pending` (none after it ends), the
+        idle ones counted at once (:meth:`skip`)."""
+        while k > 0 and self.pending:
+            idle = self.idle()
+            if idle:
+                n = min(idle, k)
+                self.skip(n)
+                k -= n
+            else:
+                self.step()
+                k -= 1
+
     def _points(self) -> tuple[np.ndarray, np.ndarray]:
         return self.hist.points(self.r, self._compiled)
 

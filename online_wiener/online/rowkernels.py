@@ -88,7 +88,7 @@ def _reaccumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, 
         _accumulate(acc, X, Z, Y, Q2, Z2, k, lam, iv_on)
 
 
-def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, free: int, fill: int, m: int,
+def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, counting: bool, fill: int, m: int,
           iv_on: bool, niv: int, iv_settle: int, iv_stable: bool, lagv: np.ndarray, ab: np.ndarray,
           X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
           sums: np.ndarray, lam: float, th_ls: np.ndarray, th_iv: np.ndarray, dims: np.ndarray, umax: float,
@@ -99,11 +99,13 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, free: int, 
     s^_{i-1}..s^_{i-1-na}, s~..]`` (:class:`~online_wiener.online.lags.LagBuffers`);
     ``ab = [a, b]`` of the auxiliary model; each row is added to the block's sums ``sums``
     (:func:`_accumulate`, forgetting ``lam``).  ``skip_first``: the first valid sample's due step
-    was just done.  ``free``: how many valid samples (after that first one) may be taken before
-    one has a step due (-1: none has); ``free > 0`` are the refinement's idle steps.  Returns
-    ``(i, event, fill, m, n added, rows added, IV rows added, rejected added, error, free
-    samples taken)``; ``error`` is the prediction error of the last row written (NaN if none),
-    against the LS or IV estimate as the identifier's stage rule picks it.
+    was just done; ``due``: the next valid sample has a block step due (the call returns before
+    it, :data:`DUE`); ``counting``: each valid sample taken (but a ``skip_first`` one) has a
+    refinement phase due, which the identifier runs when the call returns (the refinement and
+    the rows do not depend on each other).  Returns ``(i, event, fill, m, n added, rows added,
+    IV rows added, rejected added, error, samples counted)``; ``error`` is the prediction error
+    of the last row written (NaN if none), against the LS or IV estimate as the identifier's
+    stage rule picks it.
     """
     na, nb, r, nk, n0 = dims[0], dims[1], dims[2], dims[3], dims[4]
     nu = nk + nb - 1
@@ -130,10 +132,11 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, free: int, 
                 lagv[k] = 0.0
             i += 1
             continue
-        if not first and free >= 0:
-            if taken >= free:
+        if not first:
+            if due:
                 return i, DUE, fill, m, n_add, nreg_add, niv_add, rej_add, error, taken
-            taken += 1
+            if counting:
+                taken += 1
         first = False
         # auxiliary output s^_i (34), in the order of AuxiliaryModel.output
         s = 0.0
