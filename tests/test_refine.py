@@ -308,7 +308,7 @@ def test_a_histogram_of_the_former_4096_bins_loads_as_the_1024_bins_of_the_same_
         OutputHistogram.from_state_dict({**state, "n": state["n"][:2048], "s": state["s"][:2048]})
 
 
-def test_idle_steps_are_counted_at_once_as_one_by_one():
+def test_idle_steps_are_counted_at_once_as_one_by_one():  # (and advance, as the compiled path runs them)
     """Once a block's iterations have ended, the steps until the publication only count samples:
     ``skip(k)`` is ``k`` calls of ``step()`` (the compiled path takes those samples without
     calling it); more than the idle steps is refused."""
@@ -327,3 +327,11 @@ def test_idle_steps_are_counted_at_once_as_one_by_one():
     assert json.dumps(one.state_dict()) == json.dumps(many.state_dict()) and many.idle() == 0
     with pytest.raises(ValueError):
         copy.deepcopy(ref).skip(k + 1)
+    # advance: the steps of k samples while pending, none after the publication ends it
+    stepped, advanced = copy.deepcopy(ref), copy.deepcopy(ref)
+    for _ in range(k + 10):
+        if stepped.pending:
+            stepped.step()
+    advanced.advance(k + 10)
+    assert not advanced.pending and advanced.reported is not None
+    assert json.dumps(stepped.state_dict()) == json.dumps(advanced.state_dict())
