@@ -488,7 +488,9 @@ class OnlineIdentifier:
 
     def _take_fast(self, us: np.ndarray, ys: np.ndarray) -> None:
         """:meth:`_take` by the compiled per-sample path (:mod:`~online_wiener.online.rowkernels`),
-        which stops where a block step or a refinement step is due."""
+        which stops where a block step is due; the refinement's phases of the samples it took run
+        when it returns (:meth:`LikelihoodRefiner.advance`: the rows and the refinement do not
+        depend on each other, so the order is that of :meth:`_take` for each of them)."""
         lags, aux, rows, st1 = self._lags, self._aux, self._rows, self._stage1
         assert isinstance(st1, RLSStage1)
         kernel = self._kernel
@@ -512,8 +514,8 @@ class OnlineIdentifier:
             if dreg:
                 self._row_error = err
             if ev == rowkernels.END:
-                if not worked:
-                    rows.prepare()  # the next block's buffers, on a call without a block step
+                if not (worked or counted):
+                    rows.prepare()  # the next block's buffers, on a call without other work
                 return
             worked = True
             if ev == rowkernels.DUE:
