@@ -326,6 +326,24 @@ def test_restart_floods_rotate_at_most_once_per_hold_off(router, tmp_path, data)
         assert not read_recording(f).truncated
 
 
+def test_a_rotation_before_any_message_leaves_no_empty_file(tmp_path):
+    """A restart (or an age rotation) before the file holds a message keeps writing that file:
+    no recording without samples is left behind; with a message the rotation happens."""
+    from online_wiener.service.config import ServiceConfig
+    from online_wiener.service.recording import ServiceRecording
+
+    errors = []
+    rec = ServiceRecording(ServiceConfig(record=str(tmp_path), plants=["p"]), lambda s: None, errors.append)
+    rec.open(None)
+    rec.rotate("restart of plant p", 100.0, [], lambda ps: None)
+    assert rec.rotations == 0 and len(rec.files) == 1
+    rec.rec.write_pairs("p", [0, 1], [0, 1000], [0.5, 0.6], [0, 1000], [0.1, 0.2])
+    rec.rotate("restart of plant p", 200.0, [], lambda ps: None)
+    assert rec.rotations == 1 and len(rec.files) == 2 and not errors
+    rec.close()
+    assert read_recording(rec.files[0]).plant("p").n == 2
+
+
 # ------------------------------------------------------------- 5. file memory bombs
 def _bomb_file(path, compression, declared=100, size=1 << 30):
     """An MCAP file whose one chunk declares ``declared`` bytes but decompresses to ``size``."""

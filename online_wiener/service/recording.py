@@ -173,12 +173,18 @@ class ServiceRecording:
             self.rotate(f"age {now - self._opened:.0f} s", now, plants, feed)
 
     def rotate(self, why: str, now: float, plants: Iterable[PlantState], feed: Callable[[PlantState], None]) -> None:
-        """Close the current file and open the next; it starts from the current identifier states."""
+        """Close the current file and open the next; it starts from the current identifier states.
+        A file that holds no message yet is not closed (a rotation would leave it empty)."""
         if self.rec is None:
             return
         plants = list(plants)
         for ps in plants:
             feed(ps)  # the pending pairs go to the file being closed
+        if self.rec.message_count == 0:  # nothing in the file yet: it goes on, no empty file is left
+            self._want = None
+            for ps in plants:
+                ps.hold_recording = False
+            return
         resume = {p.name: p.resume_state() for p in plants if p.fed}
         rec, self.rec = self.rec, None
         self._last_rotation = now
