@@ -4,24 +4,18 @@ from __future__ import annotations
 
 import asyncio
 import json
-import signal
 import struct
-import subprocess
-import sys
-import threading
-import time
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import websockets
-import zenoh
 
 from online_wiener.mcap_io import estimate_message, read_recording
 from online_wiener.recursive import OnlineIdentifier
-from online_wiener.transport import close_session, free_port, loopback_endpoint, open_router, open_session, zenoh_config
+from online_wiener.transport import free_port, loopback_endpoint, open_router
+from servicetools import DEADLINE, ClientSession, Service, wait_until
 
-DEADLINE = 60.0  # generous: the machine may be loaded
 
 FOXGLOVE_SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 _OP_MESSAGE_DATA = 1
@@ -75,48 +69,12 @@ def foxglove_client():
 
 
 # ------------------------------------------------ a service in a subprocess, a client
-def wait_until(cond, timeout=DEADLINE, what="condition", interval=0.05):
-    end = time.monotonic() + timeout
-    while True:
-        v = cond()
-        if v:
-            return v
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
-
-
-class Service:
-    """``online-wiener serve`` in a subprocess; output to a file."""
-
-    def __init__(self, tmp_path, *args):
-        self.log_path = tmp_path / "svc.log"
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", *args],
-                                     stdout=self._log, stderr=subprocess.STDOUT)
-
-    def log(self):
-        return self.log_path.read_text(errors="replace")
-
-    def terminate(self, timeout=20.0):
-        self.proc.send_signal(signal.SIGTERM)
-        return self.proc.wait(timeout=timeout)
-
-    def kill(self):
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-        self._log.close()
-
-
-class Client:
+class Client(ClientSession):
     """A zenoh-python client session: estimates received, status queries."""
 
     def __init__(self, ep):
-        self.session = open_session(zenoh_config(connect=[ep]))
-        self.ents = []
+        super().__init__(ep)
         self._est = []
-        self._lock = threading.Lock()
 
     def subscribe_estimates(self, plant):
         def on(sample):
@@ -136,23 +94,10 @@ class Client:
         return None
 
     def wait_status(self, plant, cond, what):
-        last = {}
-
-        def check():
-            st = self.status(plant)
-            last["st"] = st
-            return st is not None and cond(st)
-
-        try:
-            wait_until(check, DEADLINE, what)
-        except AssertionError:
-            raise AssertionError(f"{what}: last status {last.get('st')}") from None
-        return last["st"]
+        return self.wait_for(lambda: self.status(plant), cond, what)
 
     def publisher(self, k):
-        p = self.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
-        self.ents.append(p)
-        return p
+        return self.blocking_publisher(k)
 
     def control(self, plant, payload):
         """A control query; ``("ok", status)`` or ``("err", {"error": reason})``."""
@@ -161,9 +106,6 @@ class Client:
                 return "ok", json.loads(rep.ok.payload.to_bytes())
             return "err", json.loads(rep.err.payload.to_bytes())
         return None, None
-
-    def close(self):
-        close_session(self.session, self.ents)
 
 
 @pytest.fixture

@@ -16,7 +16,6 @@ import io
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -24,10 +23,10 @@ import time
 
 import lz4.frame
 import pytest
-import zenoh
 import zstandard
 from mcap.writer import CompressionType, Writer
 
+from servicetools import DEADLINE, ClientSession, Service, wait_until
 from online_wiener import cli
 from online_wiener.contract import SAMPLE_SCHEMA, encode, estimate_message, sample_payload
 from online_wiener.mcap_io import Recorder, make_metadata, read_recording
@@ -35,78 +34,26 @@ from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
 from online_wiener.transport import (
     batch_payload,
-    close_session,
     free_port,
     loopback_endpoint,
     open_router,
-    open_session,
     wait_matching,
-    zenoh_config,
 )
 
-DEADLINE = 60.0  # generous: the machine may be loaded
 N = 2000  # samples of the legitimate plant
 pytestmark = pytest.mark.integration
 
 
 # ------------------------------------------------------------------ helpers
-def wait_until(cond, timeout=DEADLINE, what="condition", interval=0.05):
-    end = time.monotonic() + timeout
-    while True:
-        v = cond()
-        if v:
-            return v
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
-
-
-class Service:
-    """``online-wiener serve`` in a subprocess (stderr to a file)."""
-
-    def __init__(self, tmp_path, *args):
-        self.log_path = tmp_path / "svc.log"
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", *args],
-                                     stdout=self._log, stderr=subprocess.STDOUT)
-
-    def log(self):
-        return self.log_path.read_text(errors="replace")
-
-    def peak_rss_mb(self):
-        """Peak resident memory of the service (VmHWM), MB."""
-        with open(f"/proc/{self.proc.pid}/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-        raise AssertionError("no VmHWM")
-
-    def terminate(self, timeout=20.0):
-        t0 = time.monotonic()
-        self.proc.send_signal(signal.SIGTERM)
-        rc = self.proc.wait(timeout=timeout)
-        return rc, time.monotonic() - t0
-
-    def kill(self):
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-        self._log.close()
-
-
-class Client:
+class Client(ClientSession):
     """A zenoh-python client session of the test (publishers, estimate subscriber, queries)."""
 
     def __init__(self, ep):
-        self.session = open_session(zenoh_config(connect=[ep]))
-        self.ents = []
+        super().__init__(ep)
         self.estimates: dict[str, list[bytes]] = {}
-        self._lock = threading.Lock()
 
     def publisher(self, keyexpr):
-        p = self.session.declare_publisher(keyexpr, congestion_control=zenoh.CongestionControl.BLOCK)
-        self.ents.append(p)
-        return p
+        return self.blocking_publisher(keyexpr)
 
     def pubs(self, plant):
         pu, py = self.publisher(f"wiener/{plant}/u"), self.publisher(f"wiener/{plant}/y")
@@ -129,23 +76,7 @@ class Client:
                 if r.ok is not None]
 
     def wait_status(self, plant, cond, what, timeout=DEADLINE):
-        last = {}
-
-        def check():
-            r = self.query(f"wiener/{plant}/status")
-            if r:
-                last["st"] = r
-                return cond(r[0])
-            return False
-
-        try:
-            wait_until(check, timeout, what)
-        except AssertionError:
-            raise AssertionError(f"{what}: last status {last.get('st')}") from None
-        return last["st"][0]
-
-    def close(self):
-        close_session(self.session, self.ents)
+        return self.wait_for(lambda: (self.query(f"wiener/{plant}/status") or [None])[0], cond, what, timeout)
 
 
 @pytest.fixture
@@ -184,7 +115,7 @@ def check_legit(cl, d, svc, extra=None):
     assert len(replies) == 1 and replies[0]["plant"] == "legit"
     if extra is not None:
         extra(st, svc)
-    rc, secs = svc.terminate()
+    rc, secs = svc.terminate_timed()
     assert rc == 0, svc.log()
     assert "Traceback" not in svc.log() and "FATAL" not in svc.log()
     want = expected_final(d)
@@ -491,7 +422,7 @@ def test_sigterm_with_many_plants_and_wildcard_queries_in_flight(router, tmp_pat
         send(pu, py, data, range(N))
         st = cl.wait_status("legit", lambda s: s["fed"] == N, "legit fed under the query flood")
         answered.append(st)
-        rc, secs = svc.terminate()
+        rc, secs = svc.terminate_timed()
         assert rc == 0 and secs < 5.0, (rc, secs, svc.log())
         assert "FATAL" not in svc.log() and "Traceback" not in svc.log()
     finally:
@@ -692,7 +623,7 @@ def test_a_standby_takes_over_a_sigkilled_primary_without_losing_a_sample(router
         assert st["gaps"] == 0
         want = expected_final(data)
         wait_until(lambda: want in cl.got().get("wiener/legit/estimate", []), what="the uninterrupted final estimate")
-        rc, _ = standby.terminate()
+        rc, _ = standby.terminate_timed()
         assert rc == 0, standby.log()
     finally:
         cl.close()

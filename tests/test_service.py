@@ -20,89 +20,36 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
+from servicetools import DEADLINE, ClientSession, Service, wait_until
 from online_wiener.mcap_io import encode, estimate_message, read_recording, sample_payload
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
 from online_wiener.transport import (
     ROUTER_PROGRAM,
     batch_payload,
-    close_session,
     free_port,
     loopback_endpoint,
     open_router,
-    open_session,
     wait_matching,
-    zenoh_config,
 )
 
 from online_wiener.service import config_from_file, load_config_file
 from online_wiener.errors import ConfigError
 
-DEADLINE = 30.0  # generous: the machine may be loaded
 
 
 # ------------------------------------------------------------------ helpers
-def wait_until(cond, timeout=DEADLINE, what="condition", interval=0.05):
-    end = time.monotonic() + timeout
-    while True:
-        v = cond()
-        if v:
-            return v
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
-
-
-class Service:
-    """``online-wiener serve`` in a subprocess; stderr goes to a file."""
-
-    def __init__(self, tmp_path, *args, name="svc"):
-        self.log_path = tmp_path / f"{name}.log"
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "online_wiener.cli", "serve", *args],
-                                     stdout=self._log, stderr=subprocess.STDOUT)
-
-    def log(self):
-        return self.log_path.read_text(errors="replace")
-
-    def terminate(self, timeout=10.0):
-        """SIGTERM; return (exit code, seconds to exit)."""
-        t0 = time.monotonic()
-        self.proc.send_signal(signal.SIGTERM)
-        rc = self.proc.wait(timeout=timeout)
-        return rc, time.monotonic() - t0
-
-    def stop_ok(self):
-        """The service is still running; SIGTERM makes it exit with 0. The seconds it took."""
-        assert self.proc.poll() is None, self.log()
-        rc, secs = self.terminate()
-        assert rc == 0, self.log()
-        return secs
-
-    def kill(self):
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-        self._log.close()
-
-
-class Client:
+class Client(ClientSession):
     """A plain zenoh-python client session of the test."""
 
     def __init__(self, ep, prefix="wiener"):
-        self.session = open_session(zenoh_config(connect=[ep]))
+        super().__init__(ep)
         self.prefix = prefix
-        self.ents = []
         self.estimates = {}
-        self._lock = threading.Lock()
 
     def publisher(self, plant, kind):
-        p = self.session.declare_publisher(f"{self.prefix}/{plant}/{kind}",
-                                           congestion_control=zenoh.CongestionControl.BLOCK)
-        self.ents.append(p)
-        return p
+        return self.blocking_publisher(f"{self.prefix}/{plant}/{kind}")
 
     def pubs(self, plant):
         pu, py = self.publisher(plant, "u"), self.publisher(plant, "y")
@@ -133,23 +80,7 @@ class Client:
         return r[0] if r else None
 
     def wait_status(self, plant, cond, what, timeout=DEADLINE):
-        last = {}
-
-        def check():
-            st = self.status(plant)
-            if st is not None:
-                last["st"] = st
-                return cond(st)
-            return False
-
-        try:
-            wait_until(check, timeout, what)
-        except AssertionError:
-            raise AssertionError(f"{what}: last status {last.get('st')}") from None
-        return last["st"]
-
-    def close(self):
-        close_session(self.session, self.ents)
+        return self.wait_for(lambda: self.status(plant), cond, what, timeout)
 
 
 def send(pu, py, d, seqs, t0=1_000_000_000):
@@ -242,7 +173,7 @@ def test_estimates_arrive_live_equals_replay_and_sigterm_leaves_complete_mcap(ro
         wait_until(lambda: len(cl.got("p1")) >= n // 10, what="estimates")
         assert st["rejected"] == 0 and st["gaps"] == 0
         assert cl.query("p1", "model")[0]["n"] == (n // 10) * 10
-        rc, secs = svc.terminate()
+        rc, secs = svc.terminate_timed()
         assert rc == 0, svc.log()
         assert secs < 2.0, f"shutdown took {secs:.2f} s"
         final = wait_until(lambda: [m for m in cl.got("p1") if json.loads(m)["n"] == n], what="last estimate")[-1]
@@ -293,7 +224,7 @@ def test_reorder_duplicates_late_and_gap(router, data, tmp_path):
         send(pu, py, data, [302])        # arrives after the gap was decided: late (u and y)
         st = cl.wait_status("p2", lambda s: s["late"] == 2, "late samples")
         assert st["rejected"] == 0 and st["pairs"] == 595
-        rc, _ = svc.terminate()
+        rc, _ = svc.terminate_timed()
         assert rc == 0, svc.log()
         final = wait_until(lambda: [m for m in cl.got("p2") if json.loads(m)["seq"] == 599], what="final")[-1]
     finally:
@@ -436,7 +367,7 @@ def test_service_survives_a_router_restart(data, tmp_path):
         assert svc.proc.poll() is None
         st = cl.wait_status("p4", lambda s: s["pairs"] > 500, "status after restart")
         assert st["rejected"] == 0
-        rc, _ = svc.terminate()
+        rc, _ = svc.terminate_timed()
         assert rc == 0, svc.log()
     finally:
         if cl is not None:
@@ -470,7 +401,7 @@ def test_two_plants_at_once_with_wildcard(router, tmp_path):
         assert sorted(alive) == ["wiener/alpha/alive", "wiener/beta/alive"]
         models = {m["plant"]: m for m in cl.query("*", "model")}
         assert models["alpha"]["a"] != models["beta"]["a"]
-        rc, _ = svc.terminate()
+        rc, _ = svc.terminate_timed()
         assert rc == 0, svc.log()
     finally:
         cl.close()
@@ -499,7 +430,7 @@ def test_rotated_recordings_resume_the_identifier_state(router, data, tmp_path, 
         cl.wait_status("p5", lambda s: s["recording"] != first, f"rotation by {by}")
         send(pu, py, data, range(n1, n2))
         cl.wait_status("p5", lambda s: s["pairs"] == n2, "second part")
-        rc, _ = svc.terminate()
+        rc, _ = svc.terminate_timed()
         assert rc == 0, svc.log()
         final = wait_until(lambda: [m for m in cl.got("p5") if json.loads(m)["n"] == n2], what="final")[-1]
     finally:
@@ -611,7 +542,7 @@ def test_replay_rate_republishes_a_recording_into_a_live_service(router, tmp_pat
         assert p.returncode == 0, p.stderr
         assert "re-published 1500 samples" in p.stdout
         cl.wait_status("sim", lambda s: s["pairs"] == 1500, "republished samples")
-        rc, _ = svc.terminate()
+        rc, _ = svc.terminate_timed()
         assert rc == 0, svc.log()
     finally:
         cl.close()
