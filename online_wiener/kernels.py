@@ -123,16 +123,22 @@ def _gprime(gam: np.ndarray, Yp: np.ndarray, r: int) -> np.ndarray:
     return dg
 
 
-def _loglik(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray, na: int, nb: int,
-            r: int) -> float:
-    """:func:`~online_wiener.likelihood.stats_loglik`; NaN where the reference gives ``None``."""
+def _quadratic(p: np.ndarray, S: np.ndarray, na: int, nb: int,
+               r: int) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(Q, w, gamma, c, S w)`` with ``Q = w^T S w`` (:func:`_w`; both products by :func:`_dot2`)."""
     D = (na + 1) * (r + 1) + nb
     wv, gam, c = np.empty(D), np.empty(r + 1), np.empty(na + 1)
     _w(p, na, nb, r, wv, gam, c)
     Sw = np.empty(D)
     for a in range(D):
         Sw[a] = _dot2(S[a], wv)
-    Q = _dot2(wv, Sw)
+    return _dot2(wv, Sw), wv, gam, c, Sw
+
+
+def _loglik(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarray, na: int, nb: int,
+            r: int) -> float:
+    """:func:`~online_wiener.likelihood.stats_loglik`; NaN where the reference gives ``None``."""
+    Q, _, gam, _, _ = _quadratic(p, S, na, nb, r)
     if not Q > 0.0:
         return math.nan
     lj = _log_jacobian(gam, Yp, n, r)
@@ -331,8 +337,7 @@ def _newton(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
     D = (na + 1) * (r + 1) + nb
     P = na + nb + r
     k = na + nb + 1
-    wv, gam, c = np.empty(D), np.empty(r + 1), np.empty(na + 1)
-    _w(p, na, nb, r, wv, gam, c)
+    Q, wv, gam, c, Sw = _quadratic(p, S, na, nb, r)
     J = np.zeros((D, P))  # d w / d p (parametrisation.w_jacobian)
     for mm in range(1, na + 1):
         for j in range(r + 1):
@@ -343,10 +348,6 @@ def _newton(p: np.ndarray, S: np.ndarray, N: float, Yp: np.ndarray, n: np.ndarra
         j = 0 if col == 0 else col + 1
         for m in range(na + 1):
             J[m * (r + 1) + j, na + nb + col] = c[m]
-    Sw = np.empty(D)
-    for a in range(D):
-        Sw[a] = _dot2(S[a], wv)
-    Q = _dot2(wv, Sw)
     # the log g' part: kappa_ij = j ybar_i^(j-1) / g'(ybar_i) (j = 2..r), its sum weighted by n
     # (gradient) and kappa^T diag(n) kappa (information)
     gk, HK = _kappa_sums(gam, Yp, n, r)
@@ -453,13 +454,8 @@ def _valid(p: np.ndarray, S: np.ndarray, Yp: np.ndarray, na: int, nb: int, r: in
             return False
     if not _stable(p, na):
         return False
-    D = (na + 1) * (r + 1) + nb
-    wv, gam, c = np.empty(D), np.empty(r + 1), np.empty(na + 1)
-    _w(p, na, nb, r, wv, gam, c)
-    Sw = np.empty(D)
-    for a in range(D):
-        Sw[a] = _dot2(S[a], wv)
-    if not _dot2(wv, Sw) > 0.0:
+    Q, _, gam, _, _ = _quadratic(p, S, na, nb, r)
+    if not Q > 0.0:
         return False
     return _monotone(gam, Yp, r)
 
@@ -876,9 +872,9 @@ def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
 def compiled() -> Refinement:
     """The numba-compiled kernels of the refinement (compiled on the first call, or read from
     the on-disk cache).  Raises ``ImportError`` without numba."""
-    k = compile_functions((_w, _gprime, _dot2, _stable, _jg, _gprime_at, _log_jacobian, _loglik, _valid_loglik,
-                           _kappa_n, _row_sums, _cross_sums, _kappa_sums, _newton, _cut, _halvings, _cholesky, _cholesky_solve, _psd_solve,
-                           _direction, _bin_points, _powers, _points, _information_se, _fold, _monotone, _valid,
+    k = compile_functions((_w, _gprime, _dot2, _stable, _quadratic, _jg, _gprime_at, _log_jacobian, _loglik,
+                           _valid_loglik, _kappa_n, _row_sums, _cross_sums, _kappa_sums, _newton, _cut, _halvings,
+                           _cholesky, _cholesky_solve, _psd_solve, _direction, _bin_points, _powers, _points, _information_se, _fold, _monotone, _valid,
                            _bisect_identity))
     return Refinement(k["_loglik"], k["_newton"], k["_valid_loglik"], k["_halvings"], k["_direction"],
                       k["_points"], k["_information_se"], k["_fold"], k["_bisect_identity"])
