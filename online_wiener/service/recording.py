@@ -180,7 +180,8 @@ class ServiceRecording:
         plants = list(plants)
         for ps in plants:
             feed(ps)  # the pending pairs go to the file being closed
-        if self.rec.message_count == 0:  # nothing in the file yet: it goes on, no empty file is left
+        if self.rec.message_count == 0:  # nothing in the file yet: it goes on (no empty file is
+            self._last_rotation = now     # left), as if it had just been opened: the hold-off counts
             self._want = None
             for ps in plants:
                 ps.hold_recording = False
