@@ -102,8 +102,10 @@ def test_compiled_newton_steps_follow_the_reference_steps():
     phases, decrements and iterates, to rounding."""
     d = generate(paper_system(), 3000, 0.025, seed=4)
     ident = OnlineIdentifier(NA, NB, NR)
-    ident.update_many(d.u[:2952], d.y[:2952])  # the block ending at sample 2952 is due
-    ident.update_many(d.u[2952:2955], d.y[2952:2955])  # its folds, the statistics and their preparation
+    # the block ending at sample 2052 is due (the statistics hold fewer than 40 blocks: every
+    # block starts iterations, from the maximiser of the block before)
+    ident.update_many(d.u[:2052], d.y[:2052])
+    ident.update_many(d.u[2052:2055], d.y[2052:2055])  # its folds, the statistics and their preparation
     fast = ident._refiner
     assert fast._compiled is not None and fast.pending and fast.steps == 1
     ref = copy.deepcopy(fast)

@@ -335,3 +335,40 @@ def test_idle_steps_are_counted_at_once_as_one_by_one():  # (and advance, as the
     advanced.advance(k + 10)
     assert not advanced.pending and advanced.reported is not None
     assert json.dumps(stepped.state_dict()) == json.dumps(advanced.state_dict())
+
+
+def test_iterations_start_on_a_geometric_schedule_of_the_block_count():
+    """Every block's statistics are taken; iterations start on every block while the statistics
+    hold fewer than ``2 / GAIN`` blocks, then on the multiples of the largest power of two not
+    above ``GAIN`` of the blocks they hold: so the published maximiser is that of at least
+    ``1 - GAIN`` of the blocks published, and a state saved on a block that started nothing
+    continues exactly."""
+    d = generate(TRUTH, 30000, 0.025, seed=3)
+    ident = OnlineIdentifier(2, 2, 5)
+    ref = ident._refiner
+    starts, cut_state = [], None
+    for i in range(d.u.size):
+        before = ref.blocks
+        ident.update(d.u[i], d.y[i])
+        if ref.blocks != before:
+            if ref.pending and ref.steps == 0:
+                starts.append(ref.blocks)
+            elif cut_state is None and ref.blocks > 100:
+                cut_state = (i + 1, json.dumps(ident.state_dict(), allow_nan=False))
+    assert ref.status == "converged"
+    # the expected schedule, from the block count alone (no forgetting, blocks of 50 rows)
+    want = []
+    for k in range(starts[0], ref.blocks + 1):
+        held = int(k * ref.GAIN + 1e-9)
+        period = 1 << (held.bit_length() - 1) if held > 1 else 1
+        if k % period == 0:
+            want.append(k)
+    assert starts == want
+    assert starts[:10] == list(range(starts[0], starts[0] + 10)) and len(starts) < ref.blocks / 4
+    est = ident.estimate()
+    assert est.stage == "ml" and est._refined.Nw >= (1 - ref.GAIN) * ref.Nw - 50.0
+    # a state saved on a block that started nothing continues bit-identically
+    n, saved = cut_state
+    restored = OnlineIdentifier.from_state_dict(json.loads(saved))
+    restored.update_many(d.u[n:], d.y[n:])
+    assert json.dumps(restored.state_dict(), allow_nan=False) == json.dumps(ident.state_dict(), allow_nan=False)

@@ -13,11 +13,15 @@ compiled kernels of :mod:`online_wiener.kernels` when numba is installed (the nu
 otherwise; the kernel in use is part of the numeric platform).
 
 After every block the statistics take the block (:meth:`LikelihoodRefiner.add_block`,
-O(m D^2) with ``D = (na+1)(r+1) + nb``), and damped scoring steps maximise the likelihood
-from the current estimate until the Newton decrement is below ``DEC_STOP``, spread over the
-next samples **one phase per sample** (:meth:`LikelihoodRefiner.step`): the histogram points;
-the starting likelihood; on the first block and every ``RESTART_EVERY`` blocks the candidate
-starts, each solved on one sample and evaluated on the next; then per step its Newton
+O(m D^2) with ``D = (na+1)(r+1) + nb``).  Iterations start on every block while the
+statistics hold fewer than ``2 / GAIN`` blocks, then on every ``2^k``-th block with ``2^k`` at
+most ``GAIN`` of the blocks they hold (a geometric schedule: ``1 / GAIN`` starts per doubling of
+the data, so their cost per sample falls as ``log(N) / N``), and on every block after
+iterations that did not converge: damped scoring steps maximise the likelihood from the
+current estimate until the Newton decrement is below ``DEC_STOP``, spread over the next
+samples **one phase per sample** (:meth:`LikelihoodRefiner.step`): the histogram points;
+the starting likelihood; on the first start and the first at or after every
+``RESTART_EVERY``-th block, the candidate starts, each solved on one sample and evaluated on the next; then per step its Newton
 quantities and direction on one sample and its line search (``SEARCH_TRIES`` points) on the
 next; where new data fall where ``g' <= 0``, the bisection that pulls the nonlinearity towards
 ``g(y) = y`` (``BISECT_PER_SAMPLE`` steps per sample); after convergence the view of the
@@ -28,8 +32,10 @@ identifier's Stage II and IV folds), and its converged maximiser is published ``
 samples later, on a sample that does nothing else (or when the next block is taken, if that
 comes first).  So the refined estimate at sample ``i`` is the maximiser of the statistics of
 the blocks whose last sample is at least ``MAX_STEPS + 2`` samples before ``i``
-(``aux_every + 2`` when blocks are shorter), up to the last whose
-iterations converged; the iterations typically converge 8-12 samples after the block.
+(``aux_every + 2`` when blocks are shorter), up to the last that started iterations that
+converged: at least ``1 - GAIN`` of those blocks (an estimate within about 5 % of the variance
+of the maximiser of them all); the iterations typically converge 8-12 samples after the
+block.
 
 With the compiled kernels (numba) every phase is one or two kernel calls: the statistics fold
 (:func:`~online_wiener.kernels._fold`), the points, the likelihood, the Newton direction with
@@ -244,8 +250,13 @@ class LikelihoodRefiner:
     The work after a block is done in phases of bounded cost, one per sample (:meth:`step`).
     """
 
-    #: blocks between looks at the identifier's candidate starting points
+    #: blocks between looks at the identifier's candidate starting points (on the first start
+    #: at or after each multiple of it)
     RESTART_EVERY = 20
+    #: iterations start at least once per this fraction of the blocks the statistics hold:
+    #: on the blocks whose count is a multiple of the largest power of two not above ``GAIN``
+    #: times ``Nw`` over the block's weight
+    GAIN = 0.05
     #: log-likelihood a candidate must gain over the current maximum to replace it
     SWITCH_MARGIN = 1.0
     #: Newton decrement below which a valid step is taken whole (no likelihood comparison)
@@ -281,6 +292,7 @@ class LikelihoodRefiner:
         self.Nw = 0.0
         self.hist = OutputHistogram()
         self.pending = False  # work due on the statistics of the completed blocks
+        self.looked = 0       # blocks taken at the last look at the candidate starts
         self.steps = 0        # samples since the last block
         self.status = "iterating"  # of this block's iterations: "iterating", "converged", "failed"
         self.phase = "points"  # of the next sample's work (PHASES)
@@ -349,10 +361,23 @@ class LikelihoodRefiner:
             else:  # the first block, or outputs outside the bins: the histogram widens
                 h.add(Y, decay, w)
         self.blocks += 1
+        if self.on and self.status == "converged" and self.blocks % self._period(Y.size if w is None else w.sum()):
+            return  # the statistics wait for more data; the reported maximiser stays
         # the previous block's unfinished work is dropped (with blocks shorter than its phases)
-        self._cands = starts() if not self.on or self.blocks % self.RESTART_EVERY == 0 else []
+        restart = not self.on or self.blocks // self.RESTART_EVERY > self.looked // self.RESTART_EVERY
+        self._cands = starts() if restart else []
+        if restart:
+            self.looked = self.blocks
         self._cand, self._choice, self._line, self._toward = None, (None, -math.inf), None, None
         self.pending, self.steps, self.status, self.phase = True, 0, "iterating", "points"
+
+    def _period(self, weight: float) -> int:
+        """Blocks between starts of the iterations (:attr:`GAIN`): a function of the block count
+        and the forgetting factor only (``Nw`` over the block's weight is the number of blocks
+        the statistics hold, exact without forgetting), so the blocks that start iterations do
+        not depend on the data or on an earlier path (a restored state, a failed block)."""
+        held = int(self.Nw / float(weight) * self.GAIN + 1e-9) if weight > 0 else 0
+        return 1 << (held.bit_length() - 1) if held > 1 else 1
 
     def _view(self, phi: np.ndarray, S: np.ndarray, hn: np.ndarray, hs: np.ndarray, Nw: float) -> RefinedView:
         return RefinedView.of(phi, S, hn, hs, Nw, self.na, self.nb, self.r, self._compiled)
@@ -651,7 +676,8 @@ class LikelihoodRefiner:
             step, base, dec, trust, tried = self._line
             line = {"step": step.tolist(), "base": base, "dec": dec, "trust": trust, "tried": tried}
         return {"reported": reported, "on": self.on, "blocks": self.blocks, "phi": self.phi.tolist(), "S": self.S.tolist(),
-                "Nw": self.Nw, "hist": self.hist.state_dict(), "pending": self.pending, "steps": self.steps,
+                "Nw": self.Nw, "looked": self.looked, "hist": self.hist.state_dict(), "pending": self.pending,
+                "steps": self.steps,
                 "status": self.status, "phase": self.phase,
                 "candidates": [np.asarray(c(), dtype=float).tolist() for c in self._cands],
                 "candidate": None if self._cand is None else self._cand.tolist(),
@@ -667,6 +693,7 @@ class LikelihoodRefiner:
         ref.phi = np.array(d["phi"], dtype=float).reshape(P)
         ref.S = np.array(d["S"], dtype=float).reshape(ref.S.shape)
         ref.Nw = float(d["Nw"])
+        ref.looked = int(d.get("looked", ref.blocks))
         ref.hist = OutputHistogram.from_state_dict(d["hist"])
         # states written before the steps were spread over the samples have neither
         ref.pending, ref.steps = bool(d.get("pending", False)), int(d.get("steps", 0))
