@@ -270,3 +270,39 @@ def test_the_refinements_stage_ii_start_is_the_snapshots_model_without_its_stand
     # a singular Stage II system gives no gamma (the snapshot then reads gamma off theta, (20)/(38))
     view = Stage2View(np.zeros((5, 20)), np.zeros((5, 5)), None, None, 1.0)
     assert view.point(np.ones(17), 2, 2, 5) is None and view.solve(np.ones(17), 1.0, 2, 2, 5) is None
+
+
+_BITS_RUN = """
+import hashlib, json, sys
+from online_wiener import OnlineIdentifier, kernels
+from online_wiener.systems import generate, paper_system
+d = generate(paper_system(), 3000, 0.025, seed=1)
+ident, seen = OnlineIdentifier(2, 2, 5), []
+for i in range(0, 3000, 7):
+    seen.append(ident.update_many(d.u[i:i + 7], d.y[i:i + 7]).to_dict())
+text = json.dumps([seen, ident.state_dict()], allow_nan=False)
+print(kernels.name().replace(" ", "-"), seen[-1]["stage"], hashlib.sha256(text.encode()).hexdigest())
+"""
+
+
+def test_compiled_path_gives_the_same_bits_for_the_generic_target_as_for_this_cpu(tmp_path):
+    """The compiled kernels use no BLAS, no FMA contraction and fixed-order sums, so their code
+    for the baseline of the architecture (``NUMBA_CPU_NAME=generic``: on x86-64 SSE2, no FMA,
+    no AVX) gives the bits of the code for this CPU's extensions (AVX-512 and FMA where present):
+    every estimate and the final state of a run through the refinement, hashed in two processes
+    (the generic one compiles into a cache of its own, about 20 s).  The libm of ``log`` and ``exp`` and the
+    numba/LLVM version are the same in both: what the test does not cover."""
+    import os
+    import subprocess
+    import sys
+
+    runs = {}
+    for name in ("host", "generic"):
+        env = {k: v for k, v in os.environ.items() if k not in ("ONLINE_WIENER_KERNEL", "NUMBA_CPU_NAME")}
+        if name == "generic":
+            env.update(NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(tmp_path))
+        out = subprocess.run([sys.executable, "-c", _BITS_RUN], env=env, capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        runs[name] = out.stdout.split()
+    assert runs["host"][0].startswith("numba") and runs["host"][1] == "ml"
+    assert runs["generic"] == runs["host"]
