@@ -57,26 +57,38 @@ def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2
         used = os2 + r * r if iv_on else otl + p
         for k in range(used):
             acc[k] = lam * acc[k]
+    # each sum's rows as views and the inner loops over a range index: loops LLVM vectorises
+    # (element by element the same products and additions, so the same bits)
     y = Y[m]
+    x = X[m]
     for a in range(p):
-        xa = X[m, a]
+        xa = x[a]
+        row = acc[a * p : a * p + p]
         for b in range(p):
-            acc[a * p + b] += xa * X[m, b]
+            row[b] += xa * x[b]
         acc[otl + a] += xa * y
     if iv_on:
         oTi = otl + p
+        z = Z[m]
         for a in range(p):
-            za = Z[m, a]
+            za = z[a]
+            zx = acc[oTi + a * p : oTi + a * p + p]
             for b in range(p):
-                acc[oTi + a * p + b] += za * X[m, b]
-                acc[osz + a * p + b] += za * Z[m, b]
+                zx[b] += za * x[b]
+            zz = acc[osz + a * p : osz + a * p + p]
+            for b in range(p):
+                zz[b] += za * z[b]
             acc[oti + a] += za * y
+        q = Q2[m]
+        z2 = Z2[m]
         for a in range(r):
-            za = Z2[m, a]
+            za = z2[a]
+            zq = acc[ot2 + a * q2 : ot2 + a * q2 + q2]
             for b in range(q2):
-                acc[ot2 + a * q2 + b] += za * Q2[m, b]
+                zq[b] += za * q[b]
+            z22 = acc[os2 + a * r : os2 + a * r + r]
             for b in range(r):
-                acc[os2 + a * r + b] += za * Z2[m, b]
+                z22[b] += za * z2[b]
 
 
 def _reaccumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
