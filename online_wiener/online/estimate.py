@@ -117,9 +117,10 @@ class Estimate:
     _refined: RefinedView | None = field(repr=False, default=None)
 
     @classmethod
-    def _of(cls, **fields: Any) -> "Estimate":
-        """The snapshot with every field given, without the frozen dataclass's per-field
-        ``object.__setattr__`` (1.7 us per snapshot against 0.3 us): the identifier's snapshots."""
+    def _of(cls, fields: dict[str, Any]) -> "Estimate":
+        """The snapshot with every field given (a dict of them all), without the frozen
+        dataclass's per-field ``object.__setattr__`` (1.7 us per snapshot against 0.3 us): the
+        identifier's snapshots."""
         obj = object.__new__(cls)
         obj.__dict__.update(fields)
         return obj

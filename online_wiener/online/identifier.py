@@ -205,6 +205,7 @@ class OnlineIdentifier:
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
         self.na, self.nb, self.r = int(na), int(nb), int(r)
+        self._orders = (self.na, self.nb, self.r)
         self._opts = Options.from_dict(options)
         self.p = n_params(self.na, self.nb, self.r)
         P0 = matrix_option(self._opts.p0, self.p, "p0")
@@ -238,7 +239,7 @@ class OnlineIdentifier:
     @property
     def orders(self) -> tuple[int, int, int]:
         """``(na, nb, r)`` (the input delay is :attr:`delay`)."""
-        return self.na, self.nb, self.r
+        return self._orders
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -659,20 +660,20 @@ class OnlineIdentifier:
             stage2 = self._stage2.G2, self._stage2.S2
         args = (st1.view_of, st1.capture(iv), iv, self._deferred, m, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2,
                 stage2, self._opts.forgetting)
-        return Estimate._of(
-            n=self._n,
-            stage=stage,
-            error=error,
-            sigma2=self._residual.sigma2,
-            rejected=self._rejected,
-            projections=self._projections,
-            resets=self._resets,
-            frozen=self._frozen,
-            delay=self.delay,
-            _orders=self.orders,
-            _views=(self._make_views, args),
-            _refined=self._refiner.reported if refined and self._refiner is not None else None,
-        )
+        return Estimate._of({
+            "n": self._n,
+            "stage": stage,
+            "error": error,
+            "sigma2": self._residual.sigma2,
+            "rejected": self._rejected,
+            "projections": self._projections,
+            "resets": self._resets,
+            "frozen": self._frozen,
+            "delay": self.delay,
+            "_orders": self._orders,
+            "_views": (self._make_views, args),
+            "_refined": self._refiner.reported if refined and self._refiner is not None else None,
+        })
 
     @staticmethod
     def _make_views(view_of: Any, cap: Any, iv: bool, dfr: _Deferred | None, m: int, Xb: np.ndarray, Zb: np.ndarray,
