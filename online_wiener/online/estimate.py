@@ -94,10 +94,10 @@ class Estimate:
     Which samples an estimate includes: ``n`` counts every sample taken.  The Stage I/II
     estimates include every sample up to the current one.  The refined estimate is the
     published maximiser of the statistics of the blocks (``aux_every`` samples) up to the last
-    that started iterations (:mod:`~online_wiener.online.refiner`: once the data taken since the
-    last start weigh 5 % of the statistics) and whose last sample is at least ``MAX_STEPS + 2``
-    samples back (the statistics take a block two samples after it; the scoring phases follow
-    one per sample).
+    that started iterations (:mod:`~online_wiener.online.refiner`: every block early on, then a
+    geometric schedule that leaves out at most 5 % of the blocks) and whose last sample is at
+    least ``MAX_STEPS + 2`` samples back (the statistics take a block two samples after it; the
+    scoring phases follow one per sample).
     """
 
     n: int

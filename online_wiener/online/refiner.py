@@ -21,11 +21,11 @@ iterations that did not converge: damped scoring steps maximise the likelihood f
 current estimate until the Newton decrement is below ``DEC_STOP``, spread over the next
 samples **one phase per sample** (:meth:`LikelihoodRefiner.step`): the histogram points;
 the starting likelihood; on the first start and the first at or after every
-``RESTART_EVERY``-th block, the candidate starts, each solved on one sample and evaluated on the next; then per step its Newton
-quantities and direction on one sample and its line search (``SEARCH_TRIES`` points) on the
-next; where new data fall where ``g' <= 0``, the bisection that pulls the nonlinearity towards
-``g(y) = y`` (``BISECT_PER_SAMPLE`` steps per sample); after convergence the view of the
-maximiser (its standard errors).  No call does the work of two phases.
+``RESTART_EVERY``-th block, the candidate starts, each solved on one sample and evaluated on
+the next; then per step its Newton quantities and direction on one sample and its line search
+(``SEARCH_TRIES`` points) on the next; where new data fall where ``g' <= 0``, the bisection
+that pulls the nonlinearity towards ``g(y) = y`` (``BISECT_PER_SAMPLE`` steps per sample);
+after convergence the view of the maximiser (its standard errors).  No call does the work of two phases.
 
 The statistics take a block on the second sample after its last one (the first carries the
 identifier's Stage II and IV folds), and its converged maximiser is published ``MAX_STEPS``
