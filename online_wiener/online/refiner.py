@@ -237,7 +237,7 @@ def _newton_step(Hn: np.ndarray, grad: np.ndarray) -> np.ndarray | None:
 
 
 class LikelihoodRefiner:
-    """Maximises the exact likelihood on sufficient statistics after every block.
+    """Maximises the exact likelihood on sufficient statistics, on a schedule of the blocks.
 
     A step that lowers the likelihood, makes ``g' <= 0`` at a data point (bin mean) or
     ``A`` unstable is halved, never accepted; the histogram's grid barrier keeps ``g' > 0``
