@@ -199,7 +199,9 @@ class WienerModel:
         Skips the validation of ``__init__`` (which costs more than a recursive update);
         non-finite values still raise :class:`ModelError`.
         """
-        if not math.isfinite(float(a.sum() + b.sum() + gamma.sum())) or gamma[1] != 1.0:
+        # on Python floats: a third of numpy's three reductions (an overflowing sum of finite
+        # values only takes the validating path)
+        if not math.isfinite(sum(a.tolist()) + sum(b.tolist()) + sum(gamma.tolist())) or gamma[1] != 1.0:
             return cls(a=a, b=b, gamma=gamma, delay=delay)  # raises the proper error
         obj = object.__new__(cls)
         for name, arr in (("a", a), ("b", b), ("gamma", gamma)):

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 
@@ -306,3 +307,64 @@ def test_compiled_path_gives_the_same_bits_for_the_generic_target_as_for_this_cp
         runs[name] = out.stdout.split()
     assert runs["host"][0].startswith("numba") and runs["host"][1] == "ml"
     assert runs["generic"] == runs["host"]
+
+
+def _completed_iv_block(ident, u, y):
+    """Feed samples until one completes a block whose IV and Stage II folds are due."""
+    for i in range(u.size):
+        ident.update(u[i], y[i])
+        dfr = ident._deferred
+        if (dfr is not None and dfr.phase == 0 and dfr.Z is not None and dfr.Z2 is not None
+                and ident.estimate().stage == "iv"):
+            return i + 1
+    raise AssertionError("no IV block")
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.995])
+def test_a_snapshot_of_the_compiled_path_adds_a_due_block_as_its_block_step_does(paper_data, lam):
+    """On the compiled path a snapshot adds the rows not yet folded as their weighted sums, by
+    the block steps' own combination: after a block's last sample its IV and Stage II sums are
+    those the block step makes on the next sample, to the bit (and its IV estimate the step's
+    solve); with the next rows (an unfinished block) the same sums as the identifier's own."""
+    u, y = paper_data
+    ident = OnlineIdentifier(2, 2, 5, refine=None, forgetting=lam)
+    n = _completed_iv_block(ident, u[1100:], y[1100:]) + 1100
+    est = ident.estimate()
+    G, h, Szz = est._stage1._with_rows()
+    G2, S2 = est._stage2._with_rows()
+    twin = copy.deepcopy(ident)
+    twin._run_deferred(once=True)  # the IV and Stage II folds of the next sample
+    iv, st2 = twin._stage1.iv, twin._stage2
+    assert G2.tobytes() == st2.G2.tobytes() and S2.tobytes() == st2.S2.tobytes()
+    assert Szz.tobytes() == iv.Szz.tobytes()
+    assert G.tobytes() == iv.G.tobytes() and h.tobytes() == iv.h.tobytes()
+    assert est.theta.tobytes() == iv.theta.tobytes()
+    # ten rows later (the due block folded): the unfinished block's sums, made again from its rows
+    ident.update_many(u[n : n + 10], y[n : n + 10])
+    later = ident.estimate()
+    acc = ident._rows.sums()
+    made = later._stage2.pending[-1][0]
+    assert made.acc.tobytes() == acc.acc.tobytes()
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "reference"])
+def test_a_snapshots_values_are_those_of_its_model_and_its_message(paper_data, kernel, request):
+    """``theta``, ``a``, ``b``, ``gamma``, ``model`` and the message's values of a Stage I/II
+    snapshot are one solve's (the model is read without the standard errors, the message with
+    them), on both paths and in either order of reading."""
+    if kernel == "reference":
+        request.getfixturevalue("reference_kernel")
+    u, y = paper_data
+    ident = OnlineIdentifier(2, 2, 5, refine=None)
+    ident.update_many(u[:1137], y[:1137])
+    assert ident._rows.m > 0
+    first, second = ident.estimate(), ident.estimate()
+    model = first.model  # values first, then the standard errors
+    msg = first.to_dict()
+    msg2 = second.to_dict()  # standard errors first
+    model2 = second.model
+    assert first.stage == "iv" and msg == msg2
+    for m in (model, model2):
+        assert m.a.tolist() == msg["a"] == first.a.tolist() and m.b.tolist() == msg["b"]
+        assert m.gamma.tolist() == msg["gamma"] == first.gamma.tolist()
+    assert first.theta.tolist() == first._theta_point.tolist()

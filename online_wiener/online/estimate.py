@@ -165,13 +165,28 @@ class Estimate:
         return out
 
     @_lazy
+    def _theta_point(self) -> np.ndarray:
+        """The Stage I parameters without their covariance (:meth:`Stage1View.point`: the bits of
+        :attr:`theta`)."""
+        return self._stage1.point()
+
+    @_lazy
     def _gamma(self) -> list[float]:
-        """``gamma``: refined (no solve), else that of :attr:`_solution`."""
+        """``gamma``: refined (no solve), else Stage II (48) when settled, else (20)/(38), without
+        the standard errors (the values of :attr:`_solution`)."""
+        na, nb, r = self._orders
         if self._refined is not None:
-            k = self._orders[0] + self._orders[1]
+            k = na + nb
             phi = self._refined.phi.tolist()
             return [phi[k], 1.0] + phi[k + 1 :]
-        return self._solution[0]
+        if "_solution" in self.__dict__:
+            return self._solution[0]
+        theta = self._theta_point
+        if self._stage2 is not None:
+            gamma = self._stage2.point(theta, na, nb, r)
+            if gamma is not None:
+                return gamma
+        return gamma_direct(theta, na, nb, r)[0].tolist()
 
     @_lazy
     def _solution(self) -> tuple[list[float], list[float]]:
@@ -207,7 +222,7 @@ class Estimate:
         k = self._orders[0] + self._orders[1]
         if self._refined is not None:
             return self._refined.phi[:k].tolist()
-        return self._theta_cov[0][:k].tolist()
+        return self._theta_point[:k].tolist()
 
     @property
     def a(self) -> np.ndarray:
@@ -245,11 +260,8 @@ class Estimate:
         na, nb, r = self._orders
         if self._refined is not None:
             return self._refined.phi.copy()
-        theta = self._stage1.point()
-        gamma = None if self._stage2 is None else self._stage2.point(theta, na, nb, r)
-        if gamma is None:
-            gamma = gamma_direct(theta, na, nb, r)[0].tolist()
-        return np.concatenate((theta[: na + nb], [gamma[0]], gamma[2:]))
+        gamma = self._gamma
+        return np.concatenate((self._theta_point[: na + nb], [gamma[0]], gamma[2:]))
 
     @property
     def model_key(self) -> object | None:

@@ -312,12 +312,12 @@ class OnlineIdentifier:
         reacc(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, lam, self._iv_on)
         if dfr is not None and (dfr.Z is not None or dfr.Z2 is not None):  # the parts still to be folded
             m = dfr.Y.size
-            acc = np.zeros(rows.acc.size)
             Z = np.zeros((m, self.p)) if dfr.Z is None else dfr.Z
             Q2 = np.zeros((m, rows.Q2.shape[1])) if dfr.Q2 is None else dfr.Q2
             Z2 = np.zeros((m, self.r)) if dfr.Z2 is None else dfr.Z2
-            reacc(acc, dfr.X, Z, dfr.Y, Q2, Z2, m, lam, True)
-            dfr.sums = rows.sums(acc)
+            sums = rows.sums_of(dfr.X, Z, dfr.Y, Q2, Z2, m, lam, True)
+            # a new object: snapshots keep the one they hold
+            self._deferred = _Deferred(dfr.X, dfr.Z, dfr.Y, dfr.refine, sums, dfr.Z2, dfr.Q2, dfr.phase)
 
     @property
     def frozen(self) -> bool:
@@ -659,7 +659,7 @@ class OnlineIdentifier:
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             stage2 = self._stage2.G2, self._stage2.S2
         args = (st1.view_of, st1.capture(iv), iv, self._deferred, m, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2,
-                stage2, self._opts.forgetting)
+                stage2, self._opts.forgetting, rows.sums_of if self._fast else None, self._iv_on)
         return Estimate._of({
             "n": self._n,
             "stage": stage,
@@ -678,10 +678,27 @@ class OnlineIdentifier:
     @staticmethod
     def _make_views(view_of: Any, cap: Any, iv: bool, dfr: _Deferred | None, m: int, Xb: np.ndarray, Zb: np.ndarray,
                     Yb: np.ndarray, Q2b: np.ndarray, Z2b: np.ndarray, stage2: tuple[np.ndarray, np.ndarray] | None,
-                    lam: float) -> tuple[Any, Stage2View | None]:
+                    lam: float, sums_of: Callable[..., BlockSums] | None,
+                    iv_rows: bool) -> tuple[Any, Stage2View | None]:
         """The Stage I view with the unfinished block's rows (``m`` of the buffers), and for IV
         also those of a block whose IV fold is still due (:meth:`_run_deferred`), and the Stage II
-        view; from what :meth:`_snapshot` captured only."""
+        view; from what :meth:`_snapshot` captured only.
+
+        On the compiled path (``sums_of``: :meth:`BlockRows.sums_of`) the views get the rows as
+        weighted sums: the unfinished block's made again from its rows (which are not changed;
+        the live sums are), the due block's those it carries."""
+        if sums_of is not None:
+            cur: list[tuple[BlockSums, float]] = []
+            if m:
+                cur.append((sums_of(Xb, Zb, Yb, Q2b, Z2b, m, lam, iv_rows), lam**m))
+            due = dfr.sums if dfr is not None else None
+            decay = lam ** dfr.Y.size if dfr is not None else 1.0
+            p1 = ([(due, decay)] if iv and due is not None and dfr is not None and dfr.Z is not None else []) + cur
+            v2 = None
+            if stage2 is not None:
+                p2 = ([(due, decay)] if due is not None and dfr is not None and dfr.Z2 is not None else []) + cur
+                v2 = Stage2View(stage2[0], stage2[1], None, None, lam, tuple(p2))
+            return view_of(cap, None, None, None, lam, tuple(p1)), v2
         X = Z = Y = None
         if m:
             X, Z, Y = Xb[:m], Zb[:m], Yb[:m]

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..model import is_stable, stabilize
+from . import rowkernels
 from .stage2 import stage2_row_length
 from .sums import BlockSums, array_from, compiled_folds
 
@@ -205,6 +206,15 @@ class BlockRows:
     def sums(self, acc: np.ndarray | None = None) -> BlockSums:
         """The block's weighted sums in :attr:`acc` (or in ``acc``), kept by the compiled path."""
         return BlockSums(self.acc if acc is None else acc, *self._offsets)
+
+    def sums_of(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray, m: int,
+                lam: float, iv_on: bool) -> BlockSums:
+        """The weighted sums of the first ``m`` of these rows, made anew by the compiled path's
+        own accumulation (:func:`~online_wiener.online.rowkernels._reaccumulate`: the bits of
+        :attr:`acc` after those rows); only the sizes of this object are read."""
+        acc = np.zeros(self.acc.size)
+        rowkernels.compiled()[2](acc, X, Z, Y, Q2, Z2, m, lam, iv_on)
+        return self.sums(acc)
 
     def _gather(self, k: int, parts: str) -> tuple[np.ndarray, np.ndarray]:
         """Index and sign arrays that build ``k`` rows of the ``parts`` (``x``, ``z``, ``q``, and

@@ -286,7 +286,9 @@ def warm_up() -> None:
         for i in range(600, 900):
             ident.update(d.u[i], d.y[i])
         rows, ref = ident._rows, ident._refiner
-        ident._snapshot(refined=False)._point()  # the refinement's Stage II starting point
+        # the refinement's Stage II starting point, and a Stage I/II read with pending sums
+        ident._snapshot(refined=False)._point()
+        ident._snapshot(refined=False).to_dict()
         _, row_error, reaccumulate = compiled()
         row_error(rows.X, rows.Y, 0, ident._stage1.theta(False))
         reaccumulate(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True)

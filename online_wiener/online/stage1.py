@@ -10,12 +10,12 @@ linear part that drives the auxiliary model, and a view for snapshots.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping, Protocol
 
 import numpy as np
 
-from .sums import BlockSums, IVSums, LSSums, add_rows, array_from, compiled_folds
+from .sums import BlockSums, IVSums, LSSums, Pending, add_rows, array_from, compiled_folds
 
 __all__ = ["Stage1", "Stage1View", "InformationView", "KalmanView", "RLSStage1", "KalmanStage1"]
 
@@ -36,6 +36,12 @@ class InformationView:
 
     ``Szz`` is ``None`` for LS (covariance ``G^-1``), the instrument moment for IV
     (covariance ``G^-1 S_zz G^-T``); ``fallback`` is the estimate of the last block.
+
+    On the compiled path the rows come as their weighted sums, ``pending``, added by the block
+    steps' compiled combination (the same formulas in the same order, no BLAS: a view after a
+    block's last sample holds the IV sums the next sample's block step makes, to the bit), and
+    the parameters are the compiled LU solve's, :meth:`point` and :meth:`solve` alike (the
+    covariance is numpy's inverse's).  The sums and the solve are made once per view.
     """
 
     G: np.ndarray
@@ -47,12 +53,26 @@ class InformationView:
     Y: np.ndarray | None
     lam: float
     G0: np.ndarray
+    pending: Pending | None = None
+    # made on the first read: (G, h, Szz) with the rows, then the compiled solve (or None)
+    _made: list[Any] = field(default_factory=list, repr=False, compare=False)
 
     def _with_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """``(G, h, Szz)`` with the rows of the unfinished block added."""
+        if self._made:
+            return self._made[0]  # type: ignore[no-any-return]
         G, h, Szz, fallback = self.G, self.h, self.Szz, self.fallback
-        X, Z, Y, lam = self.X, self.Z, self.Y, self.lam
-        if X is not None:
+        if self.pending is not None:
+            k = compiled_folds()
+            assert k is not None
+            for s, decay in self.pending:
+                if Szz is None:
+                    G, h = k["combine"](G, h, self.G0, fallback, s.acc, s.XX, s.XY, decay, True)
+                else:
+                    G, h = k["combine"](G, h, self.G0, fallback, s.acc, s.ZX, s.ZY, decay, False)
+                    Szz = k["decayed"](Szz, s.acc, s.ZZ, decay)
+        elif self.X is not None:
+            X, Z, Y, lam = self.X, self.Z, self.Y, self.lam
             assert Z is not None and Y is not None
             G, h = add_rows(G, Z, X, lam), add_rows(h, Z, Y, lam)
             if lam != 1.0:
@@ -61,32 +81,42 @@ class InformationView:
                 h = h + keep * (self.G0 @ fallback)
             if Szz is not None:
                 Szz = add_rows(Szz, Z, Z, lam)
+        self._made.append((G, h, Szz))
         return G, h, Szz
 
     def solve(self) -> tuple[np.ndarray, np.ndarray]:
         G, h, Szz = self._with_rows()
         fallback = self.fallback
+        compiled = compiled_folds() is not None
+        theta = self.point() if compiled else None
+        if compiled and theta is fallback:
+            return fallback, np.full(fallback.size, np.inf)
         try:
             Ginv = np.linalg.inv(G)
         except np.linalg.LinAlgError:
             Ginv = None
         if Ginv is not None and math.isfinite(Ginv.sum()):
-            theta = Ginv @ h
+            if theta is None:
+                theta = Ginv @ h
             if math.isfinite(theta.sum()):
                 if Szz is None:
                     return theta, np.diagonal(Ginv).copy()
                 return theta, ((Ginv @ Szz) * Ginv).sum(axis=1)  # diag(G^-1 Szz G^-T)
+        if compiled:  # the solve's parameters without a covariance
+            return theta, np.full(fallback.size, np.inf)
         return fallback, np.full(fallback.size, np.inf)
 
     def point(self) -> np.ndarray:
         """The parameters alone, without their covariance: the compiled LU solve when the
-        compiled kernels are in use (a starting point of the refinement), else :meth:`solve`'s."""
+        compiled kernels are in use (the fallback when it fails), else :meth:`solve`'s."""
         k = compiled_folds()
         if k is None:
             return self.solve()[0]
         G, h, _ = self._with_rows()
-        theta, ok = k["solve"](G, h)
-        return theta if ok else self.fallback
+        if len(self._made) < 2:
+            theta, ok = k["solve"](G, h)
+            self._made.append(theta if ok else self.fallback)
+        return self._made[1]  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,8 +170,9 @@ class Stage1(Protocol):
         """What a snapshot keeps now of the estimate (LS, or IV when ``iv``) for :meth:`view_of`."""
 
     def view_of(self, cap: Any, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
-                lam: float) -> Stage1View:
-        """The view of a :meth:`capture` with the rows of the unfinished block."""
+                lam: float, pending: Pending | None = None) -> Stage1View:
+        """The view of a :meth:`capture` with the rows of the unfinished block (or, on the
+        compiled path, their sums ``pending``)."""
 
     def state_dict(self) -> dict[str, Any]: ...
 
@@ -192,9 +223,10 @@ class RLSStage1:
         return s.G, s.h, self.iv.Szz if iv else None, s.theta
 
     def view_of(self, cap: tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray], X: np.ndarray | None,
-                Z: np.ndarray | None, Y: np.ndarray | None, lam: float) -> InformationView:
+                Z: np.ndarray | None, Y: np.ndarray | None, lam: float,
+                pending: Pending | None = None) -> InformationView:
         G, h, Szz, theta = cap
-        return InformationView(G, h, Szz, theta, X, Z if Szz is not None else X, Y, lam, self.G0)
+        return InformationView(G, h, Szz, theta, X, Z if Szz is not None else X, Y, lam, self.G0, pending)
 
     def state_dict(self) -> dict[str, Any]:
         return {"ls": self.ls.state_dict(), "iv": self.iv.state_dict()}
@@ -272,7 +304,7 @@ class KalmanStage1:
         return KalmanView(self.kf.x[:, 0].copy(), np.diagonal(self.kf.P) / self.noise_var)
 
     def view_of(self, cap: KalmanView, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
-                lam: float) -> KalmanView:
+                lam: float, pending: Pending | None = None) -> KalmanView:
         return cap
 
     def state_dict(self) -> dict[str, Any]:

@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from .. import kernels
 from ..linalg import STAGE2_MAX_COND, finite
-from .sums import BlockSums, add_rows, array_from, compiled_folds
+from .sums import BlockSums, Pending, add_rows, array_from, compiled_folds
 
 __all__ = ["Stage2Sums", "Stage2View", "stage2_row_length", "std_errors"]
 
@@ -107,19 +107,31 @@ def compiled_point() -> Callable[..., tuple[np.ndarray, bool]]:
 
 @dataclass(frozen=True, slots=True)
 class Stage2View:
-    """The Stage II sums at a snapshot and the rows of the unfinished block (``None``: none)."""
+    """The Stage II sums at a snapshot and the rows of the unfinished block (``None``: none), or
+    on the compiled path their sums ``pending`` (as :class:`~online_wiener.online.stage1.InformationView`)."""
 
     G2: np.ndarray
     S2: np.ndarray
     Z2: np.ndarray | None
     Q2: np.ndarray | None
     lam: float
+    pending: Pending | None = None
+    # made on the first read: (G2, S2) with the rows
+    _made: list[Any] = field(default_factory=list, repr=False, compare=False)
 
     def _with_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._made:
+            return self._made[0]  # type: ignore[no-any-return]
         G2, S2 = self.G2, self.S2
-        if self.Z2 is not None:
+        if self.pending is not None:
+            k = compiled_folds()
+            assert k is not None
+            for s, decay in self.pending:
+                G2, S2 = k["decayed"](G2, s.acc, s.Z2Q2, decay), k["decayed"](S2, s.acc, s.Z2Z2, decay)
+        elif self.Z2 is not None:
             assert self.Q2 is not None
             G2, S2 = add_rows(G2, self.Z2, self.Q2, self.lam), add_rows(S2, self.Z2, self.Z2, self.lam)
+        self._made.append((G2, S2))
         return G2, S2
 
     def point(self, theta: np.ndarray, na: int, nb: int, r: int) -> list[float] | None:
@@ -137,7 +149,14 @@ class Stage2View:
     def solve(self, theta: np.ndarray, sigma2: float, na: int, nb: int,
               r: int) -> tuple[list[float], list[float]] | None:
         """``(gamma, se_gamma)`` from (48) with the Stage I ``theta``; ``None`` when the system is
-        singular or too badly conditioned (:data:`~online_wiener.linalg.STAGE2_MAX_COND`)."""
+        singular or too badly conditioned (:data:`~online_wiener.linalg.STAGE2_MAX_COND`).  With
+        the compiled kernels ``gamma`` is :meth:`point`'s (its test decides), the standard errors
+        the inverse's."""
+        gamma = None
+        if compiled_folds() is not None:
+            gamma = self.point(theta, na, nb, r)
+            if gamma is None:
+                return None
         G2, S2 = self._with_rows()
         k = r * (na + 1)
         c = np.array([1.0] + theta[:na].tolist())
@@ -146,9 +165,12 @@ class Stage2View:
         try:
             Minv = np.linalg.inv(M)
         except np.linalg.LinAlgError:
-            return None
+            Minv = None
+        if gamma is not None:  # the compiled point: its standard errors only
+            se2 = [math.inf] * r if Minv is None else std_errors(sigma2, ((Minv @ S2) * Minv).sum(axis=1))
+            return gamma, [se2[0], 0.0] + se2[1:]
         # max-norm condition estimate: cheap, within a factor r^2 of the 2-norm one
-        if float(np.abs(M).max()) * float(np.abs(Minv).max()) * r >= STAGE2_MAX_COND:
+        if Minv is None or float(np.abs(M).max()) * float(np.abs(Minv).max()) * r >= STAGE2_MAX_COND:
             return None
         theta2 = (-(Minv @ rhs)).tolist()
         if not all(map(math.isfinite, theta2)):
