@@ -60,7 +60,7 @@ class InformationView:
     def _with_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """``(G, h, Szz)`` with the rows of the unfinished block added."""
         if self._made:
-            return self._made[0]  # type: ignore[no-any-return]
+            return self._made[0]
         G, h, Szz, fallback = self.G, self.h, self.Szz, self.fallback
         if self.pending is not None:
             k = compiled_folds()
@@ -102,9 +102,8 @@ class InformationView:
                 if Szz is None:
                     return theta, np.diagonal(Ginv).copy()
                 return theta, ((Ginv @ Szz) * Ginv).sum(axis=1)  # diag(G^-1 Szz G^-T)
-        if compiled:  # the solve's parameters without a covariance
-            return theta, np.full(fallback.size, np.inf)
-        return fallback, np.full(fallback.size, np.inf)
+        # the compiled solve's parameters without a covariance; the reference's fallback
+        return theta if compiled and theta is not None else fallback, np.full(fallback.size, np.inf)
 
     def point(self) -> np.ndarray:
         """The parameters alone, without their covariance: the compiled LU solve when the
@@ -116,7 +115,7 @@ class InformationView:
         if len(self._made) < 2:
             theta, ok = k["solve"](G, h)
             self._made.append(theta if ok else self.fallback)
-        return self._made[1]  # type: ignore[no-any-return]
+        return self._made[1]
 
 
 @dataclass(frozen=True, slots=True)

@@ -121,7 +121,7 @@ class Stage2View:
 
     def _with_rows(self) -> tuple[np.ndarray, np.ndarray]:
         if self._made:
-            return self._made[0]  # type: ignore[no-any-return]
+            return self._made[0]
         G2, S2 = self.G2, self.S2
         if self.pending is not None:
             k = compiled_folds()
