@@ -96,6 +96,8 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=None, help="estimate every K samples (default: --batch)")
     ap.add_argument("--record", metavar="DIR", default=None, help="record to a temporary directory under DIR")
     ap.add_argument("--profile", action="store_true", help="print the cProfile of the service's run")
+    ap.add_argument("--sort", default="tottime", help="cProfile order of --profile (default tottime)")
+    ap.add_argument("--top", type=int, default=25, help="functions printed by --profile (default 25)")
     ns = ap.parse_args(argv)
     every = ns.every or ns.batch
     groups = takes(ns.samples, ns.batch, ns.take)
@@ -127,7 +129,7 @@ def main(argv=None) -> int:
     print(f"update_many      {1e6 * alone / n:7.3f} us/sample")
     print(f"service's own    {1e6 * (wall - alone) / n:7.3f} us/sample")
     if ns.profile:
-        pstats.Stats(prof).sort_stats("tottime").print_stats(18)
+        pstats.Stats(prof).sort_stats(ns.sort).print_stats(ns.top)
     return 0
 
 

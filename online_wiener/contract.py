@@ -506,6 +506,7 @@ _decode_strict = _decode
 CANONICAL_SAMPLE = re.compile(rb'\{"seq":(0|[1-9][0-9]{0,18}),"t":(-?(?:0|[1-9][0-9]{0,18})),"value":('
                               rb'-?(?:0|[1-9][0-9]{0,39})(?:\.[0-9]{1,40})?(?:[eE][+-]?[0-9]{1,4})?)\}')
 _canonical = CANONICAL_SAMPLE.fullmatch
+_FLOAT = {float}
 
 
 def _int_field(d: Mapping[str, Any], name: str, lo: int) -> int:
@@ -603,6 +604,8 @@ def parse_payload(data: bytes | bytearray | memoryview | str, *, max_bytes: int 
             raise PayloadError("oversized", f"batch of {len(vals)} values exceeds {max_values}")
         if seq + len(vals) > _INT64 or t + len(vals) * dt >= _INT64:
             raise PayloadError("range", "batch runs past the 64-bit seq/t range")
+        if set(map(type, vals)) == _FLOAT and math.isfinite(sum(vals)):  # floats, all finite (else the sum
+            return Message(seq, t, dt, tuple(vals))                        # is not): no check one by one
         out = []
         for k, v in enumerate(vals):
             out.append(_number(v, f"values[{k}]", null))

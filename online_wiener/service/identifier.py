@@ -52,10 +52,11 @@ import time
 from itertools import zip_longest
 from typing import Any, Callable
 
+import numpy as np
 import zenoh
 
 from .. import __version__
-from ..alignment import Aligner, Gap
+from ..alignment import Aligner, Gap, PairRun
 from ..contract import (Message, PayloadError, encode, estimate_message, estimate_payload, jsonable, key,
                         parse_control, parse_payload, shorten)
 from ..controls import apply_control
@@ -68,7 +69,7 @@ from ..rmw_zenoh import Ros2Publisher
 from ..ros2_msg import WIENER_ESTIMATE, WIENER_ESTIMATE_HASH, estimate_cdr, estimate_topic
 from ..transport import BoundedQueue, Inbox, close_session, is_matched, open_session
 from .config import ServiceConfig
-from .plant import PlantState
+from .plant import Columns, PlantState
 from .queries import QueryServer
 from .recording import ServiceRecording
 from .timed import MessageDecoder, StreamSpec, TimedAligner, TimedInbox, message_time
@@ -456,8 +457,12 @@ class IdentifierService:
 
         A batch of u and the batch of y with the same ``seq`` values taken
         together then pair as they go, however long they are compared with the
-        reorder window.
+        reorder window.  Batches go as runs (:meth:`~online_wiener.alignment.Aligner.push_runs`,
+        the same events as their samples one by one), single samples one by one.
         """
+        if any(len(m.values) > 1 for m in ums) or any(len(m.values) > 1 for m in yms):
+            ps.aligner.push_runs(ums, yms, recv)  # runs of consecutive seq: pairs by slices
+            return
         push = ps.aligner.push
         if not (ums and yms):
             for kind, msgs in (("u", ums), ("y", yms)):
@@ -484,9 +489,14 @@ class IdentifierService:
         pending = ps.pending
         for k, ev in enumerate(events):
             if k & 255 == 255 and self._past_hard_deadline():
-                self._shutdown_dropped += sum(1 for e in events[k:] if type(e) is not Gap)
+                self._shutdown_dropped += sum(len(e) if type(e) is PairRun else 1 for e in events[k:]
+                                              if type(e) is not Gap)
                 break
-            if type(ev) is Gap:
+            te = type(ev)
+            if te is PairRun:
+                self._take_run(ps, ev, every)
+                continue
+            if te is Gap:
                 self._feed(ps, publish=False)
                 ps.ident.restart_lags()
                 if ps.search is not None:
@@ -499,6 +509,18 @@ class IdentifierService:
             if ps.since >= every:
                 self._feed(ps, publish=True)
 
+    def _take_run(self, ps: PlantState, run: PairRun, every: int) -> None:
+        """Queue the pairs of ``run``; fed and published where its pairs one by one would be."""
+        n, a = len(run), 0
+        pending = ps.pending
+        while a < n:
+            b = min(n, a + max(1, every - ps.since))
+            pending.extend(run, a, b)
+            ps.since += b - a
+            if ps.since >= every:
+                self._feed(ps, publish=True)
+            a = b
+
     def _feed_quietly(self, ps: PlantState) -> None:
         self._feed(ps, publish=False)
 
@@ -508,6 +530,7 @@ class IdentifierService:
         n = len(p)
         if not n:
             return
+        c = p.columns()
         step = 8192  # bounds the time of one call (shutdown deadline)
         done = 0
         for a in range(0, n, step):
@@ -515,7 +538,7 @@ class IdentifierService:
                 self._shutdown_dropped += n - a
                 break
             b = min(n, a + step)
-            us, ys = (p.u, p.y) if n <= step else (p.u[a:b], p.y[a:b])
+            us, ys = (c.u, c.y) if n <= step else (c.u[a:b], c.y[a:b])
             self.recording.write_pairs(ps, a, b)
             try:
                 ps.last_est = ps.ident.update_many(us, ys)
@@ -529,22 +552,23 @@ class IdentifierService:
             done = b
         ps.fed += done
         if self._foxglove is not None:
-            self._log_samples(ps.name, p, done)
-        ps.last_seq = p.seq[done - 1]
-        ps.last_t = p.ty[done - 1]
-        ps.lat_pending.extend(p.ty[:done])
+            self._log_samples(ps.name, c.lists(0, done))
+        ps.last_seq = int(c.seq[done - 1])
+        ps.last_t = int(c.ty[done - 1])
+        ty = c.ty[:done]
+        ps.lat_pending.extend(ty.tolist() if isinstance(ty, np.ndarray) else ty)
         p.clear()
         if publish:
             self._publish(ps)
 
-    def _log_samples(self, plant: str, p: Any, n: int) -> None:
+    def _log_samples(self, plant: str, c: Columns) -> None:
         """The fed u/y samples to Foxglove (log time = sample time), while a viewer subscribes."""
         fx = self._foxglove
         assert fx is not None
-        for kind, times, values in (("u", p.tu, p.u), ("y", p.ty, p.y)):
+        for kind, times, values in (("u", c.tu, c.u), ("y", c.ty, c.y)):
             if fx.subscribed(plant, kind):
-                for i in range(n):
-                    fx.log_sample(plant, kind, p.seq[i], times[i], values[i])
+                for i in range(len(c.seq)):
+                    fx.log_sample(plant, kind, c.seq[i], times[i], values[i])
 
     def _past_hard_deadline(self) -> bool:
         return self._stop_worker.is_set() and time.monotonic() > self._drain_deadline + 0.4

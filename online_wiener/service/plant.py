@@ -5,51 +5,105 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
-from ..alignment import COUNTERS, Aligner
+import numpy as np
 
-__all__ = ["PendingPairs", "Latency", "PlantState"]
+from ..alignment import COUNTERS, Aligner, PairRun
+
+__all__ = ["Columns", "PendingPairs", "Latency", "PlantState"]
+
+
+class Columns(NamedTuple):
+    """Pending pairs as columns: lists (pairs appended one by one) or arrays (runs were added)."""
+
+    seq: Sequence[int]
+    tu: Sequence[int]
+    u: Sequence[float]
+    ty: Sequence[int]
+    y: Sequence[float]
+
+    def lists(self, a: int, b: int) -> "Columns":
+        """Pairs ``a:b`` as lists of Python numbers."""
+        return Columns(*(c[a:b].tolist() if isinstance(c, np.ndarray) else list(c[a:b]) for c in self))
 
 
 class PendingPairs:
     """Aligned pairs not yet given to the identifier (``seq``, ``t_u``, ``u``, ``t_y``, ``y`` columns).
 
+    Pairs come one by one (:meth:`append`) or as slices of a :class:`~online_wiener.alignment.PairRun`
+    (:meth:`extend`); :meth:`columns` gives them in order, as lists while only single pairs
+    came, else as arrays (int64 ``seq`` and times, float64 values).
+
     Examples
     --------
     >>> p = PendingPairs()
     >>> p.append((3, 30, 0.5, 31, -0.5)); p.append((4, 40, 0.25, 41, -0.25))
-    >>> len(p), p.seq, p.y
+    >>> len(p), p.columns().seq, p.columns().y
     (2, [3, 4], [-0.5, -0.25])
+    >>> p.extend(PairRun(5, np.array([50]), np.array([0.125]), np.array([51]), np.array([-0.125])))
+    >>> p.columns().seq.tolist(), p.columns().y.tolist()
+    ([3, 4, 5], [-0.5, -0.25, -0.125])
     >>> p.clear(); len(p)
     0
     """
 
-    __slots__ = ("seq", "tu", "u", "ty", "y")
+    __slots__ = ("_tail", "_chunks", "_n")
 
     def __init__(self) -> None:
-        self.seq: list[int] = []
-        self.tu: list[int] = []
-        self.u: list[float] = []
-        self.ty: list[int] = []
-        self.y: list[float] = []
+        self._tail: tuple[list[int], list[int], list[float], list[int], list[float]] = ([], [], [], [], [])
+        self._chunks: list[tuple[np.ndarray, ...]] = []  # column arrays, in order (the tail follows)
+        self._n = 0
 
     def __len__(self) -> int:
-        return len(self.seq)
+        return self._n
 
     def append(self, pair: tuple[int, int, float, int, float]) -> None:
         """Add one aligned pair ``(seq, t_u, u, t_y, y)``."""
         seq, tu, uv, ty, yv = pair
-        self.seq.append(seq)
-        self.tu.append(tu)
-        self.u.append(uv)
-        self.ty.append(ty)
-        self.y.append(yv)
+        t = self._tail
+        t[0].append(seq)
+        t[1].append(tu)
+        t[2].append(uv)
+        t[3].append(ty)
+        t[4].append(yv)
+        self._n += 1
+
+    def extend(self, run: PairRun, a: int = 0, b: int | None = None) -> None:
+        """Add pairs ``a:b`` of ``run`` (all of them by default)."""
+        n = len(run)
+        b = n if b is None else b
+        if b <= a:
+            return
+        self._flush()
+        whole = a == 0 and b == n
+        self._chunks.append((np.arange(run.seq + a, run.seq + b, dtype=np.int64),
+                             *((c if whole else c[a:b]) for c in (run.tu, run.u, run.ty, run.y))))
+        self._n += b - a
+
+    def _flush(self) -> None:
+        t = self._tail
+        if t[0]:
+            self._chunks.append(tuple(np.array(c, dtype=np.int64 if k in (0, 1, 3) else np.float64)
+                                      for k, c in enumerate(t)))
+            for c in t:
+                c.clear()
+
+    def columns(self) -> Columns:
+        """The pending pairs as columns, in ``seq`` order of arrival."""
+        if not self._chunks:
+            return Columns(*self._tail)
+        self._flush()
+        if len(self._chunks) > 1:
+            self._chunks = [tuple(np.concatenate(c) for c in zip(*self._chunks))]
+        return Columns(*self._chunks[0])
 
     def clear(self) -> None:
         """Forget every pair (after they were fed)."""
-        for lst in (self.seq, self.tu, self.u, self.ty, self.y):
-            lst.clear()
+        for c in self._tail:
+            c.clear()
+        self._chunks.clear()
+        self._n = 0
 
 
 class Latency:

@@ -96,9 +96,8 @@ class ServiceRecording:
         if ps.hold_recording:
             ps.unrecorded += b - a
             return
-        p = ps.pending
         try:
-            self.rec.write_pairs(ps.name, p.seq[a:b], p.tu[a:b], p.u[a:b], p.ty[a:b], p.y[a:b])
+            self.rec.write_pairs(ps.name, *ps.pending.columns().lists(a, b))
         except Exception as exc:
             self.failed(exc)
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import zenoh
 
-from ..alignment import Aligner
+from ..alignment import Aligner, PairRun
 from ..contract import key, parse_json, plant_problem, shorten
 from ..errors import ConfigError, DataError
 from ..online.delay_search import DelaySearch
@@ -86,7 +86,7 @@ class StandbyService(IdentifierService):
         if buf is None:
             buf = self._pairs[ps.name] = deque(maxlen=self.cfg.window)
         p = ps.pending
-        buf.extend(zip(p.seq, p.tu, p.u, p.ty, p.y))
+        buf.extend(zip(*p.columns().lists(0, len(p))))
         p.clear()
         ps.since = 0
 
@@ -95,6 +95,8 @@ class StandbyService(IdentifierService):
             for ev in ps.aligner.pop(now, force=force):
                 if type(ev) is tuple:
                     ps.pending.append(ev)
+                elif type(ev) is PairRun:
+                    ps.pending.extend(ev)
             self._feed(ps, publish=False)
             return
         super()._process(ps, now, force)
