@@ -416,6 +416,61 @@ def test_two_plants_at_once_with_wildcard(router, tmp_path):
 
 
 @pytest.mark.integration
+def test_a_recording_of_batches_equals_the_recording_of_the_same_samples_sent_singly(router, data, tmp_path):
+    # plant "batched" gets batch messages of varied lengths (one lost on both streams: a gap, one sent
+    # again: duplicates); plant "single" the same samples in single-sample messages, u and y in turns
+    recdir = tmp_path / "rec"
+    svc = Service(tmp_path, "--connect", router, "--plant", "*", "--record", str(recdir), "--every", "7",
+                  "--max-wait", "0.2")
+    cl = Client(router)
+    rng = np.random.default_rng(11)
+    plan, s = [], 0
+    while s < 2800:
+        n = int(rng.choice([1, 2, 3, 50, 100, 100, 250]))
+        plan.append((s, n))
+        s += n
+    lost, again = plan[12], plan[5]
+    msgs = [m for m in plan if m != lost]
+    msgs.insert(15, again)
+    t0 = 1_000_000_000
+    try:
+        bu, by = cl.pubs("batched")
+        su, sy = cl.pubs("single")
+        for a, n in msgs:
+            bu.put(batch_payload(a, t0 + a * 1000, 1000, data.u[a:a + n]))
+            by.put(batch_payload(a, t0 + a * 1000, 1000, data.y[a:a + n]))
+            for k in range(a, a + n):
+                su.put(sample_payload(k, t0 + k * 1000, data.u[k]))
+                sy.put(sample_payload(k, t0 + k * 1000, data.y[k]))
+        kept = s - lost[1]
+        for plant in ("batched", "single"):
+            cl.wait_status(plant, lambda st: st["pairs"] == kept and st["fed"] == kept - kept % 7, f"pairs of {plant}")
+        st = {p: cl.status(p) for p in ("batched", "single")}
+        rc, _ = svc.terminate_timed()
+        assert rc == 0, svc.log()
+    finally:
+        cl.close()
+        svc.kill()
+    names = ("gaps", "gap_samples", "duplicates", "late", "unpaired", "out_of_order", "pairs", "fed", "rejected")
+    assert {k: st["batched"][k] for k in names} == {k: st["single"][k] for k in names}
+    assert (st["single"]["gaps"], st["single"]["gap_samples"], st["single"]["duplicates"]) == (1, lost[1], 2 * again[1])
+    rec = read_recording(sorted(recdir.glob("*.mcap"))[0])
+    b, one = rec.plant("batched"), rec.plant("single")
+    seqs = [k for a, n in plan if (a, n) != lost for k in range(a, a + n)]
+    assert b.seq.tolist() == one.seq.tolist() == seqs
+    assert b.t.tolist() == one.t.tolist() == [t0 + k * 1000 for k in seqs]
+    np.testing.assert_array_equal(b.u, data.u[seqs])
+    np.testing.assert_array_equal(b.y, data.y[seqs])
+    np.testing.assert_array_equal(one.u, data.u[seqs])
+    np.testing.assert_array_equal(one.y, data.y[seqs])
+    assert b.segment_starts == one.segment_starts == [lost[0]]
+    assert b.counts == one.counts
+    assert len(b.estimates) == len(one.estimates) == kept // 7 + 1  # + the last one, at the shutdown
+    assert b.estimates == one.estimates  # sample for sample, estimate for estimate
+    assert encode(b.estimates[-1]) == offline_replay(sorted(recdir.glob("*.mcap"))[0], "single")[2]
+
+
+@pytest.mark.integration
 @pytest.mark.parametrize("by", ["age", "size"])
 def test_rotated_recordings_resume_the_identifier_state(router, data, tmp_path, by):
     recdir = tmp_path / "rec"
