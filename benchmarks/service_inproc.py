@@ -8,9 +8,9 @@ the recording) -- is driven with the payloads the load benchmark publishes
 them), an estimate every ``--every`` samples (default: one per batch).  No session is
 opened: the plant's estimate publisher is a sink that keeps the last payload.
 
-Printed: microseconds per sample of the whole step, of the identifier's ``update_many``
-alone on the same samples, and their difference (the service's own work); with
-``--profile``, the functions that take the most time (cProfile).
+Printed: microseconds per sample of the whole step, of the part spent in the identifier's
+``update_many`` (timed around the service's calls), and their difference (the service's own
+work); with ``--profile``, the functions that take the most time (cProfile).
 
 Run: ``.venv/bin/python benchmarks/service_inproc.py [--samples 400000] [--batch 100]
 [--take 512] [--every K] [--record DIR] [--profile]``
@@ -68,14 +68,26 @@ def takes(n: int, batch: int, take: int, seed: int = 0) -> list[list[tuple[str, 
     return [items[k : k + take] for k in range(0, len(items), take)]
 
 
-def run(groups, every: int, record: str | None) -> tuple[float, IdentifierService]:
-    """Seconds of the worker's steps over ``groups``, and the service (its plant fed)."""
+def run(groups, every: int, record: str | None) -> tuple[float, float, IdentifierService]:
+    """Seconds of the worker's steps over ``groups``, of them in the identifier's ``update_many``,
+    and the service (its plant fed)."""
     cfg = ServiceConfig(plants=["p"], every=every, record=record)
     svc = IdentifierService(cfg, log=lambda s: None)
     if record is not None:
         svc.recording.open(resume=None)
     ps = PlantState("p", OnlineIdentifier(*cfg.orders, **cfg.options), Aligner(cfg.window, cfg.max_wait), 0.0)
     ps.pub = _Sink()
+    inner = ps.ident.update_many
+    spent = [0.0]
+
+    def timed_update_many(u, y):  # the identifier's share of the step, timed where the service calls it
+        t = time.perf_counter()
+        try:
+            return inner(u, y)
+        finally:
+            spent[0] += time.perf_counter() - t
+
+    ps.ident.update_many = timed_update_many
     svc._plants["p"] = ps
     svc._last_tick = 1e18  # no tick: the periodic work is not per sample
     t0 = time.perf_counter()
@@ -85,7 +97,7 @@ def run(groups, every: int, record: str | None) -> tuple[float, IdentifierServic
     svc._feed(ps, publish=True)
     dt = time.perf_counter() - t0
     svc.recording.close()
-    return dt, svc
+    return dt, spent[0], svc
 
 
 def main(argv=None) -> int:
@@ -107,17 +119,10 @@ def main(argv=None) -> int:
         if ns.profile:
             prof = cProfile.Profile()
             prof.enable()
-        wall, svc = run(groups, every, record)
+        wall, inside, svc = run(groups, every, record)
         if ns.profile:
             prof.disable()
         ps = svc._plants["p"]
-        # the identifier alone, on the same samples, in the same pieces of `every`
-        data = generate(paper_system(), ns.samples, 0.025, seed=0)
-        ident = OnlineIdentifier(2, 2, 5)
-        t0 = time.perf_counter()
-        for a in range(0, ns.samples, every):
-            ident.update_many(data.u[a : a + every], data.y[a : a + every])
-        alone = time.perf_counter() - t0
     finally:
         if record is not None:
             shutil.rmtree(record, ignore_errors=True)
@@ -126,8 +131,9 @@ def main(argv=None) -> int:
           f"recording {'on' if record else 'off'}")
     print(f"service step     {1e6 * wall / n:7.3f} us/sample  ({n / wall:9.0f} samples/s)  fed {ps.fed}, "
           f"estimates {ps.estimates}")
-    print(f"update_many      {1e6 * alone / n:7.3f} us/sample")
-    print(f"service's own    {1e6 * (wall - alone) / n:7.3f} us/sample")
+    print(f"in update_many   {1e6 * inside / n:7.3f} us/sample")
+    print(f"service's own    {1e6 * (wall - inside) / n:7.3f} us/sample  (the rest: parse, alignment, "
+          f"queues, recording, estimates)")
     if ns.profile:
         pstats.Stats(prof).sort_stats(ns.sort).print_stats(ns.top)
     return 0
