@@ -125,6 +125,7 @@ class PairRun:
 
 
 _INT64 = 1 << 63
+_FLOAT = {float}
 
 
 class _Run:
@@ -174,7 +175,8 @@ class _Run:
 
 
 def _run_arrays(runs: Sequence[Any], start: int, top: int) -> list[tuple[np.ndarray, np.ndarray]] | None:
-    """The ``(t, value)`` arrays of ``runs`` when they follow each other from ``start`` (none below ``top``)."""
+    """The ``(t, value)`` arrays of ``runs`` when they follow each other from ``start`` (none below
+    ``top``), their times fit int64 and their values are floats; else ``None``."""
     if not runs:
         return []
     if runs[0][0] < top:
@@ -186,12 +188,14 @@ def _run_arrays(runs: Sequence[Any], start: int, top: int) -> list[tuple[np.ndar
         if (type(seq) is not int or seq != s or type(t) is not int or type(dt) is not int or not n
                 or t < 0 or dt < 0 or t + (n - 1) * dt >= _INT64):
             return None
-        try:
-            v = np.asarray(values, dtype=np.float64)
-        except (TypeError, ValueError):
-            return None
-        if v.ndim != 1:
-            return None
+        if isinstance(values, np.ndarray):
+            if values.dtype != np.float64 or values.ndim != 1:
+                return None
+            v = values
+        elif set(map(type, values)) == _FLOAT:
+            v = np.array(values, dtype=np.float64)
+        else:
+            return None  # not floats: the arrays would not give them back as they are
         tt = np.arange(n, dtype=np.int64)
         if dt != 1:
             tt *= dt
@@ -529,14 +533,14 @@ class Aligner:
         nxt, n = self._next, len(d)
         if nxt is None or self._h[kind][0] != nxt or self._top[kind] != nxt + n - 1:
             return False  # the seq values are n distinct ones from nxt to top: nxt .. nxt+n-1
-        items = [d[s] for s in range(nxt, nxt + n)]
+        ts, vs = zip(*(d[s] for s in range(nxt, nxt + n)))
+        if set(map(type, ts)) != {int} or set(map(type, vs)) != {float}:
+            return False  # the arrays would not hold them exactly
         try:
-            t = np.array([a for a, _ in items], dtype=np.int64)
-            v = np.array([b for _, b in items], dtype=np.float64)
-        except (TypeError, ValueError, OverflowError):
+            t = np.array(ts, dtype=np.int64)
+        except OverflowError:
             return False
-        if v.ndim != 1:
-            return False
+        v = np.array(vs, dtype=np.float64)
         d.clear()
         self._h[kind].clear()
         self._both.clear()  # no seq is in both streams

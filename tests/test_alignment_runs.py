@@ -193,6 +193,14 @@ def test_a_run_of_a_bad_kind_is_a_data_error():
         Aligner().push_run("x", 0, 0, 1, [0.0], now=0.0)
 
 
+def test_runs_of_values_that_are_not_floats_go_sample_by_sample():
+    ref, fast = Aligner(64, 0.5), Aligner(64, 0.5)
+    ums, yms = [Message(0, 0, 1, (1, 2, 3))], [Message(0, 0, 1, (0.5, True, "x"))]
+    assert push_samples(ref, ums, yms, 0.0) == fast.push_runs(ums, yms, 0.0) == 6
+    a, b = ref.pop(0.0), fast.pop(0.0)
+    assert a == b == [(0, 0, 1, 0, 0.5), (1, 1, 2, 1, True), (2, 2, 3, 2, "x")]
+
+
 def test_runs_that_do_not_fit_int64_or_floats_go_sample_by_sample():
     # t past 2^63 or values that are not floats: the per-sample path, with its own events
     ref, fast = Aligner(64, 0.5), Aligner(64, 0.5)
