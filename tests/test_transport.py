@@ -42,6 +42,25 @@ def test_single_and_batch_messages_parse():
     assert parse_payload(b'{"seq": 0, "t": 0, "value": 1, "unit": "V"}').values == (1.0,)
 
 
+@pytest.mark.parametrize("values, expect", [
+    ("[1e308, 1e308, -1e308]", (1e308, 1e308, -1e308)),  # each finite, their sum is not: accepted
+    ("[0.5, 1e400]", "non-finite"),                      # a literal past a double: rejected
+    ("[-1e400, 1e400]", "non-finite"),
+    ("[0.5, null]", "type"),
+    ("[0.5, true]", "type"),
+    ("[0.5, 2]", (0.5, 2.0)),
+])
+def test_batch_values_are_checked_as_one_by_one(values, expect):
+    payload = ('{"seq": 0, "t": 0, "dt": 1, "values": %s}' % values).encode()
+    if isinstance(expect, str):
+        with pytest.raises(PayloadError) as err:
+            parse_payload(payload)
+        assert err.value.reason == expect
+    else:
+        m = parse_payload(payload)
+        assert m.values == expect and all(type(v) is float for v in m.values)
+
+
 @pytest.mark.parametrize("payload, reason", [
     (b"not json at all", "not-json"),
     (b"\xff\xfe\x00", "not-json"),
