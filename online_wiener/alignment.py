@@ -522,14 +522,12 @@ class Aligner:
         ry.clear()
 
     def _gather(self) -> bool:
-        """Turn the per-sample buffer into the two runs when it is one run of one stream from
-        ``next_seq`` (the other stream empty); whether the buffer is now the two runs."""
+        """Turn the per-sample buffer (not empty) into the two runs when it is one run of one stream
+        from ``next_seq`` (the other stream empty); whether the buffer is now the two runs."""
         du, dy = self._d["u"], self._d["y"]
         if du and dy:
             return False
         kind, d = ("u", du) if du else ("y", dy)
-        if not d:
-            return True
         nxt, n = self._next, len(d)
         if nxt is None or self._h[kind][0] != nxt or self._top[kind] != nxt + n - 1:
             return False  # the seq values are n distinct ones from nxt to top: nxt .. nxt+n-1

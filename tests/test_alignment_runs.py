@@ -193,6 +193,17 @@ def test_a_run_of_a_bad_kind_is_a_data_error():
         Aligner().push_run("x", 0, 0, 1, [0.0], now=0.0)
 
 
+def test_runs_of_float64_arrays():
+    ref, fast = Aligner(16, 0.5), Aligner(16, 0.5)
+    rng = np.random.default_rng(1)
+    for s in range(0, 200, 40):
+        ums, yms = [Message(s, s, 1, rng.standard_normal(40))], [Message(s, s, 1, rng.standard_normal(40))]
+        assert push_samples(ref, ums, yms, 0.0) == fast.push_runs(ums, yms, 0.0) == 80
+        a, b = ref.pop(0.0), fast.pop(0.0)
+        assert flat(a) == flat(b) and type(b[0]) is PairRun
+    assert state(ref) == state(fast)
+
+
 def test_runs_of_values_that_are_not_floats_go_sample_by_sample():
     ref, fast = Aligner(64, 0.5), Aligner(64, 0.5)
     ums, yms = [Message(0, 0, 1, (1, 2, 3))], [Message(0, 0, 1, (0.5, True, "x"))]
