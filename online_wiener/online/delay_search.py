@@ -26,25 +26,49 @@ The criterion
     least-squares fit of the transformed linear model (22) on its own sub-block, warm-started
     from its last maximiser afterwards.
 
+The work per sample
+    Every sample does a bounded amount of work: its row, and **one phase of every candidate
+    that still has work** (:meth:`DelaySearch._phase`), in this order after each block:
+    ``"base"`` its log-likelihood on the new statistics (the first candidate's also makes the
+    histogram points); on the first block, every ``RESTART_EVERY``-th and while it has no
+    valid start, ``"start"`` the least-squares start solved and ``"trial"`` the likelihood of
+    each of its two points, one per sample; then per Newton step ``"solve"`` the Newton
+    quantities and direction on one sample and ``"search"`` ``SEARCH_TRIES`` points of its
+    line search (halvings) on each next one; after convergence ``"view"`` the standard errors
+    of the maximiser.  The row of a sample goes into the block's sums as it comes
+    (``O(D_e^2)``), so the sample that completes a block only adds those sums to ``S`` and
+    its outputs to the histogram, and evaluates (below).  With numba (the kernel in use,
+    :func:`online_wiener.kernels.name`) the rows run in compiled loops for a whole run of
+    samples (:func:`_take_rows`: a call returns at the end of a block) and each phase is one
+    compiled kernel of the refinement (:func:`online_wiener.kernels.compiled`: ``valid_loglik``,
+    ``direction``, ``halvings``, ``points``, ``information_se``); the numpy reference builds the
+    rows in Python and folds a block by one matrix product.  The two agree within rounding.
+
 The switching rule
     After every block of ``block`` rows the statistics take the block and every candidate
-    iterates, **one Newton step per sample**, until its Newton decrement is below ``DEC_STOP``
-    (converged) or after ``MAX_STEPS`` steps (not converged this block).  At the end of the
-    next block (a fixed sample: the decision never depends on when iterations happen to
-    converge) the candidates are *evaluated*: ``L_nk`` is the log-likelihood of candidate
-    ``nk``'s iterate, its maximum when it converged (a lower bound otherwise).  The *leader*
-    is the converged candidate with the largest ``L`` (ties: the smaller delay).  The
-    reported delay changes from the current ``d`` to the leader ``c`` when
-    ``L_c - L_d > MARGIN`` (a likelihood ratio above ``e^MARGIN``; ``L_d = -inf`` before
-    ``d`` has a valid start) in ``CONFIRM`` consecutive evaluations with the same leader;
-    any other evaluation resets the count.  With the true delay the gap to a wrong one grows
-    in proportion to the samples (the Kullback-Leibler rate of the wrong model: thousands
-    after a few thousand samples at the paper's noise), so the switch comes once, within
-    about ``CONFIRM + 1`` blocks of the first clear lead, and stays.  Between two delays that
-    explain the data equally well (``b`` ending in a zero) the gap is a log-likelihood ratio
-    of order 1 wandering with the noise: the margin keeps the output where it is instead of
-    following the leader.  The reported model is the maximiser of the reported delay at the
-    last evaluation in which it converged.
+    iterates, one phase per sample, until its Newton decrement is below ``DEC_STOP``
+    (converged) or after ``MAX_STEPS`` steps or a failed line search (not converged this
+    block).  At the sample that completes the next block (a fixed sample: the decision never
+    depends on when iterations happen to converge), before that block is added, the
+    candidates are *evaluated*: ``L_nk`` is the log-likelihood of candidate ``nk``'s iterate,
+    its maximum when it converged (a lower bound otherwise).  The *leader* is the converged
+    candidate with the largest ``L`` (ties: the smaller delay).  The reported delay changes
+    from the current ``d`` to the leader ``c`` when ``L_c - L_d > MARGIN`` (a likelihood ratio
+    above ``e^MARGIN``; ``L_d = -inf`` before ``d`` has a valid start) in ``CONFIRM``
+    consecutive evaluations with the same leader; any other evaluation resets the count.
+    With the true delay the gap to a wrong one grows in proportion to the samples (the
+    Kullback-Leibler rate of the wrong model: thousands after a few thousand samples at the
+    paper's noise), so the switch comes once, within about ``CONFIRM + 1`` blocks of the first
+    clear lead, and stays.  Between two delays that explain the data equally well (``b``
+    ending in a zero) the gap is a log-likelihood ratio of order 1 wandering with the noise:
+    the margin keeps the output where it is instead of following the leader.
+
+What a choice includes
+    The delay, leader and likelihoods reported after sample ``i`` are those of the last
+    evaluation, on the sample that completed the last block; they use the statistics of the
+    blocks before it (every row up to ``block`` rows before that sample).  The reported model
+    is the maximiser of the reported delay at the last evaluation in which it converged, on the
+    statistics of that evaluation, with its standard errors and ``sigma2`` on them.
 
 Examples
 --------
@@ -58,43 +82,39 @@ Examples
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
+from .. import kernels
 from ..errors import ConfigError, DataError
 from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from ..linalg import solve_psd
 from ..model import WienerModel, is_stable, stabilize
 from ..parametrisation import gamma_of, w_of
-from .refiner import OutputHistogram
+from .refiner import OutputHistogram, _newton_step
 from .sums import array_from, block_weights
 
 __all__ = ["DelaySearch", "DelayChoice"]
 
 FORMAT = "online-wiener-delay-search"
-VERSION = 1
+#: 2: the candidates' phases (states of version 1, whose candidates took a whole Newton step
+#: per sample, still load)
+VERSION = 2
 
 #: Largest accepted magnitude of ``u`` and of ``y^r`` (as the identifier: the sums could overflow).
 _MAX_ABS = 1e150
 
 
-def _ascent(Hn: np.ndarray, H: np.ndarray, grad: np.ndarray) -> np.ndarray:
-    """Newton direction ``Hn^-1 grad`` when the negative Hessian ``Hn`` is positive definite
-    (equilibrated eigenvalues above ``1e-10`` of the largest), else the scoring direction
-    ``H^-1 grad`` (equilibrated eigen-solve; an ascent direction)."""
-    d = np.sqrt(np.abs(np.diag(Hn)))
-    if d.all():
-        w, V = np.linalg.eigh(Hn / np.outer(d, d))
-        if float(w[0]) > 1e-10 * float(w[-1]):
-            return (V @ ((V.T @ (grad / d)) / w)) / d
-    return solve_psd(H, grad)
-
-
 class _Candidate:
-    """One delay: its sub-block of the statistic, its iterate and its last converged maximiser."""
+    """One delay: its sub-block of the statistic, its iterate, the phase of its iterations and
+    its last converged maximiser."""
+
+    #: what the candidate's next phase does (:meth:`DelaySearch._phase`); "done": nothing until the next block
+    PHASES = ("base", "start", "trial", "solve", "search", "view", "done")
 
     def __init__(self, nk: int, idx: np.ndarray, n_par: int) -> None:
         self.nk = nk
@@ -102,24 +122,52 @@ class _Candidate:
         self.phi = np.zeros(n_par)
         self.on = False
         self.status = "idle"  # "iterating", "converged", "failed", "idle" (no start yet)
+        self.phase = "done"
         self.steps = 0  # Newton steps in this block
         self.base: float | None = None  # log-likelihood of phi on the current statistics
         self.reported: np.ndarray | None = None  # the maximiser of the last evaluation
+        # the step under line search: (step, decrement, trusted, points tried)
+        self.line: tuple[np.ndarray, float, bool, int] | None = None
+        self.trials: list[np.ndarray] = []  # least-squares start points whose likelihood is due
+        self.best: tuple[np.ndarray, float] | None = None  # the most likely of them so far
+        # (se, sigma2) of the converged phi on the current statistics: a pure function of the
+        # state, not saved (made again when needed)
+        self.view: tuple[list[float] | None, float] | None = None
 
     def state_dict(self) -> dict[str, Any]:
+        line = None
+        if self.line is not None:
+            step, dec, trust, tried = self.line
+            line = {"step": step.tolist(), "dec": dec, "trust": trust, "tried": tried}
         return {"nk": self.nk, "phi": self.phi.tolist(), "on": self.on, "status": self.status, "steps": self.steps,
-                "reported": None if self.reported is None else self.reported.tolist()}
+                "reported": None if self.reported is None else self.reported.tolist(),
+                "phase": self.phase, "line": line, "trials": [p.tolist() for p in self.trials],
+                "best": None if self.best is None else {"phi": self.best[0].tolist(), "ll": self.best[1]}}
 
     def load(self, d: Mapping[str, Any]) -> None:
         if int(d["nk"]) != self.nk:
             raise ValueError(f"candidate delay {d['nk']} where {self.nk} was expected")
-        self.phi = array_from(d["phi"], self.phi.shape)
+        shape = self.phi.shape
+        self.phi = array_from(d["phi"], shape)
         self.on = bool(d["on"])
         self.status = str(d["status"])
         self.steps = int(d["steps"])
         if self.status not in ("idle", "iterating", "converged", "failed"):
             raise ValueError(f"unknown candidate status {self.status!r}")
-        self.reported = None if d["reported"] is None else array_from(d["reported"], self.phi.shape)
+        self.reported = None if d["reported"] is None else array_from(d["reported"], shape)
+        # a state of version 1 took a whole Newton step on each sample while iterating
+        self.phase = str(d.get("phase", "solve" if self.status == "iterating" else "done"))
+        if self.phase not in self.PHASES:
+            raise ValueError(f"unknown candidate phase {self.phase!r}")
+        line = d.get("line")
+        self.line = None if line is None else (array_from(line["step"], shape), float(line["dec"]),
+                                               bool(line["trust"]), int(line["tried"]))
+        self.trials = [array_from(p, shape) for p in d.get("trials", [])]
+        best = d.get("best")
+        self.best = None if best is None else (array_from(best["phi"], shape), float(best["ll"]))
+        if self.phase == "search" and self.line is None or self.phase == "trial" and not self.trials:
+            raise ValueError(f"candidate phase {self.phase!r} without its state")
+        self.view = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,6 +240,139 @@ class DelayChoice:
         }
 
 
+# ------------------------------------------------------------- compiled sample path
+#: :func:`_take_rows` consumed every sample
+_END = 0
+#: the sample before the returned index completed a block
+_BLOCK = 1
+
+
+def _accumulate_row(acc: np.ndarray, v: np.ndarray, lam: float) -> None:
+    """``acc <- lambda acc + v v^T`` on the upper triangle (``b >= a``): after a block's ``m``
+    rows ``acc = sum_k lambda^(m-1-k) v_k v_k^T``, the block's part of ``S``."""
+    D = v.size
+    if lam != 1.0:
+        for a in range(D):
+            row = acc[a]
+            for b in range(a, D):
+                row[b] = lam * row[b]
+    for a in range(D):
+        va = v[a]
+        row = acc[a]
+        for b in range(a, D):
+            row[b] += va * v[b]
+
+
+def _reaccumulate_rows(acc: np.ndarray, V: np.ndarray, m: int, lam: float) -> None:
+    """``acc`` of the first ``m`` rows of ``V`` anew, in their order (a restored state): the
+    same bits as row by row."""
+    D = acc.shape[0]
+    for a in range(D):
+        for b in range(D):
+            acc[a, b] = 0.0
+    for k in range(m):
+        _accumulate_row(acc, V[k], lam)
+
+
+def _take_rows(us: np.ndarray, ys: np.ndarray, i0: int, fill: int, m: int, lag: np.ndarray, V: np.ndarray,
+               acc: np.ndarray, lam: float, umax: float, ylim: float, dims: np.ndarray
+               ) -> tuple[int, int, int, int, int, int]:
+    """Samples ``us[i0:], ys[i0:]`` until the end or the sample that completes a block: what
+    :meth:`DelaySearch._take_reference` does sample after sample (validity, the lags, the row
+    ``v_i`` into ``V[m]``), each row added to the block's sums ``acc`` (:func:`_accumulate_row`).
+
+    ``dims = [na, r, lo, nu, n0, block]``; ``lag = [y_i^0..y_i^r, .., y_{i-na}^r, u_i..u_{i-nu+1}]``.
+    Returns ``(i, event, fill, m, valid samples taken, rejected)``; ``event`` is ``_BLOCK`` when
+    the sample before ``i`` completed a block, else ``_END``."""
+    na, r, lo, nu, n0, block = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
+    R1 = r + 1
+    P = (na + 1) * R1
+    De = V.shape[1]
+    taken = 0
+    rejected = 0
+    i = i0
+    while i < us.size:
+        u = us[i]
+        y = ys[i]
+        i += 1
+        if not (abs(u) <= umax and abs(y) <= ylim):
+            rejected += 1
+            fill = 0
+            for k in range(lag.size):
+                lag[k] = 0.0
+            continue
+        taken += 1
+        for k in range(P - 1, R1 - 1, -1):
+            lag[k] = lag[k - R1]
+        lag[0] = 1.0
+        for j in range(1, R1):
+            lag[j] = lag[j - 1] * y
+        for t in range(P + nu - 1, P, -1):
+            lag[t] = lag[t - 1]
+        lag[P] = u
+        if fill >= n0:
+            row = V[m]
+            for a in range(P):
+                row[a] = lag[a]
+            for t in range(De - P):
+                row[P + t] = lag[P + lo + t]
+            _accumulate_row(acc, row, lam)
+            m += 1
+            if m == block:
+                return i, _BLOCK, fill + 1, m, taken, rejected
+        fill += 1
+    return i, _END, fill, m, taken, rejected
+
+
+def _fold_rows(acc: np.ndarray, S: np.ndarray, decay: float, V: np.ndarray, m: int, wt: np.ndarray,
+               hn: np.ndarray, hs: np.ndarray, origin: float, delta: float
+               ) -> tuple[np.ndarray, bool, np.ndarray, np.ndarray]:
+    """A block into the statistics: ``S <- decay S + acc`` (``acc`` from :func:`_accumulate_row`,
+    mirrored to the lower triangle) and, when every output ``y_i = V[i, 1]`` of its ``m`` rows
+    falls in the histogram's bins, its counts and sums with the weights ``wt``
+    (``OutputHistogram.add``: the same sums as ``numpy.bincount``'s, as
+    :func:`~online_wiener.kernels._fold`).  Returns ``(S, in_range, counts, sums)``."""
+    D = S.shape[0]
+    S2 = np.empty((D, D))
+    for a in range(D):
+        for b in range(a, D):
+            v = decay * S[a, b] + acc[a, b]
+            S2[a, b] = v
+            S2[b, a] = v
+    B = hn.size
+    idx = np.empty(m, dtype=np.int64)
+    lo, hi = B, -1
+    for i in range(m):
+        t = np.floor((V[i, 1] - origin) / delta) if delta > 0.0 else -1.0
+        if not (t >= 0.0 and t < B):
+            return S2, False, hn, hs
+        idx[i] = int(t)
+        lo = min(lo, idx[i])
+        hi = max(hi, idx[i])
+    span = hi - lo + 1
+    cn = np.zeros(span)
+    cs = np.zeros(span)
+    for i in range(m):
+        cn[idx[i] - lo] += wt[i]
+        cs[idx[i] - lo] += wt[i] * V[i, 1]
+    n2 = np.empty(B)
+    s2 = np.empty(B)
+    for b in range(B):
+        n2[b] = decay * hn[b]
+        s2[b] = decay * hs[b]
+    for b in range(span):
+        n2[lo + b] = n2[lo + b] + cn[b]
+        s2[lo + b] = s2[lo + b] + cs[b]
+    return S2, True, n2, s2
+
+
+@functools.lru_cache(maxsize=1)
+def _sample_kernels() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
+    """The compiled ``(take, reaccumulate, fold)`` of the sample path (numba required)."""
+    k = kernels.compile_functions((_accumulate_row, _reaccumulate_rows, _take_rows, _fold_rows))
+    return k["_take_rows"], k["_reaccumulate_rows"], k["_fold_rows"]
+
+
 class DelaySearch:
     """Candidates ``nk = lo..hi`` of the input delay on one shared statistic (module notes).
 
@@ -211,7 +392,8 @@ class DelaySearch:
     Notes
     -----
     Does no I/O and starts no threads.  The same samples give bit-identical choices through
-    :meth:`update`, :meth:`update_many` (in any split) or after a :meth:`state_dict` round trip.
+    :meth:`update`, :meth:`update_many` (in any split) or after a :meth:`state_dict` round trip,
+    on the compiled path and on the numpy reference alike (the two agree within rounding).
     """
 
     #: log-likelihood ratio by which a candidate must beat the current delay
@@ -226,6 +408,11 @@ class DelaySearch:
     DEC_TRUST = 1e-4
     #: blocks between looks at the least-squares start (taken if better by 1 in log-likelihood)
     RESTART_EVERY = 20
+    #: points of a line search (halvings of the step) before a step fails, and per sample
+    MAX_TRIES = 40
+    SEARCH_TRIES = 1
+    #: pivot test of the compiled Newton solve (the refinement's ``PD_TOL``)
+    PD_TOL = 1e-10
 
     def __init__(self, na: int, nb: int, r: int, lo: int, hi: int, *, start: int | None = None,
                  forgetting: float = 1.0, block: int = 100) -> None:
@@ -250,6 +437,11 @@ class DelaySearch:
         self._De = self._P + self.hi - self.lo + self.nb
         self._n0 = max(self.na, self.hi + self.nb - 1)
         self._ylim = _MAX_ABS ** (1.0 / self.r)
+        # the refinement's kernels and the compiled sample path (online_wiener.kernels)
+        self._k = None if kernels.name() == "numpy" else kernels.compiled()
+        self._rows = None if self._k is None else _sample_kernels()
+        self._dims = np.array([self.na, self.r, self.lo, self._nu, self._n0, self.block], dtype=np.int64)
+        self._u1, self._y1 = np.zeros(1), np.zeros(1)  # one sample of update() for the compiled path
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -269,6 +461,7 @@ class DelaySearch:
         self._se: list[float] | None = None  # of the reported model
         self._sigma2: float | None = None
         self._V = np.zeros((self.block, self._De))
+        self._acc = np.zeros((self._De, self._De))  # the block's sums (compiled path, upper triangle)
         self._m = 0
         self.S = np.zeros((self._De, self._De))
         self.Nw = 0.0
@@ -276,13 +469,14 @@ class DelaySearch:
         self._cands = [_Candidate(nk, np.concatenate((np.arange(P), P + (nk - self.lo) + np.arange(nb))),
                                   self.na + self.nb + self.r) for nk in self.delays]
         self._subs: dict[int, np.ndarray] = {}
-        self.restart_lags()
+        self._lag = np.zeros(self._P + self._nu)
+        self._fill = 0
+        self._tuples()
 
     def restart_lags(self) -> None:
         """Forget the past samples (a gap): rows resume ``max(na, hi + nb - 1)`` samples later."""
         self._fill = 0
-        self._ypow: list[list[float]] = [[0.0] * (self.r + 1) for _ in range(self.na + 1)]  # y_i .. y_{i-na}
-        self._u = [0.0] * self._nu  # u_i .. u_{i-hi-nb+1}
+        self._lag[:] = 0.0  # y_i^0..y_i^r .. y_{i-na}^r, then u_i .. u_{i-hi-nb+1}
 
     @property
     def delays(self) -> range:
@@ -299,7 +493,11 @@ class DelaySearch:
             uf = yf = math.nan
         if isinstance(u, (str, bytes, bool, np.bool_)) or isinstance(y, (str, bytes, bool, np.bool_)):
             uf = math.nan
-        self._take(uf, yf)
+        if self._rows is None:
+            self._take(uf, yf)
+        else:
+            self._u1[0], self._y1[0] = uf, yf
+            self._run(self._u1, self._y1)
         return self.choice()
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> DelayChoice | None:
@@ -313,43 +511,64 @@ class DelaySearch:
         """
         ua, ya = np.asarray(u), np.asarray(y)
         if ua.dtype.kind in "fiu" and ya.dtype.kind in "fiu":
-            us: list[Any] = ua.astype(float).reshape(-1).tolist()
-            ys: list[Any] = ya.astype(float).reshape(-1).tolist()
-            numeric = True
-        else:
-            us = ua.reshape(-1).tolist() if isinstance(u, np.ndarray) else list(u)
-            ys = ya.reshape(-1).tolist() if isinstance(y, np.ndarray) else list(y)
-            numeric = False
+            uv, yv = ua.astype(float).reshape(-1), ya.astype(float).reshape(-1)
+            if uv.size != yv.size:
+                raise DataError(f"u and y differ in length ({uv.size} vs {yv.size})")
+            if not uv.size:
+                return None
+            if self._rows is None:
+                for uf, yf in zip(uv.tolist(), yv.tolist()):
+                    self._take(uf, yf)
+            else:
+                self._run(uv, yv)
+            return self.choice()
+        us = ua.reshape(-1).tolist() if isinstance(u, np.ndarray) else list(u)
+        ys = ya.reshape(-1).tolist() if isinstance(y, np.ndarray) else list(y)
         if len(us) != len(ys):
             raise DataError(f"u and y differ in length ({len(us)} vs {len(ys)})")
         if not us:
             return None
-        if numeric:
-            for uf, yf in zip(us, ys):
-                self._take(uf, yf)
-        else:
-            for ui, yi in zip(us, ys):
-                self.update(ui, yi)
+        for ui, yi in zip(us, ys):
+            self.update(ui, yi)
         return self.choice()
 
+    def _run(self, us: np.ndarray, ys: np.ndarray) -> None:
+        """The compiled path: the rows of a run of samples (:func:`_take_rows`, which stops after
+        a sample that completes a block), then the candidates' phases of the samples it took
+        (they do not depend on the rows of the unfinished block), then the block's end."""
+        assert self._rows is not None
+        take = self._rows[0]
+        i = 0
+        while i < us.size:
+            i, event, self._fill, self._m, taken, rejected = take(
+                us, ys, i, self._fill, self._m, self._lag, self._V, self._acc, self.forgetting, _MAX_ABS,
+                self._ylim, self._dims)
+            self._n += taken
+            self._rejected += rejected
+            self._advance(taken)
+            if event == _BLOCK:
+                self._end_block()
+
     def _take(self, u: float, y: float) -> None:
+        """The numpy reference of one sample: validity, the candidates' phases, the lags, the row."""
         if not (abs(u) <= _MAX_ABS and abs(y) <= self._ylim):
             self._rejected += 1
             self.restart_lags()
             return
-        self._step()
-        yp = [1.0] * (self.r + 1)
-        for j in range(1, self.r + 1):
+        self._advance(1)
+        P, R1, lag = self._P, self.r + 1, self._lag
+        yp = [1.0] * R1
+        for j in range(1, R1):
             yp[j] = yp[j - 1] * y
-        self._ypow.pop()
-        self._ypow.insert(0, yp)
-        self._u.pop()
-        self._u.insert(0, u)
+        lag[R1:P] = lag[: P - R1].copy()
+        lag[:R1] = yp
+        lag[P + 1 :] = lag[P : P + self._nu - 1].copy()
+        lag[P] = u
         self._n += 1
         if self._fill >= self._n0:
             row = self._V[self._m]
-            row[: self._P] = [v for p in self._ypow for v in p]
-            row[self._P :] = self._u[self.lo :]
+            row[:P] = lag[:P]
+            row[P:] = lag[P + self.lo :]
             self._m += 1
             if self._m == self.block:
                 self._end_block()
@@ -359,26 +578,29 @@ class DelaySearch:
     def _end_block(self) -> None:
         """Evaluate the candidates on the statistics so far, fold the block in, start the iterations."""
         self._evaluate()
-        m, V = self._m, self._V[: self._m]
+        m, h = self._m, self.hist
         decay, w = block_weights(self.forgetting, m)
-        Vw = V if w is None else V * w[:, None]
-        self.S = decay * self.S + Vw.T @ V
+        if self._rows is not None:
+            wt = np.ones(m) if w is None else w
+            self.S, inside, hn, hs = self._rows[2](self._acc, self.S, decay, self._V, m, wt, h.n, h.s, h.origin,
+                                                   h.delta)
+            self._acc[:] = 0.0
+            if inside:
+                h.n, h.s = hn, hs
+            else:  # the first block, or outputs outside the bins: the histogram widens
+                h.add(self._V[:m, 1].copy(), decay, w)
+        else:
+            V = self._V[:m]
+            Vw = V if w is None else V * w[:, None]
+            self.S = decay * self.S + Vw.T @ V
+            h.add(V[:, 1].copy(), decay, w)  # column (k = 0, j = 1): y_i
         self.Nw = decay * self.Nw + (float(m) if w is None else float(w.sum()))
-        self.hist.add(V[:, 1].copy(), decay, w)  # column (k = 0, j = 1): y_i
         self._m = 0
         self._blocks += 1
         self._subs = {}
-        restart = self._blocks % self.RESTART_EVERY == 0
         for c in self._cands:
-            c.base = self._loglik_of(c, c.phi) if c.on else None
-            if not c.on or restart or c.base is None:
-                s = self._ls_start(c)
-                if s is not None:
-                    ls = self._loglik_of(c, s)
-                    if ls is not None and (c.base is None or ls > c.base + 1.0):
-                        c.phi, c.base, c.on = s, ls, True
             c.status = "iterating" if c.on else "idle"
-            c.steps = 0
+            c.phase, c.steps, c.line, c.trials, c.best, c.view = "base", 0, None, [], None, None
 
     def _sub(self, c: _Candidate) -> np.ndarray:
         S = self._subs.get(c.nk)
@@ -387,17 +609,97 @@ class DelaySearch:
             self._subs[c.nk] = S
         return S
 
+    def _points(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.hist.points(self.r, self._k)
+
     def _loglik_of(self, c: _Candidate, phi: np.ndarray) -> float | None:
         na, nb, r = self.na, self.nb, self.r
+        Yp, n = self._points()
+        k = self._k
+        if k is not None:
+            ll = k.valid_loglik(phi, self._sub(c), self.Nw, Yp, n, na, nb, r)
+            return None if math.isnan(ll) else ll
         if not (bool(np.all(np.isfinite(phi))) and is_stable(phi[:na])):
             return None
-        Yp, n = self.hist.points(r)
         return stats_loglik(phi, self._sub(c), self.Nw, Yp, n, na, nb, r)
 
-    def _ls_start(self, c: _Candidate) -> np.ndarray | None:
+    # ----------------------------------------------------------------- phases
+    def _advance(self, k: int) -> None:
+        """The phases of ``k`` samples: on each, one phase of every candidate with work."""
+        cands = self._cands
+        for _ in range(k):
+            busy = False
+            for c in cands:
+                if c.phase != "done":
+                    busy = True
+                    self._phase(c)
+            if not busy:
+                return
+
+    def _phase(self, c: _Candidate) -> None:
+        """One phase of ``c``'s work on the statistics of the completed blocks (module notes):
+
+        ``"base"``
+            the log-likelihood of its iterate; then ``"start"`` on the first block, every
+            ``RESTART_EVERY`` blocks and while it has no valid iterate, else ``"solve"``;
+        ``"start"``
+            the least-squares start (:meth:`_ls_points`): its two points (the direct ``gamma``,
+            ``g(y) = y``);
+        ``"trial"``
+            the likelihood of one of them; after the last the most likely replaces the iterate
+            when it gains 1 (:meth:`_started`);
+        ``"solve"``
+            the Newton quantities and direction of a damped Newton step (:meth:`_solve`);
+        ``"search"``
+            ``SEARCH_TRIES`` points of its line search (:meth:`_search`);
+        ``"view"``
+            the standard errors and ``sigma2`` of the converged maximiser (:meth:`_errors`).
+        """
+        phase = c.phase
+        if phase == "search":
+            self._search(c)
+        elif phase == "solve":
+            self._solve(c)
+        elif phase == "base":
+            c.base = self._loglik_of(c, c.phi) if c.on else None
+            if not c.on or c.base is None or self._blocks % self.RESTART_EVERY == 0:
+                c.phase = "start"
+            else:
+                c.phase = "solve"
+        elif phase == "start":
+            c.trials, c.best = self._ls_points(c), None
+            if c.trials:
+                c.phase = "trial"
+            else:
+                self._started(c)
+        elif phase == "trial":
+            phi = c.trials.pop(0)
+            ll = self._loglik_of(c, phi)
+            if ll is not None and (c.best is None or ll > c.best[1]):
+                c.best = (phi, ll)
+            if not c.trials:
+                self._started(c)
+        elif phase == "view":
+            c.view = self._errors(c, c.phi)
+            c.phase = "done"
+
+    def _started(self, c: _Candidate) -> None:
+        """The least-squares start replaces the iterate when valid and 1 more likely (or the
+        iterate has none); the iterations begin (none without a valid iterate)."""
+        best, c.best = c.best, None
+        if best is not None and (c.base is None or best[1] > c.base + 1.0):
+            c.phi, c.base, c.on = best[0], best[1], True
+        if not c.on:
+            c.status, c.phase = "idle", "done"
+        elif c.base is None:
+            c.status, c.phase = "failed", "done"
+        else:
+            c.status, c.phase = "iterating", "solve"
+
+    def _ls_points(self, c: _Candidate) -> list[np.ndarray]:
         """Least squares of the transformed linear model (22) on the candidate's sub-block:
         ``y_i`` on the constant, ``y_{i-k}^j`` (``(k, j) != (0, 1)``, ``j >= 1``) and its inputs;
-        the linear part with the direct ``gamma`` (or with ``g(y) = y`` when that is not valid)."""
+        the linear part with the direct ``gamma`` and with ``g(y) = y`` (none when not finite)."""
         na, nb, r = self.na, self.nb, self.r
         S = self._sub(c)
         R1 = r + 1
@@ -405,7 +707,7 @@ class DelaySearch:
         reg += list(range(self._P, self._P + nb))
         beta = solve_psd(S[np.ix_(reg, reg)], S[reg, 1])
         if not np.all(np.isfinite(beta)):
-            return None
+            return []
         coef = dict(zip(reg, beta.tolist()))
         a = np.array([-coef[m * R1 + 1] for m in range(1, na + 1)])
         if not is_stable(a):
@@ -413,49 +715,75 @@ class DelaySearch:
         b = beta[-nb:]
         g0 = -coef[0] / (1.0 + float(a.sum())) if abs(1.0 + float(a.sum())) > 1e-12 else 0.0
         gam = np.array([-coef[j] for j in range(2, R1)])
-        best, best_ll = None, -math.inf
-        for g in (gam, np.zeros(r - 1)):
-            phi = np.concatenate((a, b, [g0], g))
-            ll = self._loglik_of(c, phi)
-            if ll is not None and ll > best_ll:
-                best, best_ll = phi, ll
-        return best
+        return [np.concatenate((a, b, [g0], g)) for g in (gam, np.zeros(r - 1))]
 
-    def _step(self) -> None:
-        """One Newton step of every candidate still iterating (at most ``MAX_STEPS`` per block)."""
-        for c in self._cands:
-            if c.status == "iterating":
-                dec = self._newton(c)
-                c.steps += 1
-                if dec is None or (dec >= self.DEC_STOP and c.steps >= self.MAX_STEPS):
-                    c.status = "failed"
-                elif dec < self.DEC_STOP:
-                    c.status = "converged"
-
-    def _newton(self, c: _Candidate) -> float | None:
-        """A damped Newton step of ``c`` (halved until valid and not lower); its Newton decrement."""
+    def _solve(self, c: _Candidate) -> None:
+        """The direction of a damped Newton step of ``c``: ``Hn^-1 grad`` where the negative
+        Hessian ``Hn`` is positive definite, else the scoring direction ``H^-1 grad``; its
+        Newton decrement ``grad^T step``.  The iterations fail when it is not finite."""
         na, nb, r = self.na, self.nb, self.r
-        phi, base = c.phi, c.base
-        if base is None:
-            return None
-        Yp, n = self.hist.points(r)
-        grad, H, Hn = stats_newton(phi, self._sub(c), self.Nw, Yp, n, na, nb, r)
-        if not (math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))):
-            return None
-        step = _ascent(Hn, H, grad)
-        dec = float(grad @ step)
-        if not math.isfinite(dec):
-            return None
-        trust = dec < self.DEC_TRUST
-        for _ in range(40):
-            cand = phi + step
-            ll = self._loglik_of(c, cand)
-            if ll is not None and (trust or ll >= base):
-                c.phi, c.base = cand, ll
-                return dec
-            step = 0.5 * step
-            trust = False
-        return None
+        Yp, n = self._points()
+        S = self._sub(c)
+        k = self._k
+        if k is not None:
+            # no cut at the boundary g' = 0 (to_boundary = inf): the line search halves such steps
+            code, step, dec, trust = k.direction(c.phi, S, self.Nw, Yp, n, na, nb, r, self.PD_TOL, self.DEC_TRUST,
+                                                 math.inf)
+            ok = code == 0
+        else:
+            grad, H, Hn = stats_newton(c.phi, S, self.Nw, Yp, n, na, nb, r)
+            ok = math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))
+            if ok:
+                newton = _newton_step(Hn, grad)
+                step = solve_psd(H, grad) if newton is None else newton
+                dec = float(grad @ step)
+                ok = math.isfinite(dec)
+                trust = dec < self.DEC_TRUST
+        if not ok:
+            c.steps += 1
+            c.status, c.phase = "failed", "done"
+            return
+        c.line = (step, dec, trust, 0)
+        c.phase = "search"
+
+    def _search(self, c: _Candidate) -> None:
+        """``SEARCH_TRIES`` points of the line search of ``c``'s step: ``phi + step``, accepted when
+        valid and, unless trusted, not less likely than ``phi``, else the step halved.  An
+        accepted step with a decrement below ``DEC_STOP`` ends the iterations (converged), as do
+        ``MAX_STEPS`` steps or ``MAX_TRIES`` points without an accepted one (failed)."""
+        assert c.line is not None and c.base is not None
+        step, dec, trust, tried = c.line
+        tries = min(self.SEARCH_TRIES, self.MAX_TRIES - tried)
+        k = self._k
+        if k is not None:
+            Yp, n = self._points()
+            found, cand, ll, step, trust = k.halvings(c.phi, step, c.base, trust, tries, self._sub(c), self.Nw, Yp, n,
+                                                      self.na, self.nb, self.r)
+        else:
+            found = False
+            for _ in range(tries):
+                cand = c.phi + step
+                ll_c = self._loglik_of(c, cand)
+                if ll_c is not None and (trust or ll_c >= c.base):
+                    found, ll = True, ll_c
+                    break
+                step = 0.5 * step
+                trust = False
+        if found:
+            c.phi, c.base, c.line = cand, ll, None
+            c.steps += 1
+            if dec < self.DEC_STOP:
+                c.status, c.phase = "converged", "view"
+            elif c.steps >= self.MAX_STEPS:
+                c.status, c.phase = "failed", "done"
+            else:
+                c.phase = "solve"
+        elif tried + tries >= self.MAX_TRIES:
+            c.steps += 1
+            c.line = None
+            c.status, c.phase = "failed", "done"
+        else:
+            c.line = (step, dec, trust, tried + tries)
 
     def _evaluate(self) -> None:
         """The switching rule (module notes) on the candidates' converged maximisers."""
@@ -471,6 +799,7 @@ class DelaySearch:
         if not valid:
             self._leader = None
             self._streak = 0
+            self._tuples()
             return
         best_ll, leader = max(valid, key=lambda t: (t[0], -t[1]))  # ties: the smaller delay
         if leader != self._leader:
@@ -487,44 +816,65 @@ class DelaySearch:
             self._streak = 0
         c = self._cands[self._delay - self.lo]
         if self._converged[self._delay] and c.reported is not None:
-            self._se, self._sigma2 = self._errors(c, c.reported)
+            if c.view is None:  # converged on this sample: its view was due on the next
+                c.view = self._errors(c, c.phi)
+            self._se, self._sigma2 = c.view
+        self._tuples()
 
     def _errors(self, c: _Candidate, phi: np.ndarray) -> tuple[list[float] | None, float]:
         """Standard errors (inverse information on the bin means; ``None`` when it is singular)
-        and ``w^T S w / N`` of ``phi``."""
+        and ``w^T S w / N`` of ``phi`` (compiled: :func:`~online_wiener.kernels._information_se`,
+        the reference's inverse where it finds the information not positive definite)."""
         na, nb, r = self.na, self.nb, self.r
         S = self._sub(c)
-        ybar, n = OutputHistogram.means(self.hist.n, self.hist.s)
-        R = stats_information(phi, S, self.Nw, point_powers(ybar, r), n, na, nb, r)
-        se: list[float] | None
-        try:
-            se = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R)))).tolist()
-        except np.linalg.LinAlgError:
-            se = None
+        se: list[float] | None = None
+        if self._k is not None:
+            ok, se_k = self._k.information_se(phi, S, self.Nw, self.hist.n, self.hist.s, na, nb, r)
+            if ok:
+                se = se_k.tolist()
+        if se is None:
+            ybar, n = OutputHistogram.means(self.hist.n, self.hist.s)
+            R = stats_information(phi, S, self.Nw, point_powers(ybar, r), n, na, nb, r)
+            try:
+                se = np.sqrt(np.abs(np.diagonal(np.linalg.inv(R)))).tolist()
+            except np.linalg.LinAlgError:
+                se = None
         if se is not None and not all(map(math.isfinite, se)):
             se = None
         wv, _ = w_of(phi, na, nb, r)
         return se, float(wv @ S @ wv) / self.Nw
 
     # --------------------------------------------------------------- snapshot
+    def _tuples(self) -> None:
+        """The evaluation's fields of the snapshot, made once per evaluation."""
+        self._ll_t = tuple((nk, self._loglik[nk]) for nk in self.delays)
+        self._conv_t = tuple(nk for nk in self.delays if self._converged[nk])
+        self._se_t = None if self._se is None else tuple(self._se)
+        self._model: tuple[np.ndarray, int, WienerModel] | None = None
+
     def choice(self) -> DelayChoice:
         """The current choice (immutable)."""
         c = self._cands[self._delay - self.lo]
         model = None
-        if c.reported is not None:
-            p = c.reported
-            model = WienerModel(a=p[: self.na], b=p[self.na : self.na + self.nb], gamma=gamma_of(p, self.na, self.nb),
-                                delay=self._delay)
-        return DelayChoice(n=self._n, delay=self._delay, leader=self._leader,
-                           loglik=tuple((nk, self._loglik[nk]) for nk in self.delays),
-                           converged=tuple(nk for nk in self.delays if self._converged[nk]), streak=self._streak,
-                           switches=self._switches, evaluations=self._evaluations, rejected=self._rejected,
-                           model=model, se=None if model is None or self._se is None else tuple(self._se),
-                           sigma2=None if model is None else self._sigma2)
+        p = c.reported
+        if p is not None:
+            cached = self._model
+            if cached is not None and cached[0] is p and cached[1] == self._delay:
+                model = cached[2]
+            else:
+                na, nb = self.na, self.nb
+                model = WienerModel._trusted(p[:na].copy(), p[na : na + nb].copy(), gamma_of(p, na, nb),
+                                             delay=self._delay)
+                self._model = (p, self._delay, model)
+        return DelayChoice(n=self._n, delay=self._delay, leader=self._leader, loglik=self._ll_t,
+                           converged=self._conv_t, streak=self._streak, switches=self._switches,
+                           evaluations=self._evaluations, rejected=self._rejected, model=model,
+                           se=None if model is None else self._se_t, sigma2=None if model is None else self._sigma2)
 
     # ------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
         """JSON-able state; :meth:`from_state_dict` resumes bit-identically."""
+        P, lag = self._P, self._lag
         return {
             "format": FORMAT, "version": VERSION,
             "orders": [self.na, self.nb, self.r], "delays": [self.lo, self.hi], "start": self.start,
@@ -535,7 +885,7 @@ class DelaySearch:
             "loglik": [self._loglik[nk] for nk in self.delays],
             "converged": [self._converged[nk] for nk in self.delays],
             "se": self._se, "sigma2": self._sigma2,
-            "lags": {"ypow": [list(p) for p in self._ypow], "u": list(self._u)},
+            "lags": {"ypow": lag[:P].reshape(self.na + 1, self.r + 1).tolist(), "u": lag[P:].tolist()},
             "rows": {"m": self._m, "V": self._V[: self._m].tolist()},
             "S": self.S.tolist(), "Nw": self.Nw, "hist": self.hist.state_dict(),
             "candidates": [c.state_dict() for c in self._cands],
@@ -543,7 +893,8 @@ class DelaySearch:
 
     @classmethod
     def from_state_dict(cls, d: Mapping[str, Any]) -> "DelaySearch":
-        """Rebuild a search from :meth:`state_dict` output.
+        """Rebuild a search from :meth:`state_dict` output (also of version 1, written before
+        the candidates' phases: an iterating candidate goes on with a Newton direction).
 
         Raises
         ------
@@ -551,7 +902,7 @@ class DelaySearch:
             If the dict is not a state of this class.
         """
         try:
-            if d.get("format") != FORMAT or int(d["version"]) != VERSION:
+            if d.get("format") != FORMAT or int(d["version"]) not in (1, VERSION):
                 raise ValueError("format or version")
             na, nb, r = (int(v) for v in d["orders"])
             lo, hi = (int(v) for v in d["delays"])
@@ -577,14 +928,16 @@ class DelaySearch:
             ypow = d["lags"]["ypow"]
             if len(ypow) != na + 1:
                 raise ValueError("output lags of a wrong length")
-            s._ypow = [[float(v) for v in array_from(p, (r + 1,))] for p in ypow]
-            s._u = [float(v) for v in array_from(d["lags"]["u"], (s._nu,))]
+            s._lag[: s._P] = np.concatenate([array_from(p, (r + 1,)) for p in ypow])
+            s._lag[s._P :] = array_from(d["lags"]["u"], (s._nu,))
             m = int(d["rows"]["m"])
             if not 0 <= m < s.block:
                 raise ValueError(f"block row count {m} out of range")
             s._m = m
             if m:
                 s._V[:m] = array_from(d["rows"]["V"], (m, s._De))
+            if s._rows is not None:
+                s._rows[1](s._acc, s._V, m, s.forgetting)
             s.S = array_from(d["S"], (s._De, s._De))
             s.Nw = float(d["Nw"])
             s.hist = OutputHistogram.from_state_dict(d["hist"])
@@ -593,7 +946,8 @@ class DelaySearch:
                 raise ValueError("candidates of a wrong count")
             for c, cd in zip(s._cands, cands):
                 c.load(cd)
-                c.base = s._loglik_of(c, c.phi) if c.on else None  # recomputed to the same bits
+                c.base = s._loglik_of(c, c.phi) if c.on and c.phase != "base" else None  # the same bits
+            s._tuples()
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ConfigError(f"not a DelaySearch state: {exc}") from None
         return s
