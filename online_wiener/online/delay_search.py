@@ -408,9 +408,11 @@ class DelaySearch:
     DEC_TRUST = 1e-4
     #: blocks between looks at the least-squares start (taken if better by 1 in log-likelihood)
     RESTART_EVERY = 20
-    #: points of a line search (halvings of the step) before a step fails, and per sample
+    #: points of a line search (halvings of the step) before a step fails, and per sample (two:
+    #: steps of the wrong delays often end near ``g' = 0`` and need halvings; with one the
+    #: iterations of a block of 100 rows do not all converge)
     MAX_TRIES = 40
-    SEARCH_TRIES = 1
+    SEARCH_TRIES = 2
     #: pivot test of the compiled Newton solve (the refinement's ``PD_TOL``)
     PD_TOL = 1e-10
 
