@@ -1,10 +1,12 @@
 """The online delay search: shared statistic, candidates' maximisers, switching rule, state."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from online_wiener import kernels
 from online_wiener.batch import identify
 from online_wiener.errors import ConfigError, DataError
 from online_wiener.likelihood import point_powers, stats_loglik
@@ -194,3 +196,141 @@ def test_the_choice_before_any_evaluation_and_its_json() -> None:
     assert set(DelaySearch(NA, NB, R, 2, 4).choice().estimate_fields()) == {
         "delay", "delay_leader", "delay_loglik", "delay_converged", "delay_streak", "delay_switches",
         "delay_evaluations"}
+
+
+# ------------------------------------------------- the phases, the two paths, the state formats
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.fixture(params=["compiled", "reference"])
+def kernel(request):
+    """Both arithmetic paths: the compiled kernels (numba) and the numpy reference."""
+    if request.param == "reference":
+        request.getfixturevalue("reference_kernel")
+    elif kernels.name() == "numpy":
+        pytest.skip("numba is not installed (or ONLINE_WIENER_KERNEL=numpy)")
+    return request.param
+
+
+def _stream(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    d = generate(paper_system(), n, 0.025, seed=seed, delay=3)
+    u, y = d.u.copy(), d.y.copy()
+    u[777] = np.nan  # a rejected sample in the middle of a block: the rows restart
+    y[1500] = np.inf
+    return u, y
+
+
+def test_every_split_and_every_restored_state_continue_bit_identically(kernel) -> None:
+    u, y = _stream(2600, 8)
+    ref = DelaySearch(NA, NB, R, 1, 4, start=1, forgetting=0.9995, block=60)
+    ref.update_many(u, y)
+    assert ref.choice().delay == 3 and ref.choice().rejected == 2
+    # one sample at a time, with a state round trip (through JSON) after every sample in two windows that
+    # start at a block's end (the first, the 20th: least-squares starts): every kind of phase is cut
+    s = DelaySearch(NA, NB, R, 1, 4, start=1, forgetting=0.9995, block=60)
+    phases = set()
+    for i, (ui, yi) in enumerate(zip(u.tolist(), y.tolist())):
+        s.update(ui, yi)
+        if 60 <= i < 140 or 1200 <= i < 1260:
+            phases.update(c["phase"] for c in s.state_dict()["candidates"])
+            s = DelaySearch.from_state_dict(json.loads(json.dumps(s.state_dict(), allow_nan=False)))
+    assert {"base", "start", "trial", "solve", "search", "view", "done"} <= phases
+    assert s.state_dict() == ref.state_dict()
+    assert s.choice().to_dict() == ref.choice().to_dict() and s.choice().se == ref.choice().se
+    # runs of random lengths
+    rng = np.random.default_rng(3)
+    t = DelaySearch(NA, NB, R, 1, 4, start=1, forgetting=0.9995, block=60)
+    i = 0
+    while i < u.size:
+        k = int(rng.integers(1, 250))
+        t.update_many(u[i : i + k], y[i : i + k])
+        i += k
+    assert t.state_dict() == ref.state_dict()
+    assert t.choice().to_dict() == ref.choice().to_dict() and t.choice().sigma2 == ref.choice().sigma2
+
+
+def test_the_compiled_path_agrees_with_the_reference_within_rounding(monkeypatch) -> None:
+    if kernels.name() == "numpy":
+        pytest.skip("numba is not installed (or ONLINE_WIENER_KERNEL=numpy)")
+    d = generate(paper_system(), 5000, 0.025, seed=12, delay=2)
+    fast = DelaySearch(NA, NB, R, 0, 4, start=0)
+    monkeypatch.setattr(kernels, "name", lambda: "numpy")
+    slow = DelaySearch(NA, NB, R, 0, 4, start=0)
+    assert fast._k is not None and slow._k is None
+    for i in range(0, d.u.size, 100):
+        a = fast.update_many(d.u[i : i + 100], d.y[i : i + 100])
+        b = slow.update_many(d.u[i : i + 100], d.y[i : i + 100])
+        assert (a.delay, a.leader, a.switches, a.streak) == (b.delay, b.leader, b.switches, b.streak), i
+        # a wrong delay's maximum is often on the boundary g' = 0, where its steps depend on the last bits (which
+        # of the Hessian and the information is taken): its iterations may converge in a block on one path only
+        if i >= 300:
+            assert 2 in a.converged and 2 in b.converged, i
+        for (nk, la), (_, lb) in zip(a.loglik, b.loglik):
+            assert (la is None) == (lb is None), (i, nk)
+            if nk in a.converged and nk in b.converged:  # a maximum (an unconverged iterate depends on its path)
+                # the statistics agree to rounding; w^T S w cancels their leading digits
+                assert la == pytest.approx(lb, rel=1e-9, abs=1e-6), (i, nk)
+        if a.model is not None:
+            # the maximisers of statistics equal to rounding, each converged to a decrement of 1e-10
+            assert np.all(np.abs(pack(a.model) - pack(b.model)) < 1e-4 * np.asarray(b.se)), i
+            np.testing.assert_allclose(a.se, b.se, rtol=1e-6)
+            assert a.sigma2 == pytest.approx(b.sigma2, rel=1e-9)
+    np.testing.assert_allclose(fast.S, slow.S, rtol=1e-12, atol=1e-12 * np.abs(slow.S).max())
+    assert fast.hist.n.tolist() == slow.hist.n.tolist() and fast.Nw == slow.Nw
+    assert fast.choice().delay == 2 and fast.choice().switches == 1
+
+
+def test_no_sample_carries_more_than_one_phase_of_each_candidate(kernel, monkeypatch) -> None:
+    d = generate(paper_system(), 1500, 0.025, seed=5, delay=2)
+    s = DelaySearch(NA, NB, R, 0, 4, start=0)
+    ran: list[int] = []
+    phase = s._phase
+    monkeypatch.setattr(s, "_phase", lambda c: (ran.append(c.nk), phase(c)))
+    per_sample = []
+    for ui, yi in zip(d.u.tolist(), d.y.tolist()):
+        ran.clear()
+        s.update(ui, yi)
+        per_sample.append(len(ran))
+        assert len(set(ran)) == len(ran)
+    assert max(per_sample) == 5 and sum(per_sample) > 5 * 100  # the iterations ran, spread over the samples
+    assert s.choice().delay == 2
+
+
+def test_a_state_of_the_first_format_loads_and_continues_like_a_fresh_search(kernel) -> None:
+    # tests/data/delay_search_v1.json: DelaySearch(2, 2, 5, 1, 4, start=1).state_dict() of the first
+    # format (a whole Newton step of each candidate per sample), after 1208 samples of
+    # generate(paper_system(), 3000, 0.025, seed=21, delay=3): three samples after a block, every
+    # candidate iterating
+    state = json.loads((DATA / "delay_search_v1.json").read_text())
+    assert state["version"] == 1 and {c["status"] for c in state["candidates"]} == {"iterating"}
+    restored = DelaySearch.from_state_dict(state)
+    assert [c["phase"] for c in restored.state_dict()["candidates"]] == ["solve"] * 4
+    assert restored.state_dict()["version"] == 2
+    d = generate(paper_system(), 3000, 0.025, seed=21, delay=3)
+    fresh = DelaySearch(2, 2, 5, 1, 4, start=1)
+    fresh.update_many(d.u[:1208], d.y[:1208])
+    np.testing.assert_allclose(restored.S, fresh.S, rtol=1e-12, atol=1e-12 * np.abs(fresh.S).max())
+    a, b = restored.choice(), fresh.choice()
+    for i in range(1208, 3100, 100):
+        assert (a.n, a.delay, a.leader, a.switches, a.evaluations, a.converged) == (
+            b.n, b.delay, b.leader, b.switches, b.evaluations, b.converged), i
+        for (nk, la), (_, lb) in zip(a.loglik, b.loglik):
+            assert nk not in a.converged or la == pytest.approx(lb, rel=1e-9, abs=1e-6), i
+        assert np.all(np.abs(pack(a.model) - pack(b.model)) < 1e-4 * np.asarray(b.se)), i
+        a = restored.update_many(d.u[i : i + 100], d.y[i : i + 100])
+        b = fresh.update_many(d.u[i : i + 100], d.y[i : i + 100])
+    again = DelaySearch.from_state_dict(json.loads(json.dumps(restored.state_dict(), allow_nan=False)))
+    assert again.state_dict() == restored.state_dict()
+
+
+def test_a_state_with_a_phase_but_not_its_state_is_a_config_error() -> None:
+    d = generate(paper_system(), 400, 0.025, seed=2, delay=2)
+    s = DelaySearch(NA, NB, R, 1, 3)
+    s.update_many(d.u, d.y)
+    st = s.state_dict()
+    for change in ({"phase": "search", "line": None}, {"phase": "trial", "trials": []}, {"phase": "jump"}):
+        broken = {**st, "candidates": [{**st["candidates"][0], **change}] + st["candidates"][1:]}
+        with pytest.raises(ConfigError):
+            DelaySearch.from_state_dict(broken)
+    with pytest.raises(ConfigError):
+        DelaySearch.from_state_dict({**st, "version": 3})
