@@ -12,8 +12,9 @@ fresh object each:
 
 * **many**: ``update_many`` over all samples, per sample;
 * **update**: ``update(u, y)`` per call (``time.perf_counter_ns`` around each), its mean, p50,
-  p99 and max: the statistic's block product and the Newton steps of the K candidates fall on
-  the samples just after each block;
+  p99 and max: the samples just after each block carry one phase of each candidate's Newton
+  iterations (the max also takes the machine's scheduling: another process's time slice is
+  4 ms, and the first calls load the compiled kernels);
 * the same two for one ``OnlineIdentifier(2, 2, 5, delay=delay)`` with the default options
   (the exact-likelihood refinement), the unit of the ratio columns: the search with K
   candidates against the one identifier a fixed delay needs (K identifiers would cost K).
