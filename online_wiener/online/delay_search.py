@@ -41,8 +41,9 @@ The work per sample
     :func:`online_wiener.kernels.name`) the rows run in compiled loops for a whole run of
     samples (:func:`_take_rows`: a call returns at the end of a block) and each phase is one
     compiled kernel of the refinement (:func:`online_wiener.kernels.compiled`: ``valid_loglik``,
-    ``direction``, ``halvings``, ``points``, ``information_se``); the numpy reference builds the
-    rows in Python and folds a block by one matrix product.  The two agree within rounding.
+    ``direction``, ``halvings``, ``points``, ``information_se``; the least-squares start by
+    :func:`_ls_solve`); the numpy reference builds the rows in Python and folds a block by one
+    matrix product.  The two agree within rounding.
 
 The switching rule
     After every block of ``block`` rows the statistics take the block and every candidate
@@ -91,6 +92,7 @@ import numpy as np
 
 from .. import kernels
 from ..errors import ConfigError, DataError
+from ..kernels import _cholesky, _cholesky_solve, _psd_solve
 from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from ..linalg import solve_psd
 from ..model import WienerModel, is_stable, stabilize
@@ -366,11 +368,30 @@ def _fold_rows(acc: np.ndarray, S: np.ndarray, decay: float, V: np.ndarray, m: i
     return S2, True, n2, s2
 
 
+def _ls_solve(S: np.ndarray, reg: np.ndarray, col: int) -> np.ndarray:
+    """The least-squares start's normal equations ``S[reg, reg] beta = S[reg, col]``: by the
+    equilibrated Cholesky solve when every pivot is above ``1e-13``
+    (:func:`~online_wiener.kernels._cholesky`), else by the minimum-norm eigen-solve of
+    :func:`~online_wiener.linalg.solve_psd` (:func:`~online_wiener.kernels._psd_solve`), the
+    reference's solve for every matrix (the two agree where the matrix is well determined)."""
+    q = reg.size
+    M = np.empty((q, q))
+    rhs = np.empty(q)
+    for a in range(q):
+        rhs[a] = S[reg[a], col]
+        for b in range(q):
+            M[a, b] = S[reg[a], reg[b]]
+    ok, L, d = _cholesky(M, 1e-13)
+    return _cholesky_solve(L, d, rhs) if ok else _psd_solve(M, rhs)
+
+
 @functools.lru_cache(maxsize=1)
-def _sample_kernels() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
-    """The compiled ``(take, reaccumulate, fold)`` of the sample path (numba required)."""
-    k = kernels.compile_functions((_accumulate_row, _reaccumulate_rows, _take_rows, _fold_rows))
-    return k["_take_rows"], k["_reaccumulate_rows"], k["_fold_rows"]
+def _sample_kernels() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
+    """The compiled ``(take, reaccumulate, fold, ls_solve)`` of the sample path and the
+    least-squares start (numba required)."""
+    k = kernels.compile_functions((_accumulate_row, _reaccumulate_rows, _take_rows, _fold_rows, kernels._cholesky,
+                                   kernels._cholesky_solve, kernels._psd_solve, _ls_solve))
+    return k["_take_rows"], k["_reaccumulate_rows"], k["_fold_rows"], k["_ls_solve"]
 
 
 class DelaySearch:
@@ -707,7 +728,10 @@ class DelaySearch:
         R1 = r + 1
         reg = [0] + [k * R1 + j for k in range(na + 1) for j in range(1, R1) if (k, j) != (0, 1)]
         reg += list(range(self._P, self._P + nb))
-        beta = solve_psd(S[np.ix_(reg, reg)], S[reg, 1])
+        if self._rows is not None:
+            beta = self._rows[3](S, np.array(reg, dtype=np.int64), 1)
+        else:
+            beta = solve_psd(S[np.ix_(reg, reg)], S[reg, 1])
         if not np.all(np.isfinite(beta)):
             return []
         coef = dict(zip(reg, beta.tolist()))
