@@ -11,7 +11,8 @@ from online_wiener.batch import identify
 from online_wiener.errors import ConfigError, DataError
 from online_wiener.likelihood import point_powers, stats_loglik
 from online_wiener.model import WienerModel
-from online_wiener.online.delay_search import DelaySearch
+from online_wiener.linalg import solve_psd
+from online_wiener.online.delay_search import DelaySearch, _sample_kernels
 from online_wiener.parametrisation import pack
 from online_wiener.systems import generate, paper_system
 
@@ -334,3 +335,24 @@ def test_a_state_with_a_phase_but_not_its_state_is_a_config_error() -> None:
             DelaySearch.from_state_dict(broken)
     with pytest.raises(ConfigError):
         DelaySearch.from_state_dict({**st, "version": 3})
+
+
+def test_the_compiled_least_squares_start_solves_as_the_reference() -> None:
+    if kernels.name() == "numpy":
+        pytest.skip("numba is not installed (or ONLINE_WIENER_KERNEL=numpy)")
+    d = generate(paper_system(), 2000, 0.025, seed=6, delay=2)
+    s = DelaySearch(NA, NB, R, 1, 3)
+    s.update_many(d.u, d.y)
+    S = s._sub(s._cands[1])
+    reg = np.array([0, 2, 3, 4, 5, 7, 8, 9, 10, 11, 13, 14, 15, 16, 17, 18, 19])
+    ls_solve = _sample_kernels()[3]
+    assert kernels._cholesky(S[np.ix_(reg, reg)], 1e-13)[0]  # the Cholesky solve
+    want = solve_psd(S[np.ix_(reg, reg)], S[reg, 1])
+    np.testing.assert_allclose(ls_solve(S, reg, 1), want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
+    # a singular system (a regressor twice): no Cholesky, the minimum-norm solution of the eigen-solve
+    twice = np.concatenate((reg, reg[-1:]))
+    assert not kernels._cholesky(S[np.ix_(twice, twice)], 1e-13)[0]
+    want = solve_psd(S[np.ix_(twice, twice)], S[twice, 1])
+    got = ls_solve(S, twice, 1)
+    assert got[-1] == pytest.approx(got[-2], rel=1e-6)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
