@@ -346,12 +346,10 @@ def test_the_compiled_least_squares_start_solves_as_the_reference() -> None:
     S = s._sub(s._cands[1])
     reg = np.array([0, 2, 3, 4, 5, 7, 8, 9, 10, 11, 13, 14, 15, 16, 17, 18, 19])
     ls_solve = _sample_kernels()[3]
-    assert kernels._cholesky(S[np.ix_(reg, reg)], 1e-13)[0]  # the Cholesky solve
     want = solve_psd(S[np.ix_(reg, reg)], S[reg, 1])
     np.testing.assert_allclose(ls_solve(S, reg, 1), want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
-    # a singular system (a regressor twice): no Cholesky, the minimum-norm solution of the eigen-solve
+    # a singular system (a regressor twice): the minimum-norm solution
     twice = np.concatenate((reg, reg[-1:]))
-    assert not kernels._cholesky(S[np.ix_(twice, twice)], 1e-13)[0]
     want = solve_psd(S[np.ix_(twice, twice)], S[twice, 1])
     got = ls_solve(S, twice, 1)
     assert got[-1] == pytest.approx(got[-2], rel=1e-6)

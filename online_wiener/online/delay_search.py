@@ -67,7 +67,7 @@ The switching rule
 What a choice includes
     The delay, leader and likelihoods reported after sample ``i`` are those of the last
     evaluation, on the sample that completed the last block; they use the statistics of the
-    blocks before it (every row up to ``block`` rows before that sample).  The reported model
+    blocks before that one (the rows made ``block`` rows or more before that sample).  The reported model
     is the maximiser of the reported delay at the last evaluation in which it converged, on the
     statistics of that evaluation, with its standard errors and ``sigma2`` on them.
 
@@ -92,7 +92,7 @@ import numpy as np
 
 from .. import kernels
 from ..errors import ConfigError, DataError
-from ..kernels import _cholesky, _cholesky_solve, _psd_solve
+from ..kernels import _psd_solve
 from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from ..linalg import solve_psd
 from ..model import WienerModel, is_stable, stabilize
@@ -369,11 +369,12 @@ def _fold_rows(acc: np.ndarray, S: np.ndarray, decay: float, V: np.ndarray, m: i
 
 
 def _ls_solve(S: np.ndarray, reg: np.ndarray, col: int) -> np.ndarray:
-    """The least-squares start's normal equations ``S[reg, reg] beta = S[reg, col]``: by the
-    equilibrated Cholesky solve when every pivot is above ``1e-13``
-    (:func:`~online_wiener.kernels._cholesky`), else by the minimum-norm eigen-solve of
-    :func:`~online_wiener.linalg.solve_psd` (:func:`~online_wiener.kernels._psd_solve`), the
-    reference's solve for every matrix (the two agree where the matrix is well determined)."""
+    """The least-squares start's normal equations ``S[reg, reg] beta = S[reg, col]`` by the
+    minimum-norm eigen-solve of :func:`~online_wiener.linalg.solve_psd` (eigenvalues below
+    ``1e-13`` of the largest dropped), compiled (:func:`~online_wiener.kernels._psd_solve`).
+    The normal equations of the output powers are ill-conditioned: a Cholesky solve, 50 times
+    cheaper, gives other starting points in the directions the eigen-solve drops, and the
+    iterations from them take longer on the first blocks."""
     q = reg.size
     M = np.empty((q, q))
     rhs = np.empty(q)
@@ -381,16 +382,15 @@ def _ls_solve(S: np.ndarray, reg: np.ndarray, col: int) -> np.ndarray:
         rhs[a] = S[reg[a], col]
         for b in range(q):
             M[a, b] = S[reg[a], reg[b]]
-    ok, L, d = _cholesky(M, 1e-13)
-    return _cholesky_solve(L, d, rhs) if ok else _psd_solve(M, rhs)
+    return _psd_solve(M, rhs)
 
 
 @functools.lru_cache(maxsize=1)
 def _sample_kernels() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
     """The compiled ``(take, reaccumulate, fold, ls_solve)`` of the sample path and the
     least-squares start (numba required)."""
-    k = kernels.compile_functions((_accumulate_row, _reaccumulate_rows, _take_rows, _fold_rows, kernels._cholesky,
-                                   kernels._cholesky_solve, kernels._psd_solve, _ls_solve))
+    k = kernels.compile_functions((_accumulate_row, _reaccumulate_rows, _take_rows, _fold_rows, kernels._psd_solve,
+                                   _ls_solve))
     return k["_take_rows"], k["_reaccumulate_rows"], k["_fold_rows"], k["_ls_solve"]
 
 
