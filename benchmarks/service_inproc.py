@@ -69,25 +69,28 @@ def takes(n: int, batch: int, take: int, seed: int = 0) -> list[list[tuple[str, 
 
 
 def run(groups, every: int, record: str | None) -> tuple[float, float, IdentifierService]:
-    """Seconds of the worker's steps over ``groups``, of them in the identifier's ``update_many``,
-    and the service (its plant fed)."""
+    """Seconds of the worker's steps over ``groups``, of them in the identifier's ``update_many``
+    (or ``update``), and the service (its plant fed)."""
     cfg = ServiceConfig(plants=["p"], every=every, record=record)
     svc = IdentifierService(cfg, log=lambda s: None)
     if record is not None:
         svc.recording.open(resume=None)
     ps = PlantState("p", OnlineIdentifier(*cfg.orders, **cfg.options), Aligner(cfg.window, cfg.max_wait), 0.0)
     ps.pub = _Sink()
-    inner = ps.ident.update_many
     spent = [0.0]
 
-    def timed_update_many(u, y):  # the identifier's share of the step, timed where the service calls it
-        t = time.perf_counter()
-        try:
-            return inner(u, y)
-        finally:
-            spent[0] += time.perf_counter() - t
+    def timed(inner):  # the identifier's share of the step, timed where the service calls it
+        def call(u, y):
+            t = time.perf_counter()
+            try:
+                return inner(u, y)
+            finally:
+                spent[0] += time.perf_counter() - t
+        return call
 
-    ps.ident.update_many = timed_update_many
+    # update_many for the pairs of an estimate, update when it is one pair (K = 1)
+    ps.ident.update_many = timed(ps.ident.update_many)
+    ps.ident.update = timed(ps.ident.update)
     svc._plants["p"] = ps
     svc._last_tick = 1e18  # no tick: the periodic work is not per sample
     t0 = time.perf_counter()
@@ -131,7 +134,7 @@ def main(argv=None) -> int:
           f"recording {'on' if record else 'off'}")
     print(f"service step     {1e6 * wall / n:7.3f} us/sample  ({n / wall:9.0f} samples/s)  fed {ps.fed}, "
           f"estimates {ps.estimates}")
-    print(f"in update_many   {1e6 * inside / n:7.3f} us/sample")
+    print(f"in the identifier {1e6 * inside / n:7.3f} us/sample")
     print(f"service's own    {1e6 * (wall - inside) / n:7.3f} us/sample  (the rest: parse, alignment, "
           f"queues, recording, estimates)")
     if ns.profile:

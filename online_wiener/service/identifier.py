@@ -540,13 +540,17 @@ class IdentifierService:
             b = min(n, a + step)
             us, ys = (c.u, c.y) if n <= step else (c.u[a:b], c.y[a:b])
             self.recording.write_pairs(ps, a, b)
+            one = n == 1  # one pair (an estimate every sample): update, the same bits without the arrays
             try:
-                ps.last_est = ps.ident.update_many(us, ys)
+                ps.last_est = ps.ident.update(us[0], ys[0]) if one else ps.ident.update_many(us, ys)
             except Exception as exc:  # the identifier keeps its state on errors; count and go on
                 self._error(exc)
             if ps.search is not None and not ps.ident.frozen:  # frozen: the search stops too
                 try:
-                    ps.search.update_many(us, ys)
+                    if one:
+                        ps.search.update(us[0], ys[0])
+                    else:
+                        ps.search.update_many(us, ys)
                 except Exception as exc:
                     self._error(exc)
             done = b
