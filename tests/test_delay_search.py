@@ -354,3 +354,30 @@ def test_the_compiled_least_squares_start_solves_as_the_reference() -> None:
     got = ls_solve(S, twice, 1)
     assert got[-1] == pytest.approx(got[-2], rel=1e-6)
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
+
+
+def test_no_kernel_of_the_search_is_compiled_after_its_first_construction():
+    """The first DelaySearch of a process brings every kernel its samples reach into it (a
+    short search at construction): no later sample of any option set waits for numba."""
+    pytest.importorskip("numba")
+    if kernels.name() == "numpy":
+        pytest.skip("the numpy reference has no kernels")
+    DelaySearch(2, 2, 5, lo=1, hi=3)
+
+    def signatures():
+        disp = {**{f"refinement.{n}": d for n, d in kernels.compiled()._asdict().items()},
+                **{f"search.{i}": d for i, d in enumerate(_sample_kernels())}}
+        return {name: tuple(d.signatures) for name, d in disp.items()}
+
+    before = signatures()
+    d = generate(paper_system(), 2500, 0.025, seed=5, delay=2)
+    u, y = d.u.copy(), d.y.copy()
+    y[700] = np.nan  # a rejected sample restarts the lags
+    for opts in ({}, {"forgetting": 0.995}, {"block": 37}):
+        search = DelaySearch(2, 2, 5, lo=0, hi=4, **opts)
+        search.update_many(u[:1500], y[:1500])
+        for a, b in zip(u[1500:1700], y[1500:1700]):
+            search.update(a, b)
+        search = DelaySearch.from_state_dict(json.loads(json.dumps(search.state_dict())))
+        search.update_many(u[1700:], y[1700:])
+    assert signatures() == before
