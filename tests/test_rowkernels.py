@@ -368,3 +368,23 @@ def test_a_snapshots_values_are_those_of_its_model_and_its_message(paper_data, k
         assert m.a.tolist() == msg["a"] == first.a.tolist() and m.b.tolist() == msg["b"]
         assert m.gamma.tolist() == msg["gamma"] == first.gamma.tolist()
     assert first.theta.tolist() == first._theta_point.tolist()
+
+
+def test_a_snapshot_reads_the_same_after_the_forgetting_factor_changes(paper_data):
+    """``set_option("forgetting")`` makes the compiled path's block sums anew (those of the
+    unfinished block, in place, and of a block whose folds are due): a snapshot taken before,
+    read only after, reads what a copy made before reads (it holds the sums of its time, never
+    changed in place)."""
+    u, y = paper_data
+    ident = OnlineIdentifier(2, 2, 5, refine=None)
+    n = _completed_iv_block(ident, u[1100:], y[1100:]) + 1100
+    due = ident.estimate()  # the due block's folds pending
+    due_copy = copy.deepcopy(due)
+    ident.set_option("forgetting", 0.995)
+    ident.update_many(u[n : n + 10], y[n : n + 10])
+    mid = ident.estimate()  # ten rows of an unfinished block
+    mid_copy = copy.deepcopy(mid)
+    ident.set_option("forgetting", 0.99)
+    ident.update_many(u[n + 10 : n + 20], y[n + 10 : n + 20])
+    assert due.to_dict() == due_copy.to_dict() and mid.to_dict() == mid_copy.to_dict()
+    assert due.to_dict() != mid.to_dict()
