@@ -98,12 +98,14 @@ True
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Iterable, Literal, Mapping
 
 import numpy as np
 
 from .. import __version__
 from ..errors import ConfigError, DataError
+from ..parametrisation import gamma_direct
 from ..regressors import n_params
 from .estimate import Estimate
 from .lags import AuxiliaryModel, BlockRows, LagBuffers
@@ -612,18 +614,30 @@ class OnlineIdentifier:
                 return
 
     def _refiner_starts(self) -> list[Callable[[], np.ndarray]]:
-        """Starting points the refinement may take, as of this block: the Stage II model (when
-        reported; solved when the refinement calls for it) and the LS-type linear part with
-        ``g(y) = y``."""
+        """Starting points the refinement may take, as of this block: the two-stage model of the
+        completed blocks (when reported: the IV estimate their block steps solved, and Stage II
+        (48) on their sums with it, or (20)/(38); solved when the refinement calls for it) and the
+        LS-type linear part with ``g(y) = y``.  Both from the blocks the refinement's statistics
+        hold, without a solve of the unfinished block's rows."""
         na, nb, r = self.na, self.nb, self.r
         cands: list[Callable[[], np.ndarray]] = []
-        est = self._snapshot(refined=False)
-        if est.stage == "iv":
-            cands.append(est._point)
+        if self._nreg >= self.p and self._reports_iv():
+            theta = self._stage1.theta(True)
+            view = self._stage2.view(None, None, self._opts.forgetting) if self._niv >= self._opts.iv_settle else None
+            cands.append(functools.partial(self._two_stage_point, theta, view, na, nb, r))
         t = self._stage1.linear_theta()
         ls = np.concatenate((t[:na], t[na : na + nb], np.zeros(r)))
         cands.append(lambda: ls)
         return cands
+
+    @staticmethod
+    def _two_stage_point(theta: np.ndarray, view: Stage2View | None, na: int, nb: int, r: int) -> np.ndarray:
+        """``(a, b, gamma_0, gamma_2..r)`` of the Stage I ``theta`` with Stage II's ``gamma`` (or
+        that of (20)/(38) when Stage II has none)."""
+        gamma = None if view is None else view.point(theta, na, nb, r)
+        if gamma is None:
+            gamma = gamma_direct(theta, na, nb, r)[0].tolist()
+        return np.concatenate((theta[: na + nb], [gamma[0]], gamma[2:]))
 
     # --------------------------------------------------------------- snapshot
     def estimate(self) -> Estimate:
