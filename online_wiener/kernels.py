@@ -801,13 +801,22 @@ def _fold(X: np.ndarray, Y: np.ndarray, wt: np.ndarray, decay: float, S: np.ndar
     for i in range(m):
         wsum += wt[i]
     N2 = decay * Nw + wsum
+    inside, n2, s2 = _histogram_fold(Y, wt, m, decay, hn, hs, origin, delta)
+    return S2, N2, inside, n2, s2
+
+
+def _histogram_fold(Y: np.ndarray, wt: np.ndarray, m: int, decay: float, hn: np.ndarray, hs: np.ndarray,
+                    origin: float, delta: float) -> tuple[bool, np.ndarray, np.ndarray]:
+    """The outputs ``Y[:m]`` (weights ``wt``) into the histogram's counts ``hn`` and sums ``hs``
+    decayed by ``decay`` (``OutputHistogram.add``: the same sums as ``numpy.bincount``'s), when
+    every one falls in its bins: ``(True, counts, sums)``, new arrays; else ``(False, hn, hs)``."""
     B = hn.size
     idx = np.empty(m, dtype=np.int64)
     lo, hi = B, -1
     for i in range(m):
         t = np.floor((Y[i] - origin) / delta) if delta > 0.0 else -1.0
         if not (t >= 0.0 and t < B):
-            return S2, N2, False, hn, hs
+            return False, hn, hs
         idx[i] = int(t)
         lo = min(lo, idx[i])
         hi = max(hi, idx[i])
@@ -825,7 +834,7 @@ def _fold(X: np.ndarray, Y: np.ndarray, wt: np.ndarray, decay: float, S: np.ndar
     for b in range(span):
         n2[lo + b] = n2[lo + b] + cn[b]
         s2[lo + b] = s2[lo + b] + cs[b]
-    return S2, N2, True, n2, s2
+    return True, n2, s2
 
 
 class Refinement(NamedTuple):
@@ -874,7 +883,8 @@ def compiled() -> Refinement:
     the on-disk cache).  Raises ``ImportError`` without numba."""
     k = compile_functions((_w, _gprime, _dot2, _stable, _quadratic, _jg, _gprime_at, _log_jacobian, _loglik,
                            _valid_loglik, _kappa_n, _row_sums, _cross_sums, _kappa_sums, _newton, _cut, _halvings,
-                           _cholesky, _cholesky_solve, _psd_solve, _direction, _bin_points, _powers, _points, _information_se, _fold, _monotone, _valid,
+                           _cholesky, _cholesky_solve, _psd_solve, _direction, _bin_points, _powers, _points, _information_se,
+                           _histogram_fold, _fold, _monotone, _valid,
                            _bisect_identity))
     return Refinement(k["_loglik"], k["_newton"], k["_valid_loglik"], k["_halvings"], k["_direction"],
                       k["_points"], k["_information_se"], k["_fold"], k["_bisect_identity"])

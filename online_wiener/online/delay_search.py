@@ -92,7 +92,7 @@ import numpy as np
 
 from .. import kernels
 from ..errors import ConfigError, DataError
-from ..kernels import _psd_solve
+from ..kernels import _histogram_fold, _psd_solve
 from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
 from ..linalg import solve_psd
 from ..model import WienerModel, is_stable, stabilize
@@ -341,31 +341,11 @@ def _fold_rows(acc: np.ndarray, S: np.ndarray, decay: float, V: np.ndarray, m: i
             v = decay * S[a, b] + acc[a, b]
             S2[a, b] = v
             S2[b, a] = v
-    B = hn.size
-    idx = np.empty(m, dtype=np.int64)
-    lo, hi = B, -1
+    Y = np.empty(m)
     for i in range(m):
-        t = np.floor((V[i, 1] - origin) / delta) if delta > 0.0 else -1.0
-        if not (t >= 0.0 and t < B):
-            return S2, False, hn, hs
-        idx[i] = int(t)
-        lo = min(lo, idx[i])
-        hi = max(hi, idx[i])
-    span = hi - lo + 1
-    cn = np.zeros(span)
-    cs = np.zeros(span)
-    for i in range(m):
-        cn[idx[i] - lo] += wt[i]
-        cs[idx[i] - lo] += wt[i] * V[i, 1]
-    n2 = np.empty(B)
-    s2 = np.empty(B)
-    for b in range(B):
-        n2[b] = decay * hn[b]
-        s2[b] = decay * hs[b]
-    for b in range(span):
-        n2[lo + b] = n2[lo + b] + cn[b]
-        s2[lo + b] = s2[lo + b] + cs[b]
-    return S2, True, n2, s2
+        Y[i] = V[i, 1]
+    inside, n2, s2 = _histogram_fold(Y, wt, m, decay, hn, hs, origin, delta)
+    return S2, inside, n2, s2
 
 
 def _ls_solve(S: np.ndarray, reg: np.ndarray, col: int) -> np.ndarray:
@@ -389,8 +369,8 @@ def _ls_solve(S: np.ndarray, reg: np.ndarray, col: int) -> np.ndarray:
 def _sample_kernels() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
     """The compiled ``(take, reaccumulate, fold, ls_solve)`` of the sample path and the
     least-squares start (numba required)."""
-    k = kernels.compile_functions((_accumulate_row, _reaccumulate_rows, _take_rows, _fold_rows, kernels._psd_solve,
-                                   _ls_solve))
+    k = kernels.compile_functions((_accumulate_row, _reaccumulate_rows, _take_rows, kernels._histogram_fold, _fold_rows,
+                                   kernels._psd_solve, _ls_solve))
     return k["_take_rows"], k["_reaccumulate_rows"], k["_fold_rows"], k["_ls_solve"]
 
 
