@@ -176,6 +176,10 @@ class IdentifierService:
             self._close_all()
             raise ConfigError(f"cannot declare the service keys: {str(exc).splitlines()[0][:200] if str(exc) else exc}") \
                 from None
+        # the compiled kernels into the process before the worker runs (each brings its own in at
+        # its first construction): else the first sample of the first plant waits for them
+        OnlineIdentifier(*cfg.orders, **cfg.options)
+        self._new_search()
         self._worker = threading.Thread(target=self._work, name="identifier-worker", daemon=True)
         self._worker.start()
 
