@@ -151,11 +151,14 @@ def test_config_file_json5_sections_and_overrides(tmp_path):
 
 
 def test_serve_bad_arguments_exit_2_without_traceback(tmp_path):
-    for args in (["--orders", "0", "1", "1"], ["--connect", "nonsense"], ["--config", str(tmp_path / "none.json5")]):
+    for args in (["--orders", "0", "1", "1"], ["--connect", "nonsense"], ["--config", str(tmp_path / "none.json5")],
+                 # an option only the identifier refuses (p0 of the wrong size): before anything is opened
+                 ["--option", "p0=[[1, 2], [2, 1]]", "--record", str(tmp_path / "rec")]):
         p = subprocess.run([sys.executable, "-m", "online_wiener.cli", "serve", *args],
                            capture_output=True, text=True, timeout=60)
         assert p.returncode == 2, p.stderr
         assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert not list((tmp_path / "rec").glob("*.mcap"))  # no recording was begun
 
 
 # -------------------------------------------------------------- integration

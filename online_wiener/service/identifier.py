@@ -137,6 +137,11 @@ class IdentifierService:
     def start(self) -> None:
         """Open the session, declare subscribers and queryables, start the threads."""
         cfg = self.cfg
+        # an identifier (and a delay search) of the configuration first: a configuration they
+        # refuse fails here, before anything is opened, and their compiled kernels come into the
+        # process now (each brings them in at its first construction), not on the first sample
+        OnlineIdentifier(*cfg.orders, **cfg.options)
+        self._new_search()
         zcfg = cfg.zenoh_config()
         if cfg.timed:
             assert cfg.u is not None and cfg.y is not None
@@ -176,10 +181,6 @@ class IdentifierService:
             self._close_all()
             raise ConfigError(f"cannot declare the service keys: {str(exc).splitlines()[0][:200] if str(exc) else exc}") \
                 from None
-        # the compiled kernels into the process before the worker runs (each brings its own in at
-        # its first construction): else the first sample of the first plant waits for them
-        OnlineIdentifier(*cfg.orders, **cfg.options)
-        self._new_search()
         self._worker = threading.Thread(target=self._work, name="identifier-worker", daemon=True)
         self._worker.start()
 
