@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gc
 import json
 import signal
 import threading
@@ -37,12 +36,6 @@ def serve(config: ServiceConfig, *, stop: threading.Event | None = None,
     try:
         svc.start()
         started = True
-        # what the process holds now (modules, the compiled kernels, the configuration) lives as
-        # long as it: out of the collector's generations, its full passes see only what the run
-        # makes (in one process at 10 kHz, an estimate every sample: 4 full passes of up to 66 ms
-        # in 100,000 samples before, each one a burst of queued samples)
-        gc.collect()
-        gc.freeze()
         eps = config.zenoh_config()
         svc.log(f"ready: plants {', '.join(key(config.prefix, p, 'u', pattern=True)[:-1] + '{u,y}' for p in config.plants)}, "
                 f"orders {' '.join(map(str, config.orders))}, estimate every {config.every}; "
