@@ -877,6 +877,26 @@ def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
     return {fn.__name__: glb[fn.__name__] for fn in fns}
 
 
+def once_per_process(run: Callable[[], None]) -> Callable[[], None]:
+    """``run`` (a warm-up of compiled kernels) on the first call in a process, never again once
+    it returned; a call made while it runs (its simulated run makes the objects that call it)
+    returns at once."""
+    state = {"done": False, "running": False}
+
+    @functools.wraps(run)
+    def call() -> None:
+        if state["done"] or state["running"]:
+            return
+        state["running"] = True
+        try:
+            run()
+            state["done"] = True
+        finally:
+            state["running"] = False
+
+    return call
+
+
 @functools.lru_cache(maxsize=1)
 def compiled() -> Refinement:
     """The numba-compiled kernels of the refinement (compiled on the first call, or read from

@@ -104,6 +104,16 @@ def _round_trip(ident: OnlineIdentifier) -> OnlineIdentifier:
     return OnlineIdentifier.from_state_dict(json.loads(json.dumps(ident.state_dict(), allow_nan=False)))
 
 
+def _state_after_a_round_trip_at(n: int, u: np.ndarray, y: np.ndarray) -> str:
+    """The final state (JSON) of the default refined identifier on ``u, y`` with its state saved
+    and restored after sample ``n``."""
+    part = OnlineIdentifier(2, 2, 5, refine="ml")
+    part.update_many(u[:n], y[:n])
+    restored = _round_trip(part)
+    restored.update_many(u[n:], y[n:])
+    return json.dumps(restored.state_dict(), allow_nan=False)
+
+
 def test_state_round_trip_in_every_phase_is_bit_identical():
     """A state saved on any sample around the first refined block (the fold, the points, the
     candidate starts, directions, line searches with a halving) and around a restart block
@@ -122,11 +132,7 @@ def test_state_round_trip_in_every_phase_is_bit_identical():
     assert any(phases[n][1] for n in cuts)  # a line search that halved its step
     want = json.dumps(whole.state_dict(), allow_nan=False)
     for n in cuts:
-        part = OnlineIdentifier(2, 2, 5, refine="ml")
-        part.update_many(u_all[:n], y_all[:n])
-        restored = _round_trip(part)
-        restored.update_many(u_all[n:], y_all[n:])
-        assert json.dumps(restored.state_dict(), allow_nan=False) == want, n
+        assert _state_after_a_round_trip_at(n, u_all, y_all) == want, n
 
 
 def test_pull_towards_identity_is_spread_over_samples_and_round_trips():
@@ -149,11 +155,7 @@ def test_pull_towards_identity_is_spread_over_samples_and_round_trips():
     assert [done[n] for n in first] == [min(total, per * j) for j in range(len(first))]
     want = json.dumps(whole.state_dict(), allow_nan=False)
     for n in range(start - 2, start + 12):
-        part = OnlineIdentifier(2, 2, 5, refine="ml")
-        part.update_many(u_all[:n], y_all[:n])
-        restored = _round_trip(part)
-        restored.update_many(u_all[n:], y_all[n:])
-        assert json.dumps(restored.state_dict(), allow_nan=False) == want, n
+        assert _state_after_a_round_trip_at(n, u_all, y_all) == want, n
 
 
 def test_blocks_shorter_than_the_phases_publish_nothing_and_leave_stage_two_as_it_is():

@@ -374,30 +374,20 @@ def _sample_kernels() -> tuple[Callable[..., Any], Callable[..., Any], Callable[
     return k["_take_rows"], k["_reaccumulate_rows"], k["_fold_rows"], k["_ls_solve"]
 
 
-_warming = False
-
-
-@functools.lru_cache(maxsize=1)
+@kernels.once_per_process
 def _warm_up() -> None:
     """Bring the compiled kernels of the search into the process before its first sample (else
     the first sample waits 0.1-0.3 s for numba's cache): a short search on simulated data through
     the row path, the block step, the start and the Newton phases, and a state round trip.  Once
     per process; the constructor calls it on the compiled path."""
-    global _warming
-    if _warming:
-        return
-    _warming = True
-    try:
-        from ..systems import generate, paper_system  # noqa: PLC0415 - the online layer's own imports, at first use
+    from ..systems import generate, paper_system  # noqa: PLC0415 - the online layer's own imports, at first use
 
-        d = generate(paper_system(), 700, 0.025, seed=0, delay=2)
-        search = DelaySearch(2, 2, 5, lo=1, hi=3, block=50, forgetting=0.999)
-        search.update_many(d.u[:400], d.y[:400])
-        for i in range(400, 700):
-            search.update(d.u[i], d.y[i])
-        DelaySearch.from_state_dict(search.state_dict()).update_many(d.u[:60], d.y[:60])
-    finally:
-        _warming = False
+    d = generate(paper_system(), 700, 0.025, seed=0, delay=2)
+    search = DelaySearch(2, 2, 5, lo=1, hi=3, block=50, forgetting=0.999)
+    search.update_many(d.u[:400], d.y[:400])
+    for i in range(400, 700):
+        search.update(d.u[i], d.y[i])
+    DelaySearch.from_state_dict(search.state_dict()).update_many(d.u[:60], d.y[:60])
 
 
 class DelaySearch:

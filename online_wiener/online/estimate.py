@@ -20,7 +20,7 @@ from ..model import WienerModel
 from ..parametrisation import gamma_direct
 from .refiner import RefinedView
 from .stage1 import Stage1View
-from .stage2 import Stage2View, std_errors
+from .stage2 import Stage2View, point_gamma, std_errors
 
 __all__ = ["Estimate"]
 
@@ -181,12 +181,7 @@ class Estimate:
             return [phi[k], 1.0] + phi[k + 1 :]
         if "_solution" in self.__dict__:
             return self._solution[0]
-        theta = self._theta_point
-        if self._stage2 is not None:
-            gamma = self._stage2.point(theta, na, nb, r)
-            if gamma is not None:
-                return gamma
-        return gamma_direct(theta, na, nb, r)[0].tolist()
+        return point_gamma(self._stage2, self._theta_point, na, nb, r)
 
     @_lazy
     def _solution(self) -> tuple[list[float], list[float]]:

@@ -105,7 +105,6 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ConfigError, DataError
-from ..parametrisation import gamma_direct
 from ..regressors import n_params
 from .estimate import Estimate
 from .lags import AuxiliaryModel, BlockRows, LagBuffers
@@ -113,7 +112,7 @@ from .options import Options, matrix_option
 from .refiner import LikelihoodRefiner
 from . import rowkernels
 from .stage1 import KalmanStage1, RLSStage1, Stage1
-from .stage2 import Stage2Sums, Stage2View
+from .stage2 import Stage2Sums, Stage2View, point_gamma
 from .state import FORMAT, VERSION, upgrade
 from .sums import BlockSums, ResidualVariance, block_weights
 
@@ -634,9 +633,7 @@ class OnlineIdentifier:
     def _two_stage_point(theta: np.ndarray, view: Stage2View | None, na: int, nb: int, r: int) -> np.ndarray:
         """``(a, b, gamma_0, gamma_2..r)`` of the Stage I ``theta`` with Stage II's ``gamma`` (or
         that of (20)/(38) when Stage II has none)."""
-        gamma = None if view is None else view.point(theta, na, nb, r)
-        if gamma is None:
-            gamma = gamma_direct(theta, na, nb, r)[0].tolist()
+        gamma = point_gamma(view, theta, na, nb, r)
         return np.concatenate((theta[: na + nb], [gamma[0]], gamma[2:]))
 
     # --------------------------------------------------------------- snapshot

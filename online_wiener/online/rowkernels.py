@@ -259,10 +259,7 @@ def _row_error(X: np.ndarray, Y: np.ndarray, m: int, th: np.ndarray) -> float:
     return Y[m] - acc
 
 
-_warming = False
-
-
-@functools.lru_cache(maxsize=1)
+@kernels.once_per_process
 def warm_up() -> None:
     """Bring every compiled kernel into the process before the first sample (compiled, or read
     from numba's cache): a short identification on simulated data through the per-sample path,
@@ -271,36 +268,29 @@ def warm_up() -> None:
     towards ``g(y) = y`` and its Newton quantities).  Otherwise the first sample to reach a kernel
     would wait for it (up to a second for a compilation, milliseconds for the cache).  Once per
     process; the identifier calls it when it uses the compiled path."""
-    global _warming
-    if _warming:
-        return
-    _warming = True
-    try:
-        from ..likelihood import point_powers  # noqa: PLC0415 - the online layer's own imports, at first use
-        from ..systems import generate, paper_system  # noqa: PLC0415
-        from .identifier import OnlineIdentifier  # noqa: PLC0415 - a cycle at module level
+    from ..likelihood import point_powers  # noqa: PLC0415 - the online layer's own imports, at first use
+    from ..systems import generate, paper_system  # noqa: PLC0415
+    from .identifier import OnlineIdentifier  # noqa: PLC0415 - a cycle at module level
 
-        d = generate(paper_system(), 900, 0.025, seed=0)
-        ident = OnlineIdentifier(2, 2, 5, iv_start=50, iv_settle=50)
-        ident.update_many(d.u[:600], d.y[:600])
-        for i in range(600, 900):
-            ident.update(d.u[i], d.y[i])
-        rows, ref = ident._rows, ident._refiner
-        # the refinement's Stage II starting point, and a Stage I/II read with pending sums
-        ident._snapshot(refined=False)._point()
-        ident._snapshot(refined=False).to_dict()
-        _, row_error, reaccumulate = compiled()
-        row_error(rows.X, rows.Y, 0, ident._stage1.theta(False))
-        reaccumulate(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True)
-        if ref is not None and ref.on:
-            k = kernels.compiled()
-            ybar, n = ref.hist.means(ref.hist.n, ref.hist.s)
-            Yp = point_powers(ybar, 5)
-            k.bisect_identity(ref.phi, 0.0, 1.0, 1, ref.S, Yp, 2, 2, 5)
-            k.newton(ref.phi, ref.S, ref.Nw, Yp, n, 2, 2, 5)
-            k.loglik(ref.phi, ref.S, ref.Nw, Yp, n, 2, 2, 5)
-    finally:
-        _warming = False
+    d = generate(paper_system(), 900, 0.025, seed=0)
+    ident = OnlineIdentifier(2, 2, 5, iv_start=50, iv_settle=50)
+    ident.update_many(d.u[:600], d.y[:600])
+    for i in range(600, 900):
+        ident.update(d.u[i], d.y[i])
+    rows, ref = ident._rows, ident._refiner
+    # the refinement's Stage II starting point, and a Stage I/II read with pending sums
+    ident._snapshot(refined=False)._point()
+    ident._snapshot(refined=False).to_dict()
+    _, row_error, reaccumulate = compiled()
+    row_error(rows.X, rows.Y, 0, ident._stage1.theta(False))
+    reaccumulate(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True)
+    if ref is not None and ref.on:
+        k = kernels.compiled()
+        ybar, n = ref.hist.means(ref.hist.n, ref.hist.s)
+        Yp = point_powers(ybar, 5)
+        k.bisect_identity(ref.phi, 0.0, 1.0, 1, ref.S, Yp, 2, 2, 5)
+        k.newton(ref.phi, ref.S, ref.Nw, Yp, n, 2, 2, 5)
+        k.loglik(ref.phi, ref.S, ref.Nw, Yp, n, 2, 2, 5)
 
 
 def available() -> bool:

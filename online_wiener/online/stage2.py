@@ -20,9 +20,10 @@ import numpy as np
 
 from .. import kernels
 from ..linalg import STAGE2_MAX_COND, finite
+from ..parametrisation import gamma_direct
 from .sums import BlockSums, Pending, add_rows, array_from, compiled_folds
 
-__all__ = ["Stage2Sums", "Stage2View", "stage2_row_length", "std_errors"]
+__all__ = ["Stage2Sums", "Stage2View", "stage2_row_length", "std_errors", "point_gamma"]
 
 
 def stage2_row_length(na: int, nb: int, r: int) -> int:
@@ -97,6 +98,13 @@ def _point(G2: np.ndarray, theta: np.ndarray, na: int, nb: int, r: int,
         if not math.isfinite(out[i]):
             return out, False
     return out, True
+
+
+def point_gamma(view: "Stage2View | None", theta: np.ndarray, na: int, nb: int, r: int) -> list[float]:
+    """``gamma`` without standard errors with the Stage I ``theta``: Stage II (48) of ``view``
+    (:meth:`Stage2View.point`) when it is given and solvable, else (20)/(38) read off ``theta``."""
+    gamma = None if view is None else view.point(theta, na, nb, r)
+    return gamma_direct(theta, na, nb, r)[0].tolist() if gamma is None else gamma
 
 
 @functools.lru_cache(maxsize=1)
