@@ -28,6 +28,7 @@ from online_wiener import cli
 from online_wiener import regressors as R
 from online_wiener.data import read_csv, write_csv
 from online_wiener.errors import ConfigError
+from online_wiener.online import rowkernels
 from online_wiener.systems import generate, generate_with_change, paper_system
 
 NA, NB, NR = 2, 2, 5
@@ -679,6 +680,37 @@ def test_snapshots_hold_every_field_of_the_estimate_dataclass(data):
         est.n = 3  # type: ignore[misc]
     again = dataclasses.replace(est)
     assert same(again, est) and repr(again) == repr(est)
+
+
+@pytest.mark.skipif(not rowkernels.available(), reason="the plain samples are the compiled path's")
+@pytest.mark.parametrize("refine", ["ml", None])
+def test_plain_samples_give_the_snapshot_made_in_full(data, refine):
+    """On a plain sample (no block step or refinement phase due, the stage settled) ``update``
+    makes one compiled call and the snapshot from the fields kept since the sample before: it
+    gives the bits of ``update_many`` on the one sample (which never takes that way), the
+    snapshot made in full (every ``to_dict`` field, ``theta``, the stage, the rows it includes,
+    the model), through block steps, refinement phases, a rejected sample, a lag restart, a
+    change of ``forgetting``, a freeze and a seeded auxiliary model."""
+    both = [OnlineIdentifier(NA, NB, NR, refine=refine) for _ in range(2)]
+    for ident in both:
+        ident.update_many(data.u[:3000], data.y[:3000])
+    events = {3110: lambda i: i.update(math.nan, 0.0), 3200: lambda i: i.restart_lags(),
+              3300: lambda i: i.set_auxiliary([-1.2, 0.4], [1.0, 0.5]), 3400: lambda i: i.freeze(),
+              3450: lambda i: i.unfreeze(), 3800: lambda i: i.set_option("forgetting", 0.999)}
+    ident, ref = both
+    plain, due = 0, sorted(events)
+    for i in range(3000, 4000):
+        if due and i >= due[0] and (ident._plain is not None or ident.frozen):  # on a plain sample
+            events[due[0]](ident)
+            events[due.pop(0)](ref)
+        plain += ident._plain is not None
+        u, y = float(data.u[i]), float(data.y[i])
+        est, want = ident.update(u, y), ref.update_many([u], [y])
+        full = ident._snapshot(est._refined is not None)
+        assert same(est, want) and same(est, full) and est.n == want.n, i
+        assert est._m == full._m == ident._rows.m, i
+        assert (est.model.a.tolist(), est.model.gamma.tolist()) == (want.model.a.tolist(), want.model.gamma.tolist())
+    assert plain > 150 and not due  # the refinement's phases and the freeze take the others
 
 
 def _block_end(k: int) -> int:

@@ -43,13 +43,13 @@ def _kernel_rows(na, nb, r, nk, K, us, ys, a, b, iv_on):
     take = rowkernels.compiled()[0]
     lags, aux, rows = LagBuffers(na, nb, nk), AuxiliaryModel(na, nb, 0.999, nk), BlockRows(na, nb, r, K, nk)
     aux.seed(np.array(a), np.array(b), True)
-    dims = np.array([na, nb, r, nk, max(na, nb + nk - 1)], dtype=np.int64)
+    dims = np.array([na, nb, r, nk, max(na, nb + nk - 1), K, rows.Q2.shape[1], 0], dtype=np.int64)
+    lims = np.array([1.0, UMAX, YLIM])
     th = np.zeros(rows.p)
     i = 0
     while i < us.size:
-        i, ev, lags.fill, rows.m, *_ = take(us, ys, i, False, False, False, lags.fill, rows.m, iv_on, 0, 0, True, lags.v,
-                                            aux.ab, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.acc, 1.0, th, th,
-                                            dims, UMAX, YLIM)
+        i, ev, lags.fill, rows.m, *_ = take(us, ys, i, False, False, False, lags.fill, rows.m, 0, iv_on, True, rows.buf,
+                                            lags.v, aux.ab, th, th, dims, lims)
         if ev == rowkernels.BLOCK:  # the reference fills one block; stop writing rows as it does
             rest = us[i:].copy(), ys[i:].copy()
             for u, y in zip(*rest):  # the lags go on
@@ -388,3 +388,20 @@ def test_a_snapshot_reads_the_same_after_the_forgetting_factor_changes(paper_dat
     ident.update_many(u[n + 10 : n + 20], y[n + 10 : n + 20])
     assert due.to_dict() == due_copy.to_dict() and mid.to_dict() == mid_copy.to_dict()
     assert due.to_dict() != mid.to_dict()
+
+
+def test_rows_after_a_change_of_forgetting_are_summed_with_the_new_factor(paper_data):
+    """After ``set_option("forgetting")`` every row of the block, those before the change and
+    those after (by ``update``, the plain way included), is in the block's sums with the new
+    factor: the sums are those of the rows made anew with it, to the bit."""
+    u, y = paper_data
+    ident = OnlineIdentifier(2, 2, 5)
+    ident.update_many(u[:3010], y[:3010])
+    rows = ident._rows
+    for k, lam in enumerate((0.995, 0.99)):
+        ident.set_option("forgetting", lam)
+        for i in range(3010 + 20 * k, 3030 + 20 * k):
+            ident.update(float(u[i]), float(y[i]))
+        want = np.zeros_like(rows.acc)
+        rowkernels.compiled()[2](want, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, lam, ident._iv_on)
+        assert rows.m > 20 and rows.acc.tobytes() == want.tobytes()

@@ -110,26 +110,32 @@ class Estimate:
     frozen: bool
     delay: int
     _orders: tuple[int, int, int] = field(repr=False)
-    #: ``(make, args)``: ``make(*args)`` gives the Stage I and Stage II views, made when first
+    #: ``(make, args)``: ``make(_m, *args)`` gives the Stage I and Stage II views, made when first
     #: read from what the identifier captured at the snapshot (references to arrays it
     #: replaces, never changes)
     _views: tuple[Any, tuple[Any, ...]] = field(repr=False)
+    #: rows of the unfinished block the snapshot includes
+    _m: int = field(repr=False, default=0)
     _refined: RefinedView | None = field(repr=False, default=None)
 
     @classmethod
-    def _of(cls, fields: dict[str, Any]) -> "Estimate":
-        """The snapshot with every field given (a dict of them all), without the frozen
-        dataclass's per-field ``object.__setattr__`` (1.7 us per snapshot against 0.3 us): the
-        identifier's snapshots."""
+    def _of(cls, fields: dict[str, Any], n: int, error: float, m: int) -> "Estimate":
+        """The snapshot of the other ``fields`` (a dict of them all), with ``n``, ``error`` and
+        ``_m``, without the frozen dataclass's per-field ``object.__setattr__`` (1.7 us per
+        snapshot against 0.3 us): the identifier's snapshots."""
         obj = object.__new__(cls)
-        obj.__dict__.update(fields)
+        d = obj.__dict__
+        d.update(fields)
+        d["n"] = n
+        d["error"] = error
+        d["_m"] = m
         return obj
 
     @_lazy
     def _made(self) -> tuple[Stage1View, Stage2View | None]:
         """The Stage I and Stage II views (made on the first read)."""
         make, args = self._views
-        return make(*args)
+        return make(self._m, *args)
 
     @property
     def _stage1(self) -> Stage1View:

@@ -67,8 +67,13 @@ block's); the refined estimate includes the samples up to the last published blo
 (:mod:`~online_wiener.online.refiner`), published ``MAX_STEPS + 2`` samples after it.  Work per
 sample is O(p^2) plus, on the three samples of a block step, O(p^3), and on the samples after
 it one phase of the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the
-histogram points); memory O(p^2 + aux_every p + H).  Without numba the numpy reference does
-the same steps on the same samples, folding each block's rows as matrix products.
+histogram points); memory O(p^2 + aux_every p + H).  Most samples have nothing of this due
+(no block step, no refinement phase but one that only counts its sample, the stage settled):
+on such a *plain* sample :meth:`OnlineIdentifier.update` makes one compiled call with four
+arrays (:func:`~online_wiener.online.rowkernels._take_plain`) and the snapshot from the fields
+the sample before left (:class:`_Plain`), the same bits as the full path.  Without numba the
+numpy reference does the same steps on the same samples, folding each block's rows as matrix
+products.
 
 Forgetting (``lambda < 1``) weights sample ``i`` by ``lambda^(n - i)`` in every
 sum and forgets *towards the prior*: ``G <- lambda^m G + (1 - lambda^m) G0 + ...``
@@ -112,7 +117,7 @@ from .options import Options, matrix_option
 from .refiner import LikelihoodRefiner
 from . import rowkernels
 from .stage1 import KalmanStage1, RLSStage1, Stage1
-from .stage2 import Stage2Sums, Stage2View, point_gamma
+from .stage2 import Stage2Sums, Stage2View, point_gamma, stage2_row_length
 from .state import FORMAT, VERSION, upgrade
 from .sums import BlockSums, ResidualVariance, block_weights
 
@@ -122,6 +127,7 @@ Stage = Literal["warming", "ls", "iv", "ml"]
 
 #: Largest accepted magnitude of ``u`` and of ``y^r``: beyond it the sums could overflow.
 _MAX_ABS = 1e150
+_END = rowkernels.END
 
 _COUNTERS = {"n": int, "nreg": int, "niv": int, "rejected": int, "projections": int, "resets": int,
              "frozen": bool, "iv_on": bool, "error": float}
@@ -173,6 +179,27 @@ class _Deferred:
                    Z2=rows("Z2", r), Q2=rows("Q2", q2), phase=phase)
 
 
+class _Plain:
+    """The snapshot fields and compiled-call arguments that stay the same from one plain sample to
+    the next: a sample with no block step or refinement phase due, in a settled stage (made by
+    :meth:`OnlineIdentifier._plain_after`, dropped by every other call that changes the identifier).
+    A plain sample's snapshot is these fields with its count, prediction error and row count
+    (:meth:`Estimate._of`)."""
+
+    #: the snapshot fields kept (all but ``n``, ``error`` and ``_m``)
+    KEPT = frozenset({"stage", "sigma2", "rejected", "projections", "resets", "frozen", "delay", "_orders", "_views",
+                      "_refined"})
+    __slots__ = ("fields", "args", "idle")
+
+    def __init__(self, fields: dict[str, Any], args: tuple[Any, ...], idle: int) -> None:
+        self.fields = fields
+        #: the arguments of the compiled call after the counters (rowkernels._take_plain)
+        self.args = args
+        #: the refinement's idle steps left (its samples are plain too; the step after them is not)
+        self.idle = idle
+
+
+
 class OnlineIdentifier:
     """Recursive two-stage IV identifier of a polynomial Wiener system.
 
@@ -222,12 +249,16 @@ class OnlineIdentifier:
         # the compiled per-sample path (rowkernels): recursive LS/IV with the simulated instruments
         self._fast = (rowkernels.available() and self._opts.mode == "rls"
                       and self._opts.instruments == "simulated")
-        self._dims = np.array([self.na, self.nb, self.r, self.delay, self._n0], dtype=np.int64)
+        # the compiled path's sizes and limits (rowkernels._take)
+        self._dims = np.array([self.na, self.nb, self.r, self.delay, self._n0, self._opts.aux_every,
+                               stage2_row_length(self.na, self.nb, self.r), self._opts.iv_settle], dtype=np.int64)
+        self._lims = np.array([self._opts.forgetting, _MAX_ABS, self._ylim])
         self._u1, self._y1 = np.zeros(1), np.zeros(1)
         self._kernel: Any = None
         self._row_error_of: Any = None
+        self._plain_kernel: Any = None
         if self._fast:
-            self._kernel, self._row_error_of, _ = rowkernels.compiled()
+            self._kernel, self._row_error_of, _, self._plain_kernel = rowkernels.compiled()
             rowkernels.warm_up()
         self.reset()
 
@@ -271,16 +302,19 @@ class OnlineIdentifier:
         self._stage2 = Stage2Sums(na, nb, r)
         self._refiner = LikelihoodRefiner(na, nb, r) if opts.refine == "ml" else None
         self._deferred: _Deferred | None = None
+        self._plain: _Plain | None = None
 
     def freeze(self) -> None:
         """Stop adapting: :meth:`update` still computes the prediction error and
         shifts the lag buffers, but no sum changes and ``n`` stays."""
+        self._plain = None
         self._end_block()
         self._run_deferred()
         self._frozen = True
 
     def unfreeze(self) -> None:
         """Resume adapting after :meth:`freeze`."""
+        self._plain = None
         self._frozen = False
 
     #: Options that :meth:`set_option` may change while the identifier runs.
@@ -301,6 +335,8 @@ class OnlineIdentifier:
             raise ConfigError(f"option {name!r} cannot change while the identifier runs "
                               f"(live: {', '.join(self.LIVE_OPTIONS)})")
         self._opts = Options.from_dict({**self._opts.to_dict(), name: value})
+        self._plain = None
+        self._lims[0] = self._opts.forgetting
         self._reaccumulate()
 
     def _reaccumulate(self) -> None:
@@ -331,6 +367,7 @@ class OnlineIdentifier:
         The estimates and sums are kept; the next ``max(na, nb)`` samples refill
         the buffers; the auxiliary simulation restarts from rest.
         """
+        self._plain = None
         self._lags.restart()
 
     def set_auxiliary(self, a: Iterable[float], b: Iterable[float], *, hold: bool = True) -> None:
@@ -344,6 +381,7 @@ class OnlineIdentifier:
         ConfigError
             Wrong lengths, non-finite values or an ``A`` outside radius ``rho``.
         """
+        self._plain = None
         self._aux.seed(np.array(a, dtype=float).reshape(-1), np.array(b, dtype=float).reshape(-1), hold)
 
     # ----------------------------------------------------------------- update
@@ -380,18 +418,69 @@ class OnlineIdentifier:
         rejected (counted in ``rejected``), leaves every estimate untouched and
         restarts the lag buffers.
         """
-        if self._fast and not self._frozen and isinstance(u, float) and isinstance(y, float):
-            self._u1[0], self._y1[0] = u, y  # a float (or numpy float64) pair: straight to the compiled path
-            self._take_fast(self._u1, self._y1)
+        plain = self._plain
+        if plain is not None and isinstance(u, float) and isinstance(y, float):
+            # nothing is due (see _plain_after): _take_fast's call, the arguments that stay kept
+            lags, rows = self._lags, self._rows
+            got = self._plain_kernel(u, y, lags.fill, rows.m, self._niv, *plain.args)
+            if got[1] == _END and got[5] == 1 and got[4] == 1:  # one row, no block completed
+                _, _, lags.fill, m, _, _, div, _, err, _ = got
+                rows.m = m
+                n = self._n = self._n + 1
+                self._nreg += 1
+                self._niv += div
+                self._row_error = err
+                rows.prepare()
+                if plain.idle:  # the refinement's step of the sample only counts it
+                    assert self._refiner is not None
+                    self._refiner.skip(1)
+                    plain.idle -= 1
+                    if not plain.idle:
+                        self._plain = None  # the next step publishes
+                return Estimate._of(plain.fields, n, err, m)
+            self._plain = None
+            if plain.idle and got[4]:  # the sample taken is counted, as _take_fast's call counts it
+                got = (*got[:9], 1)
+            self._u1[0] = u
+            self._y1[0] = y
+            self._take_fast(self._u1, self._y1, got)
         else:
-            self._take_any(u, y)
-        return self._snapshot(self._refiner is not None and self._refiner.reported is not None)
+            self._plain = None
+            if self._fast and not self._frozen and isinstance(u, float) and isinstance(y, float):
+                self._u1[0] = u  # a float (or numpy float64) pair: straight to the compiled path
+                self._y1[0] = y
+                self._take_fast(self._u1, self._y1)
+            else:
+                self._take_any(u, y)
+        refined = self._refiner is not None and self._refiner.reported is not None
+        est = self._snapshot(refined)
+        self._plain = self._plain_after(est, refined)
+        return est
+
+    def _plain_after(self, est: Estimate, refined: bool) -> "_Plain | None":
+        """What the next :meth:`update` needs to take its sample the plain way (one compiled call,
+        the snapshot from ``est``'s fields), when nothing can be due on it: no block step due, no
+        refinement phase but idle ones (:meth:`LikelihoodRefiner.idle`), the stage settled (no
+        count threshold ahead), not frozen."""
+        ref = self._refiner
+        idle = ref.idle() if ref is not None and ref.pending else 0
+        if (not self._fast or self._frozen or self._deferred is not None or (ref is not None and ref.pending and not idle)
+                or self._nreg < self.p or (self._iv_on and self._niv < self._opts.iv_settle)):
+            return None
+        st1 = self._stage1
+        assert isinstance(st1, RLSStage1)
+        fields = {k: v for k, v in est.__dict__.items() if k in _Plain.KEPT}
+        if refined:  # the one model of the published maximiser, read by a controller every sample
+            fields["model"] = est.model
+        return _Plain(fields, (self._rows.buf, self._lags.v, *rowkernels.plain_constants(
+            self._aux.ab, st1.ls.theta, st1.iv.theta, self._lims, self._dims, self._iv_on, st1.iv.stable)), idle)
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> Estimate | None:
         """Take a sequence of samples; return the estimate after the last one.
 
         Bit-identical to :meth:`update` on each pair; ``None`` for empty input.
         """
+        self._plain = None
         ua, ya = np.asarray(u), np.asarray(y)
         if ua.dtype.kind not in "fiu" or ya.dtype.kind not in "fiu":
             ul = ua.reshape(-1).tolist() if isinstance(u, np.ndarray) else list(u)
@@ -488,11 +577,12 @@ class OnlineIdentifier:
             lags.push(y, u, s)
         self._build(lag, pend_y, pend_u, pend_s)
 
-    def _take_fast(self, us: np.ndarray, ys: np.ndarray) -> None:
+    def _take_fast(self, us: np.ndarray, ys: np.ndarray, first: tuple[Any, ...] | None = None) -> None:
         """:meth:`_take` by the compiled per-sample path (:mod:`~online_wiener.online.rowkernels`),
         which stops where a block step is due; the refinement's phases of the samples it took run
         when it returns (:meth:`LikelihoodRefiner.advance`: the rows and the refinement do not
-        depend on each other, so the order is that of :meth:`_take` for each of them)."""
+        depend on each other, so the order is that of :meth:`_take` for each of them).  ``first``:
+        what the kernel returned for a first call already made (:meth:`update`)."""
         lags, aux, rows, st1 = self._lags, self._aux, self._rows, self._stage1
         assert isinstance(st1, RLSStage1)
         kernel = self._kernel
@@ -501,11 +591,12 @@ class OnlineIdentifier:
             ref = self._refiner
             # a block step due stops the call before its sample; the refinement's phases of the
             # samples taken are counted and run when it returns
-            i, ev, lags.fill, rows.m, dn, dreg, div, drej, err, counted = kernel(
-                us, ys, i, skip, self._deferred is not None, ref is not None and ref.pending, lags.fill, rows.m,
-                self._iv_on, self._niv, self._opts.iv_settle, st1.iv.stable, lags.v, aux.ab, rows.X, rows.Z, rows.Y,
-                rows.Q2, rows.Z2, rows.acc, self._opts.forgetting, st1.ls.theta, st1.iv.theta, self._dims, _MAX_ABS,
-                self._ylim)
+            if first is None:
+                first = kernel(us, ys, i, skip, self._deferred is not None, ref is not None and ref.pending, lags.fill,
+                               rows.m, self._niv, self._iv_on, st1.iv.stable, rows.buf, lags.v, aux.ab, st1.ls.theta,
+                               st1.iv.theta, self._dims, self._lims)
+            i, ev, lags.fill, rows.m, dn, dreg, div, drej, err, counted = first
+            first = None
             if counted:
                 assert ref is not None
                 ref.advance(counted)
@@ -669,12 +760,10 @@ class OnlineIdentifier:
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             stage2 = self._stage2.G2, self._stage2.S2
-        args = (st1.view_of, st1.capture(iv), iv, self._deferred, m, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2,
+        args = (st1.view_of, st1.capture(iv), iv, self._deferred, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2,
                 stage2, self._opts.forgetting, rows.sums_of if self._fast else None, self._iv_on)
         return Estimate._of({
-            "n": self._n,
             "stage": stage,
-            "error": error,
             "sigma2": self._residual.sigma2,
             "rejected": self._rejected,
             "projections": self._projections,
@@ -684,14 +773,14 @@ class OnlineIdentifier:
             "_orders": self._orders,
             "_views": (self._make_views, args),
             "_refined": self._refiner.reported if refined and self._refiner is not None else None,
-        })
+        }, self._n, error, m)
 
     @staticmethod
-    def _make_views(view_of: Any, cap: Any, iv: bool, dfr: _Deferred | None, m: int, Xb: np.ndarray, Zb: np.ndarray,
+    def _make_views(m: int, view_of: Any, cap: Any, iv: bool, dfr: _Deferred | None, Xb: np.ndarray, Zb: np.ndarray,
                     Yb: np.ndarray, Q2b: np.ndarray, Z2b: np.ndarray, stage2: tuple[np.ndarray, np.ndarray] | None,
                     lam: float, sums_of: Callable[..., BlockSums] | None,
                     iv_rows: bool) -> tuple[Any, Stage2View | None]:
-        """The Stage I view with the unfinished block's rows (``m`` of the buffers), and for IV
+        """The Stage I view with the unfinished block's rows (the first ``m`` of the buffers), and for IV
         also those of a block whose IV fold is still due (:meth:`_run_deferred`), and the Stage II
         view; from what :meth:`_snapshot` captured only.
 

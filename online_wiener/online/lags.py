@@ -189,8 +189,10 @@ class BlockRows:
         """New buffers for the next block: the ones :meth:`prepare` made, else made now."""
         spare = self._spare if self._spare is not None else self._buffers()
         self._spare = None
-        # acc: the block's weighted sums, kept row by row by the compiled path (rowkernels._accumulate)
-        self.X, self.Z, self.Y, self.Q2, self.Z2, self.acc = spare
+        # acc: the block's weighted sums, kept row by row by the compiled path (rowkernels._accumulate);
+        # buf: the one buffer they all are views of (the compiled path takes it)
+        self.buf = spare[0]
+        self.X, self.Z, self.Y, self.Q2, self.Z2, self.acc = spare[1:]
 
     def prepare(self) -> None:
         """Make the buffers of the next block ahead (on a sample with no block step)."""
@@ -200,8 +202,8 @@ class BlockRows:
     def _buffers(self) -> tuple[np.ndarray, ...]:
         K, p, r = self.size, self.p, self.r
         q2 = stage2_row_length(self.na, self.nb, r)
-        return (np.zeros((K, p)), np.zeros((K, p)), np.zeros(K), np.zeros((K, q2)), np.zeros((K, r)),
-                np.zeros(3 * p * p + 2 * p + r * q2 + r * r))
+        buf = np.zeros(rowkernels.block_length(K, p, q2, r))
+        return (buf, *rowkernels.block_views(buf, K, p, q2, r))
 
     def sums(self, acc: np.ndarray | None = None) -> BlockSums:
         """The block's weighted sums in :attr:`acc` (or in ``acc``), kept by the compiled path."""
@@ -357,5 +359,7 @@ class BlockRows:
         self.m = int(d["m"])
         if not 0 <= self.m < self.size:
             raise ValueError(f"block row count {self.m} out of range")
+        self.renew()  # new buffers (a snapshot may hold the old), written in place: views of buf
         for name in ("X", "Z", "Y", "Q2", "Z2"):
-            setattr(self, name, array_from(d[name], getattr(self, name).shape))
+            a = getattr(self, name)
+            a[...] = array_from(d[name], a.shape)

@@ -29,7 +29,7 @@ import numpy as np
 
 from .. import kernels
 
-__all__ = ["compiled", "END", "DUE", "BLOCK", "available"]
+__all__ = ["compiled", "END", "DUE", "BLOCK", "available", "block_views", "block_length", "plain_constants"]
 
 #: :func:`take` consumed every sample
 END = 0
@@ -37,6 +37,27 @@ END = 0
 DUE = 1
 #: the sample before the returned index completed a block
 BLOCK = 2
+
+
+def block_length(K: int, p: int, q2: int, r: int) -> int:
+    """Length of the one buffer that holds a block's rows and their weighted sums
+    (:func:`block_views`)."""
+    return 2 * K * p + K + K * q2 + K * r + 3 * p * p + 2 * p + r * q2 + r * r
+
+
+def block_views(buf: np.ndarray, K: int, p: int, q2: int,
+                r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(X, Z, Y, Q2, Z2, acc)``: the block's rows ``x_i`` (22), ``z_i`` (35), ``y_i``, ``q_i``
+    (43), ``z-bar_i`` (44) and their weighted sums (:func:`_accumulate`) as views of one buffer
+    ``buf`` of :func:`block_length` (the layout's one home: the identifier's rows and the
+    compiled path, which takes the one buffer)."""
+    o1 = K * p
+    o2 = o1 + K * p
+    o3 = o2 + K
+    o4 = o3 + K * q2
+    o5 = o4 + K * r
+    return (buf[:o1].reshape((K, p)), buf[o1:o2].reshape((K, p)), buf[o2:o3], buf[o3:o4].reshape((K, q2)),
+            buf[o4:o5].reshape((K, r)), buf[o5:])
 
 
 def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
@@ -101,16 +122,18 @@ def _reaccumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, 
 
 
 def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, counting: bool, fill: int, m: int,
-          iv_on: bool, niv: int, iv_settle: int, iv_stable: bool, lagv: np.ndarray, ab: np.ndarray,
-          X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
-          sums: np.ndarray, lam: float, th_ls: np.ndarray, th_iv: np.ndarray, dims: np.ndarray, umax: float,
-          ylim: float) -> tuple[int, int, int, int, int, int, int, int, float, int]:
+          niv: int, iv_on: bool, iv_stable: bool, buf: np.ndarray, lagv: np.ndarray, ab: np.ndarray,
+          th_ls: np.ndarray, th_iv: np.ndarray, dims: np.ndarray,
+          lims: np.ndarray) -> tuple[int, int, int, int, int, int, int, int, float, int]:
     """Samples ``us[i0:], ys[i0:]`` until the end, a due step or a completed block.
 
-    ``dims = [na, nb, r, nk, n0]``; ``lagv = [y_{i-1}..y_{i-1-na}, u_{i-1}..u_{i-nk-nb+1},
+    ``dims = [na, nb, r, nk, n0, K, q2, iv_settle]`` (``K`` rows a block, ``q2`` the length of
+    ``q_i``), ``lims = [lambda, umax, ylim]``; ``buf``: the block's rows and sums
+    (:func:`block_views`); ``lagv = [y_{i-1}..y_{i-1-na}, u_{i-1}..u_{i-nk-nb+1},
     s^_{i-1}..s^_{i-1-na}, s~..]`` (:class:`~online_wiener.online.lags.LagBuffers`);
     ``ab = [a, b]`` of the auxiliary model; each row is added to the block's sums ``sums``
-    (:func:`_accumulate`, forgetting ``lam``).  ``skip_first``: the first valid sample's due step
+    (:func:`_accumulate`, forgetting ``lambda``); a sample with ``|u| > umax`` or ``|y| > ylim``
+    (or NaN) is rejected.  ``skip_first``: the first valid sample's due step
     was just done; ``due``: the next valid sample has a block step due (the call returns before
     it, :data:`DUE`); ``counting``: each valid sample taken (but a ``skip_first`` one) has a
     refinement phase due, which the identifier runs when the call returns (the refinement and
@@ -119,10 +142,11 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
     of the last row written (NaN if none), against the LS or IV estimate as the identifier's
     stage rule picks it.
     """
-    na, nb, r, nk, n0 = dims[0], dims[1], dims[2], dims[3], dims[4]
+    na, nb, r, nk, n0, K, q2, iv_settle = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5], dims[6], dims[7]
+    lam, umax, ylim = lims[0], lims[1], lims[2]
     nu = nk + nb - 1
     p = na + nb + 1 + (r - 1) * (na + 1)
-    K = X.shape[0]
+    X, Z, Y, Q2, Z2, sums = block_views(buf, K, p, q2, r)
     oy, ou, os_ = 0, na + 1, na + 1 + nu
     n_add = 0
     nreg_add = 0
@@ -251,6 +275,31 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
     return i, END, fill, m, n_add, nreg_add, niv_add, rej_add, error, taken
 
 
+def plain_constants(ab: np.ndarray, th_ls: np.ndarray, th_iv: np.ndarray, lims: np.ndarray, dims: np.ndarray,
+                    iv_on: bool, iv_stable: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``(cf, ci)``: the arguments of :func:`_take` that stay the same from one plain sample to the
+    next, in the two arrays :func:`_take_plain` takes (copies: ``cf = [ab, th_ls, th_iv, lims, u,
+    y]``, the last two its scratch; ``ci = [dims, iv_on, iv_stable]``)."""
+    cf = np.concatenate((ab, th_ls, th_iv, lims, np.zeros(2)))
+    ci = np.concatenate((dims, np.array([int(iv_on), int(iv_stable)], dtype=np.int64)))
+    return cf, ci
+
+
+def _take_plain(u: float, y: float, fill: int, m: int, niv: int, buf: np.ndarray, lagv: np.ndarray, cf: np.ndarray,
+                ci: np.ndarray) -> tuple[int, int, int, int, int, int, int, int, float, int]:
+    """:func:`_take` of the one sample ``u, y`` with no step due, not counting, the other arguments
+    in the arrays of :func:`plain_constants` (a call with four arrays: the identifier's plain
+    samples)."""
+    na, nb, r = ci[0], ci[1], ci[2]
+    p = na + nb + 1 + (r - 1) * (na + 1)
+    k = na + nb
+    n = cf.shape[0]
+    cf[n - 2] = u
+    cf[n - 1] = y
+    return _take(cf[n - 2 : n - 1], cf[n - 1 : n], 0, False, False, False, fill, m, niv, ci[8] != 0, ci[9] != 0, buf,
+                 lagv, cf[:k], cf[k : k + p], cf[k + p : k + 2 * p], ci[:8], cf[k + 2 * p : k + 2 * p + 3])
+
+
 def _row_error(X: np.ndarray, Y: np.ndarray, m: int, th: np.ndarray) -> float:
     """``Y[m] - X[m] . th`` in the order of :func:`_take`."""
     acc = 0.0
@@ -281,7 +330,7 @@ def warm_up() -> None:
     # the refinement's Stage II starting point, and a Stage I/II read with pending sums
     ident._snapshot(refined=False)._point()
     ident._snapshot(refined=False).to_dict()
-    _, row_error, reaccumulate = compiled()
+    _, row_error, reaccumulate, _ = compiled()
     row_error(rows.X, rows.Y, 0, ident._stage1.theta(False))
     reaccumulate(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True)
     if ref is not None and ref.on:
@@ -300,8 +349,9 @@ def available() -> bool:
 
 @functools.lru_cache(maxsize=1)
 def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, int, float, int]], Callable[..., float],
-                        Callable[..., None]]:
-    """The compiled ``(take, row_error, reaccumulate)`` (:func:`_take`, :func:`_row_error`,
-    :func:`_reaccumulate`); numba required (:func:`available`)."""
-    k = kernels.compile_functions((_accumulate, _reaccumulate, _take, _row_error))
-    return k["_take"], k["_row_error"], k["_reaccumulate"]
+                        Callable[..., None], Callable[..., tuple[int, int, int, int, int, int, int, int, float, int]]]:
+    """The compiled ``(take, row_error, reaccumulate, take_plain)`` (:func:`_take`,
+    :func:`_row_error`, :func:`_reaccumulate`, :func:`_take_plain`); numba required
+    (:func:`available`)."""
+    k = kernels.compile_functions((block_views, _accumulate, _reaccumulate, _take, _take_plain, _row_error))
+    return k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"]
