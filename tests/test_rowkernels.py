@@ -13,7 +13,9 @@ import pytest
 from online_wiener.comparison import DEFAULT_RTOL, tolerant_difference
 from online_wiener.contract import encode, estimate_message, estimate_payload
 from online_wiener.online import rowkernels
+from online_wiener.linalg import STAGE2_MAX_COND
 from online_wiener.online.lags import AuxiliaryModel, BlockRows, LagBuffers
+from online_wiener.online.stage2 import compiled_point
 from online_wiener.online.sums import _combine, _decayed, _residual, _solve, block_weights, compiled_folds
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
@@ -405,3 +407,38 @@ def test_rows_after_a_change_of_forgetting_are_summed_with_the_new_factor(paper_
         want = np.zeros_like(rows.acc)
         rowkernels.compiled()[2](want, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, lam, ident._iv_on)
         assert rows.m > 20 and rows.acc.tobytes() == want.tobytes()
+
+
+def test_compiled_covariances_are_the_inverses_within_rounding():
+    """The compiled Stage I covariance (sums._inverse_diag: diag(G^-1) for LS, diag(G^-1 S G^-T)
+    for IV) and Stage II's (stage2._point: diag(M^-1 S2 M^-T)) against numpy's inverse, on
+    badly conditioned sums of the paper's regressors; a singular or non-finite G gives no
+    covariance."""
+    k = compiled_folds()
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        p = 3 + trial % 15
+        X = rng.normal(size=(200, p)) * np.logspace(0, 3, p)  # condition numbers to 1e6 and more
+        Z = X + 0.1 * rng.normal(size=X.shape)
+        G, S = Z.T @ X, Z.T @ Z
+        Ginv = np.linalg.inv(G)
+        for SS, want in ((np.empty((0, 0)), np.diagonal(Ginv)), (S, np.diagonal(Ginv @ S @ Ginv.T))):
+            d, ok = k["inverse_diag"](G, SS)
+            assert ok
+            np.testing.assert_allclose(d, want, rtol=1e-7)
+    G = np.ones((4, 4))
+    assert not k["inverse_diag"](G, np.empty((0, 0)))[1]  # singular
+    G = np.eye(4)
+    G[1, 2] = np.nan
+    assert not k["inverse_diag"](G, np.empty((0, 0)))[1]
+    na, nb, r = 2, 2, 5
+    q2 = r * (na + 1) + na + nb + 1
+    Z2, Q2 = rng.normal(size=(300, r)), rng.normal(size=(300, q2))
+    Q2[:, : r * (na + 1)] += np.repeat(Z2, na + 1, axis=1)
+    G2, S2 = Z2.T @ Q2, Z2.T @ Z2
+    theta = rng.normal(size=17) * 0.3
+    theta2, ok, d = compiled_point()(G2, S2, theta, na, nb, r, STAGE2_MAX_COND)
+    c = np.array([1.0, *theta[:na]])
+    Minv = np.linalg.inv(G2[:, : r * (na + 1)].reshape(r, r, na + 1) @ c)
+    assert ok
+    np.testing.assert_allclose(d, np.diagonal(Minv @ S2 @ Minv.T), rtol=1e-9)

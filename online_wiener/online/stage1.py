@@ -17,6 +17,8 @@ import numpy as np
 
 from .sums import BlockSums, IVSums, LSSums, Pending, add_rows, array_from, compiled_folds
 
+_NO_S = np.empty((0, 0))  # LS: no instrument moment (sums._inverse_diag)
+
 __all__ = ["Stage1", "Stage1View", "InformationView", "KalmanView", "RLSStage1", "KalmanStage1"]
 
 
@@ -40,8 +42,9 @@ class InformationView:
     On the compiled path the rows come as their weighted sums, ``pending``, added by the block
     steps' compiled combination (the same formulas in the same order, no BLAS: a view after a
     block's last sample holds the IV sums the next sample's block step makes, to the bit), and
-    the parameters are the compiled LU solve's, :meth:`point` and :meth:`solve` alike (the
-    covariance is numpy's inverse's).  The sums and the solve are made once per view.
+    the parameters are the compiled LU solve's, :meth:`point` and :meth:`solve` alike, and the
+    covariance the compiled Gauss-Jordan inverse's (:func:`~online_wiener.online.sums._inverse_diag`;
+    the reference: numpy's inverse).  The sums and the solve are made once per view.
     """
 
     G: np.ndarray
@@ -87,23 +90,25 @@ class InformationView:
     def solve(self) -> tuple[np.ndarray, np.ndarray]:
         G, h, Szz = self._with_rows()
         fallback = self.fallback
-        compiled = compiled_folds() is not None
-        theta = self.point() if compiled else None
-        if compiled and theta is fallback:
-            return fallback, np.full(fallback.size, np.inf)
+        k = compiled_folds()
+        if k is not None:  # the compiled LU's parameters, the compiled inverse's covariance
+            theta = self.point()
+            if theta is not fallback:
+                d, ok = k["inverse_diag"](G, _NO_S if Szz is None else Szz)
+                if ok:
+                    return theta, d
+            return theta, np.full(fallback.size, np.inf)
         try:
             Ginv = np.linalg.inv(G)
         except np.linalg.LinAlgError:
             Ginv = None
         if Ginv is not None and math.isfinite(Ginv.sum()):
-            if theta is None:
-                theta = Ginv @ h
+            theta = Ginv @ h
             if math.isfinite(theta.sum()):
                 if Szz is None:
                     return theta, np.diagonal(Ginv).copy()
                 return theta, ((Ginv @ Szz) * Ginv).sum(axis=1)  # diag(G^-1 Szz G^-T)
-        # the compiled solve's parameters without a covariance; the reference's fallback
-        return theta if compiled and theta is not None else fallback, np.full(fallback.size, np.inf)
+        return fallback, np.full(fallback.size, np.inf)
 
     def point(self) -> np.ndarray:
         """The parameters alone, without their covariance: the compiled LU solve when the

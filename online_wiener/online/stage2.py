@@ -37,10 +37,11 @@ def std_errors(sigma2: float, d: np.ndarray) -> list[float]:
     return [math.sqrt(abs(sigma2 * v)) for v in d.tolist()]
 
 
-def _point(G2: np.ndarray, theta: np.ndarray, na: int, nb: int, r: int,
-           max_cond: float) -> tuple[np.ndarray, bool]:
-    """``theta_2`` of (48) (:meth:`Stage2View.solve` without its standard errors): ``M``, the
-    right-hand side, ``M^-1`` by Gauss-Jordan with partial pivoting, the same conditioning test."""
+def _point(G2: np.ndarray, S2: np.ndarray, theta: np.ndarray, na: int, nb: int, r: int,
+           max_cond: float) -> tuple[np.ndarray, bool, np.ndarray]:
+    """``(theta_2, ok, d)``: ``theta_2`` of (48) as :meth:`Stage2View.solve` gives it: ``M``, the
+    right-hand side, ``M^-1`` by Gauss-Jordan with partial pivoting, the same conditioning test;
+    ``d = diag(M^-1 S2 M^-T)``, its covariance over ``sigma2``, in a fixed order."""
     k = r * (na + 1)
     M = np.empty((r, r))
     rhs = np.empty(r)
@@ -57,13 +58,14 @@ def _point(G2: np.ndarray, theta: np.ndarray, na: int, nb: int, r: int,
     A = M.copy()
     inv = np.eye(r)
     out = np.zeros(r)
+    dg = np.zeros(r)
     for c in range(r):
         piv = c
         for i in range(c + 1, r):
             if abs(A[i, c]) > abs(A[piv, c]):
                 piv = i
         if not abs(A[piv, c]) > 0.0:
-            return out, False
+            return out, False, dg
         for j in range(r):
             t = A[c, j]
             A[c, j] = A[piv, j]
@@ -89,15 +91,23 @@ def _point(G2: np.ndarray, theta: np.ndarray, na: int, nb: int, r: int,
             mmax = max(mmax, abs(M[i, j]))
             imax = max(imax, abs(inv[i, j]))
     if not mmax * imax * r < max_cond:
-        return out, False
+        return out, False, dg
     for i in range(r):
         acc = 0.0
         for j in range(r):
             acc += inv[i, j] * rhs[j]
         out[i] = -acc
         if not math.isfinite(out[i]):
-            return out, False
-    return out, True
+            return out, False, dg
+    for i in range(r):
+        v = 0.0
+        for j in range(r):
+            acc = 0.0
+            for k in range(r):
+                acc += S2[j, k] * inv[i, k]
+            v += inv[i, j] * acc
+        dg[i] = v
+    return out, True, dg
 
 
 def point_gamma(view: "Stage2View | None", theta: np.ndarray, na: int, nb: int, r: int) -> list[float]:
@@ -108,7 +118,7 @@ def point_gamma(view: "Stage2View | None", theta: np.ndarray, na: int, nb: int, 
 
 
 @functools.lru_cache(maxsize=1)
-def compiled_point() -> Callable[..., tuple[np.ndarray, bool]]:
+def compiled_point() -> Callable[..., tuple[np.ndarray, bool, np.ndarray]]:
     """:func:`_point`, compiled (numba required)."""
     return kernels.compile_functions((_point,))["_point"]
 
@@ -148,23 +158,36 @@ class Stage2View:
         if compiled_folds() is None:
             solved = self.solve(theta, 0.0, na, nb, r)
             return None if solved is None else solved[0]
-        theta2, ok = compiled_point()(self._with_rows()[0], theta, na, nb, r, STAGE2_MAX_COND)
-        if not ok:
-            return None
-        t2 = theta2.tolist()
-        return [t2[0], 1.0] + t2[1:]
+        got = self._compiled(theta, na, nb, r)
+        return None if got is None else got[0]
+
+    def _compiled(self, theta: np.ndarray, na: int, nb: int, r: int) -> tuple[list[float], np.ndarray] | None:
+        """``(gamma, d)`` of the compiled :func:`_point` (``None``: not solvable), made once per
+        view and Stage I estimate."""
+        made = self._made
+        if len(made) > 1 and made[1][0] is theta:
+            return made[1][1]
+        G2, S2 = self._with_rows()
+        theta2, ok, d = compiled_point()(G2, S2, theta, na, nb, r, STAGE2_MAX_COND)
+        got = None
+        if ok:
+            t2 = theta2.tolist()
+            got = [t2[0], 1.0] + t2[1:], d
+        del made[1:]
+        made.append((theta, got))
+        return got
 
     def solve(self, theta: np.ndarray, sigma2: float, na: int, nb: int,
               r: int) -> tuple[list[float], list[float]] | None:
         """``(gamma, se_gamma)`` from (48) with the Stage I ``theta``; ``None`` when the system is
         singular or too badly conditioned (:data:`~online_wiener.linalg.STAGE2_MAX_COND`).  With
-        the compiled kernels ``gamma`` is :meth:`point`'s (its test decides), the standard errors
-        the inverse's."""
-        gamma = None
+        the compiled kernels both are :func:`_point`'s (its test decides)."""
         if compiled_folds() is not None:
-            gamma = self.point(theta, na, nb, r)
-            if gamma is None:
+            got = self._compiled(theta, na, nb, r)
+            if got is None:
                 return None
+            se2 = std_errors(sigma2, got[1])
+            return got[0], [se2[0], 0.0] + se2[1:]
         G2, S2 = self._with_rows()
         k = r * (na + 1)
         c = np.array([1.0] + theta[:na].tolist())
@@ -174,9 +197,6 @@ class Stage2View:
             Minv = np.linalg.inv(M)
         except np.linalg.LinAlgError:
             Minv = None
-        if gamma is not None:  # the compiled point: its standard errors only
-            se2 = [math.inf] * r if Minv is None else std_errors(sigma2, ((Minv @ S2) * Minv).sum(axis=1))
-            return gamma, [se2[0], 0.0] + se2[1:]
         # max-norm condition estimate: cheap, within a factor r^2 of the 2-norm one
         if Minv is None or float(np.abs(M).max()) * float(np.abs(Minv).max()) * r >= STAGE2_MAX_COND:
             return None

@@ -143,6 +143,70 @@ def _solve(G: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, bool]:
     return x, True
 
 
+def _inverse_diag(G: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``diag(G^-1)`` (``S`` empty: LS) or ``diag(G^-1 S G^-T)`` (IV), the covariance of (24) or
+    (36) over ``sigma2``: ``G^-1`` by Gauss-Jordan with partial pivoting on the column-equilibrated
+    ``G`` (as :func:`_solve`), in a fixed order; ``(d, False)`` when singular or not finite."""
+    p = G.shape[0]
+    d = np.zeros(p)
+    scale = np.empty(p)
+    for j in range(p):
+        acc = 0.0
+        for i in range(p):
+            acc += G[i, j] * G[i, j]
+        scale[j] = math.sqrt(acc)
+        if not (math.isfinite(scale[j]) and scale[j] != 0.0):
+            return d, False
+    A = np.empty((p, p))
+    for i in range(p):
+        for j in range(p):
+            A[i, j] = G[i, j] / scale[j]
+    inv = np.eye(p)
+    for c in range(p):
+        piv = c
+        for i in range(c + 1, p):
+            if abs(A[i, c]) > abs(A[piv, c]):
+                piv = i
+        if not abs(A[piv, c]) > 0.0:
+            return d, False
+        if piv != c:
+            for j in range(p):
+                t = A[c, j]
+                A[c, j] = A[piv, j]
+                A[piv, j] = t
+                t = inv[c, j]
+                inv[c, j] = inv[piv, j]
+                inv[piv, j] = t
+        f = A[c, c]
+        for j in range(p):
+            A[c, j] = A[c, j] / f
+            inv[c, j] = inv[c, j] / f
+        for i in range(p):
+            if i != c:
+                f = A[i, c]
+                if f != 0.0:
+                    for j in range(p):
+                        A[i, j] -= f * A[c, j]
+                        inv[i, j] -= f * inv[c, j]
+    for i in range(p):  # G^-1 = diag(1 / scale) A^-1
+        for j in range(p):
+            inv[i, j] = inv[i, j] / scale[i]
+    for i in range(p):
+        if S.shape[0] == 0:
+            v = inv[i, i]
+        else:
+            v = 0.0
+            for j in range(p):
+                acc = 0.0
+                for k in range(p):
+                    acc += S[j, k] * inv[i, k]
+                v += inv[i, j] * acc
+        if not math.isfinite(v):
+            return d, False
+        d[i] = v
+    return d, True
+
+
 def _residual(X: np.ndarray, Y: np.ndarray, theta: np.ndarray, w: np.ndarray) -> tuple[float, float]:
     """``(sum w, sum w (y - x^T theta)^2)`` of a block (``w`` empty: ones)."""
     wsum = 0.0
@@ -201,16 +265,16 @@ _NO_WEIGHTS = np.empty(0)
 
 
 def compiled_folds() -> dict[str, Callable[..., Any]] | None:
-    """The compiled block steps ``ls_step``, ``iv_step``, ``stage2_step``, ``residual`` and the
-    stability test ``stable`` (:func:`online_wiener.kernels._stable`) when the compiled kernels are
+    """The compiled block steps ``ls_step``, ``iv_step``, ``stage2_step``, ``residual``, the
+    solves ``solve`` and ``inverse_diag`` (the covariances of Stage I) and the stability test ``stable`` (:func:`online_wiener.kernels._stable`) when the compiled kernels are
     in use (:func:`online_wiener.kernels.name`), else ``None`` (the numpy reference)."""
     return None if kernels.name() == "numpy" else _compiled_folds()
 
 
 @functools.lru_cache(maxsize=1)
 def _compiled_folds() -> dict[str, Callable[..., Any]]:
-    k = kernels.compile_functions((_combine, _decayed, _solve, _residual, kernels._stable, _finite, _ls_step,
-                                   _iv_step, _stage2_step))
+    k = kernels.compile_functions((_combine, _decayed, _solve, _inverse_diag, _residual, kernels._stable, _finite,
+                                   _ls_step, _iv_step, _stage2_step))
     return {name.lstrip("_"): fn for name, fn in k.items()}
 
 
