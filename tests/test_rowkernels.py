@@ -95,7 +95,7 @@ def test_block_sums_kept_row_by_row_agree_with_the_numpy_reference():
     rows.Y[:m] = rng.normal(size=m)
     X, Z, Y, Q2, Z2 = (getattr(rows, n)[:m] for n in ("X", "Z", "Y", "Q2", "Z2"))
     for lam in (1.0, 0.97):
-        reacc(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, lam, True)
+        reacc(rows.acc, rows.ck, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, lam, True)
         bs = rows.sums()
         _, w = block_weights(lam, m)
         w = np.ones(m) if w is None else w
@@ -108,7 +108,7 @@ def test_block_sums_kept_row_by_row_agree_with_the_numpy_reference():
             o = getattr(bs, key)
             got = bs.acc[o : o + ref.size].reshape(shapes[key])
             assert np.allclose(got, ref, rtol=1e-12, atol=1e-12), (lam, key)
-    reacc(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, 1.0, False)  # before the IV phase: LS only
+    reacc(rows.acc, rows.ck, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, 1.0, False)  # before the IV phase: LS only
     assert not rows.acc[rows.sums().ZX :].any()
 
 
@@ -405,7 +405,8 @@ def test_rows_after_a_change_of_forgetting_are_summed_with_the_new_factor(paper_
         for i in range(3010 + 20 * k, 3030 + 20 * k):
             ident.update(float(u[i]), float(y[i]))
         want = np.zeros_like(rows.acc)
-        rowkernels.compiled()[2](want, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, lam, ident._iv_on)
+        rowkernels.compiled()[2](want, np.empty((0, 0)), rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, lam,
+                                 ident._iv_on)
         assert rows.m > 20 and rows.acc.tobytes() == want.tobytes()
 
 
@@ -442,3 +443,31 @@ def test_compiled_covariances_are_the_inverses_within_rounding():
     Minv = np.linalg.inv(G2[:, : r * (na + 1)].reshape(r, r, na + 1) @ c)
     assert ok
     np.testing.assert_allclose(d, np.diagonal(Minv @ S2 @ Minv.T), rtol=1e-9)
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.97])
+def test_block_sums_from_their_copies_are_those_from_zero(lam):
+    """A snapshot's sums of the first ``m`` rows (BlockRows.sums_of from the copies the rows'
+    accumulation keeps every CHECKPOINT rows) are the sums made from zero, to the bit, for every
+    ``m``; and the copies the per-sample path keeps are those a remake from zero keeps."""
+    na, nb, r = 2, 2, 5
+    d = generate(paper_system(), 600, 0.025, seed=4)
+    ident = OnlineIdentifier(na, nb, r, forgetting=lam, iv_start=50, iv_settle=50)
+    ident.update_many(d.u[:402], d.y[:402])  # the IV phase on, a block starts
+    rows = ident._rows
+    seen = 0
+    for i in range(402, 452):
+        ident.update(float(d.u[i]), float(d.y[i]))
+        m = rows.m
+        if m == 0:
+            break
+        got = rows.sums_of(rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, lam, True, rows.ck).acc
+        want = rows.sums_of(rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, lam, True).acc
+        assert got.tobytes() == want.tobytes() == rows.acc.tobytes(), m
+        seen = max(seen, m)
+    assert seen >= 2 * rowkernels.CHECKPOINT
+    ck = rows.ck.copy()
+    fresh = np.zeros_like(rows.ck)
+    rowkernels.compiled()[2](np.zeros_like(rows.acc), fresh, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, seen, lam, True)
+    used = seen // rowkernels.CHECKPOINT
+    assert fresh[:used].tobytes() == ck[:used].tobytes()

@@ -258,7 +258,7 @@ class OnlineIdentifier:
         self._row_error_of: Any = None
         self._plain_kernel: Any = None
         if self._fast:
-            self._kernel, self._row_error_of, _, self._plain_kernel = rowkernels.compiled()
+            self._kernel, self._row_error_of, _, self._plain_kernel, _ = rowkernels.compiled()
             rowkernels.warm_up()
         self.reset()
 
@@ -345,8 +345,8 @@ class OnlineIdentifier:
         if not self._fast:
             return
         lam, rows, dfr = self._opts.forgetting, self._rows, self._deferred
-        reacc = rowkernels.compiled()[2]
-        reacc(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, lam, self._iv_on)
+        rows.rebuffer()  # new buffers: a snapshot keeps the sums' copies of its time
+        rowkernels.compiled()[2](rows.acc, rows.ck, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, lam, self._iv_on)
         if dfr is not None and (dfr.Z is not None or dfr.Z2 is not None):  # the parts still to be folded
             m = dfr.Y.size
             Z = np.zeros((m, self.p)) if dfr.Z is None else dfr.Z
@@ -760,7 +760,7 @@ class OnlineIdentifier:
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             stage2 = self._stage2.G2, self._stage2.S2
-        args = (st1.view_of, st1.capture(iv), iv, self._deferred, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2,
+        args = (st1.view_of, st1.capture(iv), iv, self._deferred, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.ck,
                 stage2, self._opts.forgetting, rows.sums_of if self._fast else None, self._iv_on)
         return Estimate._of({
             "stage": stage,
@@ -777,7 +777,8 @@ class OnlineIdentifier:
 
     @staticmethod
     def _make_views(m: int, view_of: Any, cap: Any, iv: bool, dfr: _Deferred | None, Xb: np.ndarray, Zb: np.ndarray,
-                    Yb: np.ndarray, Q2b: np.ndarray, Z2b: np.ndarray, stage2: tuple[np.ndarray, np.ndarray] | None,
+                    Yb: np.ndarray, Q2b: np.ndarray, Z2b: np.ndarray, ck: np.ndarray,
+                    stage2: tuple[np.ndarray, np.ndarray] | None,
                     lam: float, sums_of: Callable[..., BlockSums] | None,
                     iv_rows: bool) -> tuple[Any, Stage2View | None]:
         """The Stage I view with the unfinished block's rows (the first ``m`` of the buffers), and for IV
@@ -790,7 +791,7 @@ class OnlineIdentifier:
         if sums_of is not None:
             cur: list[tuple[BlockSums, float]] = []
             if m:
-                cur.append((sums_of(Xb, Zb, Yb, Q2b, Z2b, m, lam, iv_rows), lam**m))
+                cur.append((sums_of(Xb, Zb, Yb, Q2b, Z2b, m, lam, iv_rows, ck), lam**m))
             due = dfr.sums if dfr is not None else None
             decay = lam ** dfr.Y.size if dfr is not None else 1.0
             p1 = ([(due, decay)] if iv and due is not None and dfr is not None and dfr.Z is not None else []) + cur

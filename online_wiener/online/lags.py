@@ -164,6 +164,9 @@ class AuxiliaryModel:
         self.hold = bool(d["hold"])
 
 
+_NO_COPIES = np.empty((0, 0))  # sums made from zero (BlockRows.sums_of)
+
+
 class BlockRows:
     """The rows of the unfinished block: ``X`` (x_i), ``Z`` (z_i), ``Y`` (y_i), ``Q2`` (q_i),
     ``Z2`` (z-bar_i); ``m`` rows are filled.  A completed block is replaced by fresh buffers
@@ -192,7 +195,16 @@ class BlockRows:
         # acc: the block's weighted sums, kept row by row by the compiled path (rowkernels._accumulate);
         # buf: the one buffer they all are views of (the compiled path takes it)
         self.buf = spare[0]
-        self.X, self.Z, self.Y, self.Q2, self.Z2, self.acc = spare[1:]
+        self.X, self.Z, self.Y, self.Q2, self.Z2, self.acc, self.ck = spare[1:]
+
+    def rebuffer(self) -> None:
+        """The filled rows into new buffers (a snapshot may hold the old ones); their sums are
+        the caller's to make."""
+        old = self.X, self.Z, self.Y, self.Q2, self.Z2
+        self.renew()
+        m = self.m
+        for new, rows in zip((self.X, self.Z, self.Y, self.Q2, self.Z2), old):
+            new[:m] = rows[:m]
 
     def prepare(self) -> None:
         """Make the buffers of the next block ahead (on a sample with no block step)."""
@@ -210,12 +222,13 @@ class BlockRows:
         return BlockSums(self.acc if acc is None else acc, *self._offsets)
 
     def sums_of(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray, m: int,
-                lam: float, iv_on: bool) -> BlockSums:
+                lam: float, iv_on: bool, ck: np.ndarray | None = None) -> BlockSums:
         """The weighted sums of the first ``m`` of these rows, made anew by the compiled path's
-        own accumulation (:func:`~online_wiener.online.rowkernels._reaccumulate`: the bits of
+        own accumulation from the last of their copies ``ck`` (:attr:`ck` of the buffers they are
+        in; ``None``: from zero) (:func:`~online_wiener.online.rowkernels._sums_at`: the bits of
         :attr:`acc` after those rows); only the sizes of this object are read."""
-        acc = np.zeros(self.acc.size)
-        rowkernels.compiled()[2](acc, X, Z, Y, Q2, Z2, m, lam, iv_on)
+        acc = np.empty(self.acc.size)
+        rowkernels.compiled()[4](acc, _NO_COPIES if ck is None else ck, X, Z, Y, Q2, Z2, m, lam, iv_on)
         return self.sums(acc)
 
     def _gather(self, k: int, parts: str) -> tuple[np.ndarray, np.ndarray]:

@@ -39,25 +39,34 @@ DUE = 1
 BLOCK = 2
 
 
+#: rows between two copies of the block's weighted sums (:func:`block_views`' ``ck``): a snapshot
+#: makes the sums of its rows again from the last copy, at most ``CHECKPOINT - 1`` rows
+CHECKPOINT = 8
+
+
 def block_length(K: int, p: int, q2: int, r: int) -> int:
-    """Length of the one buffer that holds a block's rows and their weighted sums
-    (:func:`block_views`)."""
-    return 2 * K * p + K + K * q2 + K * r + 3 * p * p + 2 * p + r * q2 + r * r
+    """Length of the one buffer that holds a block's rows, their weighted sums and the copies
+    of the sums (:func:`block_views`)."""
+    nacc = 3 * p * p + 2 * p + r * q2 + r * r
+    return 2 * K * p + K + K * q2 + K * r + nacc * (1 + K // CHECKPOINT)
 
 
 def block_views(buf: np.ndarray, K: int, p: int, q2: int,
-                r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(X, Z, Y, Q2, Z2, acc)``: the block's rows ``x_i`` (22), ``z_i`` (35), ``y_i``, ``q_i``
-    (43), ``z-bar_i`` (44) and their weighted sums (:func:`_accumulate`) as views of one buffer
-    ``buf`` of :func:`block_length` (the layout's one home: the identifier's rows and the
-    compiled path, which takes the one buffer)."""
+                r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(X, Z, Y, Q2, Z2, acc, ck)``: the block's rows ``x_i`` (22), ``z_i`` (35), ``y_i``,
+    ``q_i`` (43), ``z-bar_i`` (44), their weighted sums (:func:`_accumulate`) and ``ck[c]``, the
+    sums after the first ``(c + 1) CHECKPOINT`` rows, as views of one buffer ``buf`` of
+    :func:`block_length` (the layout's one home: the identifier's rows and the compiled path,
+    which takes the one buffer)."""
+    nacc = 3 * p * p + 2 * p + r * q2 + r * r
     o1 = K * p
     o2 = o1 + K * p
     o3 = o2 + K
     o4 = o3 + K * q2
     o5 = o4 + K * r
+    o6 = o5 + nacc
     return (buf[:o1].reshape((K, p)), buf[o1:o2].reshape((K, p)), buf[o2:o3], buf[o3:o4].reshape((K, q2)),
-            buf[o4:o5].reshape((K, r)), buf[o5:])
+            buf[o4:o5].reshape((K, r)), buf[o5:o6], buf[o6:].reshape((K // CHECKPOINT, nacc)))
 
 
 def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
@@ -112,12 +121,30 @@ def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2
                 z22[b] += za * z2[b]
 
 
-def _reaccumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
-                  m: int, lam: float, iv_on: bool) -> None:
-    """``acc`` of the first ``m`` rows anew (a restored state, a changed ``lambda``)."""
+def _reaccumulate(acc: np.ndarray, ck: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray,
+                  Z2: np.ndarray, m: int, lam: float, iv_on: bool) -> None:
+    """``acc`` of the first ``m`` rows anew, and their copies ``ck`` (:func:`block_views`; none when
+    empty) as :func:`_take` makes them (a restored state, a changed ``lambda``)."""
     for k in range(acc.shape[0]):
         acc[k] = 0.0
     for k in range(m):
+        _accumulate(acc, X, Z, Y, Q2, Z2, k, lam, iv_on)
+        if (k + 1) % CHECKPOINT == 0 and (k + 1) // CHECKPOINT <= ck.shape[0]:
+            ck[(k + 1) // CHECKPOINT - 1, :] = acc
+
+
+def _sums_at(acc: np.ndarray, ck: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray,
+             Z2: np.ndarray, m: int, lam: float, iv_on: bool) -> None:
+    """``acc`` of the first ``m`` rows from the last copy ``ck`` holds at or before row ``m``
+    (``ck`` empty: from zero): the bits of :func:`_reaccumulate`, at most ``CHECKPOINT - 1``
+    rows of work."""
+    c = min(m // CHECKPOINT, ck.shape[0])
+    if c:
+        acc[:] = ck[c - 1]
+    else:
+        for k in range(acc.shape[0]):
+            acc[k] = 0.0
+    for k in range(c * CHECKPOINT, m):
         _accumulate(acc, X, Z, Y, Q2, Z2, k, lam, iv_on)
 
 
@@ -146,7 +173,7 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
     lam, umax, ylim = lims[0], lims[1], lims[2]
     nu = nk + nb - 1
     p = na + nb + 1 + (r - 1) * (na + 1)
-    X, Z, Y, Q2, Z2, sums = block_views(buf, K, p, q2, r)
+    X, Z, Y, Q2, Z2, sums, ck = block_views(buf, K, p, q2, r)
     oy, ou, os_ = 0, na + 1, na + 1 + nu
     n_add = 0
     nreg_add = 0
@@ -256,6 +283,8 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
                 acc += X[m, k] * th[k]
             error = y - acc
             m += 1
+            if m % CHECKPOINT == 0 and m // CHECKPOINT <= ck.shape[0]:
+                ck[m // CHECKPOINT - 1, :] = sums
             block = m == K
         n_add += 1
         # the sample becomes the newest lag
@@ -330,9 +359,10 @@ def warm_up() -> None:
     # the refinement's Stage II starting point, and a Stage I/II read with pending sums
     ident._snapshot(refined=False)._point()
     ident._snapshot(refined=False).to_dict()
-    _, row_error, reaccumulate, _ = compiled()
+    _, row_error, reaccumulate, _, _ = compiled()
     row_error(rows.X, rows.Y, 0, ident._stage1.theta(False))
-    reaccumulate(rows.acc, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True)
+    reaccumulate(rows.acc, rows.ck, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True)
+    rows.sums_of(rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True, rows.ck)
     if ref is not None and ref.on:
         k = kernels.compiled()
         ybar, n = ref.hist.means(ref.hist.n, ref.hist.s)
@@ -349,9 +379,10 @@ def available() -> bool:
 
 @functools.lru_cache(maxsize=1)
 def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, int, float, int]], Callable[..., float],
-                        Callable[..., None], Callable[..., tuple[int, int, int, int, int, int, int, int, float, int]]]:
-    """The compiled ``(take, row_error, reaccumulate, take_plain)`` (:func:`_take`,
-    :func:`_row_error`, :func:`_reaccumulate`, :func:`_take_plain`); numba required
-    (:func:`available`)."""
-    k = kernels.compile_functions((block_views, _accumulate, _reaccumulate, _take, _take_plain, _row_error))
-    return k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"]
+                        Callable[..., None], Callable[..., tuple[int, int, int, int, int, int, int, int, float, int]],
+                        Callable[..., None]]:
+    """The compiled ``(take, row_error, reaccumulate, take_plain, sums_at)`` (:func:`_take`,
+    :func:`_row_error`, :func:`_reaccumulate`, :func:`_take_plain`, :func:`_sums_at`); numba
+    required (:func:`available`)."""
+    k = kernels.compile_functions((block_views, _accumulate, _reaccumulate, _sums_at, _take, _take_plain, _row_error))
+    return k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"], k["_sums_at"]
