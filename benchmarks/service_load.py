@@ -234,11 +234,14 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         if record:
             rec_mb = sum(os.path.getsize(os.path.join(record, f)) for f in os.listdir(record)) / 1e6
             shutil.rmtree(record, ignore_errors=True)
-    lat = []
+    lat, late = [], []
     for rns, s in got:
         if 0 <= s < n_total and pub_ns[s]:
             lat.append(rns - pub_ns[s])
+            if s >= rate:  # the samples after the first second
+                late.append(rns - pub_ns[s])
     lat = np.array(lat, dtype=float) / 1e6
+    late = np.array(late, dtype=float) / 1e6
     return {
         "phase": label + (" echo" if echo else ""), "rate": rate, "batch": batch, "every": every, "published": n_total,
         "achieved_rate": n_total / wall, "behind_ms": behind * 1e3,
@@ -248,6 +251,7 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         "lat_p50": float(np.percentile(lat, 50)) if lat.size else float("nan"),
         "lat_p99": float(np.percentile(lat, 99)) if lat.size else float("nan"),
         "lat_max": float(lat.max()) if lat.size else float("nan"),
+        "lat_p99_late": float(np.percentile(late, 99)) if late.size else float("nan"),
         "cpu_pct": 100.0 * cpu / wall, "service_rate": st_end.get("rate_hz", 0.0),
         "router_cpu_pct": 100.0 * router_cpu / wall, "pub_cpu_pct": 100.0 * pub_cpu / wall, "rec_mb": rec_mb,
     }
@@ -297,21 +301,22 @@ def main(argv=None) -> int:
     print(f"service load, {ns.seconds:g} s per phase, router + service + publisher on one host "
           f"({os.cpu_count()} cores), loopback; recording: {ns.record or 'off'}")
     hdr = (f"{'phase':<9} {'rate/s':>8} {'batch':>5} {'K':>4} {'published':>10} {'processed':>10} {'lost':>8} "
-           f"{'gapped':>7} {'estimates':>9} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9} {'cpu %':>6} "
+           f"{'gapped':>7} {'estimates':>9} {'p50 ms':>9} {'p99 ms':>9} {'1s+ p99':>8} {'max ms':>9} {'cpu %':>6} "
            f"{'svc/s':>8} {'router%':>7} {'pub%':>5}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         print(f"{r['phase']:<9} {r['achieved_rate']:8.0f} {r['batch']:5d} {r['every']:4d} {r['published']:10d} "
               f"{r['processed']:10d} {r['lost']:8d} {r['gap_samples']:7d} {r['estimates']:9d} "
-              f"{r['lat_p50']:9.2f} {r['lat_p99']:9.2f} {r['lat_max']:9.1f} {r['cpu_pct']:6.0f} "
+              f"{r['lat_p50']:9.2f} {r['lat_p99']:9.2f} {r['lat_p99_late']:8.2f} {r['lat_max']:9.1f} {r['cpu_pct']:6.0f} "
               f"{r['service_rate']:8.0f} {r['router_cpu_pct']:7.0f} {r['pub_cpu_pct']:5.0f}")
     print()
     print("lost = published - processed after the drain; gapped = samples the service counted as missing "
           "(gap_samples: dropped by its full receive channels, or never received)")
     print("latency = y publication -> arrival at the probe process of the estimate including that sample, "
           "measured for the sample that triggers each estimate (K=1: every sample; K>1: every K-th; "
-          "batch: last sample of each batch)")
+          "batch: last sample of each batch); 1s+ p99 = the p99 of the samples after the phase's first second "
+          "(the start: the identifier's early stages cost the most per estimate)")
     print("svc/s = samples/s the service fed to the identifier (status rate_hz, last 5 s of the phase)")
     if ns.record:
         print("recorded: " + ", ".join(f"{r['phase']} {r['rec_mb']:.1f} MB" for r in rows))

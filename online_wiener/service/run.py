@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import signal
 import threading
@@ -36,6 +37,12 @@ def serve(config: ServiceConfig, *, stop: threading.Event | None = None,
     try:
         svc.start()
         started = True
+        # what the process holds now (modules, the compiled kernels, the sessions) lives as long as
+        # it: out of the collector's generations, so that its full passes see only what the run
+        # makes (at 10 kHz with an estimate every sample, a full pass over the ~170,000 objects of
+        # the start took 55-101 ms in each run, a burst of samples queued behind it)
+        gc.collect()
+        gc.freeze()
         eps = config.zenoh_config()
         svc.log(f"ready: plants {', '.join(key(config.prefix, p, 'u', pattern=True)[:-1] + '{u,y}' for p in config.plants)}, "
                 f"orders {' '.join(map(str, config.orders))}, estimate every {config.every}; "
