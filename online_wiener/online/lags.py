@@ -214,8 +214,12 @@ class BlockRows:
     def _buffers(self) -> tuple[np.ndarray, ...]:
         K, p, r = self.size, self.p, self.r
         q2 = stage2_row_length(self.na, self.nb, r)
-        buf = np.zeros(rowkernels.block_length(K, p, q2, r))
-        return (buf, *rowkernels.block_views(buf, K, p, q2, r))
+        buf = np.empty(rowkernels.block_length(K, p, q2, r))
+        views = rowkernels.block_views(buf, K, p, q2, r)
+        # zeros but in the copies of the sums (read only where written: rowkernels._sums_at), the
+        # larger part, which zeroing per block would make the block's heaviest allocation
+        buf[: buf.size - views[-1].size] = 0.0
+        return (buf, *views)
 
     def sums(self, acc: np.ndarray | None = None) -> BlockSums:
         """The block's weighted sums in :attr:`acc` (or in ``acc``), kept by the compiled path."""
