@@ -459,7 +459,7 @@ def test_block_sums_from_their_copies_are_those_from_zero(lam):
     for i in range(402, 452):
         ident.update(float(d.u[i]), float(d.y[i]))
         m = rows.m
-        if m == 0:
+        if m == 0 or m == rows.size - 1:  # not into the next block: its buffers are others
             break
         got = rows.sums_of(rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, lam, True, rows.ck).acc
         want = rows.sums_of(rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, lam, True).acc
