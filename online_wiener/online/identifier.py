@@ -592,6 +592,13 @@ class OnlineIdentifier:
             # a block step due stops the call before its sample; the refinement's phases of the
             # samples taken are counted and run when it returns
             if first is None:
+                if not skip and self._deferred is not None and i < N:
+                    u, y = us[i], ys[i]
+                    if abs(u) <= _MAX_ABS and abs(y) <= self._ylim:  # the call would stop before it (DUE)
+                        self._run_deferred(once=True)
+                        self._row_error = None
+                        skip = worked = True
+                        continue
                 first = kernel(us, ys, i, skip, self._deferred is not None, ref is not None and ref.pending, lags.fill,
                                rows.m, self._niv, self._iv_on, st1.iv.stable, rows.buf, lags.v, aux.ab, st1.ls.theta,
                                st1.iv.theta, self._dims, self._lims)
