@@ -698,6 +698,7 @@ def test_plain_samples_give_the_snapshot_made_in_full(data, refine):
               3300: lambda i: i.set_auxiliary([-1.2, 0.4], [1.0, 0.5]), 3400: lambda i: i.freeze(),
               3450: lambda i: i.unfreeze(), 3800: lambda i: i.set_option("forgetting", 0.999)}
     ident, ref = both
+    names = {f.name for f in dataclasses.fields(Estimate)}
     plain, due = 0, sorted(events)
     for i in range(3000, 4000):
         if due and i >= due[0] and (ident._plain is not None or ident.frozen):  # on a plain sample
@@ -708,7 +709,7 @@ def test_plain_samples_give_the_snapshot_made_in_full(data, refine):
         est, want = ident.update(u, y), ref.update_many([u], [y])
         full = ident._snapshot(est._refined is not None)
         assert same(est, want) and same(est, full) and est.n == want.n, i
-        assert est._m == full._m == ident._rows.m, i
+        assert est._m == full._m == ident._rows.m and names <= set(vars(est)), i
         assert (est.model.a.tolist(), est.model.gamma.tolist()) == (want.model.a.tolist(), want.model.gamma.tolist())
     assert plain > 150 and not due  # the refinement's phases and the freeze take the others
 

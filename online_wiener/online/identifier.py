@@ -103,6 +103,7 @@ True
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, Callable, Iterable, Literal, Mapping
 
@@ -187,8 +188,7 @@ class _Plain:
     (:meth:`Estimate._of`)."""
 
     #: the snapshot fields kept (all but ``n``, ``error`` and ``_m``)
-    KEPT = frozenset({"stage", "sigma2", "rejected", "projections", "resets", "frozen", "delay", "_orders", "_views",
-                      "_refined"})
+    KEPT = frozenset(f.name for f in dataclasses.fields(Estimate)) - {"n", "error", "_m"}
     __slots__ = ("fields", "args", "idle")
 
     def __init__(self, fields: dict[str, Any], args: tuple[Any, ...], idle: int) -> None:
@@ -197,7 +197,6 @@ class _Plain:
         self.args = args
         #: the refinement's idle steps left (its samples are plain too; the step after them is not)
         self.idle = idle
-
 
 
 class OnlineIdentifier:
