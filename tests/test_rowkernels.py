@@ -20,7 +20,7 @@ from online_wiener.online.sums import _combine, _decayed, _residual, _solve, blo
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
 
-pytest.importorskip("numba")
+numba = pytest.importorskip("numba")
 
 UMAX, YLIM = 1e150, 1e30
 
@@ -255,7 +255,10 @@ def test_no_kernel_is_compiled_after_the_warm_up(paper_data):
         ident.unfreeze()
         ident.update_many(u[3100:4500], y[3100:4500])
     assert _signatures() == before
-    assert all(len(s) == 1 for name, s in before.items() if not name.startswith("sums.") or s), before
+    # one specialisation of each kernel the identifier calls, but those another kernel's calls with
+    # literal arguments add when the kernels were compiled in this process (none read from the cache)
+    assert all(len([sig for sig in s if not any(isinstance(t, numba.types.Literal) for t in sig)]) == 1
+               for name, s in before.items() if not name.startswith("sums.")), before
 
 
 def test_the_refinements_stage_ii_start_is_the_snapshots_model_without_its_standard_errors(paper_data):

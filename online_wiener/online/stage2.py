@@ -21,7 +21,7 @@ import numpy as np
 from .. import kernels
 from ..linalg import STAGE2_MAX_COND, finite
 from ..parametrisation import gamma_direct
-from .sums import BlockSums, Pending, add_rows, array_from, compiled_folds
+from .sums import BlockSums, Pending, _gauss_jordan, _sandwich_diag, add_rows, array_from, compiled_folds
 
 __all__ = ["Stage2Sums", "Stage2View", "stage2_row_length", "std_errors", "point_gamma"]
 
@@ -59,31 +59,8 @@ def _point(G2: np.ndarray, S2: np.ndarray, theta: np.ndarray, na: int, nb: int, 
     inv = np.eye(r)
     out = np.zeros(r)
     dg = np.zeros(r)
-    for c in range(r):
-        piv = c
-        for i in range(c + 1, r):
-            if abs(A[i, c]) > abs(A[piv, c]):
-                piv = i
-        if not abs(A[piv, c]) > 0.0:
-            return out, False, dg
-        for j in range(r):
-            t = A[c, j]
-            A[c, j] = A[piv, j]
-            A[piv, j] = t
-            t = inv[c, j]
-            inv[c, j] = inv[piv, j]
-            inv[piv, j] = t
-        d = A[c, c]
-        for j in range(r):
-            A[c, j] = A[c, j] / d
-            inv[c, j] = inv[c, j] / d
-        for i in range(r):
-            if i != c:
-                f = A[i, c]
-                if f != 0.0:
-                    for j in range(r):
-                        A[i, j] -= f * A[c, j]
-                        inv[i, j] -= f * inv[c, j]
+    if not _gauss_jordan(A, inv):
+        return out, False, dg
     mmax = 0.0
     imax = 0.0
     for i in range(r):
@@ -100,13 +77,7 @@ def _point(G2: np.ndarray, S2: np.ndarray, theta: np.ndarray, na: int, nb: int, 
         if not math.isfinite(out[i]):
             return out, False, dg
     for i in range(r):
-        v = 0.0
-        for j in range(r):
-            acc = 0.0
-            for k in range(r):
-                acc += S2[j, k] * inv[i, k]
-            v += inv[i, j] * acc
-        dg[i] = v
+        dg[i] = _sandwich_diag(inv, S2, i)
     return out, True, dg
 
 
@@ -120,7 +91,7 @@ def point_gamma(view: "Stage2View | None", theta: np.ndarray, na: int, nb: int, 
 @functools.lru_cache(maxsize=1)
 def compiled_point() -> Callable[..., tuple[np.ndarray, bool, np.ndarray]]:
     """:func:`_point`, compiled (numba required)."""
-    return kernels.compile_functions((_point,))["_point"]
+    return kernels.compile_functions((_gauss_jordan, _sandwich_diag, _point))["_point"]
 
 
 @dataclass(frozen=True, slots=True)

@@ -90,23 +90,76 @@ def _decayed(S: np.ndarray, acc: np.ndarray, o: int, decay: float) -> np.ndarray
     return out
 
 
-def _solve(G: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, bool]:
-    """:func:`~online_wiener.linalg.solve_or_none`: column equilibration, then LU with partial
-    pivoting; ``(x, False)`` when singular or non-finite."""
+def _equilibrated(G: np.ndarray, A: np.ndarray, scale: np.ndarray) -> bool:
+    """``A = G diag(1 / scale)`` with ``scale`` the columns' 2-norms; ``False`` when one is zero
+    or not finite."""
     p = G.shape[0]
-    x = np.zeros(p)
-    scale = np.empty(p)
     for j in range(p):
         acc = 0.0
         for i in range(p):
             acc += G[i, j] * G[i, j]
         scale[j] = math.sqrt(acc)
         if not (math.isfinite(scale[j]) and scale[j] != 0.0):
-            return x, False
-    A = np.empty((p, p))
+            return False
     for i in range(p):
         for j in range(p):
             A[i, j] = G[i, j] / scale[j]
+    return True
+
+
+def _gauss_jordan(A: np.ndarray, inv: np.ndarray) -> bool:
+    """``inv = A^-1`` by Gauss-Jordan elimination with partial pivoting (``A`` is reduced to the
+    identity, ``inv`` starts as it); ``False`` when a pivot is zero."""
+    n = A.shape[0]
+    for c in range(n):
+        piv = c
+        for i in range(c + 1, n):
+            if abs(A[i, c]) > abs(A[piv, c]):
+                piv = i
+        if not abs(A[piv, c]) > 0.0:
+            return False
+        for j in range(n):
+            t = A[c, j]
+            A[c, j] = A[piv, j]
+            A[piv, j] = t
+            t = inv[c, j]
+            inv[c, j] = inv[piv, j]
+            inv[piv, j] = t
+        d = A[c, c]
+        for j in range(n):
+            A[c, j] = A[c, j] / d
+            inv[c, j] = inv[c, j] / d
+        for i in range(n):
+            if i != c:
+                f = A[i, c]
+                if f != 0.0:
+                    for j in range(n):
+                        A[i, j] -= f * A[c, j]
+                        inv[i, j] -= f * inv[c, j]
+    return True
+
+
+def _sandwich_diag(inv: np.ndarray, S: np.ndarray, i: int) -> float:
+    """``(inv S inv^T)[i, i]`` in a fixed order."""
+    n = inv.shape[0]
+    v = 0.0
+    for j in range(n):
+        acc = 0.0
+        for k in range(n):
+            acc += S[j, k] * inv[i, k]
+        v += inv[i, j] * acc
+    return v
+
+
+def _solve(G: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, bool]:
+    """:func:`~online_wiener.linalg.solve_or_none`: column equilibration, then LU with partial
+    pivoting; ``(x, False)`` when singular or non-finite."""
+    p = G.shape[0]
+    x = np.zeros(p)
+    scale = np.empty(p)
+    A = np.empty((p, p))
+    if not _equilibrated(G, A, scale):
+        return x, False
     b = h.copy()
     for c in range(p):
         piv = c
@@ -150,57 +203,15 @@ def _inverse_diag(G: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, bool]:
     p = G.shape[0]
     d = np.zeros(p)
     scale = np.empty(p)
-    for j in range(p):
-        acc = 0.0
-        for i in range(p):
-            acc += G[i, j] * G[i, j]
-        scale[j] = math.sqrt(acc)
-        if not (math.isfinite(scale[j]) and scale[j] != 0.0):
-            return d, False
     A = np.empty((p, p))
-    for i in range(p):
-        for j in range(p):
-            A[i, j] = G[i, j] / scale[j]
     inv = np.eye(p)
-    for c in range(p):
-        piv = c
-        for i in range(c + 1, p):
-            if abs(A[i, c]) > abs(A[piv, c]):
-                piv = i
-        if not abs(A[piv, c]) > 0.0:
-            return d, False
-        if piv != c:
-            for j in range(p):
-                t = A[c, j]
-                A[c, j] = A[piv, j]
-                A[piv, j] = t
-                t = inv[c, j]
-                inv[c, j] = inv[piv, j]
-                inv[piv, j] = t
-        f = A[c, c]
-        for j in range(p):
-            A[c, j] = A[c, j] / f
-            inv[c, j] = inv[c, j] / f
-        for i in range(p):
-            if i != c:
-                f = A[i, c]
-                if f != 0.0:
-                    for j in range(p):
-                        A[i, j] -= f * A[c, j]
-                        inv[i, j] -= f * inv[c, j]
+    if not (_equilibrated(G, A, scale) and _gauss_jordan(A, inv)):
+        return d, False
     for i in range(p):  # G^-1 = diag(1 / scale) A^-1
         for j in range(p):
             inv[i, j] = inv[i, j] / scale[i]
     for i in range(p):
-        if S.shape[0] == 0:
-            v = inv[i, i]
-        else:
-            v = 0.0
-            for j in range(p):
-                acc = 0.0
-                for k in range(p):
-                    acc += S[j, k] * inv[i, k]
-                v += inv[i, j] * acc
+        v = inv[i, i] if S.shape[0] == 0 else _sandwich_diag(inv, S, i)
         if not math.isfinite(v):
             return d, False
         d[i] = v
@@ -273,8 +284,9 @@ def compiled_folds() -> dict[str, Callable[..., Any]] | None:
 
 @functools.lru_cache(maxsize=1)
 def _compiled_folds() -> dict[str, Callable[..., Any]]:
-    k = kernels.compile_functions((_combine, _decayed, _solve, _inverse_diag, _residual, kernels._stable, _finite,
-                                   _ls_step, _iv_step, _stage2_step))
+    k = kernels.compile_functions((_combine, _decayed, _equilibrated, _gauss_jordan, _sandwich_diag, _solve,
+                                   _inverse_diag, _residual, kernels._stable, _finite, _ls_step, _iv_step,
+                                   _stage2_step))
     return {name.lstrip("_"): fn for name, fn in k.items()}
 
 
