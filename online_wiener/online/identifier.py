@@ -67,11 +67,11 @@ block's); the refined estimate includes the samples up to the last published blo
 (:mod:`~online_wiener.online.refiner`), published ``MAX_STEPS + 2`` samples after it.  Work per
 sample is O(p^2) plus, on the three samples of a block step, O(p^3), and on the samples after
 it one phase of the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the
-histogram points); memory O(p^2 + aux_every p + H).  Most samples have nothing of this due
-(no block step, no refinement phase but one that only counts its sample, the stage settled):
-on such a *plain* sample :meth:`OnlineIdentifier.update` makes one compiled call with four
-arrays (:func:`~online_wiener.online.rowkernels._take_plain`) and the snapshot from the fields
-the sample before left (:class:`_Plain`), the same bits as the full path.  Without numba the
+histogram points); memory O(p^2 + aux_every p + H).  On most samples no block step is due
+and the stage is settled: on such a *plain* sample :meth:`OnlineIdentifier.update` makes one
+compiled call with four arrays (:func:`~online_wiener.online.rowkernels._take_plain`), runs the
+refinement's phase if one is pending, and makes the snapshot from the fields the sample before
+left (:class:`_Plain`) unless the phase published a new model; the same bits as the full path.  Without numba the
 numpy reference does the same steps on the same samples, folding each block's rows as matrix
 products.
 
@@ -182,21 +182,22 @@ class _Deferred:
 
 class _Plain:
     """The snapshot fields and compiled-call arguments that stay the same from one plain sample to
-    the next: a sample with no block step or refinement phase due, in a settled stage (made by
-    :meth:`OnlineIdentifier._plain_after`, dropped by every other call that changes the identifier).
+    the next: a sample with no block step due, in a settled stage, whose refinement phase (if
+    any) publishes nothing (made by :meth:`OnlineIdentifier._plain_after`, dropped by every
+    other call that changes the identifier).
     A plain sample's snapshot is these fields with its count, prediction error and row count
     (:meth:`Estimate._of`)."""
 
     #: the snapshot fields kept (all but ``n``, ``error`` and ``_m``)
     KEPT = frozenset(f.name for f in dataclasses.fields(Estimate)) - {"n", "error", "_m"}
-    __slots__ = ("fields", "args", "idle")
+    __slots__ = ("fields", "args", "reported")
 
-    def __init__(self, fields: dict[str, Any], args: tuple[Any, ...], idle: int) -> None:
+    def __init__(self, fields: dict[str, Any], args: tuple[Any, ...], reported: Any) -> None:
         self.fields = fields
         #: the arguments of the compiled call after the counters (rowkernels._take_plain)
         self.args = args
-        #: the refinement's idle steps left (its samples are plain too; the step after them is not)
-        self.idle = idle
+        #: the refinement's published estimate the fields hold (a new one ends them)
+        self.reported = reported
 
 
 class OnlineIdentifier:
@@ -430,15 +431,17 @@ class OnlineIdentifier:
                 self._niv += div
                 self._row_error = err
                 rows.prepare()
-                if plain.idle:  # the refinement's step of the sample only counts it
-                    assert self._refiner is not None
-                    self._refiner.skip(1)
-                    plain.idle -= 1
-                    if not plain.idle:
-                        self._plain = None  # the next step publishes
+                ref = self._refiner
+                if ref is not None and ref.pending:
+                    ref.advance(1)  # the sample's phase of the refinement (the rows do not depend on it)
+                    if ref.reported is not plain.reported:  # it published: a new model, maybe a new stage
+                        est = self._snapshot(True)
+                        self._plain = self._plain_after(est, True)
+                        return est
                 return Estimate._of(plain.fields, n, err, m)
             self._plain = None
-            if plain.idle and got[4]:  # the sample taken is counted, as _take_fast's call counts it
+            ref = self._refiner
+            if got[4] and ref is not None and ref.pending:  # the sample taken is counted, as _take_fast's call counts it
                 got = (*got[:9], 1)
             self._u1[0] = u
             self._y1[0] = y
@@ -458,13 +461,11 @@ class OnlineIdentifier:
 
     def _plain_after(self, est: Estimate, refined: bool) -> "_Plain | None":
         """What the next :meth:`update` needs to take its sample the plain way (one compiled call,
-        the snapshot from ``est``'s fields), when nothing can be due on it: no block step due, no
-        refinement phase but idle ones (:meth:`LikelihoodRefiner.idle`), the stage settled (no
-        count threshold ahead), not frozen."""
-        ref = self._refiner
-        idle = ref.idle() if ref is not None and ref.pending else 0
-        if (not self._fast or self._frozen or self._deferred is not None or (ref is not None and ref.pending and not idle)
-                or self._nreg < self.p or (self._iv_on and self._niv < self._opts.iv_settle)):
+        the snapshot from ``est``'s fields, then the refinement's phase if one is pending), when no
+        block step is due on it, the stage is settled (no count threshold ahead) and the
+        identifier is not frozen."""
+        if (not self._fast or self._frozen or self._deferred is not None or self._nreg < self.p
+                or (self._iv_on and self._niv < self._opts.iv_settle)):
             return None
         st1 = self._stage1
         assert isinstance(st1, RLSStage1)
@@ -472,7 +473,8 @@ class OnlineIdentifier:
         if refined:  # the one model of the published maximiser, read by a controller every sample
             fields["model"] = est.model
         return _Plain(fields, (self._rows.buf, self._lags.v, *rowkernels.plain_constants(
-            self._aux.ab, st1.ls.theta, st1.iv.theta, self._lims, self._dims, self._iv_on, st1.iv.stable)), idle)
+            self._aux.ab, st1.ls.theta, st1.iv.theta, self._lims, self._dims, self._iv_on, st1.iv.stable)),
+            self._refiner.reported if self._refiner is not None else None)
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> Estimate | None:
         """Take a sequence of samples; return the estimate after the last one.
