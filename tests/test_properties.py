@@ -1,10 +1,12 @@
-"""Property-based tests (hypothesis) of the payload parser, the aligner and the MCAP reader.
+"""Property-based tests (hypothesis) of the payload parser, the aligner, the MCAP reader and the
+online identifier's per-sample paths.
 
 Each property is checked against an independent statement of the contract:
 the parser against a reference validator written from the README's rules,
 the aligner against the pairs and counters that follow from the pushed
 samples, the reader against the files it is given (every cut or flipped byte
-gives a counted read or a RecordingError, nothing else).
+gives a counted read or a RecordingError, nothing else), the identifier's ``update`` against its
+``update_many`` of each sample.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from online_wiener.alignment import Aligner, Gap
 from online_wiener.contract import MAX_BATCH, Message, PayloadError, batch_payload, parse_payload, sample_payload
 from online_wiener.errors import RecordingError
 from online_wiener.mcap_io import Recorder, make_metadata, read_recording
+from online_wiener.recursive import OnlineIdentifier
+from online_wiener.systems import generate, paper_system
 
 INT64 = 1 << 63
 REASONS = {"oversized", "not-json", "not-object", "missing", "type", "non-finite", "range"}
@@ -281,3 +285,65 @@ def test_aligner_cost_per_sample_does_not_grow_with_the_buffer():
         assert al.pop(now=0.5) == []
     assert _CountingInt.calls / 1000 < 20, _CountingInt.calls
     assert len(al.pop(now=2.0)) == 1 + 20_000  # the gap at 0, then every pair
+
+
+# ------------------------------------------------------------------ the identifier's plain samples
+_WARM: dict[str, object] = {}
+
+
+def _warm_state():
+    """The state of an identifier after 3000 samples of the paper system (stage ml), and the data
+    that follows; made once."""
+    if not _WARM:
+        d = generate(paper_system(), 6000, 0.025, seed=21)
+        ident = OnlineIdentifier(2, 2, 5)
+        ident.update_many(d.u[:3000], d.y[:3000])
+        _WARM.update(state=json.dumps(ident.state_dict(), allow_nan=False), u=d.u[3000:].tolist(), y=d.y[3000:].tolist())
+    return _WARM
+
+
+identifier_ops = st.lists(st.one_of(
+    st.tuples(st.just("update"), st.integers(1, 80)), st.tuples(st.just("many"), st.integers(1, 80)),
+    st.tuples(st.just("nan"), st.just(0)), st.tuples(st.just("restart"), st.just(0)),
+    st.tuples(st.just("forgetting"), st.sampled_from([1.0, 0.999, 0.995])), st.tuples(st.just("freeze"), st.just(0)),
+    st.tuples(st.just("unfreeze"), st.just(0)), st.tuples(st.just("aux"), st.just(0)),
+    st.tuples(st.just("resume"), st.just(0))), min_size=1, max_size=12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(identifier_ops)
+def test_update_gives_the_bits_of_update_many_in_any_sequence_of_calls(ops):
+    """``update`` sample by sample (plain samples included: one compiled call, the snapshot from
+    the fields the sample before left) gives, after any sequence of calls that change the
+    identifier, the estimates and the state of the same calls with ``update_many`` of each
+    sample (which never takes the plain way)."""
+    w = _warm_state()
+    a, b = (OnlineIdentifier.from_state_dict(json.loads(w["state"])) for _ in range(2))
+    u, y = w["u"], w["y"]
+    i = 0
+    for op, arg in ops:
+        if op in ("update", "many"):
+            for _ in range(arg):
+                if i == len(u):
+                    break
+                ea = a.update(u[i], y[i]) if op == "update" else a.update_many(u[i : i + 1], y[i : i + 1])
+                eb = b.update_many([u[i]], [y[i]])
+                i += 1
+            assert ea.to_dict() == eb.to_dict() and ea.theta.tobytes() == eb.theta.tobytes(), (op, i)
+        elif op == "nan":
+            assert a.update(math.nan, 0.1).to_dict() == b.update_many([math.nan], [0.1]).to_dict()
+        elif op == "restart":
+            a.restart_lags()
+            b.restart_lags()
+        elif op == "forgetting":
+            a.set_option("forgetting", arg)
+            b.set_option("forgetting", arg)
+        elif op in ("freeze", "unfreeze"):
+            getattr(a, op)()
+            getattr(b, op)()
+        elif op == "aux":
+            a.set_auxiliary([-1.5, 0.6], [0.4, -0.3], hold=False)
+            b.set_auxiliary([-1.5, 0.6], [0.4, -0.3], hold=False)
+        else:  # a's state saved and resumed
+            a = OnlineIdentifier.from_state_dict(json.loads(json.dumps(a.state_dict(), allow_nan=False)))
+    assert json.dumps(a.state_dict()) == json.dumps(b.state_dict())

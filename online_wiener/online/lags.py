@@ -198,13 +198,12 @@ class BlockRows:
         self.X, self.Z, self.Y, self.Q2, self.Z2, self.acc, self.ck = spare[1:]
 
     def rebuffer(self) -> None:
-        """The filled rows into new buffers (a snapshot may hold the old ones); their sums are
-        the caller's to make."""
+        """The rows into new buffers (a snapshot may hold the old ones), all of them (a frozen
+        identifier's prediction row is past the filled ones); their sums are the caller's to make."""
         old = self.X, self.Z, self.Y, self.Q2, self.Z2
         self.renew()
-        m = self.m
         for new, rows in zip((self.X, self.Z, self.Y, self.Q2, self.Z2), old):
-            new[:m] = rows[:m]
+            new[...] = rows
 
     def prepare(self) -> None:
         """Make the buffers of the next block ahead (on a sample with no block step)."""
