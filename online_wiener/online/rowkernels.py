@@ -12,7 +12,10 @@ identifier has work to do: before a sample that carries a block step or a refine
 
 Each row is also added to the block's weighted sums (:func:`_accumulate`), so that the block
 step only combines them with the information sums: the work of folding a block is spread over
-its samples.  The rows are the reference builder's to the bit: powers by repeated multiplication, rows by
+its samples; every :data:`CHECKPOINT` rows the sums are copied, so that a snapshot makes those
+of its rows again from the last copy (:func:`_sums_at`).  :func:`_take_plain` is :func:`_take`
+of one sample with nothing due, its other arguments in two arrays (the identifier's plain
+samples: a call with four arrays).  The rows are the reference builder's to the bit: powers by repeated multiplication, rows by
 copies and sign changes, ``z-bar`` summed in the reference's order.  The prediction error of
 the last row is a fixed-order dot product (the reference's goes through BLAS).  Compiled by
 numba (:func:`online_wiener.kernels.compile_functions`, no FMA contraction, no BLAS); the
@@ -158,8 +161,9 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
     ``q_i``), ``lims = [lambda, umax, ylim]``; ``buf``: the block's rows and sums
     (:func:`block_views`); ``lagv = [y_{i-1}..y_{i-1-na}, u_{i-1}..u_{i-nk-nb+1},
     s^_{i-1}..s^_{i-1-na}, s~..]`` (:class:`~online_wiener.online.lags.LagBuffers`);
-    ``ab = [a, b]`` of the auxiliary model; each row is added to the block's sums ``sums``
-    (:func:`_accumulate`, forgetting ``lambda``); a sample with ``|u| > umax`` or ``|y| > ylim``
+    ``ab = [a, b]`` of the auxiliary model; each row is added to the block's sums (``acc`` of
+    :func:`block_views`, :func:`_accumulate`, forgetting ``lambda``), copied to ``ck`` every
+    :data:`CHECKPOINT` rows; a sample with ``|u| > umax`` or ``|y| > ylim``
     (or NaN) is rejected.  ``skip_first``: the first valid sample's due step
     was just done; ``due``: the next valid sample has a block step due (the call returns before
     it, :data:`DUE`); ``counting``: each valid sample taken (but a ``skip_first`` one) has a
