@@ -12,9 +12,11 @@ own tests (``tests/test_refine.py``), and the identity tests below run it too.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
+import pickle
 import subprocess
 import sys
 
@@ -759,3 +761,20 @@ def test_snapshot_after_a_block_includes_the_block_before_its_iv_fold(data):
     np.testing.assert_allclose(after.model.gamma, est.model.gamma, rtol=1e-9, atol=1e-12)
     # and the fold did change the IV sums: the deferred rows were not in them before
     assert not np.array_equal(folded._stage1.iv.G, ident._stage1.iv.G)
+
+
+def test_copies_and_pickles_continue_bit_identically(data):
+    """``copy.copy``, ``copy.deepcopy`` and ``pickle`` of an identifier (mid-block, stage ``ml``,
+    plain samples under way) go through its state: each copy continues with the bits of the
+    original, estimates and state."""
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(data.u[:2990], data.y[:2990])
+    for ui, yi in zip(data.u[2990:3020], data.y[2990:3020]):
+        ident.update(ui, yi)
+    copies = [copy.copy(ident), copy.deepcopy(ident), pickle.loads(pickle.dumps(ident))]
+    for ui, yi in zip(data.u[3020:3400], data.y[3020:3400]):
+        want = ident.update(ui, yi)
+        for c in copies:
+            assert same(c.update(ui, yi), want)
+    assert want.stage == "ml"
+    assert all(json.dumps(c.state_dict()) == json.dumps(ident.state_dict()) for c in copies)

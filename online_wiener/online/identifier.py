@@ -831,6 +831,12 @@ class OnlineIdentifier:
         return view_of(cap, X, Z, Y, lam), view2
 
     # ------------------------------------------------------------ persistence
+    def __reduce__(self) -> tuple[Any, tuple[dict[str, Any]]]:
+        """Copies and pickles go through the state (:meth:`state_dict`, :meth:`from_state_dict`):
+        a copy continues bit-identically (a copy of the live object would not: its block rows are
+        views of one buffer the compiled path writes, which ``copy.deepcopy`` would part)."""
+        return type(self).from_state_dict, (self.state_dict(),)
+
     def state_dict(self) -> dict[str, Any]:
         """JSON-able state (format version 2, :mod:`online_wiener.online.state`);
         :meth:`from_state_dict` resumes bit-identically.
