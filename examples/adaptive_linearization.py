@@ -68,6 +68,7 @@ Examples
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import sys
 import time
@@ -282,36 +283,43 @@ def run(
     clock = time.perf_counter_ns
     u = np.zeros(2)
     period = 1.0 / rate if rate else 0.0
+    # the set-up is done: what the process holds (numba's modules among it, ~170,000 objects)
+    # stays out of the collector's full passes while the loop runs (one would stop it 25-100 ms)
+    gc.collect()
+    gc.freeze()
     start = time.perf_counter()
-    for i in range(n):
-        if period:
-            wait = start + i * period - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
-            elif wait < -period:
-                overruns += 1
-        y = sim.step(u)
-        y_log[i] = y
-        r = float(y_ref[i])
-        # lane 0: linearised with g_hat once available; lane 1: plain PI on y (secant units)
-        if g_hat is None:
-            e0 = c1 * (r - float(y[0]))
-        else:
-            e0 = float(np.polynomial.polynomial.polyval(r, g_hat) - np.polynomial.polynomial.polyval(y[0], g_hat))
-        e1 = c1 * (r - float(y[1]))
-        u = np.array([ctrl[0](e0) + dith[i], ctrl[1](e1) + dith[i]])
-        t0 = clock()
-        est = ident.update(float(u[0]), float(y[0]))
-        gamma = est.model.gamma if adapt and (i + 1) % refresh == 0 else None
-        call_ns[i] = clock() - t0
-        if gamma is not None:
-            if est.stage != "warming" and est.n >= min_samples and _usable(gamma):
-                g_hat = gamma.copy()
-                refreshes += 1
-                if switched_at is None:
-                    switched_at = i + 1
-                    if log is not None:
-                        print(f"sample {i + 1}: g_hat ready ({est.stage}), linearising", file=log)
+    try:
+        for i in range(n):
+            if period:
+                wait = start + i * period - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+                elif wait < -period:
+                    overruns += 1
+            y = sim.step(u)
+            y_log[i] = y
+            r = float(y_ref[i])
+            # lane 0: linearised with g_hat once available; lane 1: plain PI on y (secant units)
+            if g_hat is None:
+                e0 = c1 * (r - float(y[0]))
+            else:
+                e0 = float(np.polynomial.polynomial.polyval(r, g_hat) - np.polynomial.polynomial.polyval(y[0], g_hat))
+            e1 = c1 * (r - float(y[1]))
+            u = np.array([ctrl[0](e0) + dith[i], ctrl[1](e1) + dith[i]])
+            t0 = clock()
+            est = ident.update(float(u[0]), float(y[0]))
+            gamma = est.model.gamma if adapt and (i + 1) % refresh == 0 else None
+            call_ns[i] = clock() - t0
+            if gamma is not None:
+                if est.stage != "warming" and est.n >= min_samples and _usable(gamma):
+                    g_hat = gamma.copy()
+                    refreshes += 1
+                    if switched_at is None:
+                        switched_at = i + 1
+                        if log is not None:
+                            print(f"sample {i + 1}: g_hat ready ({est.stage}), linearising", file=log)
+    finally:
+        gc.unfreeze()
     elapsed = time.perf_counter() - start
     ev = slice(warmup, n)
     err = np.abs(y_log[ev] - y_ref[ev, None])
