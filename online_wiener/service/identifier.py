@@ -465,10 +465,16 @@ class IdentifierService:
         reorder window.  Batches go as runs (:meth:`~online_wiener.alignment.Aligner.push_runs`,
         the same events as their samples one by one), single samples one by one.
         """
+        push = ps.aligner.push
+        if len(ums) == 1 and len(yms) == 1:
+            mu, my = ums[0], yms[0]
+            if len(mu.values) == 1 and len(my.values) == 1:  # one sample of each (K = 1 streams)
+                push("u", mu.seq, mu.t, mu.values[0], recv)
+                push("y", my.seq, my.t, my.values[0], recv)
+                return
         if any(len(m.values) > 1 for m in ums) or any(len(m.values) > 1 for m in yms):
             ps.aligner.push_runs(ums, yms, recv)  # runs of consecutive seq: pairs by slices
             return
-        push = ps.aligner.push
         if not (ums and yms):
             for kind, msgs in (("u", ums), ("y", yms)):
                 for m in msgs:
