@@ -701,9 +701,10 @@ def sample_payload(seq: int, t: int, value: float) -> bytes:
     return f'{{"seq":{int(seq)},"t":{int(t)},"value":{vs}}}'.encode()
 
 
-#: the encoded model fields of recent published maximisers (Estimate.model_key -> fragments)
+#: the encoded shared fields of recent published maximisers (id of Estimate.model_key -> ((key,
+#: counters), the message's chunks between n, error, seq and t))
 _MODEL_FIELDS = ("a", "b", "gamma", "se_a", "se_b", "se_gamma")
-_FRAGMENTS: "OrderedDict[int, tuple[object, dict[str, str]]]" = OrderedDict()
+_FRAGMENTS: "OrderedDict[int, tuple[tuple[object, tuple[Any, ...]], tuple[str, ...]]]" = OrderedDict()
 _FRAGMENTS_MAX = 256
 
 
@@ -712,10 +713,11 @@ def _json_number(x: float) -> str:
 
 
 def estimate_payload(estimate: Any, seq: int, t: int) -> bytes:
-    """``encode(estimate_message(estimate, seq, t))``, the same bytes, with the model fields of an
-    :class:`~online_wiener.recursive.Estimate` encoded once per published maximiser
-    (:attr:`~online_wiener.recursive.Estimate.model_key`): what a publisher of every sample's
-    estimate pays per message is then its counters, ``error`` and ``sigma2``.
+    """``encode(estimate_message(estimate, seq, t))``, the same bytes, with the fields of an
+    :class:`~online_wiener.recursive.Estimate` that one published maximiser
+    (:attr:`~online_wiener.recursive.Estimate.model_key`) and its counters share encoded once:
+    what a publisher of every sample's estimate pays per message is then ``n``, ``error``,
+    ``seq`` and ``t``.
 
     Examples
     --------
@@ -727,20 +729,25 @@ def estimate_payload(estimate: Any, seq: int, t: int) -> bytes:
     key = estimate.model_key if isinstance(estimate, Estimate) else None
     if key is None:
         return encode(estimate_message(estimate, seq, t))
+    e = estimate
+    # the fields every estimate of one published maximiser with the same counters shares, encoded
+    # once: a publisher of every sample's estimate then pays for n, error, seq and t
+    same = (e.delay, e.projections, e.rejected, e.resets, e.sigma2, e.stage)
     cached = _FRAGMENTS.get(id(key))
-    if cached is None or cached[0] is not key:
-        d = estimate.to_dict()
-        cached = (key, {k: _ENCODER.encode(d[k]) for k in _MODEL_FIELDS})
+    if cached is None or cached[0][0] is not key or cached[0][1] != same:
+        d = e.to_dict()
+        f = {k: _ENCODER.encode(d[k]) for k in _MODEL_FIELDS}
+        chunks = (f'{{"a":{f["a"]},"b":{f["b"]},"delay":{int(e.delay)},"error":',
+                  f',"gamma":{f["gamma"]},"n":',
+                  f',"projections":{int(e.projections)},"rejected":{int(e.rejected)},"resets":{int(e.resets)},'
+                  f'"se_a":{f["se_a"]},"se_b":{f["se_b"]},"se_gamma":{f["se_gamma"]},"seq":',
+                  f',"sigma2":{_json_number(e.sigma2)},"stage":{_ENCODER.encode(e.stage)},"t":')
+        cached = ((key, same), chunks)
         _FRAGMENTS[id(key)] = cached
         if len(_FRAGMENTS) > _FRAGMENTS_MAX:
             _FRAGMENTS.popitem(last=False)
-    f = cached[1]
-    e = estimate
-    return (f'{{"a":{f["a"]},"b":{f["b"]},"delay":{int(e.delay)},"error":{_json_number(e.error)},'
-            f'"gamma":{f["gamma"]},"n":{int(e.n)},"projections":{int(e.projections)},'
-            f'"rejected":{int(e.rejected)},"resets":{int(e.resets)},"se_a":{f["se_a"]},"se_b":{f["se_b"]},'
-            f'"se_gamma":{f["se_gamma"]},"seq":{int(seq)},"sigma2":{_json_number(e.sigma2)},'
-            f'"stage":{_ENCODER.encode(e.stage)},"t":{int(t)}}}').encode()
+    c = cached[1]
+    return f'{c[0]}{_json_number(e.error)}{c[1]}{int(e.n)}{c[2]}{int(seq)}{c[3]}{int(t)}}}'.encode()
 
 
 def estimate_message(estimate: Any, seq: int, t: int, search: Any = None) -> dict[str, Any]:

@@ -224,6 +224,12 @@ def test_estimate_payload_is_the_encoded_estimate_message_of_every_stage(paper_d
     odd = dataclasses.replace(est, sigma2=float("nan"), error=float("-inf"))
     assert est.stage == "ml" and b'"sigma2":null' in estimate_payload(odd, 1, 2)
     assert estimate_payload(odd, 1, 2) == encode(estimate_message(odd, 1, 2))
+    # one published maximiser, samples one by one: the shared fields follow the counters (a
+    # rejected sample, the block's sigma2) where they change
+    for i in range(4200, 4400):
+        est = ident.update(float("nan"), 0.0) if i % 37 == 0 else ident.update(u[i], y[i])
+        assert estimate_payload(est, i, 1000 * i) == encode(estimate_message(est, i, 1000 * i)), i
+    assert est.rejected > 0
 
 
 def _signatures():
