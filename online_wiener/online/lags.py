@@ -215,8 +215,7 @@ class BlockRows:
         q2 = stage2_row_length(self.na, self.nb, r)
         buf = np.empty(rowkernels.block_length(K, p, q2, r))
         views = rowkernels.block_views(buf, K, p, q2, r)
-        # zeros but in the copies of the sums (read only where written: rowkernels._sums_at), the
-        # larger part, which zeroing per block would make the block's heaviest allocation
+        # zeros but in the copies of the sums (read only where written: rowkernels._sums_at)
         buf[: buf.size - views[-1].size] = 0.0
         return (buf, *views)
 
