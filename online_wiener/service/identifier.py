@@ -49,7 +49,6 @@ import os
 import sys
 import threading
 import time
-from itertools import zip_longest
 from typing import Any, Callable
 
 import numpy as np
@@ -465,32 +464,18 @@ class IdentifierService:
         reorder window.  Batches go as runs (:meth:`~online_wiener.alignment.Aligner.push_runs`,
         the same events as their samples one by one), single samples one by one.
         """
-        push = ps.aligner.push
-        if len(ums) == 1 and len(yms) == 1:
-            mu, my = ums[0], yms[0]
-            if len(mu.values) == 1 and len(my.values) == 1:  # one sample of each (K = 1 streams)
-                push("u", mu.seq, mu.t, mu.values[0], recv)
-                push("y", my.seq, my.t, my.values[0], recv)
-                return
         if any(len(m.values) > 1 for m in ums) or any(len(m.values) > 1 for m in yms):
             ps.aligner.push_runs(ums, yms, recv)  # runs of consecutive seq: pairs by slices
             return
-        if not (ums and yms):
-            for kind, msgs in (("u", ums), ("y", yms)):
-                for m in msgs:
-                    if len(m.values) == 1:
-                        push(kind, m.seq, m.t, m.values[0], recv)
-                    else:
-                        for s, t, v in m.samples():
-                            push(kind, s, t, v, recv)
-            return
-        su = (x for m in ums for x in m.samples())
-        sy = (x for m in yms for x in m.samples())
-        for a, b in zip_longest(su, sy):
-            if a is not None:
-                push("u", a[0], a[1], a[2], recv)
-            if b is not None:
-                push("y", b[0], b[1], b[2], recv)
+        push = ps.aligner.push  # single samples (a message has at least one)
+        nu, ny = len(ums), len(yms)
+        for k in range(max(nu, ny)):
+            if k < nu:
+                m = ums[k]
+                push("u", m.seq, m.t, m.values[0], recv)
+            if k < ny:
+                m = yms[k]
+                push("y", m.seq, m.t, m.values[0], recv)
 
     def _process(self, ps: PlantState, now: float, force: bool = False) -> None:
         events = ps.aligner.pop(now, force=force)
