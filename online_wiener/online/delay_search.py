@@ -93,11 +93,11 @@ import numpy as np
 from .. import kernels
 from ..errors import ConfigError, DataError
 from ..kernels import _histogram_fold, _psd_solve
-from ..likelihood import point_powers, stats_information, stats_loglik, stats_newton
+from ..likelihood import point_powers, stats_information, stats_loglik
 from ..linalg import solve_psd
 from ..model import WienerModel, is_stable, stabilize
 from ..parametrisation import gamma_of, w_of
-from .refiner import OutputHistogram, _newton_step
+from .refiner import LikelihoodRefiner, OutputHistogram, ascent_step, line_search
 from .sums import array_from, block_weights
 
 __all__ = ["DelaySearch", "DelayChoice"]
@@ -430,8 +430,8 @@ class DelaySearch:
     #: iterations of a block of 100 rows do not all converge)
     MAX_TRIES = 40
     SEARCH_TRIES = 2
-    #: pivot test of the compiled Newton solve (the refinement's ``PD_TOL``)
-    PD_TOL = 1e-10
+    #: pivot test of the compiled Newton solve (the refinement's)
+    PD_TOL = LikelihoodRefiner.PD_TOL
 
     def __init__(self, na: int, nb: int, r: int, lo: int, hi: int, *, start: int | None = None,
                  forgetting: float = 1.0, block: int = 100) -> None:
@@ -745,29 +745,15 @@ class DelaySearch:
         """The direction of a damped Newton step of ``c``: ``Hn^-1 grad`` where the negative
         Hessian ``Hn`` is positive definite, else the scoring direction ``H^-1 grad``; its
         Newton decrement ``grad^T step``.  The iterations fail when it is not finite."""
-        na, nb, r = self.na, self.nb, self.r
         Yp, n = self._points()
-        S = self._sub(c)
-        k = self._k
-        if k is not None:
-            # no cut at the boundary g' = 0 (to_boundary = inf): the line search halves such steps
-            code, step, dec, trust = k.direction(c.phi, S, self.Nw, Yp, n, na, nb, r, self.PD_TOL, self.DEC_TRUST,
-                                                 math.inf)
-            ok = code == 0
-        else:
-            grad, H, Hn = stats_newton(c.phi, S, self.Nw, Yp, n, na, nb, r)
-            ok = math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))
-            if ok:
-                newton = _newton_step(Hn, grad)
-                step = solve_psd(H, grad) if newton is None else newton
-                dec = float(grad @ step)
-                ok = math.isfinite(dec)
-                trust = dec < self.DEC_TRUST
-        if not ok:
+        # no cut at the boundary g' = 0 (to_boundary = inf): the line search halves such steps
+        line = ascent_step(self._k, c.phi, self._sub(c), self.Nw, Yp, n, self.na, self.nb, self.r, self.PD_TOL,
+                           self.DEC_TRUST, math.inf)
+        if line is None:
             c.steps += 1
             c.status, c.phase = "failed", "done"
             return
-        c.line = (step, dec, trust, 0)
+        c.line = (*line, 0)
         c.phase = "search"
 
     def _search(self, c: _Candidate) -> None:
@@ -778,21 +764,9 @@ class DelaySearch:
         assert c.line is not None and c.base is not None
         step, dec, trust, tried = c.line
         tries = min(self.SEARCH_TRIES, self.MAX_TRIES - tried)
-        k = self._k
-        if k is not None:
-            Yp, n = self._points()
-            found, cand, ll, step, trust = k.halvings(c.phi, step, c.base, trust, tries, self._sub(c), self.Nw, Yp, n,
-                                                      self.na, self.nb, self.r)
-        else:
-            found = False
-            for _ in range(tries):
-                cand = c.phi + step
-                ll_c = self._loglik_of(c, cand)
-                if ll_c is not None and (trust or ll_c >= c.base):
-                    found, ll = True, ll_c
-                    break
-                step = 0.5 * step
-                trust = False
+        found, cand, ll, step, trust = line_search(self._k, c.phi, step, c.base, trust, tries, self._sub(c), self.Nw,
+                                                   self._points, self.na, self.nb, self.r,
+                                                   lambda phi: self._loglik_of(c, phi))
         if found:
             c.phi, c.base, c.line = cand, ll, None
             c.steps += 1

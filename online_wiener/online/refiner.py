@@ -236,6 +236,65 @@ def _newton_step(Hn: np.ndarray, grad: np.ndarray) -> np.ndarray | None:
     return (V @ ((V.T @ (grad / d)) / w)) / d
 
 
+def ascent_step(kernel: kernels.Refinement | None, phi: np.ndarray, S: np.ndarray, Nw: float, Yp: np.ndarray,
+                n: np.ndarray, na: int, nb: int, r: int, pd_tol: float, dec_trust: float,
+                to_boundary: float) -> tuple[np.ndarray, float, bool] | None:
+    """``(step, decrement, trusted)`` of a damped Newton step from ``phi`` on the statistics
+    ``S, Nw`` at the histogram points ``Yp, n``: the exact Hessian's direction where it is
+    negative definite, else the scoring metric's (the information); cut to ``to_boundary`` of
+    the way to where it would make ``g'`` vanish at a point (``inf``: no cut); its Newton
+    decrement ``g^T H^-1 g``, trusted below ``dec_trust``.  ``None`` when not finite.  Compiled
+    (``kernel.direction``: the pivot test ``pd_tol``) or the numpy reference."""
+    if kernel is not None:
+        code, step, dec, trust = kernel.direction(phi, S, Nw, Yp, n, na, nb, r, pd_tol, dec_trust, to_boundary)
+        return (step, dec, trust) if code == 0 else None
+    grad, H, Hn = stats_newton(phi, S, Nw, Yp, n, na, nb, r)
+    if not (math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))):
+        return None
+    newton_step = _newton_step(Hn, grad)
+    # where the Hessian is not negative definite: the scoring metric, by the equilibrated
+    # eigen-solve (an ascent direction, dec >= 0)
+    step = solve_psd(H, grad) if newton_step is None else newton_step
+    dec = float(grad @ step)
+    if not math.isfinite(dec):
+        return None
+    trust = dec < dec_trust
+    # g' is linear in gamma: stop short of where the step would make it vanish at a point
+    kk = na + nb + 1
+    jj = np.arange(2, r + 1)
+    gp = Yp[:, 1:] @ (jj * phi[kk:]) + 1.0
+    dgp = Yp[:, 1:] @ (jj * step[kk:])
+    falling = dgp < 0
+    if falling.any():
+        t_max = float(np.min(gp[falling] / -dgp[falling]))
+        if t_max < 1.0 / to_boundary:
+            step = (to_boundary * t_max) * step
+            trust = False
+    return step, dec, trust
+
+
+def line_search(kernel: kernels.Refinement | None, phi: np.ndarray, step: np.ndarray, base: float, trust: bool,
+                tries: int, S: np.ndarray, Nw: float, points: Callable[[], tuple[np.ndarray, np.ndarray]],
+                na: int, nb: int, r: int,
+                loglik: Callable[[np.ndarray], float | None]) -> tuple[bool, np.ndarray, float, np.ndarray, bool]:
+    """``tries`` points of the line search of ``step`` from ``phi`` (likelihood ``base``):
+    ``phi + step``, accepted when valid and, unless ``trust``, not less likely than ``phi``, else
+    the step halved (and no longer trusted).  ``(found, point, its likelihood, step, trust)``
+    (the last two for the next points).  Compiled (``kernel.halvings``, at the histogram
+    ``points()``) or the numpy reference with ``loglik``."""
+    if kernel is not None:
+        Yp, n = points()
+        return kernel.halvings(phi, step, base, trust, tries, S, Nw, Yp, n, na, nb, r)
+    for _ in range(tries):
+        cand = phi + step
+        ll = loglik(cand)
+        if ll is not None and (trust or ll >= base):
+            return True, cand, ll, step, trust
+        step = 0.5 * step
+        trust = False
+    return False, phi, math.nan, step, trust
+
+
 class LikelihoodRefiner:
     """Maximises the exact likelihood on sufficient statistics, on a schedule of the blocks.
 
@@ -588,36 +647,9 @@ class LikelihoodRefiner:
 
     def _direction(self, phi: np.ndarray) -> tuple[np.ndarray, float, bool] | None:
         """``(step, decrement, trusted)`` of :meth:`_solve`, ``None`` when not finite."""
-        ybar, n = self._points()
-        na, nb, r = self.na, self.nb, self.r
-        k = self._compiled
-        if k is not None:
-            code, step, dec, trust = k.direction(phi, self.S, self.Nw, ybar, n, na, nb, r, self.PD_TOL, self.DEC_TRUST,
-                                                 self.TO_BOUNDARY)
-            return (step, dec, trust) if code == 0 else None
-        grad, H, Hn = stats_newton(phi, self.S, self.Nw, ybar, n, na, nb, r)
-        if not (math.isfinite(float(grad.sum())) and math.isfinite(float(Hn.sum()))):
-            return None
-        newton_step = _newton_step(Hn, grad)
-        # where the Hessian is not negative definite: the scoring metric, by the equilibrated
-        # eigen-solve (an ascent direction, dec >= 0)
-        step = solve_psd(H, grad) if newton_step is None else newton_step
-        dec = float(grad @ step)
-        if not math.isfinite(dec):
-            return None
-        trust = dec < self.DEC_TRUST
-        # g' is linear in gamma: stop short of where the step would make it vanish at a point
-        kk = na + nb + 1
-        jj = np.arange(2, r + 1)
-        gp = ybar[:, 1:] @ (jj * phi[kk:]) + 1.0
-        dgp = ybar[:, 1:] @ (jj * step[kk:])
-        falling = dgp < 0
-        if falling.any():
-            t_max = float(np.min(gp[falling] / -dgp[falling]))
-            if t_max < 1.0 / self.TO_BOUNDARY:
-                step = (self.TO_BOUNDARY * t_max) * step
-                trust = False
-        return step, dec, trust
+        Yp, n = self._points()
+        return ascent_step(self._compiled, phi, self.S, self.Nw, Yp, n, self.na, self.nb, self.r, self.PD_TOL,
+                           self.DEC_TRUST, self.TO_BOUNDARY)
 
     def _search(self) -> None:
         """Up to ``SEARCH_TRIES`` points of the line search of the step of :meth:`_solve`:
@@ -628,21 +660,8 @@ class LikelihoodRefiner:
         step, base, dec, trust, tried = self._line
         phi = self.phi
         tries = min(self.SEARCH_TRIES, self.MAX_TRIES - tried)
-        k = self._compiled
-        if k is not None:
-            ybar, n = self._points()
-            found, cand, ll, step, trust = k.halvings(phi, step, base, trust, tries, self.S, self.Nw, ybar, n,
-                                                      self.na, self.nb, self.r)
-        else:
-            found = False
-            for _ in range(tries):
-                cand = phi + step
-                ll_c = self.loglik(cand)
-                if ll_c is not None and (trust or ll_c >= base):
-                    found, ll = True, ll_c
-                    break
-                step = 0.5 * step
-                trust = False
+        found, cand, ll, step, trust = line_search(self._compiled, phi, step, base, trust, tries, self.S, self.Nw,
+                                                   self._points, self.na, self.nb, self.r, self.loglik)
         if found:
             self.phi = cand
             self._accepted = (cand, self.S, self.hist.n, ll)
