@@ -157,16 +157,25 @@ def _jg(gam: np.ndarray, r: int) -> np.ndarray:
 
 def _gprime_at(Yp: np.ndarray, i: int, r: int, jg0: float, jg1: float, jg2: float, jg3: float,
                jg4: float) -> float:
-    """``g'`` at point ``i`` (``r <= 5``) from :func:`_jg`, summed in :func:`_gprime`'s order."""
-    dgi = 0.0 + Yp[i, 0] * jg0
+    """``g'`` at point ``i`` (``r <= 5``) from :func:`_jg`, summed in :func:`_gprime`'s order
+    (:func:`_gprime_of` of the point's powers)."""
+    return _gprime_of(Yp[i, 0], Yp[i, 1] if r > 1 else 0.0, Yp[i, 2] if r > 2 else 0.0, Yp[i, 3] if r > 3 else 0.0,
+                      Yp[i, 4] if r > 4 else 0.0, r, jg0, jg1, jg2, jg3, jg4)
+
+
+def _gprime_of(y1: float, y2: float, y3: float, y4: float, y5: float, r: int, jg0: float, jg1: float, jg2: float,
+               jg3: float, jg4: float) -> float:
+    """``g'`` at a point from its powers ``y^0..y^(r-1)`` (:func:`_gprime_at`): scalars only, so
+    that a call per point is inlined (an array argument would count a reference per call)."""
+    dgi = 0.0 + y1 * jg0
     if r > 1:
-        dgi = dgi + Yp[i, 1] * jg1
+        dgi = dgi + y2 * jg1
     if r > 2:
-        dgi = dgi + Yp[i, 2] * jg2
+        dgi = dgi + y3 * jg2
     if r > 3:
-        dgi = dgi + Yp[i, 3] * jg3
+        dgi = dgi + y4 * jg3
     if r > 4:
-        dgi = dgi + Yp[i, 4] * jg4
+        dgi = dgi + y5 * jg4
     return dgi
 
 
@@ -851,10 +860,13 @@ class Refinement(NamedTuple):
     bisect_identity: Callable[..., tuple[float, float]]
 
 
-def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
+def compile_functions(fns: tuple[Callable[..., Any], ...], inline: frozenset[str] = frozenset()) -> dict[str, Any]:
     """The functions ``fns`` compiled by numba (``nopython``, ``fastmath=False``, cached on disk),
     by name; each calls the compiled versions of the others (their globals are rebound), so a
-    kernel's helpers come first.  Raises ``ImportError`` without numba.
+    kernel's helpers come first.  The helpers named in ``inline`` are inlined where they are called (numba's
+    ``inline="always"``): a call of a compiled function counts a reference, an atomic operation,
+    for every array it takes or returns, about 15 ns each, which inlining saves (the same
+    arithmetic).  Raises ``ImportError`` without numba.
 
     The one place the project's kernels are compiled: this module's refinement kernels and
     those of the per-sample path (:mod:`online_wiener.online.rowkernels`).
@@ -863,14 +875,16 @@ def compile_functions(fns: tuple[Callable[..., Any], ...]) -> dict[str, Any]:
 
     # the GIL is kept: a daemon thread released in a compiled frame at interpreter exit would be
     # unwound through it (pthread_exit) and abort the process
-    jit = numba.njit(cache=True, fastmath=False)
+    def jit(fn: Callable[..., Any], name: str) -> Any:
+        return numba.njit(cache=True, fastmath=False, inline="always" if name in inline else "never")(fn)
+
     glb: dict[str, Any] = {"np": np, "math": math}
 
     def compile_(fn: Callable[..., Any]) -> Any:
         # a compiled function calls the compiled helpers: rebind them in its globals
         clone = types.FunctionType(fn.__code__, {**fn.__globals__, **glb}, fn.__name__, fn.__defaults__, fn.__closure__)
         clone.__module__, clone.__qualname__ = fn.__module__, fn.__qualname__
-        return jit(clone)
+        return jit(clone, fn.__name__)
 
     for fn in fns:
         glb[fn.__name__] = compile_(fn)
@@ -901,7 +915,7 @@ def once_per_process(run: Callable[[], None]) -> Callable[[], None]:
 def compiled() -> Refinement:
     """The numba-compiled kernels of the refinement (compiled on the first call, or read from
     the on-disk cache).  Raises ``ImportError`` without numba."""
-    k = compile_functions((_w, _gprime, _dot2, _stable, _quadratic, _jg, _gprime_at, _log_jacobian, _loglik,
+    k = compile_functions((_w, _gprime, _dot2, _stable, _quadratic, _jg, _gprime_of, _gprime_at, _log_jacobian, _loglik,
                            _valid_loglik, _kappa_n, _row_sums, _cross_sums, _kappa_sums, _newton, _cut, _halvings,
                            _cholesky, _cholesky_solve, _psd_solve, _direction, _bin_points, _powers, _points, _information_se,
                            _histogram_fold, _fold, _monotone, _valid,

@@ -388,5 +388,6 @@ def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, i
     """The compiled ``(take, row_error, reaccumulate, take_plain, sums_at)`` (:func:`_take`,
     :func:`_row_error`, :func:`_reaccumulate`, :func:`_take_plain`, :func:`_sums_at`); numba
     required (:func:`available`)."""
-    k = kernels.compile_functions((block_views, _accumulate, _reaccumulate, _sums_at, _take, _take_plain, _row_error))
+    k = kernels.compile_functions((block_views, _accumulate, _reaccumulate, _sums_at, _take, _take_plain, _row_error),
+                                  inline=frozenset({"block_views", "_accumulate", "_take"}))
     return k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"], k["_sums_at"]
