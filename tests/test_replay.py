@@ -73,11 +73,20 @@ def test_committed_parameter_change_recording_has_its_configuration():
 
 def test_a_different_option_fails_at_the_first_estimate_naming_seq_and_field(capsys):
     path = ROOT / "recordings" / "paper_sigma0025.mcap"
-    rc, out, err = run_cli(["replay", path, "--compare", "--option", "p0=1000.0"], capsys)
+    rec = read_recording(path)
+    first = rec.plant().estimates[0]
+    # byte for byte (the recording's platform, or asked for): one line naming the estimate and field
+    rc, out, err = run_cli(["replay", path, "--compare", "--exact", "--option", "p0=1000.0"], capsys)
     assert rc == 1
-    first = read_recording(path).plant().estimates[0]
     assert f"seq {first['seq']}: field '" in err and "differs: recorded" in err
     assert len(err.strip().splitlines()) == 1
+    # the default rule on any platform: the same estimate, after the line naming the tolerance
+    # when the recording was made on another platform
+    rc, out, err = run_cli(["replay", path, "--compare", "--option", "p0=1000.0"], capsys)
+    lines = err.strip().splitlines()
+    here = same_platform(rec.meta_json("platform"), numeric_platform())
+    assert rc == 1 and len(lines) == (1 if here else 2)
+    assert f"seq {first['seq']}: field '" in lines[-1] and "differs" in lines[-1]
 
 
 # ---------------------------------------------------------- compare logic

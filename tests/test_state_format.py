@@ -5,8 +5,10 @@ state format (no ``"version"`` key of the state itself, commit 5b9867b), after 1
 ``generate(paper_system(), 3000, 0.025, seed=21)`` with orders (2, 2, 3) and the options in
 ``SETS`` (the first format's defaults had no refinement: ``refine=None`` is explicit in them).
 A restored identifier must continue exactly like a fresh one that saw every sample on the
-arithmetic that wrote the states (the numpy reference, ``reference_kernel``), and within the
-replay tolerance on the compiled kernels; the state of
+arithmetic that wrote the states (the numpy reference, ``reference_kernel``, on the numeric
+platform of ``tests/data/state_platform.json``, where they were checked: the reference's solves go
+through BLAS, whose kernel for another CPU gives other last bits), and within the replay
+tolerance on the compiled kernels and on other platforms; the state of
 the refinement of that time (damped steps after each block, its iterate reported) continues with
 the present one (converged maximisers): the same statistics, so the same estimate a few blocks
 after the cut, within the replay tolerance.
@@ -24,6 +26,7 @@ from online_wiener import cli
 from online_wiener.comparison import DEFAULT_RTOL, tolerant_difference
 from online_wiener.errors import ConfigError
 from online_wiener.mcap_io import read_recording
+from online_wiener.numeric_platform import KEYS, numeric_platform, same_platform
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
 
@@ -36,6 +39,9 @@ SETS = {
     "paper_instruments": {"instruments": "paper", "aux_every": 37, "refine": None},
 }
 CUT = 1234
+#: the numeric platform of the states' numpy arithmetic (the kernel key aside: the reference is numpy's)
+STATE_PLATFORM = json.loads((DATA / "state_platform.json").read_text())
+REFERENCE_HERE = all(STATE_PLATFORM[k] == numeric_platform()[k] for k in KEYS if k != "kernel")
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +51,9 @@ def data():
 
 @pytest.fixture(params=["reference", "compiled"])
 def kernel(request):
-    """``"reference"``: the numpy reference that wrote the states (bit-identical continuation);
-    ``"compiled"``: the kernel in use (the same recursion within the replay tolerance)."""
+    """``"reference"``: the numpy reference that wrote the states (bit-identical continuation on
+    their platform, ``REFERENCE_HERE``); ``"compiled"``: the kernel in use (the same recursion
+    within the replay tolerance)."""
     if request.param == "reference":
         request.getfixturevalue("reference_kernel")
     return request.param
@@ -74,7 +81,7 @@ def test_first_format_state_loads_and_continues_bit_identically(name, data, kern
 
     fresh = OnlineIdentifier(2, 2, 3, **SETS[name])
     fresh.update_many(data.u[:CUT], data.y[:CUT])
-    same = kernel == "reference"
+    same = kernel == "reference" and REFERENCE_HERE
     exact = name != "ml"
     if exact:
         assert _same(restored.estimate().to_dict(), fresh.estimate().to_dict(), same)
@@ -124,7 +131,8 @@ def test_unknown_version_and_damaged_first_format_are_config_errors():
 
 
 @pytest.mark.parametrize("name,stage", [("paper_ml.mcap", "ml"), ("paper_kalman.mcap", "ls")])
-def test_golden_recording_of_a_mode_replays_bit_for_bit(name, stage, capsys):
+def test_golden_recording_of_a_mode_replays_bit_for_bit_on_its_platform(name, stage, capsys):
+    """Byte for byte where the recording was made, within the replay tolerance elsewhere."""
     path = ROOT / "recordings" / name
     assert path.stat().st_size < 2_000_000
     rec = read_recording(path)
@@ -134,7 +142,8 @@ def test_golden_recording_of_a_mode_replays_bit_for_bit(name, stage, capsys):
     rc = cli.main(["replay", str(path), "--compare"])
     out, err = capsys.readouterr()
     assert rc == 0, err
-    assert "compared 1000 recorded estimates: all equal" in out
+    here = same_platform(rec.meta_json("platform"), numeric_platform())
+    assert f"compared 1000 recorded estimates: {'all equal' if here else 'all within the tolerance'}" in out
 
 
 @pytest.mark.parametrize("name", ["default", "ml"])
@@ -149,7 +158,7 @@ def test_version_2_state_of_the_unspread_refinement_loads_and_continues(name, da
     assert restored.options == OnlineIdentifier(2, 2, 5, **opts).options and restored.delay == 1
     fresh = OnlineIdentifier(2, 2, 5, **opts)
     fresh.update_many(data.u[:CUT], data.y[:CUT])
-    same = kernel == "reference"
+    same = kernel == "reference" and REFERENCE_HERE
     for i, (u, y) in enumerate(zip(data.u[CUT:], data.y[CUT:])):
         a, b = restored.update(u, y), fresh.update(u, y)
         if same:
