@@ -814,6 +814,54 @@ def _fold(X: np.ndarray, Y: np.ndarray, wt: np.ndarray, decay: float, S: np.ndar
     return S2, N2, inside, n2, s2
 
 
+def _fold_sums(acc: np.ndarray, oxy: int, oyy: int, p: int, Y: np.ndarray, wt: np.ndarray, decay: float,
+               S: np.ndarray, Nw: float, hn: np.ndarray, hs: np.ndarray, origin: float, delta: float, na: int, nb: int,
+               r: int) -> tuple[np.ndarray, float, bool, np.ndarray, np.ndarray]:
+    """:func:`_fold` from the block's weighted sums of its Stage I rows (``acc``: ``X^T X`` at 0,
+    ``X^T Y`` at ``oxy``, ``Y^T Y`` at ``oyy``; ``online_wiener.online.rowkernels.sum_offsets``)
+    instead of its rows: each entry of ``v_i`` is an entry of ``x_i`` (22) or ``y_i`` with a sign
+    (``1 = -x_c`` at the constant's column ``c``), so ``sum_i w_i v_i v_i^T`` is a signed
+    gather of those sums, O(D^2) instead of O(m D^2); without forgetting the same bits as
+    :func:`_fold` (the same products summed over the rows in order), ``Nw`` gaining the sum of
+    ``x_c^2 = 1``.  The histogram as :func:`_fold` makes it, from ``Y``."""
+    D = (na + 1) * (r + 1) + nb
+    k0 = na + nb + 1
+    idx = np.empty(D, dtype=np.int64)  # the entry of [x, y] (p: y) and its sign
+    neg = np.empty(D, dtype=np.bool_)
+    for mm in range(na + 1):
+        base = mm * (r + 1)
+        idx[base] = na + nb
+        neg[base] = True
+        idx[base + 1] = p if mm == 0 else mm - 1
+        neg[base + 1] = mm != 0
+        for j in range(2, r + 1):
+            idx[base + j] = k0 + (j - 2) * (na + 1) + mm
+            neg[base + j] = True
+    for mm in range(nb):
+        idx[(na + 1) * (r + 1) + mm] = na + mm
+        neg[(na + 1) * (r + 1) + mm] = False
+    S2 = np.empty((D, D))
+    for a in range(D):
+        ia = idx[a]
+        for b in range(D):
+            ib = idx[b]
+            if ia < p and ib < p:
+                v = acc[ia * p + ib]
+            elif ia < p:
+                v = acc[oxy + ia]
+            elif ib < p:
+                v = acc[oxy + ib]
+            else:
+                v = acc[oyy]
+            if neg[a] != neg[b]:
+                v = -v
+            S2[a, b] = decay * S[a, b] + v
+    c = na + nb
+    N2 = decay * Nw + acc[c * p + c]
+    inside, n2, s2 = _histogram_fold(Y, wt, Y.size, decay, hn, hs, origin, delta)
+    return S2, N2, inside, n2, s2
+
+
 def _histogram_fold(Y: np.ndarray, wt: np.ndarray, m: int, decay: float, hn: np.ndarray, hs: np.ndarray,
                     origin: float, delta: float) -> tuple[bool, np.ndarray, np.ndarray]:
     """The outputs ``Y[:m]`` (weights ``wt``) into the histogram's counts ``hn`` and sums ``hs``
@@ -857,6 +905,7 @@ class Refinement(NamedTuple):
     points: Callable[..., tuple[np.ndarray, np.ndarray]]
     information_se: Callable[..., tuple[bool, np.ndarray]]
     fold: Callable[..., tuple[np.ndarray, float, bool, np.ndarray, np.ndarray]]
+    fold_sums: Callable[..., tuple[np.ndarray, float, bool, np.ndarray, np.ndarray]]
     bisect_identity: Callable[..., tuple[float, float]]
 
 
@@ -918,7 +967,8 @@ def compiled() -> Refinement:
     k = compile_functions((_w, _gprime, _dot2, _stable, _quadratic, _jg, _gprime_of, _gprime_at, _log_jacobian, _loglik,
                            _valid_loglik, _kappa_n, _row_sums, _cross_sums, _kappa_sums, _newton, _cut, _halvings,
                            _cholesky, _cholesky_solve, _psd_solve, _direction, _bin_points, _powers, _points, _information_se,
-                           _histogram_fold, _fold, _monotone, _valid,
+                           _histogram_fold, _fold, _fold_sums, _monotone, _valid,
                            _bisect_identity))
     return Refinement(k["_loglik"], k["_newton"], k["_valid_loglik"], k["_halvings"], k["_direction"],
-                      k["_points"], k["_information_se"], k["_fold"], k["_bisect_identity"])
+                      k["_points"], k["_information_se"], k["_fold"], k["_fold_sums"],
+                      k["_bisect_identity"])

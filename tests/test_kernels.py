@@ -224,6 +224,49 @@ def test_compiled_fold_matches_the_reference():
     assert not k.fold(X, far, wt, 0.9, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta, NA, NB, NR)[2]
 
 
+def test_fold_from_the_block_sums_is_the_fold_of_the_rows():
+    """The statistics fold from a block's weighted sums (``X^T X``, ``X^T Y``, ``Y^T Y`` the
+    per-sample path kept): without forgetting the bits of the fold of the rows (each entry the
+    same products summed over the rows in order), with forgetting (the sums' recursive weights)
+    within rounding of it; the histogram the same."""
+    from online_wiener.online import rowkernels
+
+    d = generate(paper_system(), 4000, 0.025, seed=3)
+    ident = OnlineIdentifier(NA, NB, NR)
+    ident.update_many(d.u, d.y)
+    ref = ident._refiner
+    m = 40
+    probe = OnlineIdentifier(NA, NB, NR, aux_every=m, iv_start=0)
+    for u, y in zip(d.u, d.y):  # to the end of the first block of the IV phase: its rows and sums, kept
+        probe.update(u, y)
+        dfr = probe._deferred
+        if dfr is not None and dfr.Z is not None:
+            break
+    assert dfr.sums is not None and dfr.Y.size == m
+    X, Y, sums = dfr.X, dfr.Y, dfr.sums
+    k = kernels.compiled()
+    h = ref.hist
+    off = rowkernels.sum_offsets(X.shape[1], dfr.Q2.shape[1], NR)
+    assert (sums.XY, sums.YY) == off[1:3]
+    wt = np.ones(m)
+    got = k.fold_sums(sums.acc, sums.XY, sums.YY, X.shape[1], Y, wt, 0.9, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta,
+                      NA, NB, NR)
+    want = k.fold(X, Y, wt, 0.9, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta, NA, NB, NR)
+    assert np.array_equal(got[0], want[0]) and got[1] == want[1] and got[2] == want[2]
+    assert np.array_equal(got[3], want[3]) and np.array_equal(got[4], want[4])
+    # with forgetting: the sums of the same rows with lambda = 0.99, against the fold's weights
+    lam = 0.99
+    acc = np.empty(sums.acc.size)
+    rowkernels.compiled()[4](acc, np.empty((0, 0)), X, dfr.Z, Y, dfr.Q2, dfr.Z2, m, lam, True)
+    wt = lam ** np.arange(m - 1, -1, -1.0)
+    got = k.fold_sums(acc, sums.XY, sums.YY, X.shape[1], Y, wt, lam**m, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta,
+                      NA, NB, NR)
+    want = k.fold(X, Y, wt, lam**m, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta, NA, NB, NR)
+    assert np.max(np.abs(got[0] - want[0])) <= 1e-13 * np.max(np.abs(want[0]))
+    assert got[1] == pytest.approx(want[1], rel=1e-14)
+    assert np.array_equal(got[3], want[3]) and np.array_equal(got[4], want[4])
+
+
 def test_compiled_cholesky_solve_and_its_pivot_test():
     """The equilibrated Cholesky solve against numpy's on a positive definite matrix with
     scales from 1e-6 to 1e6; rejected: an indefinite matrix, a zero diagonal, an equilibrated

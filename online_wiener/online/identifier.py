@@ -153,7 +153,7 @@ class _Deferred:
 
     def next(self) -> "_Deferred | None":
         """The step after phase 0: the refinement's, or none."""
-        return _Deferred(self.X, None, self.Y, True, phase=1) if self.phase == 0 and self.refine else None
+        return _Deferred(self.X, None, self.Y, True, self.sums, phase=1) if self.phase == 0 and self.refine else None
 
     def state_dict(self) -> dict[str, Any]:
         def rows(a: np.ndarray | None) -> list[list[float]] | None:
@@ -347,7 +347,7 @@ class OnlineIdentifier:
         lam, rows, dfr = self._opts.forgetting, self._rows, self._deferred
         rows.rebuffer()  # new buffers: a snapshot keeps the sums' copies of its time
         rowkernels.compiled()[2](rows.acc, rows.ck, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, lam, self._iv_on)
-        if dfr is not None and (dfr.Z is not None or dfr.Z2 is not None):  # the parts still to be folded
+        if dfr is not None:  # the parts still to be folded (the refinement's: X^T X, X^T Y, Y^T Y)
             m = dfr.Y.size
             Z = np.zeros((m, self.p)) if dfr.Z is None else dfr.Z
             Q2 = np.zeros((m, rows.Q2.shape[1])) if dfr.Q2 is None else dfr.Q2
@@ -707,7 +707,7 @@ class OnlineIdentifier:
                 self._residual.add_block(X, Y, self._theta_cur(), decay, w)
             else:
                 assert self._refiner is not None
-                self._refiner.add_block(X, Y, decay, w, self._refiner_starts)
+                self._refiner.add_block(X, Y, decay, w, self._refiner_starts, dfr.sums)
             if once:
                 return
 

@@ -179,8 +179,7 @@ class BlockRows:
         self.p = na + nb + 1 + (r - 1) * (na + 1)
         self.m = 0
         q2 = stage2_row_length(na, nb, r)
-        sizes = [self.p * self.p, self.p, self.p * self.p, self.p, self.p * self.p, r * q2, r * r]
-        self._offsets = tuple(int(v) for v in np.cumsum([0] + sizes[:-1]))
+        self._offsets = rowkernels.sum_offsets(self.p, q2, r)[:8]
         self._gathers: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
         self._coef_key: tuple[Any, ...] | None = None
         self._coef = np.empty(0)

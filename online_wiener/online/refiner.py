@@ -38,7 +38,9 @@ of the maximiser of them all); the iterations typically converge 8-12 samples af
 block.
 
 With the compiled kernels (numba) every phase is one or two kernel calls: the statistics fold
-(:func:`~online_wiener.kernels._fold`), the points, the likelihood, the Newton direction with
+(:func:`~online_wiener.kernels._fold_sums`, from the block's sums ``X^T X``, ``X^T Y``, ``Y^T Y``
+the per-sample path kept: O(D^2), not O(m D^2); :func:`~online_wiener.kernels._fold` from the
+rows off that path), the points, the likelihood, the Newton direction with
 an equilibrated Cholesky solve (:func:`~online_wiener.kernels._direction`: a pivot test stands
 for the reference's eigenvalue test, :func:`~online_wiener.kernels._cholesky`), the line search
 points and the published standard errors (:func:`~online_wiener.kernels._information_se`).
@@ -58,6 +60,7 @@ from ..likelihood import point_powers, stats_information, stats_loglik, stats_ne
 from ..linalg import solve_psd
 from ..model import WienerModel, is_stable
 from ..parametrisation import w_size
+from .sums import BlockSums
 
 __all__ = ["OutputHistogram", "LikelihoodRefiner", "RefinedView"]
 
@@ -396,9 +399,11 @@ class LikelihoodRefiner:
         return V
 
     def add_block(self, X: np.ndarray, Y: np.ndarray, decay: float, w: np.ndarray | None,
-                  starts: Callable[[], list[Callable[[], np.ndarray]]]) -> None:
+                  starts: Callable[[], list[Callable[[], np.ndarray]]], sums: BlockSums | None = None) -> None:
         """Fold a completed block in: ``S <- decay S + sum_i w_i v_i v_i^T``, ``Nw`` and the
-        histogram (compiled: :func:`~online_wiener.kernels._fold`), and start its iterations.
+        histogram (compiled: :func:`~online_wiener.kernels._fold`, or from the block's weighted
+        sums ``sums`` when the compiled path kept them, :func:`~online_wiener.kernels._fold_sums`),
+        and start its iterations.
         On the first block and every ``RESTART_EVERY`` blocks ``starts()`` gives the candidate
         starting points other than the current estimate, each as a function giving it; they
         are evaluated on the following samples (:meth:`step`), one per sample."""
@@ -413,8 +418,13 @@ class LikelihoodRefiner:
         else:
             h = self.hist
             wt = np.ones(Y.size) if w is None else w
-            self.S, self.Nw, inside, hn, hs = k.fold(X, Y, wt, decay, self.S, self.Nw, h.n, h.s, h.origin, h.delta,
-                                                     self.na, self.nb, self.r)
+            if sums is None:
+                self.S, self.Nw, inside, hn, hs = k.fold(X, Y, wt, decay, self.S, self.Nw, h.n, h.s, h.origin,
+                                                         h.delta, self.na, self.nb, self.r)
+            else:
+                self.S, self.Nw, inside, hn, hs = k.fold_sums(sums.acc, sums.XY, sums.YY, X.shape[1], Y, wt, decay,
+                                                              self.S, self.Nw, h.n, h.s, h.origin, h.delta, self.na,
+                                                              self.nb, self.r)
             if inside:
                 h.n, h.s = hn, hs
             else:  # the first block, or outputs outside the bins: the histogram widens

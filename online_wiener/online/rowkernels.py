@@ -32,7 +32,8 @@ import numpy as np
 
 from .. import kernels
 
-__all__ = ["compiled", "END", "DUE", "BLOCK", "available", "block_views", "block_length", "plain_constants"]
+__all__ = ["compiled", "END", "DUE", "BLOCK", "available", "sum_offsets", "block_views", "block_length",
+           "plain_constants"]
 
 #: :func:`take` consumed every sample
 END = 0
@@ -47,10 +48,25 @@ BLOCK = 2
 CHECKPOINT = 8
 
 
+def sum_offsets(p: int, q2: int, r: int) -> tuple[int, int, int, int, int, int, int, int, int]:
+    """Where each of a block's weighted sums starts in its array (:func:`_accumulate`), and the
+    array's length (the layout's one home): ``X^T X`` (``p x p``, row-major), ``X^T Y``,
+    ``Y^T Y`` (one entry), ``Z^T X``, ``Z^T Y``, ``Z^T Z``, ``Z2^T Q2`` (``r x q2``),
+    ``Z2^T Z2``."""
+    oxy = p * p
+    oyy = oxy + p
+    ozx = oyy + 1
+    ozy = ozx + p * p
+    ozz = ozy + p
+    oq2 = ozz + p * p
+    oz2 = oq2 + r * q2
+    return 0, oxy, oyy, ozx, ozy, ozz, oq2, oz2, oz2 + r * r
+
+
 def block_length(K: int, p: int, q2: int, r: int) -> int:
     """Length of the one buffer that holds a block's rows, their weighted sums and the copies
     of the sums (:func:`block_views`)."""
-    nacc = 3 * p * p + 2 * p + r * q2 + r * r
+    nacc = sum_offsets(p, q2, r)[8]
     return 2 * K * p + K + K * q2 + K * r + nacc * (1 + K // CHECKPOINT)
 
 
@@ -61,7 +77,7 @@ def block_views(buf: np.ndarray, K: int, p: int, q2: int,
     sums after the first ``(c + 1) CHECKPOINT`` rows, as views of one buffer ``buf`` of
     :func:`block_length` (the layout's one home: the identifier's rows and the compiled path,
     which takes the one buffer)."""
-    nacc = 3 * p * p + 2 * p + r * q2 + r * r
+    nacc = sum_offsets(p, q2, r)[8]
     o1 = K * p
     o2 = o1 + K * p
     o3 = o2 + K
@@ -74,20 +90,17 @@ def block_views(buf: np.ndarray, K: int, p: int, q2: int,
 
 def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
                 m: int, lam: float, iv_on: bool) -> None:
-    """Row ``m`` into the block's weighted sums ``acc`` (:meth:`~online_wiener.online.lags.BlockRows.sums`):
-    ``T <- lambda T + z_m v_m^T`` for ``X^T X``, ``X^T Y`` and, in the IV phase, ``Z^T X``,
-    ``Z^T Y``, ``Z^T Z``, ``Z2^T Q2``, ``Z2^T Z2``; after the block's ``m`` rows each sum is
-    ``sum_k lambda^(m-1-k) z_k v_k^T``, the block's part of (24), (36), (48)."""
+    """Row ``m`` into the block's weighted sums ``acc`` (:meth:`~online_wiener.online.lags.BlockRows.sums`,
+    :func:`sum_offsets`): ``T <- lambda T + z_m v_m^T`` for ``X^T X``, ``X^T Y``, ``Y^T Y`` and,
+    in the IV phase, ``Z^T X``, ``Z^T Y``, ``Z^T Z``, ``Z2^T Q2``, ``Z2^T Z2``; after the block's
+    ``m`` rows each sum is ``sum_k lambda^(m-1-k) z_k v_k^T``, the block's part of (24), (36),
+    (48) and of the refinement's statistics."""
     p = X.shape[1]
     q2 = Q2.shape[1]
     r = Z2.shape[1]
-    otl = p * p
-    oti = otl + p + p * p
-    osz = oti + p
-    ot2 = osz + p * p
-    os2 = ot2 + r * q2
+    _, oxy, oyy, ozx, ozy, ozz, oq2, oz2, n = sum_offsets(p, q2, r)
     if lam != 1.0:
-        used = os2 + r * r if iv_on else otl + p
+        used = n if iv_on else ozx
         for k in range(used):
             acc[k] = lam * acc[k]
     # each sum's rows as views and the inner loops over a range index: loops LLVM vectorises
@@ -99,27 +112,27 @@ def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2
         row = acc[a * p : a * p + p]
         for b in range(p):
             row[b] += xa * x[b]
-        acc[otl + a] += xa * y
+        acc[oxy + a] += xa * y
+    acc[oyy] += y * y
     if iv_on:
-        oTi = otl + p
         z = Z[m]
         for a in range(p):
             za = z[a]
-            zx = acc[oTi + a * p : oTi + a * p + p]
+            zx = acc[ozx + a * p : ozx + a * p + p]
             for b in range(p):
                 zx[b] += za * x[b]
-            zz = acc[osz + a * p : osz + a * p + p]
+            zz = acc[ozz + a * p : ozz + a * p + p]
             for b in range(p):
                 zz[b] += za * z[b]
-            acc[oti + a] += za * y
+            acc[ozy + a] += za * y
         q = Q2[m]
         z2 = Z2[m]
         for a in range(r):
             za = z2[a]
-            zq = acc[ot2 + a * q2 : ot2 + a * q2 + q2]
+            zq = acc[oq2 + a * q2 : oq2 + a * q2 + q2]
             for b in range(q2):
                 zq[b] += za * q[b]
-            z22 = acc[os2 + a * r : os2 + a * r + r]
+            z22 = acc[oz2 + a * r : oz2 + a * r + r]
             for b in range(r):
                 z22[b] += za * z2[b]
 
@@ -347,7 +360,7 @@ def warm_up() -> None:
     from numba's cache): a short identification on simulated data through the per-sample path,
     the block steps and the refinement's phases, then the entry points that only rare samples
     reach (a stale prediction error, a restored state's block sums, the refinement's bisection
-    towards ``g(y) = y`` and its Newton quantities).  Otherwise the first sample to reach a kernel
+    towards ``g(y) = y``, its Newton quantities and its fold of a block's rows).  Otherwise the first sample to reach a kernel
     would wait for it (up to a second for a compilation, milliseconds for the cache).  Once per
     process; the identifier calls it when it uses the compiled path."""
     from ..likelihood import point_powers  # noqa: PLC0415 - the online layer's own imports, at first use
@@ -374,6 +387,8 @@ def warm_up() -> None:
         k.bisect_identity(ref.phi, 0.0, 1.0, 1, ref.S, Yp, 2, 2, 5)
         k.newton(ref.phi, ref.S, ref.Nw, Yp, n, 2, 2, 5)
         k.loglik(ref.phi, ref.S, ref.Nw, Yp, n, 2, 2, 5)
+        h = ref.hist  # the statistics' fold from a block's rows (an identifier off the compiled per-sample path)
+        k.fold(rows.X, rows.Y, np.ones(rows.Y.size), 1.0, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta, 2, 2, 5)
 
 
 def available() -> bool:
@@ -388,6 +403,6 @@ def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, i
     """The compiled ``(take, row_error, reaccumulate, take_plain, sums_at)`` (:func:`_take`,
     :func:`_row_error`, :func:`_reaccumulate`, :func:`_take_plain`, :func:`_sums_at`); numba
     required (:func:`available`)."""
-    k = kernels.compile_functions((block_views, _accumulate, _reaccumulate, _sums_at, _take, _take_plain, _row_error),
-                                  inline=frozenset({"block_views", "_accumulate", "_take"}))
+    k = kernels.compile_functions((sum_offsets, block_views, _accumulate, _reaccumulate, _sums_at, _take, _take_plain, _row_error),
+                                  inline=frozenset({"sum_offsets", "block_views", "_accumulate", "_take"}))
     return k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"], k["_sums_at"]

@@ -31,12 +31,14 @@ __all__ = ["block_weights", "add_rows", "InformationSums", "LSSums", "IVSums", "
 
 class BlockSums(NamedTuple):
     """The weighted sums of a block's rows (``sum_k lambda^(m-1-k) z_k v_k^T``), kept row by row by
-    the compiled path in one array ``acc``, and where each starts in it: ``X^T X``, ``X^T Y``,
+    the compiled path in one array ``acc``, and where each starts in it
+    (:func:`~online_wiener.online.rowkernels.sum_offsets`): ``X^T X``, ``X^T Y``, ``Y^T Y``,
     ``Z^T X``, ``Z^T Y``, ``Z^T Z``, ``Z2^T Q2``, ``Z2^T Z2`` (row-major)."""
 
     acc: np.ndarray
     XX: int
     XY: int
+    YY: int
     ZX: int
     ZY: int
     ZZ: int
