@@ -128,7 +128,6 @@ Stage = Literal["warming", "ls", "iv", "ml"]
 
 #: Largest accepted magnitude of ``u`` and of ``y^r``: beyond it the sums could overflow.
 _MAX_ABS = 1e150
-_END = rowkernels.END
 
 _COUNTERS = {"n": int, "nreg": int, "niv": int, "rejected": int, "projections": int, "resets": int,
              "frozen": bool, "iv_on": bool, "error": float}
@@ -257,9 +256,11 @@ class OnlineIdentifier:
         self._kernel: Any = None
         self._row_error_of: Any = None
         self._plain_kernel: Any = None
+        self._fill_plain: Any = None
         if self._fast:
-            self._kernel, self._row_error_of, _, self._plain_kernel, _ = rowkernels.compiled()
+            self._kernel, self._row_error_of, _, self._plain_kernel, _, self._fill_plain = rowkernels.compiled()
             rowkernels.warm_up()
+        self._plain_cf, self._plain_ci = rowkernels.plain_arrays(self.na, self.nb, self.r)
         self.reset()
 
     # ---------------------------------------------------------------- options
@@ -422,15 +423,16 @@ class OnlineIdentifier:
         if plain is not None and isinstance(u, float) and isinstance(y, float):
             # nothing is due (see _plain_after): _take_fast's call, the arguments that stay kept
             lags, rows = self._lags, self._rows
-            got = self._plain_kernel(u, y, lags.fill, rows.m, self._niv, *plain.args)
-            if got[1] == _END and got[5] == 1 and got[4] == 1:  # one row, no block completed
-                _, _, lags.fill, m, _, _, div, _, err, _ = got
+            ok, fill, m, div, err = self._plain_kernel(u, y, lags.fill, rows.m, self._niv, *plain.args)
+            if ok:  # one row, no block completed
+                lags.fill = fill
                 rows.m = m
                 n = self._n = self._n + 1
                 self._nreg += 1
                 self._niv += div
                 self._row_error = err
-                rows.prepare()
+                if rows.spare is None:
+                    rows.prepare()
                 ref = self._refiner
                 if ref is not None and ref.pending:
                     ref.advance(1)  # the sample's phase of the refinement (the rows do not depend on it)
@@ -440,6 +442,7 @@ class OnlineIdentifier:
                         return est
                 return Estimate._of(plain.fields, n, err, m)
             self._plain = None
+            got = rowkernels.plain_return(self._plain_ci, err)
             ref = self._refiner
             if got[4] and ref is not None and ref.pending:  # the sample taken is counted, as _take_fast's call counts it
                 got = (*got[:9], 1)
@@ -472,9 +475,11 @@ class OnlineIdentifier:
         fields = {k: v for k, v in est.__dict__.items() if k in _Plain.KEPT}
         if refined:  # the one model of the published maximiser, read by a controller every sample
             fields["model"] = est.model
-        return _Plain(fields, (self._rows.buf, self._lags.v, *rowkernels.plain_constants(
-            self._aux.ab, st1.ls.theta, st1.iv.theta, self._lims, self._dims, self._iv_on, st1.iv.stable)),
-            self._refiner.reported if self._refiner is not None else None)
+        cf, ci = self._plain_cf, self._plain_ci  # the identifier's (one epoch at a time)
+        self._fill_plain(cf, ci, self._aux.ab, st1.ls.theta, st1.iv.theta, self._lims, self._dims, self._iv_on,
+                         st1.iv.stable)
+        return _Plain(fields, (self._rows.buf, self._lags.v, cf, ci),
+                      self._refiner.reported if self._refiner is not None else None)
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> Estimate | None:
         """Take a sequence of samples; return the estimate after the last one.

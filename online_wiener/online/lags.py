@@ -184,13 +184,14 @@ class BlockRows:
         self._coef_key: tuple[Any, ...] | None = None
         self._coef = np.empty(0)
         self._coef_of: list[float] | None = None
-        self._spare: tuple[np.ndarray, ...] | None = None
+        #: the buffers of the next block, made ahead (:meth:`prepare`), or None
+        self.spare: tuple[np.ndarray, ...] | None = None
         self.renew()
 
     def renew(self) -> None:
         """New buffers for the next block: the ones :meth:`prepare` made, else made now."""
-        spare = self._spare if self._spare is not None else self._buffers()
-        self._spare = None
+        spare = self.spare if self.spare is not None else self._buffers()
+        self.spare = None
         # acc: the block's weighted sums, kept row by row by the compiled path (rowkernels._accumulate);
         # buf: the one buffer they all are views of (the compiled path takes it)
         self.buf = spare[0]
@@ -206,8 +207,8 @@ class BlockRows:
 
     def prepare(self) -> None:
         """Make the buffers of the next block ahead (on a sample with no block step)."""
-        if self._spare is None:
-            self._spare = self._buffers()
+        if self.spare is None:
+            self.spare = self._buffers()
 
     def _buffers(self) -> tuple[np.ndarray, ...]:
         K, p, r = self.size, self.p, self.r

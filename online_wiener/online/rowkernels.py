@@ -33,7 +33,7 @@ import numpy as np
 from .. import kernels
 
 __all__ = ["compiled", "END", "DUE", "BLOCK", "available", "sum_offsets", "block_views", "block_length",
-           "plain_constants"]
+           "plain_arrays", "plain_return"]
 
 #: :func:`take` consumed every sample
 END = 0
@@ -321,29 +321,61 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
     return i, END, fill, m, n_add, nreg_add, niv_add, rej_add, error, taken
 
 
-def plain_constants(ab: np.ndarray, th_ls: np.ndarray, th_iv: np.ndarray, lims: np.ndarray, dims: np.ndarray,
-                    iv_on: bool, iv_stable: bool) -> tuple[np.ndarray, np.ndarray]:
-    """``(cf, ci)``: the arguments of :func:`_take` that stay the same from one plain sample to the
-    next, in the two arrays :func:`_take_plain` takes (copies: ``cf = [ab, th_ls, th_iv, lims, u,
-    y]``, the last two its scratch; ``ci = [dims, iv_on, iv_stable]``)."""
-    cf = np.concatenate((ab, th_ls, th_iv, lims, np.zeros(2)))
-    ci = np.concatenate((dims, np.array([int(iv_on), int(iv_stable)], dtype=np.int64)))
-    return cf, ci
+def plain_arrays(na: int, nb: int, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(cf, ci)``: the two arrays :func:`_take_plain` takes, to be filled by
+    :func:`_fill_plain` (``cf = [ab, th_ls, th_iv, lims, u, y]``, the last two its scratch;
+    ``ci = [dims, iv_on, iv_stable, the whole return of the last call of _take but its error]``)."""
+    p = na + nb + 1 + (r - 1) * (na + 1)
+    return np.zeros(na + nb + 2 * p + 5), np.zeros(8 + 2 + 9, dtype=np.int64)
+
+
+def _fill_plain(cf: np.ndarray, ci: np.ndarray, ab: np.ndarray, th_ls: np.ndarray, th_iv: np.ndarray,
+                lims: np.ndarray, dims: np.ndarray, iv_on: bool, iv_stable: bool) -> None:
+    """The arguments of :func:`_take` that stay the same from one plain sample to the next,
+    copied into the arrays of :func:`plain_arrays`."""
+    k = ab.size
+    p = th_ls.size
+    for j in range(k):
+        cf[j] = ab[j]
+    for j in range(p):
+        cf[k + j] = th_ls[j]
+        cf[k + p + j] = th_iv[j]
+    for j in range(3):
+        cf[k + 2 * p + j] = lims[j]
+    for j in range(8):
+        ci[j] = dims[j]
+    ci[8] = 1 if iv_on else 0
+    ci[9] = 1 if iv_stable else 0
 
 
 def _take_plain(u: float, y: float, fill: int, m: int, niv: int, buf: np.ndarray, lagv: np.ndarray, cf: np.ndarray,
-                ci: np.ndarray) -> tuple[int, int, int, int, int, int, int, int, float, int]:
+                ci: np.ndarray) -> tuple[bool, int, int, int, float]:
     """:func:`_take` of the one sample ``u, y`` with no step due, not counting, the other arguments
-    in the arrays of :func:`plain_constants` (a call with four arrays: the identifier's plain
-    samples)."""
+    in the arrays of :func:`_fill_plain` (a call with four arrays: the identifier's plain
+    samples).  Returns ``(plain, fill, m, IV rows added, error)``: ``plain`` when the sample made
+    one row and completed no block; else :func:`plain_return` gives the whole return of
+    :func:`_take` (kept in ``ci``)."""
     na, nb, r = ci[0], ci[1], ci[2]
     p = na + nb + 1 + (r - 1) * (na + 1)
     k = na + nb
     n = cf.shape[0]
     cf[n - 2] = u
     cf[n - 1] = y
-    return _take(cf[n - 2 : n - 1], cf[n - 1 : n], 0, False, False, False, fill, m, niv, ci[8] != 0, ci[9] != 0, buf,
-                 lagv, cf[:k], cf[k : k + p], cf[k + p : k + 2 * p], ci[:8], cf[k + 2 * p : k + 2 * p + 3])
+    i, ev, fill, m, dn, dreg, div, drej, err, counted = _take(
+        cf[n - 2 : n - 1], cf[n - 1 : n], 0, False, False, False, fill, m, niv, ci[8] != 0, ci[9] != 0, buf, lagv,
+        cf[:k], cf[k : k + p], cf[k + p : k + 2 * p], ci[:8], cf[k + 2 * p : k + 2 * p + 3])
+    if ev == END and dreg == 1 and dn == 1:
+        return True, fill, m, div, err
+    o = ci.shape[0] - 9
+    ci[o], ci[o + 1], ci[o + 2], ci[o + 3], ci[o + 4] = i, ev, fill, m, dn
+    ci[o + 5], ci[o + 6], ci[o + 7], ci[o + 8] = dreg, div, drej, counted
+    return False, fill, m, div, err
+
+
+def plain_return(ci: np.ndarray, err: float) -> tuple[int, int, int, int, int, int, int, int, float, int]:
+    """What :func:`_take` returned in a call of :func:`_take_plain` that was not plain."""
+    i, ev, fill, m, dn, dreg, div, drej, counted = ci[ci.shape[0] - 9 :].tolist()
+    return i, ev, fill, m, dn, dreg, div, drej, err, counted
 
 
 def _row_error(X: np.ndarray, Y: np.ndarray, m: int, th: np.ndarray) -> float:
@@ -376,7 +408,7 @@ def warm_up() -> None:
     # the refinement's Stage II starting point, and a Stage I/II read with pending sums
     ident._snapshot(refined=False)._point()
     ident._snapshot(refined=False).to_dict()
-    _, row_error, reaccumulate, _, _ = compiled()
+    _, row_error, reaccumulate, _, _, _ = compiled()
     row_error(rows.X, rows.Y, 0, ident._stage1.theta(False))
     reaccumulate(rows.acc, rows.ck, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True)
     rows.sums_of(rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True, rows.ck)
@@ -398,11 +430,12 @@ def available() -> bool:
 
 @functools.lru_cache(maxsize=1)
 def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, int, float, int]], Callable[..., float],
-                        Callable[..., None], Callable[..., tuple[int, int, int, int, int, int, int, int, float, int]],
-                        Callable[..., None]]:
-    """The compiled ``(take, row_error, reaccumulate, take_plain, sums_at)`` (:func:`_take`,
-    :func:`_row_error`, :func:`_reaccumulate`, :func:`_take_plain`, :func:`_sums_at`); numba
-    required (:func:`available`)."""
-    k = kernels.compile_functions((sum_offsets, block_views, _accumulate, _reaccumulate, _sums_at, _take, _take_plain, _row_error),
+                        Callable[..., None], Callable[..., tuple[bool, int, int, int, float]],
+                        Callable[..., None], Callable[..., None]]:
+    """The compiled ``(take, row_error, reaccumulate, take_plain, sums_at, fill_plain)``
+    (:func:`_take`, :func:`_row_error`, :func:`_reaccumulate`, :func:`_take_plain`,
+    :func:`_sums_at`, :func:`_fill_plain`); numba required (:func:`available`)."""
+    k = kernels.compile_functions((sum_offsets, block_views, _accumulate, _reaccumulate, _sums_at, _take, _take_plain,
+                                   _row_error, _fill_plain),
                                   inline=frozenset({"sum_offsets", "block_views", "_accumulate", "_take"}))
-    return k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"], k["_sums_at"]
+    return k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"], k["_sums_at"], k["_fill_plain"]
