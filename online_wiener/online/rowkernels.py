@@ -32,7 +32,7 @@ import numpy as np
 
 from .. import kernels
 
-__all__ = ["compiled", "END", "DUE", "BLOCK", "available", "sum_offsets", "block_views", "block_length",
+__all__ = ["compiled", "END", "DUE", "BLOCK", "available", "sum_offsets", "block_offsets", "block_views", "block_length",
            "plain_arrays", "plain_return"]
 
 #: :func:`take` consumed every sample
@@ -63,11 +63,23 @@ def sum_offsets(p: int, q2: int, r: int) -> tuple[int, int, int, int, int, int, 
     return 0, oxy, oyy, ozx, ozy, ozz, oq2, oz2, oz2 + r * r
 
 
+def block_offsets(K: int, p: int, q2: int, r: int) -> tuple[int, int, int, int, int, int, int]:
+    """Where the parts of a block's one buffer start (:func:`block_views`): ``Z``, ``Y``, ``Q2``,
+    ``Z2``, the sums, their copies (``X`` at 0), and the length of the sums."""
+    nacc = sum_offsets(p, q2, r)[8]
+    o1 = K * p
+    o2 = o1 + K * p
+    o3 = o2 + K
+    o4 = o3 + K * q2
+    o5 = o4 + K * r
+    return o1, o2, o3, o4, o5, o5 + nacc, nacc
+
+
 def block_length(K: int, p: int, q2: int, r: int) -> int:
     """Length of the one buffer that holds a block's rows, their weighted sums and the copies
     of the sums (:func:`block_views`)."""
-    nacc = sum_offsets(p, q2, r)[8]
-    return 2 * K * p + K + K * q2 + K * r + nacc * (1 + K // CHECKPOINT)
+    o6, nacc = block_offsets(K, p, q2, r)[5:]
+    return o6 + nacc * (K // CHECKPOINT)
 
 
 def block_views(buf: np.ndarray, K: int, p: int, q2: int,
@@ -75,29 +87,24 @@ def block_views(buf: np.ndarray, K: int, p: int, q2: int,
     """``(X, Z, Y, Q2, Z2, acc, ck)``: the block's rows ``x_i`` (22), ``z_i`` (35), ``y_i``,
     ``q_i`` (43), ``z-bar_i`` (44), their weighted sums (:func:`_accumulate`) and ``ck[c]``, the
     sums after the first ``(c + 1) CHECKPOINT`` rows, as views of one buffer ``buf`` of
-    :func:`block_length` (the layout's one home: the identifier's rows and the compiled path,
-    which takes the one buffer)."""
-    nacc = sum_offsets(p, q2, r)[8]
-    o1 = K * p
-    o2 = o1 + K * p
-    o3 = o2 + K
-    o4 = o3 + K * q2
-    o5 = o4 + K * r
-    o6 = o5 + nacc
+    :func:`block_length` (at :func:`block_offsets`, the layout's one home: the identifier's rows
+    are these views; the compiled path indexes the one buffer, which costs no views)."""
+    o1, o2, o3, o4, o5, o6, nacc = block_offsets(K, p, q2, r)
     return (buf[:o1].reshape((K, p)), buf[o1:o2].reshape((K, p)), buf[o2:o3], buf[o3:o4].reshape((K, q2)),
             buf[o4:o5].reshape((K, r)), buf[o5:o6], buf[o6:].reshape((K // CHECKPOINT, nacc)))
 
 
-def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray,
-                m: int, lam: float, iv_on: bool) -> None:
-    """Row ``m`` into the block's weighted sums ``acc`` (:meth:`~online_wiener.online.lags.BlockRows.sums`,
+def _accumulate(acc: np.ndarray, x: np.ndarray, z: np.ndarray, y: float, q: np.ndarray, z2: np.ndarray,
+                lam: float, iv_on: bool) -> None:
+    """A row into the block's weighted sums ``acc`` (:meth:`~online_wiener.online.lags.BlockRows.sums`,
     :func:`sum_offsets`): ``T <- lambda T + z_m v_m^T`` for ``X^T X``, ``X^T Y``, ``Y^T Y`` and,
-    in the IV phase, ``Z^T X``, ``Z^T Y``, ``Z^T Z``, ``Z2^T Q2``, ``Z2^T Z2``; after the block's
-    ``m`` rows each sum is ``sum_k lambda^(m-1-k) z_k v_k^T``, the block's part of (24), (36),
-    (48) and of the refinement's statistics."""
-    p = X.shape[1]
-    q2 = Q2.shape[1]
-    r = Z2.shape[1]
+    in the IV phase, ``Z^T X``, ``Z^T Y``, ``Z^T Z``, ``Z2^T Q2``, ``Z2^T Z2``, from its
+    ``x_m``, ``z_m``, ``y_m``, ``q_m``, ``z-bar_m``; after the block's ``m`` rows each sum is
+    ``sum_k lambda^(m-1-k) z_k v_k^T``, the block's part of (24), (36), (48) and of the
+    refinement's statistics."""
+    p = x.shape[0]
+    q2 = q.shape[0]
+    r = z2.shape[0]
     _, oxy, oyy, ozx, ozy, ozz, oq2, oz2, n = sum_offsets(p, q2, r)
     if lam != 1.0:
         used = n if iv_on else ozx
@@ -105,8 +112,6 @@ def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2
             acc[k] = lam * acc[k]
     # each sum's rows as views and the inner loops over a range index: loops LLVM vectorises
     # (element by element the same products and additions, so the same bits)
-    y = Y[m]
-    x = X[m]
     for a in range(p):
         xa = x[a]
         row = acc[a * p : a * p + p]
@@ -115,7 +120,6 @@ def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2
         acc[oxy + a] += xa * y
     acc[oyy] += y * y
     if iv_on:
-        z = Z[m]
         for a in range(p):
             za = z[a]
             zx = acc[ozx + a * p : ozx + a * p + p]
@@ -125,8 +129,6 @@ def _accumulate(acc: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2
             for b in range(p):
                 zz[b] += za * z[b]
             acc[ozy + a] += za * y
-        q = Q2[m]
-        z2 = Z2[m]
         for a in range(r):
             za = z2[a]
             zq = acc[oq2 + a * q2 : oq2 + a * q2 + q2]
@@ -144,7 +146,7 @@ def _reaccumulate(acc: np.ndarray, ck: np.ndarray, X: np.ndarray, Z: np.ndarray,
     for k in range(acc.shape[0]):
         acc[k] = 0.0
     for k in range(m):
-        _accumulate(acc, X, Z, Y, Q2, Z2, k, lam, iv_on)
+        _accumulate(acc, X[k], Z[k], Y[k], Q2[k], Z2[k], lam, iv_on)
         if (k + 1) % CHECKPOINT == 0 and (k + 1) // CHECKPOINT <= ck.shape[0]:
             ck[(k + 1) // CHECKPOINT - 1, :] = acc
 
@@ -161,7 +163,7 @@ def _sums_at(acc: np.ndarray, ck: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: n
         for k in range(acc.shape[0]):
             acc[k] = 0.0
     for k in range(c * CHECKPOINT, m):
-        _accumulate(acc, X, Z, Y, Q2, Z2, k, lam, iv_on)
+        _accumulate(acc, X[k], Z[k], Y[k], Q2[k], Z2[k], lam, iv_on)
 
 
 def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, counting: bool, fill: int, m: int,
@@ -190,7 +192,8 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
     lam, umax, ylim = lims[0], lims[1], lims[2]
     nu = nk + nb - 1
     p = na + nb + 1 + (r - 1) * (na + 1)
-    X, Z, Y, Q2, Z2, sums, ck = block_views(buf, K, p, q2, r)
+    o1, o2, o3, o4, o5, o6, nacc = block_offsets(K, p, q2, r)  # the rows indexed in buf: no views to make
+    sums = buf[o5:o6]
     oy, ou, os_ = 0, na + 1, na + 1 + nu
     n_add = 0
     nreg_add = 0
@@ -240,56 +243,60 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
                 for j in range(1, r):
                     py[mm, j] = py[mm, j - 1] * v
                     ps[mm, j] = ps[mm, j - 1] * w
+            x = buf[m * p : m * p + p]
+            z = buf[o1 + m * p : o1 + m * p + p]
+            q = buf[o3 + m * q2 : o3 + m * q2 + q2]
+            zb = buf[o4 + m * r : o4 + m * r + r]
             # x_i (22): -y_{i-mm}, u_{i-nk-mm+1}, -1, -y_{i-mm}^j
             for mm in range(1, na + 1):
-                X[m, mm - 1] = -py[mm, 0]
+                x[mm - 1] = -py[mm, 0]
             for mm in range(1, nb + 1):
                 lag = nk + mm - 1  # u_{i-lag}
-                X[m, na + mm - 1] = u if lag == 0 else lagv[ou + lag - 1]
-            X[m, na + nb] = -1.0
+                x[na + mm - 1] = u if lag == 0 else lagv[ou + lag - 1]
+            x[na + nb] = -1.0
             col = na + nb + 1
             for j in range(1, r):
                 for mm in range(na + 1):
-                    X[m, col] = -py[mm, j]
+                    x[col] = -py[mm, j]
                     col += 1
-            Y[m] = y
+            buf[o2 + m] = y
             if iv_on:
                 # z_i (35): the same with s^ for y and +1
                 for mm in range(1, na + 1):
-                    Z[m, mm - 1] = -ps[mm, 0]
+                    z[mm - 1] = -ps[mm, 0]
                 for mm in range(nb):
-                    Z[m, na + mm] = X[m, na + mm]
-                Z[m, na + nb] = 1.0
+                    z[na + mm] = x[na + mm]
+                z[na + nb] = 1.0
                 col = na + nb + 1
                 for j in range(1, r):
                     for mm in range(na + 1):
-                        Z[m, col] = -ps[mm, j]
+                        z[col] = -ps[mm, j]
                         col += 1
                 # q_i (43): 1 (na + 1 times), y_{i-mm}^j, x~_i, y_i
                 col = 0
                 for _ in range(na + 1):
-                    Q2[m, col] = 1.0
+                    q[col] = 1.0
                     col += 1
                 for j in range(1, r):
                     for mm in range(na + 1):
-                        Q2[m, col] = py[mm, j]
+                        q[col] = py[mm, j]
                         col += 1
                 for k in range(na + nb):
-                    Q2[m, col] = X[m, k]
+                    q[col] = x[k]
                     col += 1
-                Q2[m, col] = y
+                q[col] = y
                 # z-bar_i (44): sum c, then sum_mm c_mm s^_{i-mm}^j, c = [1, a]
                 acc = 0.0
                 acc += 1.0
                 for mm in range(na):
                     acc += ab[mm]
-                Z2[m, 0] = acc
+                zb[0] = acc
                 for j in range(1, r):
                     acc = ps[0, j] * 1.0
                     for mm in range(1, na + 1):
                         acc += ps[mm, j] * ab[mm - 1]
-                    Z2[m, j] = acc
-            _accumulate(sums, X, Z, Y, Q2, Z2, m, lam, iv_on)
+                    zb[j] = acc
+            _accumulate(sums, x, z, y, q, zb, lam, iv_on)
             nreg_add += 1
             if iv_on:
                 niv_add += 1
@@ -297,11 +304,13 @@ def _take(us: np.ndarray, ys: np.ndarray, i0: int, skip_first: bool, due: bool, 
             th = th_iv if use_iv else th_ls
             acc = 0.0
             for k in range(p):
-                acc += X[m, k] * th[k]
+                acc += x[k] * th[k]
             error = y - acc
             m += 1
-            if m % CHECKPOINT == 0 and m // CHECKPOINT <= ck.shape[0]:
-                ck[m // CHECKPOINT - 1, :] = sums
+            if m % CHECKPOINT == 0 and m // CHECKPOINT <= K // CHECKPOINT:
+                c = o6 + (m // CHECKPOINT - 1) * nacc
+                for k in range(nacc):
+                    buf[c + k] = sums[k]
             block = m == K
         n_add += 1
         # the sample becomes the newest lag
@@ -435,7 +444,7 @@ def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, i
     """The compiled ``(take, row_error, reaccumulate, take_plain, sums_at, fill_plain)``
     (:func:`_take`, :func:`_row_error`, :func:`_reaccumulate`, :func:`_take_plain`,
     :func:`_sums_at`, :func:`_fill_plain`); numba required (:func:`available`)."""
-    k = kernels.compile_functions((sum_offsets, block_views, _accumulate, _reaccumulate, _sums_at, _take, _take_plain,
+    k = kernels.compile_functions((sum_offsets, block_offsets, _accumulate, _reaccumulate, _sums_at, _take, _take_plain,
                                    _row_error, _fill_plain),
-                                  inline=frozenset({"sum_offsets", "block_views", "_accumulate", "_take"}))
+                                  inline=frozenset({"sum_offsets", "block_offsets", "_accumulate", "_take"}))
     return k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"], k["_sums_at"], k["_fill_plain"]
