@@ -119,6 +119,10 @@ def stabilize(a: ArrayLike, rho: float = 0.999) -> tuple[np.ndarray, bool]:
     return new, True
 
 
+#: at most this many values are inverted one by one in Python floats (:meth:`WienerModel.f`)
+_FEW = 8
+
+
 @dataclass(frozen=True, eq=False)
 class WienerModel:
     """An immutable polynomial Wiener model ``B(q)/A(q)`` followed by ``f = g^{-1}``.
@@ -258,12 +262,16 @@ class WienerModel:
         return P.polyval(np.asarray(y, dtype=float), P.polyder(self.gamma))
 
     def _critical_points(self, lo: float, hi: float) -> np.ndarray:
-        d = P.polyder(self.gamma)
-        if d.size <= 1:
-            return np.empty(0)
-        roots = P.polyroots(d)
-        real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots.real))].real
-        return np.sort(real[(real > lo) & (real < hi)])
+        real = self.__dict__.get("_real_roots")
+        if real is None:  # the real roots of g', once per model (an eigenvalue problem; gamma never changes)
+            d = P.polyder(self.gamma)
+            if d.size <= 1:
+                real = np.empty(0)
+            else:
+                roots = P.polyroots(d)
+                real = np.sort(roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots.real))].real)
+            object.__setattr__(self, "_real_roots", real)
+        return real[(real > lo) & (real < hi)]
 
     def is_monotone(self, lo: float, hi: float) -> bool:
         """Whether ``g`` is strictly monotone on ``[lo, hi]``.
@@ -352,9 +360,13 @@ class WienerModel:
             v = np.clip(v, vmin, vmax)
         sign = 1.0 if increasing else -1.0
         target = sign * v
+        steps = 1100 if iterations is None else int(iterations)
+        if v.size <= _FEW:
+            out = np.array([self._bisect(t, lo, hi, sign, steps) for t in target.reshape(-1).tolist()]).reshape(v.shape)
+            return out if out.ndim else out[()]
         low = np.full(v.shape, lo)
         high = np.full(v.shape, hi)
-        for _ in range(1100 if iterations is None else int(iterations)):  # stops when no interval can shrink
+        for _ in range(steps):  # stops when no interval can shrink
             mid = 0.5 * (low + high)
             below = sign * self.g(mid) < target
             new_low = np.where(below, mid, low)
@@ -365,6 +377,30 @@ class WienerModel:
         # pick the closer end point
         out = np.where(np.abs(sign * self.g(low) - target) <= np.abs(sign * self.g(high) - target), low, high)
         return out if out.ndim else out[()]
+
+    def _bisect(self, target: float, low: float, high: float, sign: float, steps: int) -> float:
+        """:meth:`f`'s bisection of one value in Python floats: the same operations in the same
+        order (``g`` by Horner as ``numpy.polynomial.polynomial.polyval`` evaluates it), so the
+        same bits, without numpy's per-call cost for a few values (a simulator's sample)."""
+        gam = self.gamma.tolist()[::-1]
+
+        def g(x: float) -> float:
+            c0 = gam[0] + x * 0.0
+            for c in gam[1:]:
+                c0 = c + c0 * x
+            return c0
+
+        for _ in range(steps):  # until the interval cannot shrink
+            mid = 0.5 * (low + high)
+            if sign * g(mid) < target:
+                if mid == low:
+                    break
+                low = mid
+            else:
+                if mid == high:
+                    break
+                high = mid
+        return low if abs(sign * g(low) - target) <= abs(sign * g(high) - target) else high
 
     # ---------------------------------------------------------------- dynamics
     def linear_output(self, u: ArrayLike, eps: ArrayLike | None = None) -> np.ndarray:

@@ -170,6 +170,29 @@ def test_f_on_a_decreasing_branch_and_scalars():
     np.testing.assert_allclose(inc.f(inc.g(y - 2.6)), y - 2.6, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("make", [paper_system, smooth_model, lambda: hump_model(y_range=(0.6, 3.0)),
+                                  lambda: hump_model(y_range=(-0.5, 0.4))])
+def test_f_of_a_few_values_is_the_vectorised_bisection(make):
+    """Up to eight values are inverted one by one in Python floats (a simulator's sample):
+    the bits of the vectorised bisection of the same values among many, with ``clip`` and a
+    cap on the halvings too."""
+    m = make()
+    rng = np.random.default_rng(5)
+    lo, hi = m.y_range if m.y_range is not None else (-3.0, 3.0)
+    vals = m.g(rng.uniform(lo, hi, 40))
+    vals[:3] = m.g(np.array([lo, hi, 0.5 * (lo + hi)]))
+    many = m.f(np.concatenate((vals, vals)))  # more than eight: the vectorised loop
+    for k in (1, 2, 5, 8):
+        for i in range(0, 40, k):
+            few = vals[i:i + k]
+            assert m.f(few).tolist() == many[i:i + few.size].tolist()
+    assert m.f(float(vals[7])) == many[7] and np.ndim(m.f(float(vals[7]))) == 0
+    assert m.f(vals[:4], iterations=20).tolist() == m.f(np.concatenate((vals[:4], vals)), iterations=20)[:4].tolist()
+    if m.y_range is not None:
+        wide = np.concatenate((vals[:3], [vals.max() + 1.0, vals.min() - 1.0]))
+        assert m.f(wide, clip=True).tolist() == m.f(np.concatenate((wide, vals)), clip=True)[:5].tolist()
+
+
 def test_f_keeps_the_shape():
     m = smooth_model()
     v = np.linspace(-1, 1, 12).reshape(3, 4)
