@@ -150,7 +150,8 @@ class AuxiliaryModel:
         k = compiled_folds()
         if is_stable(theta[:na], self.rho) if k is None else k["stable"](theta, na, self.rho):
             ab = theta[: na + nb].copy()
-            self.a, self.b, self.ab = ab[:na].tolist(), ab[na:].tolist(), ab
+            coef = ab.tolist()
+            self.a, self.b, self.ab = coef[:na], coef[na:], ab
             return 0
         a, _ = stabilize(theta[:na].copy(), self.rho)
         self._set(a.tolist(), theta[na : na + nb].tolist())
@@ -221,7 +222,7 @@ class BlockRows:
 
     def sums(self, acc: np.ndarray | None = None) -> BlockSums:
         """The block's weighted sums in :attr:`acc` (or in ``acc``), kept by the compiled path."""
-        return BlockSums(self.acc if acc is None else acc, *self._offsets)
+        return tuple.__new__(BlockSums, (self.acc if acc is None else acc, *self._offsets))
 
     def sums_of(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray, m: int,
                 lam: float, iv_on: bool, ck: np.ndarray | None = None) -> BlockSums:

@@ -67,6 +67,13 @@ __all__ = ["OutputHistogram", "LikelihoodRefiner", "RefinedView"]
 _LEGACY: Any = object()  # a state entry written before it existed
 
 
+@functools.lru_cache(maxsize=8)
+def _ones(n: int) -> np.ndarray:
+    """The unit weights of a block of ``n`` rows without forgetting, made once (``np.ones`` costs
+    more than the compiled fold of a block's sums); only the kernels read it."""
+    return np.ones(n)
+
+
 class OutputHistogram:
     """Counts and sums of the outputs in ``BINS`` equal bins, for ``sum log g'(y_i)``.
 
@@ -417,7 +424,7 @@ class LikelihoodRefiner:
             self.hist.add(Y, decay, w)
         else:
             h = self.hist
-            wt = np.ones(Y.size) if w is None else w
+            wt = _ones(Y.size) if w is None else w
             if sums is None:
                 self.S, self.Nw, inside, hn, hs = k.fold(X, Y, wt, decay, self.S, self.Nw, h.n, h.s, h.origin,
                                                          h.delta, self.na, self.nb, self.r)
