@@ -53,9 +53,9 @@ Run it::
     .venv/bin/python examples/adaptive_linearization.py                 # as fast as possible
     .venv/bin/python examples/adaptive_linearization.py --rate 100      # paced at 100 Hz
 
-The simulated plant inverts ``g0`` by bisection (:meth:`WienerModel.f`), a few
-milliseconds per sample, which limits ``--rate`` to about 200 Hz here; the loop counts
-the samples it could not deliver on time (``overruns``).
+The simulated plant inverts ``g0`` by bisection to the last bit (:meth:`WienerModel.f`,
+about 0.2 ms per sample for its two lanes), which leaves room for ``--rate 1000``; the loop
+counts the samples it could not deliver on time (``overruns``).
     .venv/bin/python examples/adaptive_linearization.py --plot loop.png
 
 Examples
