@@ -912,10 +912,10 @@ class Refinement(NamedTuple):
 def compile_functions(fns: tuple[Callable[..., Any], ...], inline: frozenset[str] = frozenset()) -> dict[str, Any]:
     """The functions ``fns`` compiled by numba (``nopython``, ``fastmath=False``, cached on disk),
     by name; each calls the compiled versions of the others (their globals are rebound), so a
-    kernel's helpers come first.  The helpers named in ``inline`` are inlined where they are called (numba's
-    ``inline="always"``): a call of a compiled function counts a reference, an atomic operation,
-    for every array it takes or returns, about 15 ns each, which inlining saves (the same
-    arithmetic).  Raises ``ImportError`` without numba.
+    kernel's helpers come first.  The helpers named in ``inline`` are inlined where they are
+    called (numba's ``inline="always"``): a call of a compiled function counts a reference, an
+    atomic operation, for every array it takes or returns, about 15 ns each, which inlining
+    saves (the same arithmetic).  Raises ``ImportError`` without numba.
 
     The one place the project's kernels are compiled: this module's refinement kernels and
     those of the per-sample path (:mod:`online_wiener.online.rowkernels`).
