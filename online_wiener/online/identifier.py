@@ -676,15 +676,13 @@ class OnlineIdentifier:
         if m == 0:
             return
         self._run_deferred()  # (a block of one row after a freeze)
-        full = m == rows.size  # a full block: the views themselves (a slice costs 0.2 us)
-        X, Y = (rows.X, rows.Y) if full else (rows.X[:m], rows.Y[:m])
+        X, Z, Y, Q2, Z2 = rows.filled()
         self._error = float(Y[m - 1]) - float(X[m - 1] @ self._theta_cur()) if error is None else error
         decay, w = block_weights(self._opts.forgetting, m)
         sums = rows.sums() if self._fast else None
         self._resets += self._stage1.add_block(X, None, Y, decay, w, sums)
         iv = self._iv_on
         refine = self._refiner is not None and iv and self._niv >= self._opts.iv_settle
-        Z, Z2, Q2 = (rows.Z, rows.Z2, rows.Q2) if full else (rows.Z[:m], rows.Z2[:m], rows.Q2[:m])
         self._deferred = _Deferred(X, Z if iv and self._stage1.uses_instruments else None, Y, refine, sums,
                                    Z2 if iv else None, Q2 if iv else None)
         rows.m = 0

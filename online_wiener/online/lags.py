@@ -206,6 +206,14 @@ class BlockRows:
         for new, rows in zip((self.X, self.Z, self.Y, self.Q2, self.Z2), old):
             new[...] = rows
 
+    def filled(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(X, Z, Y, Q2, Z2)`` of the ``m`` filled rows: the views themselves when the block is
+        full (a block step's case; a slice costs 0.2 us)."""
+        m = self.m
+        if m == self.size:
+            return self.X, self.Z, self.Y, self.Q2, self.Z2
+        return self.X[:m], self.Z[:m], self.Y[:m], self.Q2[:m], self.Z2[:m]
+
     def prepare(self) -> None:
         """Make the buffers of the next block ahead (on a sample with no block step)."""
         if self.spare is None:
