@@ -256,8 +256,7 @@ def test_fold_from_the_block_sums_is_the_fold_of_the_rows():
     assert np.array_equal(got[3], want[3]) and np.array_equal(got[4], want[4])
     # with forgetting: the sums of the same rows with lambda = 0.99, against the fold's weights
     lam = 0.99
-    acc = np.empty(sums.acc.size)
-    rowkernels.compiled()[4](acc, np.empty((0, 0)), X, dfr.Z, Y, dfr.Q2, dfr.Z2, m, lam, True)
+    acc = probe._rows.sums_of(X, dfr.Z, Y, dfr.Q2, dfr.Z2, m, lam, True).acc
     wt = lam ** np.arange(m - 1, -1, -1.0)
     got = k.fold_sums(acc, sums.XY, sums.YY, X.shape[1], Y, wt, lam**m, ref.S, ref.Nw, h.n, h.s, h.origin, h.delta,
                       NA, NB, NR)

@@ -472,7 +472,8 @@ def test_block_sums_from_their_copies_are_those_from_zero(lam):
             break
         got = rows.sums_of(rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, lam, True, rows.ck).acc
         want = rows.sums_of(rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, m, lam, True).acc
-        assert got.tobytes() == want.tobytes() == rows.acc.tobytes(), m
+        live = rows.sums(rows.acc.copy()).acc  # the live sums made whole (kept on and above the diagonal)
+        assert got.tobytes() == want.tobytes() == live.tobytes(), m
         seen = max(seen, m)
     assert seen >= 2 * rowkernels.CHECKPOINT
     ck = rows.ck.copy()
@@ -480,3 +481,27 @@ def test_block_sums_from_their_copies_are_those_from_zero(lam):
     rowkernels.compiled()[2](np.zeros_like(rows.acc), fresh, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, seen, lam, True)
     used = seen // rowkernels.CHECKPOINT
     assert fresh[:used].tobytes() == ck[:used].tobytes()
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.97])
+def test_block_sums_made_whole_are_the_full_products_summed_row_by_row(lam):
+    """The per-sample path keeps X^T X and Z^T Z on and above the diagonal; the block's sums
+    (BlockRows.sums, at the block step) are whole: every entry, below the diagonal too, has
+    the bits of ``T <- lambda T + v v^T`` over the rows in order, and the matrices are exactly
+    symmetric."""
+    d = generate(paper_system(), 600, 0.025, seed=2)
+    ident = OnlineIdentifier(2, 2, 5, forgetting=lam, iv_start=50, iv_settle=50)
+    for u, y in zip(d.u, d.y):  # to a block step of the IV phase: its rows and the sums it folds
+        ident.update(float(u), float(y))
+        dfr = ident._deferred
+        if dfr is not None and dfr.Z is not None and ident._n > 300:
+            break
+    X, Z, sums = dfr.X, dfr.Z, dfr.sums
+    p = X.shape[1]
+    for rows_of, off in ((X, sums.XX), (Z, sums.ZZ)):
+        want = np.zeros((p, p))
+        for v in rows_of:
+            want = lam * want + np.outer(v, v) if lam != 1.0 else want + np.outer(v, v)
+        got = sums.acc[off : off + p * p].reshape(p, p)
+        assert np.array_equal(got, got.T)
+        assert got.tobytes() == want.tobytes()

@@ -258,7 +258,7 @@ class OnlineIdentifier:
         self._plain_kernel: Any = None
         self._fill_plain: Any = None
         if self._fast:
-            self._kernel, self._row_error_of, _, self._plain_kernel, _, self._fill_plain = rowkernels.compiled()
+            self._kernel, self._row_error_of, _, self._plain_kernel, _, self._fill_plain, _ = rowkernels.compiled()
             rowkernels.warm_up()
         self._plain_cf, self._plain_ci = rowkernels.plain_arrays(self.na, self.nb, self.r)
         self.reset()

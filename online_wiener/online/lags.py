@@ -179,7 +179,7 @@ class BlockRows:
         self.size = size
         self.p = na + nb + 1 + (r - 1) * (na + 1)
         self.m = 0
-        q2 = stage2_row_length(na, nb, r)
+        q2 = self._q2 = stage2_row_length(na, nb, r)
         self._offsets = rowkernels.sum_offsets(self.p, q2, r)[:8]
         self._gathers: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
         self._coef_key: tuple[Any, ...] | None = None
@@ -221,16 +221,16 @@ class BlockRows:
 
     def _buffers(self) -> tuple[np.ndarray, ...]:
         K, p, r = self.size, self.p, self.r
-        q2 = stage2_row_length(self.na, self.nb, r)
-        buf = np.empty(rowkernels.block_length(K, p, q2, r))
-        views = rowkernels.block_views(buf, K, p, q2, r)
-        # zeros but in the copies of the sums (read only where written: rowkernels._sums_at)
-        buf[: buf.size - views[-1].size] = 0.0
-        return (buf, *views)
+        buf = np.zeros(rowkernels.block_length(K, p, self._q2, r))
+        return (buf, *rowkernels.block_views(buf, K, p, self._q2, r))
 
     def sums(self, acc: np.ndarray | None = None) -> BlockSums:
-        """The block's weighted sums in :attr:`acc` (or in ``acc``), kept by the compiled path."""
-        return tuple.__new__(BlockSums, (self.acc if acc is None else acc, *self._offsets))
+        """The block's weighted sums in :attr:`acc` (or in ``acc``), kept by the compiled path,
+        made whole in place (:func:`~online_wiener.online.rowkernels._mirror`: the path keeps
+        the symmetric ones on and above the diagonal)."""
+        acc = self.acc if acc is None else acc
+        rowkernels.compiled()[6](acc, self.p, self._q2, self.r)
+        return tuple.__new__(BlockSums, (acc, *self._offsets))
 
     def sums_of(self, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray, Z2: np.ndarray, m: int,
                 lam: float, iv_on: bool, ck: np.ndarray | None = None) -> BlockSums:

@@ -534,7 +534,7 @@ class LikelihoodRefiner:
             idle = self.idle()
             if idle:
                 n = min(idle, k)
-                self.skip(n)
+                self.steps += n  # skip(n), known valid
                 k -= n
             else:
                 self.step()

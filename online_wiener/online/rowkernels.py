@@ -101,7 +101,9 @@ def _accumulate(acc: np.ndarray, x: np.ndarray, z: np.ndarray, y: float, q: np.n
     in the IV phase, ``Z^T X``, ``Z^T Y``, ``Z^T Z``, ``Z2^T Q2``, ``Z2^T Z2``, from its
     ``x_m``, ``z_m``, ``y_m``, ``q_m``, ``z-bar_m``; after the block's ``m`` rows each sum is
     ``sum_k lambda^(m-1-k) z_k v_k^T``, the block's part of (24), (36), (48) and of the
-    refinement's statistics."""
+    refinement's statistics.  The symmetric ``X^T X`` and ``Z^T Z`` are kept on and above the
+    diagonal (half the work); :meth:`~online_wiener.online.lags.BlockRows.sums` makes them whole
+    (:func:`_mirror`)."""
     p = x.shape[0]
     q2 = q.shape[0]
     r = z2.shape[0]
@@ -114,9 +116,9 @@ def _accumulate(acc: np.ndarray, x: np.ndarray, z: np.ndarray, y: float, q: np.n
     # (element by element the same products and additions, so the same bits)
     for a in range(p):
         xa = x[a]
-        row = acc[a * p : a * p + p]
-        for b in range(p):
-            row[b] += xa * x[b]
+        row = acc[a * p + a : a * p + p]
+        for b in range(p - a):
+            row[b] += xa * x[a + b]
         acc[oxy + a] += xa * y
     acc[oyy] += y * y
     if iv_on:
@@ -125,9 +127,9 @@ def _accumulate(acc: np.ndarray, x: np.ndarray, z: np.ndarray, y: float, q: np.n
             zx = acc[ozx + a * p : ozx + a * p + p]
             for b in range(p):
                 zx[b] += za * x[b]
-            zz = acc[ozz + a * p : ozz + a * p + p]
-            for b in range(p):
-                zz[b] += za * z[b]
+            zz = acc[ozz + a * p + a : ozz + a * p + p]
+            for b in range(p - a):
+                zz[b] += za * z[a + b]
             acc[ozy + a] += za * y
         for a in range(r):
             za = z2[a]
@@ -137,6 +139,17 @@ def _accumulate(acc: np.ndarray, x: np.ndarray, z: np.ndarray, y: float, q: np.n
             z22 = acc[oz2 + a * r : oz2 + a * r + r]
             for b in range(r):
                 z22[b] += za * z2[b]
+
+
+def _mirror(acc: np.ndarray, p: int, q2: int, r: int) -> None:
+    """``X^T X`` and ``Z^T Z`` of sums :func:`_accumulate` kept (on and above the diagonal)
+    made whole: each entry below the diagonal is its mirror's, the same bits as the products'
+    own sums (``x_a x_b = x_b x_a`` in floating point, summed in the same row order)."""
+    ozz = sum_offsets(p, q2, r)[5]
+    for a in range(1, p):
+        for b in range(a):
+            acc[a * p + b] = acc[b * p + a]
+            acc[ozz + a * p + b] = acc[ozz + b * p + a]
 
 
 def _reaccumulate(acc: np.ndarray, ck: np.ndarray, X: np.ndarray, Z: np.ndarray, Y: np.ndarray, Q2: np.ndarray,
@@ -417,7 +430,7 @@ def warm_up() -> None:
     # the refinement's Stage II starting point, and a Stage I/II read with pending sums
     ident._snapshot(refined=False)._point()
     ident._snapshot(refined=False).to_dict()
-    _, row_error, reaccumulate, _, _, _ = compiled()
+    _, row_error, reaccumulate, _, _, _, _ = compiled()
     row_error(rows.X, rows.Y, 0, ident._stage1.theta(False))
     reaccumulate(rows.acc, rows.ck, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True)
     rows.sums_of(rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.m, 1.0, True, rows.ck)
@@ -440,11 +453,12 @@ def available() -> bool:
 @functools.lru_cache(maxsize=1)
 def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, int, float, int]], Callable[..., float],
                         Callable[..., None], Callable[..., tuple[bool, int, int, int, float]],
-                        Callable[..., None], Callable[..., None]]:
-    """The compiled ``(take, row_error, reaccumulate, take_plain, sums_at, fill_plain)``
+                        Callable[..., None], Callable[..., None], Callable[..., None]]:
+    """The compiled ``(take, row_error, reaccumulate, take_plain, sums_at, fill_plain, mirror)``
     (:func:`_take`, :func:`_row_error`, :func:`_reaccumulate`, :func:`_take_plain`,
-    :func:`_sums_at`, :func:`_fill_plain`); numba required (:func:`available`)."""
+    :func:`_sums_at`, :func:`_fill_plain`, :func:`_mirror`); numba required (:func:`available`)."""
     k = kernels.compile_functions((sum_offsets, block_offsets, _accumulate, _reaccumulate, _sums_at, _take, _take_plain,
-                                   _row_error, _fill_plain),
+                                   _row_error, _fill_plain, _mirror),
                                   inline=frozenset({"sum_offsets", "block_offsets", "_accumulate", "_take"}))
-    return k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"], k["_sums_at"], k["_fill_plain"]
+    return (k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"], k["_sums_at"], k["_fill_plain"],
+            k["_mirror"])
