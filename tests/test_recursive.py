@@ -685,15 +685,17 @@ def test_snapshots_hold_every_field_of_the_estimate_dataclass(data):
 
 
 @pytest.mark.skipif(not rowkernels.available(), reason="the plain samples are the compiled path's")
-@pytest.mark.parametrize("refine", ["ml", None])
-def test_plain_samples_give_the_snapshot_made_in_full(data, refine):
-    """On a plain sample (no block step or refinement phase due, the stage settled) ``update``
-    makes one compiled call and the snapshot from the fields kept since the sample before: it
-    gives the bits of ``update_many`` on the one sample (which never takes that way), the
-    snapshot made in full (every ``to_dict`` field, ``theta``, the stage, the rows it includes,
-    the model), through block steps, refinement phases, a rejected sample, a lag restart, a
-    change of ``forgetting``, a freeze and a seeded auxiliary model."""
-    both = [OnlineIdentifier(NA, NB, NR, refine=refine) for _ in range(2)]
+@pytest.mark.parametrize("refine, block", [("ml", 50), (None, 50), ("ml", 2)])
+def test_plain_samples_give_the_snapshot_made_in_full(data, refine, block):
+    """On a plain sample (the stage settled, no block step due but the refinement's statistics,
+    phase 1 of the block step, which it runs after its row) ``update`` makes one compiled call
+    and the snapshot from the fields kept since the sample before: it gives the bits of
+    ``update_many`` on the one sample (which never takes that way), the snapshot made in full
+    (every ``to_dict`` field, ``theta``, the stage, the rows it includes, the model), through
+    block steps, refinement phases, a rejected sample, a lag restart, a change of
+    ``forgetting``, a freeze and a seeded auxiliary model.  With blocks of 2 rows the sample
+    of the refinement's statistics completes the next block (the plain call falls back)."""
+    both = [OnlineIdentifier(NA, NB, NR, refine=refine, aux_every=block) for _ in range(2)]
     for ident in both:
         ident.update_many(data.u[:3000], data.y[:3000])
     events = {3110: lambda i: i.update(math.nan, 0.0), 3200: lambda i: i.restart_lags(),
@@ -713,7 +715,7 @@ def test_plain_samples_give_the_snapshot_made_in_full(data, refine):
         assert same(est, want) and same(est, full) and est.n == want.n, i
         assert est._m == full._m == ident._rows.m and names <= set(vars(est)), i
         assert (est.model.a.tolist(), est.model.gamma.tolist()) == (want.model.a.tolist(), want.model.gamma.tolist())
-    assert plain > 150 and not due  # the refinement's phases and the freeze take the others
+    assert plain > (150 if block == 50 else 300) and not due  # the refinement's phases and the freeze take the others
 
 
 def _block_end(k: int) -> int:

@@ -70,8 +70,9 @@ it one phase of the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and `
 histogram points); memory O(p^2 + aux_every p + H).  On most samples no block step is due
 and the stage is settled: on such a *plain* sample :meth:`OnlineIdentifier.update` makes one
 compiled call with four arrays (:func:`~online_wiener.online.rowkernels._take_plain`), runs the
-refinement's phase if one is pending, and makes the snapshot from the fields the sample before
-left (:class:`_Plain`) unless the phase published a new model; the same bits as the full path.  Without numba the
+block step's last part (the refinement's statistics, which change no estimate in use) or else
+the refinement's phase if one is pending, and makes the snapshot from the fields the sample
+before left (:class:`_Plain`) unless a new model was published; the same bits as the full path.  Without numba the
 numpy reference does the same steps on the same samples, folding each block's rows as matrix
 products.
 
@@ -181,14 +182,14 @@ class _Deferred:
 
 class _Plain:
     """The snapshot fields and compiled-call arguments that stay the same from one plain sample to
-    the next: a sample with no block step due, in a settled stage, whose refinement phase (if
-    any) publishes nothing (made by :meth:`OnlineIdentifier._plain_after`, dropped by every
+    the next: a sample with no block step due but the refinement's statistics, in a settled
+    stage, whose refinement work (if any) publishes nothing (made by :meth:`OnlineIdentifier._plain_after`, dropped by every
     other call that changes the identifier).
     A plain sample's snapshot is these fields with its count, prediction error and row count
     (:meth:`Estimate._of`)."""
 
     #: the snapshot fields kept (all but ``n``, ``error`` and ``_m``)
-    KEPT = frozenset(f.name for f in dataclasses.fields(Estimate)) - {"n", "error", "_m"}
+    KEPT = tuple(f.name for f in dataclasses.fields(Estimate) if f.name not in ("n", "error", "_m"))
     __slots__ = ("fields", "args", "reported")
 
     def __init__(self, fields: dict[str, Any], args: tuple[Any, ...], reported: Any) -> None:
@@ -197,6 +198,18 @@ class _Plain:
         self.args = args
         #: the refinement's published estimate the fields hold (a new one ends them)
         self.reported = reported
+
+
+class _Later:
+    """A :class:`_Plain` to be made by the next :meth:`OnlineIdentifier.update` from the snapshot
+    ``est`` (after the sample of the IV and Stage II folds, so that its work stays on the next
+    one, whose block step, the refinement's statistics, costs less); dropped like a
+    :class:`_Plain` by every other call that changes the identifier."""
+
+    __slots__ = ("est", "refined")
+
+    def __init__(self, est: Estimate, refined: bool) -> None:
+        self.est, self.refined = est, refined
 
 
 class OnlineIdentifier:
@@ -303,7 +316,7 @@ class OnlineIdentifier:
         self._stage2 = Stage2Sums(na, nb, r)
         self._refiner = LikelihoodRefiner(na, nb, r) if opts.refine == "ml" else None
         self._deferred: _Deferred | None = None
-        self._plain: _Plain | None = None
+        self._plain: _Plain | _Later | None = None
 
     def freeze(self) -> None:
         """Stop adapting: :meth:`update` still computes the prediction error and
@@ -420,8 +433,11 @@ class OnlineIdentifier:
         restarts the lag buffers.
         """
         plain = self._plain
+        if isinstance(plain, _Later):
+            plain = self._plain = self._plain_after(plain.est, plain.refined)
         if plain is not None and isinstance(u, float) and isinstance(y, float):
-            # nothing is due (see _plain_after): _take_fast's call, the arguments that stay kept
+            # no block step that changes the estimates is due (see _plain_after): _take_fast's call,
+            # the arguments that stay kept
             lags, rows = self._lags, self._rows
             ok, fill, m, div, err = self._plain_kernel(u, y, lags.fill, rows.m, self._niv, *plain.args)
             if ok:  # one row, no block completed
@@ -431,21 +447,30 @@ class OnlineIdentifier:
                 self._nreg += 1
                 self._niv += div
                 self._row_error = err
-                if rows.spare is None:
-                    rows.prepare()
                 ref = self._refiner
+                if self._deferred is not None:
+                    # the block step's last part (phase 1, the refinement's statistics), due on this
+                    # sample instead of a refinement phase; the rows do not depend on it
+                    self._run_deferred(once=True)
+                    if ref is not None and ref.reported is not plain.reported:
+                        est = self._snapshot(True)
+                        self._plain = self._plain_after(est, True, plain.args)
+                        return est
+                    return Estimate._of(plain.fields, n, err, m)
+                if rows.spare is None:
+                    rows.prepare()  # the next block's buffers, on a sample without a block step
                 if ref is not None and ref.pending:
                     ref.advance(1)  # the sample's phase of the refinement (the rows do not depend on it)
                     if ref.reported is not plain.reported:  # it published: a new model, maybe a new stage
                         est = self._snapshot(True)
-                        self._plain = self._plain_after(est, True)
+                        self._plain = self._plain_after(est, True, plain.args)
                         return est
                 return Estimate._of(plain.fields, n, err, m)
             self._plain = None
             got = rowkernels.plain_return(self._plain_ci, err)
             ref = self._refiner
-            if got[4] and ref is not None and ref.pending:  # the sample taken is counted, as _take_fast's call counts it
-                got = (*got[:9], 1)
+            if got[4] and ref is not None and ref.pending and self._deferred is None:
+                got = (*got[:9], 1)  # the sample taken is counted, as _take_fast's call counts it
             self._u1[0] = u
             self._y1[0] = y
             self._take_fast(self._u1, self._y1, got)
@@ -459,27 +484,35 @@ class OnlineIdentifier:
                 self._take_any(u, y)
         refined = self._refiner is not None and self._refiner.reported is not None
         est = self._snapshot(refined)
-        self._plain = self._plain_after(est, refined)
+        dfr = self._deferred
+        self._plain = _Later(est, refined) if dfr is not None and dfr.phase == 1 else self._plain_after(est, refined)
         return est
 
-    def _plain_after(self, est: Estimate, refined: bool) -> "_Plain | None":
+    def _plain_after(self, est: Estimate, refined: bool, args: tuple[Any, ...] | None = None) -> "_Plain | None":
         """What the next :meth:`update` needs to take its sample the plain way (one compiled call,
-        the snapshot from ``est``'s fields, then the refinement's phase if one is pending), when no
-        block step is due on it, the stage is settled (no count threshold ahead) and the
-        identifier is not frozen."""
-        if (not self._fast or self._frozen or self._deferred is not None or self._nreg < self.p
+        the snapshot from ``est``'s fields, then the block step's last part or else the
+        refinement's phase if one is pending), when no block step that changes the estimates is
+        due on it (at most the refinement's statistics, phase 1 of :class:`_Deferred`: a
+        snapshot's views read nothing of it), the stage is settled (no count threshold ahead)
+        and the identifier is not frozen.  ``args``: the compiled call's arguments of the plain
+        sample that published (within an epoch the block's buffer and the estimates in use stay:
+        only the snapshot's fields are new)."""
+        dfr = self._deferred
+        if (not self._fast or self._frozen or (dfr is not None and dfr.phase == 0) or self._nreg < self.p
                 or (self._iv_on and self._niv < self._opts.iv_settle)):
             return None
-        st1 = self._stage1
-        assert isinstance(st1, RLSStage1)
-        fields = {k: v for k, v in est.__dict__.items() if k in _Plain.KEPT}
+        d = est.__dict__
+        fields = {k: d[k] for k in _Plain.KEPT}
         if refined:  # the one model of the published maximiser, read by a controller every sample
             fields["model"] = est.model
-        cf, ci = self._plain_cf, self._plain_ci  # the identifier's (one epoch at a time)
-        self._fill_plain(cf, ci, self._aux.ab, st1.ls.theta, st1.iv.theta, self._lims, self._dims, self._iv_on,
-                         st1.iv.stable)
-        return _Plain(fields, (self._rows.buf, self._lags.v, cf, ci),
-                      self._refiner.reported if self._refiner is not None else None)
+        if args is None:
+            st1 = self._stage1
+            assert isinstance(st1, RLSStage1)
+            cf, ci = self._plain_cf, self._plain_ci  # the identifier's (one epoch at a time)
+            self._fill_plain(cf, ci, self._aux.ab, st1.ls.theta, st1.iv.theta, self._lims, self._dims, self._iv_on,
+                             st1.iv.stable)
+            args = (self._rows.buf, self._lags.v, cf, ci)
+        return _Plain(fields, args, self._refiner.reported if self._refiner is not None else None)
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> Estimate | None:
         """Take a sequence of samples; return the estimate after the last one.
@@ -773,7 +806,9 @@ class OnlineIdentifier:
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             stage2 = self._stage2.G2, self._stage2.S2
-        args = (st1.view_of, st1.capture(iv), iv, self._deferred, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, rows.ck,
+        dfr = self._deferred  # a block whose folds are due (phase 0); the refinement's statistics are not read
+        args = (st1.view_of, st1.capture(iv), iv, dfr if dfr is not None and dfr.phase == 0 else None, rows.X, rows.Z,
+                rows.Y, rows.Q2, rows.Z2, rows.ck,
                 stage2, self._opts.forgetting, rows.sums_of if self._fast else None, self._iv_on)
         return Estimate._of({
             "stage": stage,
