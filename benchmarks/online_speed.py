@@ -14,7 +14,8 @@ with the default options (the exact-likelihood refinement) unless ``--refine non
    ``H`` = the Stage I regressor (23) of the sample) on the same data: its median is the
    unit of the target rows (its mean on a shared machine includes other processes'
    preemptions).  The three are interleaved in blocks of ``--block`` calls so that the load of
-   the shared machine affects them alike.
+   the shared machine affects them alike.  Then the machine's own interruptions: the gaps a
+   loop that only reads the clock sees in 0.5 s (any timed call they land in includes them).
 3. **update_many** over ``--many`` samples from a fresh identifier, three runs (median).
 4. The **1 kHz control loop** of ``examples/adaptive_linearization.py`` (paced at 1 kHz, the
    two-stage options ``iv=True`` so that the default refinement runs inside the loop): the
@@ -70,6 +71,23 @@ def _histogram(us: np.ndarray) -> list[str]:
         bar = "#" * int(round(50 * c / max(1, us.size))) if c else ""
         out.append(f"  {label:>14} {c:8d}  {bar}")
     return out
+
+
+def clock_gaps(seconds: float = 0.5, floor_us: float = 5.0) -> np.ndarray:
+    """The gaps (us) of at least ``floor_us`` that a loop doing nothing but read the clock sees
+    over ``seconds``: the machine's own interruptions (timer ticks, other processes, a
+    hypervisor), which land in any timed call as well."""
+    clock = time.perf_counter_ns
+    floor = int(floor_us * 1000)
+    gaps = []
+    last = clock()
+    end = last + int(seconds * 1e9)
+    while last < end:
+        now = clock()
+        if now - last >= floor:
+            gaps.append(now - last)
+        last = now
+    return _us(gaps)
 
 
 def control_loop(samples: int, seed: int) -> np.ndarray:
@@ -160,6 +178,10 @@ def main(argv: list[str] | None = None) -> int:
         r = res[name]
         print(f"{name:>15} {r['median']:10.1f} {r['mean']:8.1f} {r['p99']:8.1f} {r['p99.9']:9.1f} {r['max']:8.1f}")
     print(f"(identifier stage during the timing: {', '.join(sorted(stages))})")
+    gaps, kf_med = clock_gaps(), res["filterpy"]["median"]
+    print(f"machine: {gaps.size / 0.5:.0f} gaps/s of >= 5 us in a loop that only reads the clock (median "
+          f"{np.median(gaps) if gaps.size else 0.0:.1f} us), {np.sum(gaps > 2 * kf_med) / 0.5:.0f}/s longer on "
+          f"their own than the p99.9 target (2 filterpy medians)")
 
     many = []
     for _rep in range(3):
