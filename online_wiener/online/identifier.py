@@ -452,19 +452,15 @@ class OnlineIdentifier:
                     # the block step's last part (phase 1, the refinement's statistics), due on this
                     # sample instead of a refinement phase; the rows do not depend on it
                     self._run_deferred(once=True)
-                    if ref is not None and ref.reported is not plain.reported:
-                        est = self._snapshot(True)
-                        self._plain = self._plain_after(est, True, plain.args)
-                        return est
-                    return Estimate._of(plain.fields, n, err, m)
-                if rows.spare is None:
-                    rows.prepare()  # the next block's buffers, on a sample without a block step
-                if ref is not None and ref.pending:
-                    ref.advance(1)  # the sample's phase of the refinement (the rows do not depend on it)
-                    if ref.reported is not plain.reported:  # it published: a new model, maybe a new stage
-                        est = self._snapshot(True)
-                        self._plain = self._plain_after(est, True, plain.args)
-                        return est
+                else:
+                    if rows.spare is None:
+                        rows.prepare()  # the next block's buffers, on a sample without a block step
+                    if ref is not None and ref.pending:
+                        ref.advance(1)  # the sample's phase of the refinement (the rows do not depend on it)
+                if ref is not None and ref.reported is not plain.reported:  # a new model, maybe a new stage
+                    est = self._snapshot(True)
+                    self._plain = self._plain_after(est, True, plain.args)
+                    return est
                 return Estimate._of(plain.fields, n, err, m)
             self._plain = None
             got = rowkernels.plain_return(self._plain_ci, err)
