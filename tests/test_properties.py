@@ -15,7 +15,7 @@ import json
 import math
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from online_wiener.alignment import Aligner, Gap
@@ -312,6 +312,7 @@ identifier_ops = st.lists(st.one_of(
 
 @settings(max_examples=60, deadline=None)
 @given(identifier_ops)
+@example([("update", 2), ("nan", 0), ("update", 2)])  # a rejection between a block's folds and its statistics
 def test_update_gives_the_bits_of_update_many_in_any_sequence_of_calls(ops):
     """``update`` sample by sample (plain samples included: one compiled call, the snapshot from
     the fields the sample before left) gives, after any sequence of calls that change the

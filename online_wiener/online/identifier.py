@@ -490,12 +490,15 @@ class OnlineIdentifier:
         refinement's phase if one is pending), when no block step that changes the estimates is
         due on it (at most the refinement's statistics, phase 1 of :class:`_Deferred`: a
         snapshot's views read nothing of it), the stage is settled (no count threshold ahead)
-        and the identifier is not frozen.  ``args``: the compiled call's arguments of the plain
-        sample that published (within an epoch the block's buffer and the estimates in use stay:
-        only the snapshot's fields are new)."""
+        and the identifier is not frozen; and the lags hold a complete row (after a rejected
+        sample or a restart they refill first), so that a valid sample always makes a row: a
+        plain call that falls back has rejected its sample or completed a block, whose step runs
+        any part of the last one still due first, as :meth:`_take` does.  ``args``: the compiled
+        call's arguments of the plain sample that published (within an epoch the block's buffer
+        and the estimates in use stay: only the snapshot's fields are new)."""
         dfr = self._deferred
         if (not self._fast or self._frozen or (dfr is not None and dfr.phase == 0) or self._nreg < self.p
-                or (self._iv_on and self._niv < self._opts.iv_settle)):
+                or (self._iv_on and self._niv < self._opts.iv_settle) or self._lags.fill < self._n0):
             return None
         d = est.__dict__
         fields = {k: d[k] for k in _Plain.KEPT}
