@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import threading
+import time
 
 import pytest
 import websockets
@@ -26,11 +27,12 @@ def _strict_json(data: bytes):
 
 
 class Feeder(threading.Thread):
-    """Samples flowing through an identifier, logged to Foxglove until stopped (bounded: ``limit`` samples)."""
+    """Samples flowing through an identifier, logged to Foxglove until stopped (bounded in time,
+    ``seconds``: not in samples, which a fast machine would log before the client subscribes)."""
 
-    def __init__(self, live, plant, limit=200_000, every=10):
+    def __init__(self, live, plant, seconds=60.0, every=10):
         super().__init__(daemon=True)
-        self.live, self.plant, self.limit, self.every = live, plant, limit, every
+        self.live, self.plant, self.seconds, self.every = live, plant, seconds, every
         self.data = generate(paper_system(), 5000, sigma=0.025, seed=1)
         self.stop = threading.Event()
         self.sent: dict[int, bytes] = {}
@@ -40,9 +42,10 @@ class Feeder(threading.Thread):
         try:
             ident = OnlineIdentifier(2, 2, 5)
             n = len(self.data.u)
-            for i in range(self.limit):  # the data again and again, until the client has its messages
-                if self.stop.is_set():
-                    return
+            deadline = time.monotonic() + self.seconds
+            i = -1
+            while not self.stop.is_set() and time.monotonic() < deadline:  # the data again and again,
+                i += 1  # until the client has its messages
                 u, y = self.data.u[i % n], self.data.y[i % n]
                 t = 1_765_000_000_000_000_000 + i * 1_000_000  # 1 kHz sample clock
                 self.live.log_sample(self.plant, "u", i, t, u)
@@ -54,6 +57,8 @@ class Feeder(threading.Thread):
                     self.live.log(self.plant, "estimate", msg)
                     self.live.log(self.plant, "model", {**est.model.to_dict(), "plant": self.plant, "n": est.n,
                                                         "stage": est.stage, "seq": i, "t": t})
+                if i % 100 == 99:
+                    time.sleep(0.001)  # a stream's pace (about 50 kHz): the client's thread gets the GIL
         except BaseException as exc:  # reported by the test
             self.error = exc
 
