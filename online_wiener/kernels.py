@@ -288,25 +288,32 @@ def _kappa_sums(gam: np.ndarray, Yp: np.ndarray, n: np.ndarray, r: int) -> tuple
     symmetric ``sum_i (kappa_ji n_i) kappa_ki`` (:func:`_kappa_n`, :func:`_cross_sums`), each
     over the points in order.
 
-    For ``2 <= r <= 5`` in one pass with every accumulator in a register (the missing powers
-    as zeros: they add exact zeros), else by :func:`_kappa_n`, :func:`_row_sums` and
+    For ``2 <= r <= 5`` in two passes, ``1 / g'`` at the points (a loop without sums, which
+    the compiler vectorises) then the sums with every accumulator in a register (the missing
+    powers as zeros: they add exact zeros), else by :func:`_kappa_n`, :func:`_row_sums` and
     :func:`_cross_sums`; the two give the same bits."""
     if r < 2 or r > 5:
         kappa, kn = _kappa_n(gam, Yp, n, r)
         return _row_sums(kn), _cross_sums(kn, kappa)
     jg = _jg(gam, r)
     jg0, jg1, jg2, jg3, jg4 = jg[0], jg[1], jg[2], jg[3], jg[4]
+    npts = Yp.shape[0]
+    invs = np.empty(npts)  # 1 / g' first, a loop without sums (vectorised: its divisions cost most)
+    for i in range(npts):
+        y2 = Yp[i, 2] if r > 2 else 0.0
+        y3 = Yp[i, 3] if r > 3 else 0.0
+        dgi = (((0.0 + Yp[i, 0] * jg0) + Yp[i, 1] * jg1) + y2 * jg2) + y3 * jg3
+        if r > 4:
+            dgi = dgi + Yp[i, 4] * jg4
+        invs[i] = 1.0 / dgi
     h00 = h01 = h02 = h03 = h11 = h12 = h13 = h22 = h23 = h33 = 0.0
     g0 = g1 = g2 = g3 = 0.0
-    for i in range(Yp.shape[0]):
+    for i in range(npts):
         y1 = Yp[i, 1]
         y2 = Yp[i, 2] if r > 2 else 0.0
         y3 = Yp[i, 3] if r > 3 else 0.0
         y4 = Yp[i, 4] if r > 4 else 0.0
-        dgi = (((0.0 + Yp[i, 0] * jg0) + y1 * jg1) + y2 * jg2) + y3 * jg3
-        if r > 4:
-            dgi = dgi + y4 * jg4
-        inv = 1.0 / dgi
+        inv = invs[i]
         k0 = y1 * (2.0 * inv)
         k1 = y2 * (3.0 * inv)
         k2 = y3 * (4.0 * inv)
@@ -492,19 +499,30 @@ def _cut(phi: np.ndarray, step: np.ndarray, trust: bool, to_boundary: float, Yp:
     """The refinement's step cut to ``to_boundary`` of the way to ``g' = 0`` at a point (``g'``
     is linear in ``gamma``); a cut step is not trusted (``LikelihoodRefiner`` notes)."""
     k = na + nb + 1
-    cg = np.empty(r - 1)  # (j + 2) gamma_(j+2) and the same of the step
-    cs = np.empty(r - 1)
+    q = max(r - 1, 4)
+    cg = np.zeros(q)  # (j + 2) gamma_(j+2) and the same of the step
+    cs = np.zeros(q)
     for jj in range(r - 1):
         cg[jj] = (jj + 2) * phi[k + jj]
         cs[jj] = (jj + 2) * step[k + jj]
+    c0, c1, c2, c3 = cg[0], cg[1], cg[2], cg[3]
+    s0, s1, s2, s3 = cs[0], cs[1], cs[2], cs[3]
     t_max = math.inf
     for i in range(Yp.shape[0]):
-        gp = 0.0
-        dgp = 0.0
-        for jj in range(r - 1):
-            yj = Yp[i, jj + 1]
-            gp += yj * cg[jj]
-            dgp += yj * cs[jj]
+        if r > 5:
+            gp = 0.0
+            dgp = 0.0
+            for jj in range(r - 1):
+                yj = Yp[i, jj + 1]
+                gp += yj * cg[jj]
+                dgp += yj * cs[jj]
+        else:  # r <= 5: the coefficients in registers, the missing powers as exact zeros (the same bits)
+            y1 = Yp[i, 1] if r > 1 else 0.0
+            y2 = Yp[i, 2] if r > 2 else 0.0
+            y3 = Yp[i, 3] if r > 3 else 0.0
+            y4 = Yp[i, 4] if r > 4 else 0.0
+            gp = (((0.0 + y1 * c0) + y2 * c1) + y3 * c2) + y4 * c3
+            dgp = (((0.0 + y1 * s0) + y2 * s1) + y3 * s2) + y4 * s3
         if dgp < 0.0:
             t = (gp + 1.0) / -dgp
             if t < t_max:

@@ -266,6 +266,47 @@ def test_fold_from_the_block_sums_is_the_fold_of_the_rows():
     assert np.array_equal(got[3], want[3]) and np.array_equal(got[4], want[4])
 
 
+@pytest.mark.parametrize("r", [2, 3, 4, 5])
+def test_register_paths_give_the_bits_of_the_general_loops(r):
+    """For ``r <= 5`` the log-Jacobian's gradient and information (:func:`kernels._kappa_sums`)
+    and the step's cut (:func:`kernels._cut`) keep their coefficients in registers and the
+    missing powers as zeros; they give the bits of the general loops: ``_kappa_n`` with
+    ``_row_sums`` and ``_cross_sums``, and the cut's sums of ``y^(j-1)`` times ``j gamma_j``
+    over ``j`` in order (written out here), on points where the cut is due and where it is not."""
+    fns = kernels.compile_functions((kernels._jg, kernels._kappa_n, kernels._row_sums, kernels._cross_sums,
+                                     kernels._kappa_sums, kernels._cut))
+    rng = np.random.default_rng(r)
+    na, nb = 2, 1
+    Yp = point_powers(np.linspace(-1.3, 1.1, 301), r)
+    n = rng.uniform(0.5, 3.0, Yp.shape[0])
+    phi = np.concatenate((rng.uniform(-0.2, 0.2, na + nb + 1), 0.05 * rng.standard_normal(r - 1)))
+    gam = np.concatenate(([phi[na + nb]], [1.0], phi[na + nb + 1 :]))
+    g, H = fns["_kappa_sums"](gam, Yp, n, r)
+    kappa, kn = fns["_kappa_n"](gam, Yp, n, r)
+    assert np.array_equal(g, fns["_row_sums"](kn)) and np.array_equal(H, fns["_cross_sums"](kn, kappa))
+    k = na + nb + 1
+    cuts = []
+    direction = rng.standard_normal(phi.size)
+    for scale in (1e-3, 1e3, -1e3):  # no cut; a cut one way or the other (g' falls at a point)
+        step = scale * direction
+        cg = [(j + 2) * phi[k + j] for j in range(r - 1)]
+        cs = [(j + 2) * step[k + j] for j in range(r - 1)]
+        t_max = np.inf
+        for i in range(Yp.shape[0]):
+            gp = dgp = 0.0
+            for j in range(r - 1):
+                gp += Yp[i, j + 1] * cg[j]
+                dgp += Yp[i, j + 1] * cs[j]
+            if dgp < 0.0:
+                t_max = min(t_max, (gp + 1.0) / -dgp)
+        cut = t_max < 1.0 / 0.9
+        got, trusted = fns["_cut"](phi, step, True, 0.9, Yp, na, nb, r)
+        assert trusted is not cut
+        assert np.array_equal(got, (0.9 * t_max) * step if cut else step)
+        cuts.append(cut)
+    assert not cuts[0] and any(cuts[1:])
+
+
 def test_compiled_cholesky_solve_and_its_pivot_test():
     """The equilibrated Cholesky solve against numpy's on a positive definite matrix with
     scales from 1e-6 to 1e6; rejected: an indefinite matrix, a zero diagonal, an equilibrated
