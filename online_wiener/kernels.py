@@ -40,7 +40,7 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-__all__ = ["name", "compiled", "compile_functions", "Refinement", "ENV"]
+__all__ = ["name", "compiled", "compile_functions", "direct", "Refinement", "ENV"]
 
 #: environment variable that forces the numpy reference (value ``numpy``)
 ENV = "ONLINE_WIENER_KERNEL"
@@ -956,6 +956,26 @@ def compile_functions(fns: tuple[Callable[..., Any], ...], inline: frozenset[str
     for fn in fns:
         glb[fn.__name__] = compile_(fn)
     return {fn.__name__: glb[fn.__name__] for fn in fns}
+
+
+def direct(fn: Any, *example: Any) -> Callable[..., Any]:
+    """The compiled entry point of the numba function ``fn`` for the types of the arguments
+    ``example`` (compiled, or read from the cache, if not yet): a call of it unboxes its
+    arguments as those types without the dispatcher's resolution of their types, about 0.1 us of
+    a call with nine arguments.  Only for a call site that always passes arguments of exactly
+    these types (arrays of the same dtype, dimensions and layout: the entry point does not check
+    them).
+
+    Examples
+    --------
+    >>> import numba
+    >>> add = numba.njit(lambda x, a: x + a[0])
+    >>> direct(add, 1.0, np.zeros(1))(2.0, np.ones(1))
+    3.0
+    """
+    import numba  # noqa: PLC0415 - only the compiled paths call this
+
+    return fn.compile(tuple(numba.typeof(a) for a in example))
 
 
 def once_per_process(run: Callable[[], None]) -> Callable[[], None]:

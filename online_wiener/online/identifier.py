@@ -110,7 +110,7 @@ from typing import Any, Callable, Iterable, Literal, Mapping
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, kernels
 from ..errors import ConfigError, DataError
 from ..regressors import n_params
 from .estimate import Estimate
@@ -269,6 +269,7 @@ class OnlineIdentifier:
         self._kernel: Any = None
         self._row_error_of: Any = None
         self._plain_kernel: Any = None
+        self._plain_call: Any = None  # its entry point for the plain samples' argument types (kernels.direct)
         self._fill_plain: Any = None
         if self._fast:
             self._kernel, self._row_error_of, _, self._plain_kernel, _, self._fill_plain, _ = rowkernels.compiled()
@@ -439,7 +440,7 @@ class OnlineIdentifier:
             # no block step that changes the estimates is due (see _plain_after): _take_fast's call,
             # the arguments that stay kept
             lags, rows = self._lags, self._rows
-            ok, fill, m, div, err = self._plain_kernel(u, y, lags.fill, rows.m, self._niv, *plain.args)
+            ok, fill, m, div, err = self._plain_call(u, y, lags.fill, rows.m, self._niv, *plain.args)
             if ok:  # one row, no block completed
                 lags.fill = fill
                 rows.m = m
@@ -511,6 +512,8 @@ class OnlineIdentifier:
             self._fill_plain(cf, ci, self._aux.ab, st1.ls.theta, st1.iv.theta, self._lims, self._dims, self._iv_on,
                              st1.iv.stable)
             args = (self._rows.buf, self._lags.v, cf, ci)
+            if self._plain_call is None:  # the arguments' types stay those of the first
+                self._plain_call = kernels.direct(self._plain_kernel, 0.0, 0.0, 0, 0, 0, *args)
         return _Plain(fields, args, self._refiner.reported if self._refiner is not None else None)
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> Estimate | None:
