@@ -11,9 +11,10 @@ block, the histogram points, the Newton direction by an equilibrated Cholesky so
 search points, the published standard errors), as fixed-order loops compiled by numba
 (``nopython``, ``fastmath=False``: no reassociation, no FMA contraction, no BLAS), cached on
 disk (``cache=True``) so a process compiles them once per machine.  The loops over the points
-keep several sums' accumulators advancing together (each sum still in its own order): their
-cost is arithmetic, about 11 us for the Newton quantities and 7 us for the likelihood of the
-paper's system on a Rocket Lake Xeon core.
+keep several sums' accumulators advancing together (each sum still in its own order), and
+the per-point quotients, which need no sum, in loops of their own that the compiler vectorises:
+their cost is arithmetic, about 8 us for the Newton direction and 5 us for the likelihood of
+the paper's system (about 500 points) on an AMD EPYC (Zen 4) core.
 
 numba is optional (``pip install -e '.[fast]'``).  Without it, or with the environment
 variable ``ONLINE_WIENER_KERNEL=numpy``, the refinement uses the numpy reference.  The two agree within
