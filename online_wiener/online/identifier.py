@@ -69,7 +69,8 @@ sample is O(p^2) plus, on the three samples of a block step, O(p^3), and on the 
 it one phase of the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the
 histogram points); memory O(p^2 + aux_every p + H).  On most samples no block step is due
 and the stage is settled: on such a *plain* sample :meth:`OnlineIdentifier.update` makes one
-compiled call with four arrays (:func:`~online_wiener.online.rowkernels._take_plain`), runs the
+compiled call with four arrays (:func:`~online_wiener.online.rowkernels._take_plain`, by its entry
+point for these argument types, :func:`~online_wiener.kernels.direct`), runs the
 block step's last part (the refinement's statistics, which change no estimate in use) or else
 the refinement's phase if one is pending, and makes the snapshot from the fields the sample
 before left (:class:`_Plain`) unless a new model was published; the same bits as the full path.  Without numba the
