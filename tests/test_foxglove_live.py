@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import threading
 import time
@@ -43,9 +44,9 @@ class Feeder(threading.Thread):
             ident = OnlineIdentifier(2, 2, 5)
             n = len(self.data.u)
             deadline = time.monotonic() + self.seconds
-            i = -1
-            while not self.stop.is_set() and time.monotonic() < deadline:  # the data again and again,
-                i += 1  # until the client has its messages
+            for i in itertools.count():  # the data again and again, until the client has its messages
+                if self.stop.is_set() or time.monotonic() >= deadline:
+                    return
                 u, y = self.data.u[i % n], self.data.y[i % n]
                 t = 1_765_000_000_000_000_000 + i * 1_000_000  # 1 kHz sample clock
                 self.live.log_sample(self.plant, "u", i, t, u)

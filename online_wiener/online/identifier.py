@@ -70,7 +70,7 @@ it one phase of the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and `
 histogram points); memory O(p^2 + aux_every p + H).  On most samples no block step is due
 and the stage is settled: on such a *plain* sample :meth:`OnlineIdentifier.update` makes one
 compiled call with four arrays (:func:`~online_wiener.online.rowkernels._take_plain`, by its entry
-point for these argument types, :func:`~online_wiener.kernels.direct`), runs the
+point for these argument types, :func:`~online_wiener.online.rowkernels.plain_call`), runs the
 block step's last part (the refinement's statistics, which change no estimate in use) or else
 the refinement's phase if one is pending, and makes the snapshot from the fields the sample
 before left (:class:`_Plain`) unless a new model was published; the same bits as the full path.  Without numba the
@@ -111,7 +111,7 @@ from typing import Any, Callable, Iterable, Literal, Mapping
 
 import numpy as np
 
-from .. import __version__, kernels
+from .. import __version__
 from ..errors import ConfigError, DataError
 from ..regressors import n_params
 from .estimate import Estimate
@@ -269,11 +269,11 @@ class OnlineIdentifier:
         self._u1, self._y1 = np.zeros(1), np.zeros(1)
         self._kernel: Any = None
         self._row_error_of: Any = None
-        self._plain_kernel: Any = None
-        self._plain_call: Any = None  # its entry point for the plain samples' argument types (kernels.direct)
+        self._plain_call: Any = None
         self._fill_plain: Any = None
         if self._fast:
-            self._kernel, self._row_error_of, _, self._plain_kernel, _, self._fill_plain, _ = rowkernels.compiled()
+            self._kernel, self._row_error_of, _, _, _, self._fill_plain, _ = rowkernels.compiled()
+            self._plain_call = rowkernels.plain_call()
             rowkernels.warm_up()
         self._plain_cf, self._plain_ci = rowkernels.plain_arrays(self.na, self.nb, self.r)
         self.reset()
@@ -513,8 +513,6 @@ class OnlineIdentifier:
             self._fill_plain(cf, ci, self._aux.ab, st1.ls.theta, st1.iv.theta, self._lims, self._dims, self._iv_on,
                              st1.iv.stable)
             args = (self._rows.buf, self._lags.v, cf, ci)
-            if self._plain_call is None:  # the arguments' types stay those of the first
-                self._plain_call = kernels.direct(self._plain_kernel, 0.0, 0.0, 0, 0, 0, *args)
         return _Plain(fields, args, self._refiner.reported if self._refiner is not None else None)
 
     def update_many(self, u: Iterable[float], y: Iterable[float]) -> Estimate | None:

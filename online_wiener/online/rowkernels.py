@@ -33,7 +33,7 @@ import numpy as np
 from .. import kernels
 
 __all__ = ["compiled", "END", "DUE", "BLOCK", "available", "sum_offsets", "block_offsets", "block_views", "block_length",
-           "plain_arrays", "plain_return"]
+           "plain_arrays", "plain_return", "plain_call"]
 
 #: :func:`take` consumed every sample
 END = 0
@@ -462,3 +462,13 @@ def compiled() -> tuple[Callable[..., tuple[int, int, int, int, int, int, int, i
                                   inline=frozenset({"sum_offsets", "block_offsets", "_accumulate", "_take"}))
     return (k["_take"], k["_row_error"], k["_reaccumulate"], k["_take_plain"], k["_sums_at"], k["_fill_plain"],
             k["_mirror"])
+
+
+@functools.lru_cache(maxsize=1)
+def plain_call() -> Callable[..., tuple[bool, int, int, int, float]]:
+    """The compiled :func:`_take_plain` as its entry point for the plain samples' argument types,
+    which never change (floats, integers, 1-D float arrays and the ``int64`` one of
+    :func:`plain_arrays`): no resolution of the types per call (:func:`online_wiener.kernels.direct`);
+    one per process."""
+    vec = np.zeros(1)
+    return kernels.direct(compiled()[3], 0.0, 0.0, 0, 0, 0, vec, vec, *plain_arrays(1, 1, 1))
