@@ -69,8 +69,8 @@ def test_controls_change_the_identifier_and_replay_reproduces_them(zenoh_router,
     assert all((m["n"], m["a"], m["b"], m["gamma"]) == (frozen[0]["n"], frozen[0]["a"], frozen[0]["b"],
                                                         frozen[0]["gamma"]) for m in frozen)  # not moving
     after = [json.loads(live[s]) for s in range(2009, 3000, 10)]
-    # adapting again: the refined estimate moves once per published block (50 samples), 20 blocks here
-    assert len({json.dumps(m["a"]) for m in after}) >= 15 and after[-1]["n"] > frozen[0]["n"]
+    # adapting again: the refined estimate moves once per published block (100 samples), 10 blocks here
+    assert len({json.dumps(m["a"]) for m in after}) >= 8 and after[-1]["n"] > frozen[0]["n"]
     files = sorted(recdir.glob("*.mcap"))
     pd = read_recording(str(files[0]), plant="p1").plant("p1")
     assert pd.controls == [{"seq": 1500, "command": "freeze"},

@@ -101,7 +101,7 @@ def test_compiled_newton_steps_follow_the_reference_steps():
     phase with the compiled kernels and with the numpy reference from the same states: the same
     phases, decrements and iterates, to rounding."""
     d = generate(paper_system(), 3000, 0.025, seed=4)
-    ident = OnlineIdentifier(NA, NB, NR)
+    ident = OnlineIdentifier(NA, NB, NR, aux_every=50)  # the samples below are those of blocks of 50
     # the block ending at sample 2052 is due (the statistics hold fewer than 40 blocks: every
     # block starts iterations, from the maximiser of the block before)
     ident.update_many(d.u[:2052], d.y[:2052])
@@ -165,7 +165,7 @@ def test_compiled_pull_towards_identity_follows_the_reference():
     state: the same phases and a scaled iterate within 1e-9 (the validity tests of the two
     differ at the boundary by the rounding of ``g'``); it is valid, the unscaled one is not."""
     d = generate(paper_system(), 30000, 0.01, seed=2)
-    ident = OnlineIdentifier(NA, NB, NR)
+    ident = OnlineIdentifier(NA, NB, NR, aux_every=50)  # sample 457 is that of blocks of 50
     ident.update_many(d.u[:457], d.y[:457])
     fast = ident._refiner
     assert fast.phase == "identity" and fast._toward[3] == 0

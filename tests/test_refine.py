@@ -19,6 +19,8 @@ from online_wiener.recursive import Options
 from online_wiener.systems import generate, paper_system
 
 TRUTH = paper_system()
+#: blocks of 50 rows: the tests that name the samples of a phase found them with this block length
+BLOCK50 = {"aux_every": 50}
 
 
 @pytest.fixture(scope="module")
@@ -106,8 +108,8 @@ def _round_trip(ident: OnlineIdentifier) -> OnlineIdentifier:
 
 def _state_after_a_round_trip_at(n: int, u: np.ndarray, y: np.ndarray) -> str:
     """The final state (JSON) of the default refined identifier on ``u, y`` with its state saved
-    and restored after sample ``n``."""
-    part = OnlineIdentifier(2, 2, 5, refine="ml")
+    and restored after sample ``n`` (blocks of 50 rows, :data:`BLOCK50`)."""
+    part = OnlineIdentifier(2, 2, 5, refine="ml", **BLOCK50)
     part.update_many(u[:n], y[:n])
     restored = _round_trip(part)
     restored.update_many(u[n:], y[n:])
@@ -120,7 +122,7 @@ def test_state_round_trip_in_every_phase_is_bit_identical():
     continues exactly like the run that was not saved."""
     d = generate(TRUTH, 3000, 0.02, seed=5)
     u_all, y_all = d.u[:1500], d.y[:1500]
-    whole = OnlineIdentifier(2, 2, 5, refine="ml")
+    whole = OnlineIdentifier(2, 2, 5, refine="ml", **BLOCK50)
     phases = {}
     for i, (u, y) in enumerate(zip(u_all, y_all)):
         whole.update(u, y)
@@ -141,7 +143,7 @@ def test_pull_towards_identity_is_spread_over_samples_and_round_trips():
     valid, and a state saved on any of those samples continues exactly."""
     d = generate(TRUTH, 30000, 0.01, seed=2)
     u_all, y_all = d.u[:700], d.y[:700]
-    whole = OnlineIdentifier(2, 2, 5, refine="ml")
+    whole = OnlineIdentifier(2, 2, 5, refine="ml", **BLOCK50)
     ref = whole._refiner
     done = {}
     for i, (u, y) in enumerate(zip(u_all, y_all)):
@@ -329,14 +331,17 @@ def test_idle_steps_are_counted_at_once_as_one_by_one():  # (and advance, as the
     assert json.dumps(one.state_dict()) == json.dumps(many.state_dict()) and many.idle() == 0
     with pytest.raises(ValueError):
         copy.deepcopy(ref).skip(k + 1)
-    # advance: the steps of k samples while pending, none after the publication ends it
-    stepped, advanced = copy.deepcopy(ref), copy.deepcopy(ref)
-    for _ in range(k + 10):
+    # advance: the steps of k samples while pending, none after the publication ends it; also
+    # one sample at a time (the plain samples' call), through the idle ones to the publication
+    stepped, advanced, single = copy.deepcopy(ref), copy.deepcopy(ref), copy.deepcopy(ref)
+    for i in range(k + 10):
         if stepped.pending:
             stepped.step()
+        single.advance(1)
+        assert single.steps == stepped.steps and single.pending == stepped.pending, i
     advanced.advance(k + 10)
     assert not advanced.pending and advanced.reported is not None
-    assert json.dumps(stepped.state_dict()) == json.dumps(advanced.state_dict())
+    assert json.dumps(stepped.state_dict()) == json.dumps(advanced.state_dict()) == json.dumps(single.state_dict())
 
 
 def test_iterations_start_on_a_geometric_schedule_of_the_block_count():
@@ -358,7 +363,7 @@ def test_iterations_start_on_a_geometric_schedule_of_the_block_count():
             elif cut_state is None and ref.blocks > 100:
                 cut_state = (i + 1, json.dumps(ident.state_dict(), allow_nan=False))
     assert ref.status == "converged"
-    # the expected schedule, from the block count alone (no forgetting, blocks of 50 rows)
+    # the expected schedule, from the block count alone (no forgetting)
     want = []
     for k in range(starts[0], ref.blocks + 1):
         held = int(k * ref.GAIN + 1e-9)
@@ -366,9 +371,9 @@ def test_iterations_start_on_a_geometric_schedule_of_the_block_count():
         if k % period == 0:
             want.append(k)
     assert starts == want
-    assert starts[:10] == list(range(starts[0], starts[0] + 10)) and len(starts) < ref.blocks / 4
+    assert starts[:10] == list(range(starts[0], starts[0] + 10)) and len(starts) < ref.blocks / 3
     est = ident.estimate()
-    assert est.stage == "ml" and est._refined.Nw >= (1 - ref.GAIN) * ref.Nw - 50.0
+    assert est.stage == "ml" and est._refined.Nw >= (1 - ref.GAIN) * ref.Nw - ident.options["aux_every"]
     # a state saved on a block that started nothing continues bit-identically
     n, saved = cut_state
     restored = OnlineIdentifier.from_state_dict(json.loads(saved))

@@ -32,10 +32,11 @@ from online_wiener.systems import generate, paper_system
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data"
+#: the options of the first-format states (blocks of 50 rows, the default of then)
 SETS = {
-    "default": {"refine": None},
-    "ml": {"refine": "ml", "forgetting": 0.999},
-    "kalman": {"mode": "kalman", "drift": 1e-9, "noise_var": 1e-3, "refine": None},
+    "default": {"refine": None, "aux_every": 50},
+    "ml": {"refine": "ml", "forgetting": 0.999, "aux_every": 50},
+    "kalman": {"mode": "kalman", "drift": 1e-9, "noise_var": 1e-3, "refine": None, "aux_every": 50},
     "paper_instruments": {"instruments": "paper", "aux_every": 37, "refine": None},
 }
 CUT = 1234
@@ -154,7 +155,7 @@ def test_version_2_state_of_the_unspread_refinement_loads_and_continues(name, da
     state = json.loads((DATA / f"state_v2_{name}.json").read_text())
     assert state["version"] == 2 and "delay" not in state["options"]
     restored = OnlineIdentifier.from_state_dict(state)
-    opts = {"refine": None} if name == "default" else {"refine": "ml"}
+    opts = {"refine": None if name == "default" else "ml", "aux_every": 50}  # the block length of then
     assert restored.options == OnlineIdentifier(2, 2, 5, **opts).options and restored.delay == 1
     fresh = OnlineIdentifier(2, 2, 5, **opts)
     fresh.update_many(data.u[:CUT], data.y[:CUT])

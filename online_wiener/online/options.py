@@ -32,9 +32,13 @@ class Options:
         Regression updates of LS before the IV sums start (rounded up to a block).
     iv_settle : int, default 200
         IV updates before IV replaces LS in the output (stage ``"iv"``).
-    aux_every : int, default 50
+    aux_every : int, default 100
         Block length: refresh period (samples) of the Stage I solve and of the
-        auxiliary model ``B/A`` (34).
+        auxiliary model ``B/A`` (34), and the step of the refinement's statistics.
+        The block steps cost the same whatever the length (they combine sums the
+        samples kept), so their share of the cost per sample falls as ``1 / aux_every``;
+        the Stage I/II estimates include every sample whatever the length, and the
+        refined one the blocks published (``MAX_STEPS + 2`` samples after each).
     instruments : {"simulated", "paper"}
         Stage II instruments: from ``s^ = B/A u`` or from ``s~`` (41), as in batch.
     rho : float, default 0.999
@@ -67,7 +71,7 @@ class Options:
     p0: Any = 1e4
     iv_start: int = 200
     iv_settle: int = 200
-    aux_every: int = 50
+    aux_every: int = 100
     instruments: str = DEFAULT_STAGE2_INSTRUMENTS
     rho: float = 0.999
     mode: str = "rls"

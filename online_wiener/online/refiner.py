@@ -335,8 +335,11 @@ class LikelihoodRefiner:
     DEC_STOP = 1e-12
     #: fraction of the way to ``g' = 0`` a step may go
     TO_BOUNDARY = 0.9
-    #: samples (phases) after the statistics took a block at which its maximiser is published
-    MAX_STEPS = 45
+    #: samples (phases) after the statistics took a block at which its maximiser is published:
+    #: with the default blocks of 100 rows, 3 samples before the next block ends (the iterations
+    #: of a block have every sample of the next but those; with shorter blocks the next block's
+    #: statistics end them first)
+    MAX_STEPS = 95
     #: points of a line search (halvings of the step) before a step fails
     MAX_TRIES = 30
     #: points of a line search per sample
@@ -530,6 +533,12 @@ class LikelihoodRefiner:
     def advance(self, k: int) -> None:
         """The :meth:`step` calls of ``k`` samples while :attr:`pending` (none after it ends), the
         idle ones counted at once (:meth:`skip`)."""
+        if k == 1:  # the plain samples' call: an idle sample only counts (the test of idle(), inline)
+            st = self.status
+            if self.pending and st != "iterating" and (st == "failed" or self._ready is not None) \
+                    and self.steps < self.MAX_STEPS - 1:
+                self.steps += 1
+                return
         while k > 0 and self.pending:
             idle = self.idle()
             if idle:
