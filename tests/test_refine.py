@@ -137,6 +137,37 @@ def test_state_round_trip_in_every_phase_is_bit_identical():
         assert _state_after_a_round_trip_at(n, u_all, y_all) == want, n
 
 
+def test_iterations_not_converged_at_the_publication_go_on_and_publish_at_the_next_block():
+    """Iterations from a far start that have not converged ``MAX_STEPS`` samples after their
+    block keep one phase per sample until the next block's statistics, which publish their
+    maximiser (converged by then): the first publication falls on that fixed sample, not when
+    the iterations happen to converge; a state saved in those samples continues exactly."""
+    d = generate(TRUTH, 3000, 0.025, seed=2)
+    u_all, y_all = d.u[:800], d.y[:800]
+    whole = OnlineIdentifier(2, 2, 5)
+    ref = whole._refiner
+    late, taken, first = [], {}, None
+    for i, (u, y) in enumerate(zip(u_all, y_all)):
+        before = ref.blocks
+        whole.update(u, y)
+        if ref.blocks != before:
+            taken[ref.blocks] = i + 1
+        if ref.pending and ref.steps > ref.MAX_STEPS and ref.status == "iterating":
+            late.append(i + 1)
+        if first is None and ref.reported is not None:
+            first = (i + 1, ref.blocks)
+    assert late and late[0] == taken[1] + ref.MAX_STEPS + 1  # block 1's iterations go on past the publication
+    assert first is not None and first[0] == taken[first[1]] and first[0] > late[0]  # published at a block's statistics
+    assert whole.estimate().stage == "ml"
+    want = json.dumps(whole.state_dict(), allow_nan=False)
+    for n in (late[0] - 1, late[0], late[0] + 7, first[0] - 1, first[0]):
+        part = OnlineIdentifier(2, 2, 5)
+        part.update_many(u_all[:n], y_all[:n])
+        restored = _round_trip(part)
+        restored.update_many(u_all[n:], y_all[n:])
+        assert json.dumps(restored.state_dict(), allow_nan=False) == want, n
+
+
 def test_pull_towards_identity_is_spread_over_samples_and_round_trips():
     """New data where the iterate's ``g' <= 0`` (here on the third refined block): the bisection
     towards ``g(y) = y`` takes ``BISECT_PER_SAMPLE`` steps per sample, the scaled iterate is

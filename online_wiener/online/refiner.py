@@ -30,12 +30,13 @@ after convergence the view of the maximiser (its standard errors).  No call does
 The statistics take a block on the second sample after its last one (the first carries the
 identifier's Stage II and IV folds), and its converged maximiser is published ``MAX_STEPS``
 samples later, on a sample that does nothing else (or when the next block is taken, if that
-comes first).  So the refined estimate at sample ``i`` is the maximiser of the statistics of
-the blocks whose last sample is at least ``MAX_STEPS + 2`` samples before ``i``
-(``aux_every + 2`` when blocks are shorter), up to the last that started iterations that
-converged: at least ``1 - GAIN`` of those blocks (an estimate within about 5 % of the variance
-of the maximiser of them all); the iterations typically converge 8-12 samples after the
-block.
+comes first); iterations that have not converged by then go on until the next block is taken,
+which publishes them if they converged (a sample fixed by the block count too).  So the
+refined estimate at sample ``i`` is the maximiser of the statistics of the blocks whose last
+sample is at least ``MAX_STEPS + 2`` samples before ``i`` (``aux_every + 2`` when blocks are
+shorter), up to the last that started iterations that converged: at least ``1 - GAIN`` of
+those blocks (an estimate within about 5 % of the variance of the maximiser of them all); the
+iterations typically converge 8-12 samples after the block.
 
 With the compiled kernels (numba) every phase is one or two kernel calls: the statistics fold
 (:func:`~online_wiener.kernels._fold_sums`, from the block's sums ``X^T X``, ``X^T Y``, ``Y^T Y``
@@ -65,6 +66,8 @@ from .sums import BlockSums
 __all__ = ["OutputHistogram", "LikelihoodRefiner", "RefinedView"]
 
 _LEGACY: Any = object()  # a state entry written before it existed
+#: :meth:`LikelihoodRefiner.idle` past the publication sample: every sample until the next block
+LATE = 1 << 62
 
 
 @functools.lru_cache(maxsize=8)
@@ -335,11 +338,10 @@ class LikelihoodRefiner:
     DEC_STOP = 1e-12
     #: fraction of the way to ``g' = 0`` a step may go
     TO_BOUNDARY = 0.9
-    #: samples (phases) after the statistics took a block at which its maximiser is published:
-    #: with the default blocks of 100 rows, 3 samples before the next block ends (the iterations
-    #: of a block have every sample of the next but those; with shorter blocks the next block's
-    #: statistics end them first)
-    MAX_STEPS = 95
+    #: samples (phases) after the statistics took a block at which its maximiser is published if
+    #: the iterations converged by then (else at the next block's statistics if they converge
+    #: by then: see :meth:`step`)
+    MAX_STEPS = 45
     #: points of a line search (halvings of the step) before a step fails
     MAX_TRIES = 30
     #: points of a line search per sample
@@ -487,7 +489,11 @@ class LikelihoodRefiner:
         until the Newton decrement ``g^T H^-1 g`` of an accepted step falls below
         ``DEC_STOP``; the next sample makes the view of the converged maximiser (its standard
         errors), the following ones nothing.  The ``MAX_STEPS``-th of these samples publishes
-        it (:meth:`_publish`) and does nothing else.
+        it (:meth:`_publish`) and does nothing else.  Iterations still running then go on, one
+        phase per sample, until the next block's statistics (:meth:`add_block`), which publish
+        their maximiser if they converged by then: the samples of a long block all work
+        towards it (the first blocks, from a far start), while a block that converges in time
+        is published as early as in a short one.
 
         A converged iterate is the maximiser to far below its standard error, so it moves
         continuously with the data: no accept/reject decision is taken on a likelihood
@@ -497,7 +503,7 @@ class LikelihoodRefiner:
         the reported estimate changes independent of the data's last bits too.
         """
         self.steps += 1
-        if self.steps >= self.MAX_STEPS:
+        if self.steps == self.MAX_STEPS and self.status != "iterating":
             self._publish()
         elif self.status == "iterating":
             if self.phase == "points":
@@ -519,10 +525,11 @@ class LikelihoodRefiner:
     def idle(self) -> int:
         """How many of the next :meth:`step` calls only count their sample: the block's
         iterations have ended (converged with the view made, or failed) and the publication
-        sample is not yet reached; 0 while there is work or at the publication."""
+        sample is not yet reached (or is past: then every call until the next block's
+        statistics, :data:`LATE`); 0 while there is work or at the publication."""
         if not self.pending or self.status == "iterating" or (self.status == "converged" and self._ready is None):
             return 0
-        return max(0, self.MAX_STEPS - 1 - self.steps)
+        return self.MAX_STEPS - 1 - self.steps if self.steps < self.MAX_STEPS else LATE
 
     def skip(self, k: int) -> None:
         """``k <= idle()`` calls of :meth:`step` at once (what they do: count the samples)."""
@@ -536,7 +543,7 @@ class LikelihoodRefiner:
         if k == 1:  # the plain samples' call: an idle sample only counts (the test of idle(), inline)
             st = self.status
             if self.pending and st != "iterating" and (st == "failed" or self._ready is not None) \
-                    and self.steps < self.MAX_STEPS - 1:
+                    and self.steps != self.MAX_STEPS - 1:
                 self.steps += 1
                 return
         while k > 0 and self.pending:
