@@ -166,6 +166,11 @@ def test_iterations_not_converged_at_the_publication_go_on_and_publish_at_the_ne
         restored = _round_trip(part)
         restored.update_many(u_all[n:], y_all[n:])
         assert json.dumps(restored.state_dict(), allow_nan=False) == want, n
+    # and in runs of samples that end inside the late phases (the compiled path counts them)
+    runs = OnlineIdentifier(2, 2, 5)
+    for a, b in zip([0, 300, late[0] - 3, late[0] + 11, first[0] - 2], [300, late[0] - 3, late[0] + 11, first[0] - 2, 800]):
+        runs.update_many(u_all[a:b], y_all[a:b])
+    assert json.dumps(runs.state_dict(), allow_nan=False) == want
 
 
 def test_pull_towards_identity_is_spread_over_samples_and_round_trips():
