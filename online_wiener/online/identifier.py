@@ -64,7 +64,8 @@ the one after gives the block to the refinement, whose phases follow one per sam
 Stage I/II estimates include every sample up to the current one (until a fold has run a
 snapshot adds the completed block's rows to the sums it reads, as it adds the unfinished
 block's); the refined estimate includes the samples up to the last published block
-(:mod:`~online_wiener.online.refiner`), published ``MAX_STEPS + 2`` samples after it.  Work per
+(:mod:`~online_wiener.online.refiner`), published ``MAX_STEPS + 2`` samples after it (or, when
+its iterations converge later, with the next block's statistics).  Work per
 sample is O(p^2) plus, on the three samples of a block step, O(p^3), and on the samples after
 it one phase of the refinement (O(D^2 + H r) with ``D = (na+1)(r+1) + nb`` and ``H`` the
 histogram points); memory O(p^2 + aux_every p + H).  On most samples no block step is due
