@@ -540,12 +540,9 @@ class LikelihoodRefiner:
     def advance(self, k: int) -> None:
         """The :meth:`step` calls of ``k`` samples while :attr:`pending` (none after it ends), the
         idle ones counted at once (:meth:`skip`)."""
-        if k == 1:  # the plain samples' call: an idle sample only counts (the test of idle(), inline)
-            st = self.status
-            if self.pending and st != "iterating" and (st == "failed" or self._ready is not None) \
-                    and self.steps != self.MAX_STEPS - 1:
-                self.steps += 1
-                return
+        if k == 1 and self.idle():  # the plain samples' call: an idle sample only counts
+            self.steps += 1
+            return
         while k > 0 and self.pending:
             idle = self.idle()
             if idle:
