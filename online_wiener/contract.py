@@ -72,6 +72,7 @@ __all__ = [
     "topic",
     "parse_payload",
     "sample_payload",
+    "sample_payloads",
     "batch_payload",
     "estimate_message",
     "encode",
@@ -696,9 +697,23 @@ def sample_payload(seq: int, t: int, value: float) -> bytes:
     >>> sample_payload(3, 0, float("inf")) == encode({"seq": 3, "t": 0, "value": float("inf")})
     True
     """
+    return _sample_text(int(seq), int(t), value)
+
+
+def sample_payloads(seq: Sequence[int], t: Sequence[int], values: Sequence[float]) -> list[bytes]:
+    """:func:`sample_payload` of each ``(seq[k], t[k], values[k])`` (``seq`` and ``t`` ints), in one loop.
+
+    Examples
+    --------
+    >>> sample_payloads([1, 2], [10, 20], [0.5, float("nan")])
+    [b'{"seq":1,"t":10,"value":0.5}', b'{"seq":2,"t":20,"value":null}']
+    """
+    return [_sample_text(s, ts, v) for s, ts, v in zip(seq, t, values)]
+
+
+def _sample_text(seq: int, t: int, value: float) -> bytes:
     v = float(value)
-    vs = repr(v) if math.isfinite(v) else "null"
-    return f'{{"seq":{int(seq)},"t":{int(t)},"value":{vs}}}'.encode()
+    return f'{{"seq":{seq},"t":{t},"value":{repr(v) if math.isfinite(v) else "null"}}}'.encode()
 
 
 #: the encoded shared fields of recent published maximisers (id of Estimate.model_key -> ((key,

@@ -45,7 +45,7 @@ import threading
 import time
 import zlib
 from contextlib import contextmanager
-from typing import IO, Any, Iterator, Mapping, Sequence
+from typing import IO, Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import zstandard
@@ -58,7 +58,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -85,6 +84,7 @@ from .contract import (
     estimate_payload,
     jsonable,
     sample_payload,
+    sample_payloads,
     topic,
 )
 from .numeric_platform import numeric_platform
@@ -176,6 +176,15 @@ class _SignalGuard(threading.local):
 
 _GUARD = _SignalGuard()
 _MSG_RECORD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, length of the entries
+
+
+def _message_index(channel_id: int, entries: list[int]) -> bytes:
+    """The message index record of a channel in a chunk, ``entries`` its messages' log times and
+    offsets in turn: the bytes of ``mcap.records.MessageIndex`` (checked in the tests), packed at
+    once (the ``mcap`` package writes an entry in two calls, a third of a recording's cost)."""
+    n = len(entries)
+    return _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 8 * n, channel_id, 8 * n) + struct.pack(f"<{n}Q", *entries)
 
 
 def _raise_for_signal(signum: int) -> None:
@@ -213,7 +222,7 @@ class _Writer:
         self._start = self._end = 0  # message log times of the file
         self._metadata_count = 0
         self._buf = bytearray()  # records of the chunk in progress
-        self._index: dict[int, list[tuple[int, int]]] = {}  # channel -> (log_time, offset) in the chunk
+        self._index: dict[int, list[int]] = {}  # channel -> log_time, offset in the chunk, of each message
         self._chunk_messages = 0
         self._chunk_start = self._chunk_end = 0
 
@@ -253,24 +262,42 @@ class _Writer:
         return channel.id
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
-        buf = self._buf
-        index = self._index.get(channel_id)
-        if index is None:
-            index = self._index[channel_id] = []
-        index.append((log_time, len(buf)))
-        buf += _MSG_RECORD.pack(OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
-        buf += data
-        self._counts[channel_id] += 1
-        if self._chunk_messages:
-            if log_time < self._chunk_start:
-                self._chunk_start = log_time
-            if log_time > self._chunk_end:
-                self._chunk_end = log_time
-        else:
-            self._chunk_start = self._chunk_end = log_time
-        self._chunk_messages += 1
-        if len(buf) > self._chunk_size:
-            self._finish_chunk()
+        self._add(((channel_id, log_time, data, publish_time, sequence),))
+
+    def add_pairs(self, cu: int, cy: int, log_times: Sequence[int], sequences: Sequence[int], tu: Sequence[int],
+                  pu: Sequence[bytes], ty: Sequence[int], py: Sequence[bytes]) -> None:
+        """:meth:`add_message` of the input (channel ``cu``) then the output (``cy``) of each pair
+        ``k``: log time ``log_times[k]``, sequence ``sequences[k]``, publish times ``tu[k]``,
+        ``ty[k]``, data ``pu[k]``, ``py[k]``."""
+        self._add(m for lt, s, a, da, b, db in zip(log_times, sequences, tu, pu, ty, py)
+                  for m in ((cu, lt, da, a, s), (cy, lt, db, b, s)))
+
+    def _add(self, messages: Iterable[tuple[int, int, bytes, int, int]]) -> None:
+        """The records of ``(channel_id, log_time, data, publish_time, sequence)`` in turn; a
+        chunk closes after the message that takes it past the chunk size."""
+        buf, index, counts, size = self._buf, self._index, self._counts, self._chunk_size
+        pack = _MSG_RECORD.pack
+        count, t0, t1 = self._chunk_messages, self._chunk_start, self._chunk_end
+        for channel_id, log_time, data, publish_time, sequence in messages:
+            entries = index.get(channel_id)
+            if entries is None:
+                entries = index[channel_id] = []
+            entries += (log_time, len(buf))
+            buf += pack(OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
+            buf += data
+            counts[channel_id] += 1
+            if not count:
+                t0 = t1 = log_time
+            elif log_time < t0:
+                t0 = log_time
+            elif log_time > t1:
+                t1 = log_time
+            count += 1
+            if len(buf) > size:
+                self._chunk_messages, self._chunk_start, self._chunk_end = count, t0, t1
+                self._finish_chunk()
+                buf, index, count = self._buf, self._index, 0
+        self._chunk_messages, self._chunk_start, self._chunk_end = count, t0, t1
 
     def _finish_chunk(self) -> None:
         if not self._chunk_messages:
@@ -285,9 +312,9 @@ class _Writer:
         offsets: dict[int, int] = {}
         parts = []
         at = self._pos
-        for cid, records in self._index.items():
+        for cid, entries in self._index.items():
             offsets[cid] = at
-            part = self._bytes(MessageIndex(channel_id=cid, records=records))
+            part = _message_index(cid, entries)
             parts.append(part)
             at += len(part)
         indexes = b"".join(parts)
@@ -480,11 +507,9 @@ class Recorder:
             raise DataError("seq and t must be >= 0")
         lts = [time.time_ns()] * n if log_times is None else [int(v) for v in log_times]
         cu, cy = self._channel(plant, "u"), self._channel(plant, "y")
-        add = self._writer.add_message
+        pu, py = sample_payloads(seq, tu, u), sample_payloads(seq, ty, y)
         with _GUARD:
-            for s, a, ua, b, yb, lt in zip(seq, tu, u, ty, y, lts):
-                add(cu, lt, sample_payload(s, a, ua), a, s & 0xFFFFFFFF)
-                add(cy, lt, sample_payload(s, b, yb), b, s & 0xFFFFFFFF)
+            self._writer.add_pairs(cu, cy, lts, [s & 0xFFFFFFFF for s in seq], tu, pu, ty, py)
             self.message_count += 2 * n
             self.maybe_flush()
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.records import Chunk, Message
+from mcap.records import Chunk, Message, MessageIndex
 from mcap.writer import Writer
 
 from online_wiener import cli
@@ -26,6 +26,8 @@ from online_wiener.mcap_io import (
     ESTIMATE_SCHEMA,
     SAMPLE_SCHEMA,
     Recorder,
+    _message_index,
+    _Writer,
     closing_on_signals,
     encode,
     estimate_message,
@@ -34,6 +36,7 @@ from online_wiener.mcap_io import (
     sample_payload,
     write_simulation,
 )
+from online_wiener.contract import sample_payloads
 from online_wiener.systems import generate, paper_system
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,6 +114,15 @@ def test_sample_payload_is_the_canonical_encoding():
         else:
             assert back["value"] is None
     assert sample_payload(1, 2, 7) == b'{"seq":1,"t":2,"value":7.0}'
+    values = [0.0, -0.0, 1 / 3, float("nan"), -float("inf"), 7, np.float64(2.5)]
+    seqs, ts = list(range(3, 10)), [1000 * k for k in range(7)]
+    assert sample_payloads(seqs, ts, values) == [sample_payload(s, t, v) for s, t, v in zip(seqs, ts, values)]
+
+
+def test_message_index_records_are_those_of_the_mcap_package():
+    for cid, records in ((1, []), (2, [(5, 0)]), (65535, [(2**64 - 1, 7), (0, 2**63), (123456789, 42)])):
+        flat = [v for rec in records for v in rec]
+        assert _message_index(cid, flat) == _Writer._bytes(MessageIndex(channel_id=cid, records=records))
 
 
 def test_estimate_message_is_flat_json_without_nan():
@@ -284,6 +296,11 @@ def test_write_pairs_writes_what_write_sample_writes(tmp_path):
             msgs.append([(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
                          for _, c, m in make_reader(f, validate_crcs=True).iter_messages(log_time_order=False)])
     assert msgs[0] == msgs[1] and len(msgs[0]) == 600
+    single = tmp_path / "single.mcap"  # pair by pair: the same bytes, chunks closed at the same messages
+    with Recorder(single, metadata={}, chunk_size=2048) as rec:
+        for k in seq:
+            rec.write_pairs("p", seq[k:k + 1], tu[k:k + 1], u[k:k + 1], ty[k:k + 1], y[k:k + 1], log_times=[5])
+    assert single.read_bytes() == many.read_bytes()
     with pytest.raises(RecordingError):
         rec.write_pairs("p", [0], [0], [0.0], [0], [0.0])
 
