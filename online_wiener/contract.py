@@ -697,7 +697,7 @@ def sample_payload(seq: int, t: int, value: float) -> bytes:
     >>> sample_payload(3, 0, float("inf")) == encode({"seq": 3, "t": 0, "value": float("inf")})
     True
     """
-    return _sample_text(int(seq), int(t), value)
+    return sample_payloads((int(seq),), (int(t),), (value,))[0]
 
 
 def sample_payloads(seq: Sequence[int], t: Sequence[int], values: Sequence[float]) -> list[bytes]:
@@ -708,12 +708,9 @@ def sample_payloads(seq: Sequence[int], t: Sequence[int], values: Sequence[float
     >>> sample_payloads([1, 2], [10, 20], [0.5, float("nan")])
     [b'{"seq":1,"t":10,"value":0.5}', b'{"seq":2,"t":20,"value":null}']
     """
-    return [_sample_text(s, ts, v) for s, ts, v in zip(seq, t, values)]
-
-
-def _sample_text(seq: int, t: int, value: float) -> bytes:
-    v = float(value)
-    return f'{{"seq":{seq},"t":{t},"value":{repr(v) if math.isfinite(v) else "null"}}}'.encode()
+    isfinite = math.isfinite
+    return [f'{{"seq":{s},"t":{ts},"value":{v!r}}}'.encode() if isfinite(v) else
+            f'{{"seq":{s},"t":{ts},"value":null}}'.encode() for s, ts, v in zip(seq, t, map(float, values))]
 
 
 #: the encoded shared fields of recent published maximisers (id of Estimate.model_key -> ((key,
