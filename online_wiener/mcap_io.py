@@ -177,6 +177,7 @@ class _SignalGuard(threading.local):
 _GUARD = _SignalGuard()
 _MSG_RECORD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, length of the entries
+_U64 = 1 << 64  # MCAP's times (ns) are unsigned 64-bit integers
 
 
 def _message_index(channel_id: int, entries: list[int]) -> bytes:
@@ -185,6 +186,16 @@ def _message_index(channel_id: int, entries: list[int]) -> bytes:
     once (the ``mcap`` package writes an entry in two calls, a third of a recording's cost)."""
     n = len(entries)
     return _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 8 * n, channel_id, 8 * n) + struct.pack(f"<{n}Q", *entries)
+
+
+def _log_time(log_time: int | None) -> int:
+    """A message's log time: now (ns) when ``None``, else ``log_time`` as an int in ``[0, 2^64)``."""
+    if log_time is None:
+        return time.time_ns()
+    lt = int(log_time)
+    if not 0 <= lt < _U64:
+        raise DataError(f"log_time must be in [0, 2^64) ns, got {lt}")
+    return lt
 
 
 def _raise_for_signal(signum: int) -> None:
@@ -274,30 +285,35 @@ class _Writer:
 
     def _add(self, messages: Iterable[tuple[int, int, bytes, int, int]]) -> None:
         """The records of ``(channel_id, log_time, data, publish_time, sequence)`` in turn; a
-        chunk closes after the message that takes it past the chunk size."""
+        chunk closes after the message that takes it past the chunk size.  A message that
+        cannot be packed raises before anything of it is written; the ones before it stay
+        written and counted."""
         buf, index, counts, size = self._buf, self._index, self._counts, self._chunk_size
         pack = _MSG_RECORD.pack
         count, t0, t1 = self._chunk_messages, self._chunk_start, self._chunk_end
-        for channel_id, log_time, data, publish_time, sequence in messages:
-            entries = index.get(channel_id)
-            if entries is None:
-                entries = index[channel_id] = []
-            entries += (log_time, len(buf))
-            buf += pack(OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
-            buf += data
-            counts[channel_id] += 1
-            if not count:
-                t0 = t1 = log_time
-            elif log_time < t0:
-                t0 = log_time
-            elif log_time > t1:
-                t1 = log_time
-            count += 1
-            if len(buf) > size:
-                self._chunk_messages, self._chunk_start, self._chunk_end = count, t0, t1
-                self._finish_chunk()
-                buf, index, count = self._buf, self._index, 0
-        self._chunk_messages, self._chunk_start, self._chunk_end = count, t0, t1
+        try:
+            for channel_id, log_time, data, publish_time, sequence in messages:
+                head = pack(OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
+                entries = index.get(channel_id)
+                if entries is None:
+                    entries = index[channel_id] = []
+                entries += (log_time, len(buf))
+                buf += head
+                buf += data
+                counts[channel_id] += 1
+                if not count:
+                    t0 = t1 = log_time
+                elif log_time < t0:
+                    t0 = log_time
+                elif log_time > t1:
+                    t1 = log_time
+                count += 1
+                if len(buf) > size:
+                    self._chunk_messages, self._chunk_start, self._chunk_end = count, t0, t1
+                    self._finish_chunk()
+                    buf, index, count = self._buf, self._index, 0
+        finally:
+            self._chunk_messages, self._chunk_start, self._chunk_end = count, t0, t1
 
     def _finish_chunk(self) -> None:
         if not self._chunk_messages:
@@ -469,8 +485,8 @@ class Recorder:
         if self._file is None:
             raise RecordingError(f"recorder for {self.path} is closed")
         seq, t = int(seq), int(t)
-        if seq < 0 or t < 0:
-            raise DataError(f"seq and t must be >= 0, got seq={seq} t={t}")
+        if seq < 0 or not 0 <= t < _U64:
+            raise DataError(f"seq must be >= 0 and t in [0, 2^64) ns, got seq={seq} t={t}")
         return seq, t
 
     def write_sample(self, plant: str, kind: str, seq: int, t: int, value: float,
@@ -480,7 +496,7 @@ class Recorder:
             raise DataError(f"sample kind must be 'u' or 'y', got {kind!r}")
         seq, t = self._checked(seq, t)
         data = sample_payload(seq, t, value)
-        lt = time.time_ns() if log_time is None else int(log_time)
+        lt = _log_time(log_time)
         with _GUARD:
             self._writer.add_message(self._channel(plant, kind), log_time=lt, data=data, publish_time=t,
                                      sequence=seq & 0xFFFFFFFF)
@@ -503,9 +519,9 @@ class Recorder:
             raise DataError("write_pairs: the sequences differ in length")
         if not n:
             return
-        if min(seq) < 0 or min(tu) < 0 or min(ty) < 0:
-            raise DataError("seq and t must be >= 0")
-        lts = [time.time_ns()] * n if log_times is None else [int(v) for v in log_times]
+        if min(seq) < 0 or min(tu) < 0 or min(ty) < 0 or max(tu) >= _U64 or max(ty) >= _U64:
+            raise DataError("seq must be >= 0 and t in [0, 2^64) ns")
+        lts = [time.time_ns()] * n if log_times is None else [_log_time(v) for v in log_times]
         cu, cy = self._channel(plant, "u"), self._channel(plant, "y")
         pu, py = sample_payloads(seq, tu, u), sample_payloads(seq, ty, y)
         with _GUARD:
@@ -522,7 +538,7 @@ class Recorder:
         """
         seq, t = self._checked(seq, t)
         data = estimate_payload(estimate, seq, t)
-        lt = time.time_ns() if log_time is None else int(log_time)
+        lt = _log_time(log_time)
         with _GUARD:
             self._writer.add_message(self._channel(plant, "estimate"), log_time=lt, data=data, publish_time=t,
                                      sequence=seq & 0xFFFFFFFF)
@@ -537,7 +553,7 @@ class Recorder:
         The caller vouches that ``data`` follows the channel's schema.
         """
         seq, t = self._checked(seq, t)
-        lt = time.time_ns() if log_time is None else int(log_time)
+        lt = _log_time(log_time)
         with _GUARD:
             self._writer.add_message(self._channel(plant, kind), log_time=lt, data=bytes(data), publish_time=t,
                                      sequence=seq & 0xFFFFFFFF)

@@ -267,6 +267,28 @@ def test_recorder_rejects_bad_arguments(tmp_path):
             rec.write_sample("a/b", "u", 0, 0, 1.0)
         with pytest.raises(DataError):
             rec.write_sample("*", "u", 0, 0, 1.0)
+        # times outside MCAP's unsigned 64-bit nanoseconds: refused before anything is written
+        rec.write_pairs("p", [0, 1], [0, 10], [0.5, 0.25], [1, 11], [1.5, 1.25], log_times=[7, 8])
+        for bad in ({"log_time": -1}, {"log_time": 1 << 64}):
+            with pytest.raises(DataError):
+                rec.write_sample("p", "u", 2, 20, 1.0, **bad)
+            with pytest.raises(DataError):
+                rec.write_estimate("p", fake_estimate(2), 2, 20, **bad)
+        with pytest.raises(DataError):
+            rec.write_sample("p", "u", 2, 1 << 64, 1.0)
+        with pytest.raises(DataError):
+            rec.write_pairs("p", [2, 3], [20, 30], [0.5, 0.5], [21, 1 << 64], [0.5, 0.5])
+        with pytest.raises(DataError):
+            rec.write_pairs("p", [2, 3], [20, 30], [0.5, 0.5], [21, 31], [0.5, 0.5], log_times=[9, -1])
+        assert rec.message_count == 4
+    with open(tmp_path / "x.mcap", "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert [(m.log_time, m.sequence) for _, _, m in reader.iter_messages(log_time_order=False)] == \
+            [(7, 0), (7, 0), (8, 1), (8, 1)]
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == 4
+        assert (summary.statistics.message_start_time, summary.statistics.message_end_time) == (7, 8)
 
 
 def test_write_pairs_writes_what_write_sample_writes(tmp_path):
