@@ -196,24 +196,29 @@ class WienerModel:
             object.__setattr__(self, "y_range", (lo, hi))
 
     @classmethod
-    def _trusted(cls, a: np.ndarray, b: np.ndarray, gamma: np.ndarray, delay: int = 1) -> "WienerModel":
-        """Fast constructor for estimators: finite float arrays of valid sizes, ``gamma[1] == 1``,
-        that the caller never modifies afterwards (the model keeps read-only views of them).
+    def _trusted(cls, a: np.ndarray | list[float], b: np.ndarray | list[float], gamma: np.ndarray | list[float],
+                 delay: int = 1) -> "WienerModel":
+        """Fast constructor for estimators: float arrays or lists of Python floats of valid
+        sizes, ``gamma[1] == 1``; the model's ``a``, ``b`` and ``gamma`` are read-only views of
+        one copy of them.
 
         Skips the validation of ``__init__`` (which costs more than a recursive update);
         non-finite values still raise :class:`ModelError`.
         """
-        # on Python floats: a third of numpy's three reductions (an overflowing sum of finite
-        # values only takes the validating path)
-        if not math.isfinite(sum(a.tolist()) + sum(b.tolist()) + sum(gamma.tolist())) or gamma[1] != 1.0:
+        na, nb = len(a), len(b)
+        values = [*(v.tolist() if type(v) is np.ndarray else v for v in (a, b, gamma))]
+        flat = values[0] + values[1] + values[2]
+        # on Python floats: one sum (an overflowing sum of finite values only takes the
+        # validating path)
+        if not math.isfinite(sum(flat)) or flat[na + nb + 1] != 1.0:
             return cls(a=a, b=b, gamma=gamma, delay=delay)  # raises the proper error
+        arr = np.array(flat, dtype=float)
+        arr.setflags(write=False)
         obj = object.__new__(cls)
-        for name, arr in (("a", a), ("b", b), ("gamma", gamma)):
-            view = np.asarray(arr, dtype=float).view()  # read-only view: the caller owns the data
-            view.setflags(write=False)
-            object.__setattr__(obj, name, view)
-        object.__setattr__(obj, "y_range", None)
-        object.__setattr__(obj, "delay", delay)
+        d = obj.__dict__
+        d["a"], d["b"], d["gamma"] = arr[:na], arr[na : na + nb], arr[na + nb :]
+        d["y_range"] = None
+        d["delay"] = delay
         return obj
 
     def with_delay(self, delay: int) -> "WienerModel":

@@ -277,7 +277,8 @@ class Estimate:
         (in stage ``"ml"`` the one model of the published maximiser, shared by the snapshots)."""
         if self._refined is not None:
             return self._refined.model(self._orders[0], self._orders[1], self.delay)
-        return WienerModel._trusted(self.a, self.b, self.gamma, delay=self.delay)
+        na, ab = self._orders[0], self._ab_values()
+        return WienerModel._trusted(ab[:na], ab[na:], self._gamma, delay=self.delay)
 
     def to_dict(self) -> dict[str, Any]:
         """Flat JSON-able dict: the estimate message of the MCAP/Zenoh contract.

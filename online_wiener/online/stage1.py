@@ -32,7 +32,7 @@ class Stage1View(Protocol):
         """The parameters (22) alone (cheaper when no standard error is needed)."""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True, eq=False)  # never changed once made; not frozen, which costs 3x to make on every read
 class InformationView:
     """LS or IV sums at a snapshot plus the rows of the unfinished block (``X is None``: none).
 

@@ -94,7 +94,7 @@ def compiled_point() -> Callable[..., tuple[np.ndarray, bool, np.ndarray]]:
     return kernels.compile_functions((_gauss_jordan, _sandwich_diag, _point))["_point"]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True, eq=False)  # never changed once made; not frozen, which costs 3x to make on every read
 class Stage2View:
     """The Stage II sums at a snapshot and the rows of the unfinished block (``None``: none), or
     on the compiled path their sums ``pending`` (as :class:`~online_wiener.online.stage1.InformationView`)."""
