@@ -861,7 +861,7 @@ class DelaySearch:
                 model = cached[2]
             else:
                 na, nb = self.na, self.nb
-                model = WienerModel._trusted(p[:na].copy(), p[na : na + nb].copy(), gamma_of(p, na, nb),
+                model = WienerModel._trusted(p[:na], p[na : na + nb], gamma_of(p, na, nb),
                                              delay=self._delay)
                 self._model = (p, self._delay, model)
         return DelayChoice(n=self._n, delay=self._delay, leader=self._leader, loglik=self._ll_t,

@@ -203,7 +203,7 @@ class RefinedView:
             k = na + nb
             phi = self.phi
             gamma = np.concatenate((phi[k : k + 1], [1.0], phi[k + 1 :]))
-            model = self._models[delay] = WienerModel._trusted(phi[:na].copy(), phi[na:k].copy(), gamma, delay=delay)
+            model = self._models[delay] = WienerModel._trusted(phi[:na], phi[na:k], gamma, delay=delay)
         return model
 
     @classmethod
