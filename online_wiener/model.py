@@ -206,8 +206,7 @@ class WienerModel:
         non-finite values still raise :class:`ModelError`.
         """
         na, nb = len(a), len(b)
-        values = [*(v.tolist() if type(v) is np.ndarray else v for v in (a, b, gamma))]
-        flat = values[0] + values[1] + values[2]
+        flat = [x for v in (a, b, gamma) for x in (v.tolist() if type(v) is np.ndarray else v)]
         # on Python floats: one sum (an overflowing sum of finite values only takes the
         # validating path)
         if not math.isfinite(sum(flat)) or flat[na + nb + 1] != 1.0:
