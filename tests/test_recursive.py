@@ -656,7 +656,7 @@ def test_refined_snapshots_share_one_model_equal_to_their_coefficients(data):
     their own ``a``, ``b``, ``gamma`` and delay."""
     ident = OnlineIdentifier(NA, NB, NR)  # the default: the refinement
     ident.update_many(data.u[:3000], data.y[:3000])
-    models, seen = [], set()
+    models, views = [], []  # both kept alive: the ids of freed objects are reused
     for u, y in zip(data.u[3000:3200], data.y[3000:3200]):
         est = ident.update(u, y)
         assert est.stage == "ml"
@@ -666,9 +666,9 @@ def test_refined_snapshots_share_one_model_equal_to_their_coefficients(data):
         assert m.gamma.tolist() == ref.gamma.tolist() and m.delay == ref.delay == 1
         assert not m.a.flags.writeable and not m.gamma.flags.writeable
         models.append(m)
-        seen.add(id(est._refined))
+        views.append(est._refined)
     # one object per published view, several views over 200 samples (a publication per block)
-    assert 2 <= len({id(m) for m in models}) == len(seen)
+    assert 2 <= len({id(m) for m in models}) == len({id(v) for v in views})
 
 
 def test_snapshots_hold_every_field_of_the_estimate_dataclass(data):
