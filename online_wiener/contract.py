@@ -697,13 +697,17 @@ def sample_payload(seq: int, t: int, value: float) -> bytes:
     >>> sample_payload(3, 0, float("inf")) == encode({"seq": 3, "t": 0, "value": float("inf")})
     True
     """
-    return sample_payloads((int(seq),), (int(t),), (value,))[0]
+    v = float(value)  # the format of sample_payloads, for one sample without its loop (publishers)
+    if v - v == 0.0:  # finite
+        return f'{{"seq":{int(seq)},"t":{int(t)},"value":{v!r}}}'.encode()
+    return f'{{"seq":{int(seq)},"t":{int(t)},"value":null}}'.encode()
 
 
 def sample_payloads(seq: Sequence[int], t: Sequence[int], values: Sequence[float]) -> list[bytes]:
     """:func:`sample_payload` of each ``(seq[k], t[k], values[k])`` (``seq`` and ``t`` ints), in
     one loop: 0.65-0.74 us a sample, against 0.9-0.95 us for :func:`sample_payload` on each
-    (a recording writes two per pair).
+    (a recording writes two per pair).  The two spell one format; the tests check that they
+    agree on every kind of value.
 
     Examples
     --------

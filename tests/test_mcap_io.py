@@ -114,8 +114,8 @@ def test_sample_payload_is_the_canonical_encoding():
         else:
             assert back["value"] is None
     assert sample_payload(1, 2, 7) == b'{"seq":1,"t":2,"value":7.0}'
-    values = [0.0, -0.0, 1 / 3, float("nan"), -float("inf"), 7, np.float64(2.5)]
-    seqs, ts = list(range(3, 10)), [1000 * k for k in range(7)]
+    values = [0.0, -0.0, 1 / 3, float("nan"), -float("inf"), float("inf"), 5e-324, 7, np.float64(2.5)]
+    seqs, ts = list(range(3, 12)), [1000 * k for k in range(8)] + [2**63 - 1]
     assert sample_payloads(seqs, ts, values) == [sample_payload(s, t, v) for s, t, v in zip(seqs, ts, values)]
 
 
