@@ -183,7 +183,7 @@ _U64 = 1 << 64  # MCAP's times (ns) are unsigned 64-bit integers
 def _message_index(channel_id: int, entries: list[int]) -> bytes:
     """The message index record of a channel in a chunk, ``entries`` its messages' log times and
     offsets in turn: the bytes of ``mcap.records.MessageIndex`` (checked in the tests), packed at
-    once (the ``mcap`` package writes an entry in two calls, a third of a recording's cost)."""
+    once (the ``mcap`` package writes an entry in two calls: a fifth of a recording's time in a profile)."""
     n = len(entries)
     return _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 8 * n, channel_id, 8 * n) + struct.pack(f"<{n}Q", *entries)
 
