@@ -201,9 +201,8 @@ class RefinedView:
         model = self._models.get(delay)
         if model is None:
             k = na + nb
-            phi = self.phi
-            gamma = np.concatenate((phi[k : k + 1], [1.0], phi[k + 1 :]))
-            model = self._models[delay] = WienerModel._trusted(phi[:na], phi[na:k], gamma, delay=delay)
+            v = self.phi.tolist()  # lists of the same floats: no array until the model's one
+            model = self._models[delay] = WienerModel._trusted(v[:na], v[na:k], [v[k], 1.0, *v[k + 1 :]], delay=delay)
         return model
 
     @classmethod
