@@ -1,4 +1,4 @@
-"""Process helpers shared by the service benchmarks (router, CPU time, clean stop)."""
+"""Process helpers shared by the service benchmarks (router, CPU time, the host's steal, clean stop)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,16 @@ def cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         parts = f.read().rsplit(")", 1)[1].split()
     return (int(parts[11]) + int(parts[12])) / CLK
+
+
+def host_steal_seconds() -> float:
+    """CPU time the hypervisor has taken from this machine's CPUs, all of them together, in seconds
+    (``steal`` in the ``cpu`` line of ``/proc/stat``); 0.0 where it is not available."""
+    try:
+        with open("/proc/stat") as f:
+            return int(f.readline().split()[8]) / CLK
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
 
 def start_router(ep: str) -> subprocess.Popen:

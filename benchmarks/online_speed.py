@@ -15,7 +15,10 @@ with the default options (the exact-likelihood refinement) unless ``--refine non
    unit of the target rows (its mean on a shared machine includes other processes'
    preemptions).  The three are interleaved in blocks of ``--block`` calls so that the load of
    the shared machine affects them alike.  Then the machine's own interruptions: the gaps a
-   loop that only reads the clock sees in 0.5 s (any timed call they land in includes them).
+   loop that only reads the clock sees in 0.5 s (any timed call they land in includes them),
+   and the cost of a call right after 1 ms and 10 ms of that loop, for filterpy and for update +
+   read: the state the host's other work takes from a process over time (the first call of each
+   interleaved block comes after the other two kinds' blocks).
 3. **update_many** over ``--many`` samples from a fresh identifier, three runs (median).
 4. The **1 kHz control loop** of ``examples/adaptive_linearization.py`` (paced at 1 kHz, the
    two-stage options ``iv=True`` so that the default refinement runs inside the loop): the
@@ -88,6 +91,22 @@ def clock_gaps(seconds: float = 0.5, floor_us: float = 5.0) -> np.ndarray:
             gaps.append(now - last)
         last = now
     return _us(gaps)
+
+
+def after_pause(call, pause_s: float, reps: int = 25) -> float:
+    """Median time (us) of ``call()`` right after ``pause_s`` seconds of a loop that only reads the
+    clock: the process does nothing else meanwhile, so what the pause costs the call is the state
+    (caches, predictors) that the host's other work takes from it over that time."""
+    clock = time.perf_counter_ns
+    out = []
+    for _ in range(reps):
+        end = clock() + int(pause_s * 1e9)
+        while clock() < end:
+            pass
+        s = clock()
+        call()
+        out.append(clock() - s)
+    return float(np.median(_us(out)))
 
 
 def control_loop(samples: int, seed: int) -> np.ndarray:
@@ -182,6 +201,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {gaps.size / 0.5:.0f} gaps/s of >= 5 us in a loop that only reads the clock (median "
           f"{np.median(gaps) if gaps.size else 0.0:.1f} us), {np.sum(gaps > 2 * kf_med) / 0.5:.0f}/s longer on "
           f"their own than the p99.9 target (2 filterpy medians)")
+
+    nxt = iter(range(WARMUP + ns.samples, WARMUP + 2 * ns.samples))
+
+    def read_next() -> None:
+        i = next(nxt)
+        _ = ident_read.update(u[i], y[i]).model.gamma
+
+    pauses = [(ms, after_pause(lambda: kf.update(z_rows[0], H=H_rows[0]), ms / 1e3), after_pause(read_next, ms / 1e3))
+              for ms in (1, 10)]
+    print(f"after a pause of a loop that only reads the clock, median of 25 calls (the first call of each "
+          f"interleaved block follows one of about {ns.block * (kf_med + 2 * res['update']['median']) / 1e3:.0f} ms):")
+    for ms, a, b in pauses:
+        print(f"  {ms:3d} ms: one filterpy update {a:6.1f} us ({a / kf_med:4.1f}x its median), update + read {b:6.1f} us")
 
     many = []
     for _rep in range(3):

@@ -67,7 +67,7 @@ from online_wiener.transport import (  # noqa: E402
 )
 
 
-from _procs import cpu_seconds, start_router, stop_proc  # noqa: E402
+from _procs import cpu_seconds, host_steal_seconds, start_router, stop_proc  # noqa: E402
 
 #: The receiving end of the latency: a process of its own that only subscribes to the estimates and
 #: takes the arrival time in the callback (in the publishing process the callback would wait for
@@ -174,6 +174,7 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         dt_ns = int(round(1e9 / rate))
         cpu0 = cpu_seconds(svc.pid)
         others0 = cpu_seconds(router_pid), cpu_seconds(os.getpid())
+        steal0 = host_steal_seconds()
         t0 = time.monotonic()
         t0_ns = time.time_ns()
         i = 0
@@ -203,6 +204,7 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         cpu = cpu_seconds(svc.pid) - cpu0
         router_cpu = cpu_seconds(router_pid) - others0[0]
         pub_cpu = cpu_seconds(os.getpid()) - others0[1]
+        steal = host_steal_seconds() - steal0
         st_end = status(sess, plant) or {}
         # drain: wait until every published pair is processed, or no progress for 5 s, or --drain
         end = time.monotonic() + drain
@@ -254,6 +256,7 @@ def run_phase(ep: str, label: str, rate: float, batch: int, every: int, seconds:
         "lat_p99_late": float(np.percentile(late, 99)) if late.size else float("nan"),
         "cpu_pct": 100.0 * cpu / wall, "service_rate": st_end.get("rate_hz", 0.0),
         "router_cpu_pct": 100.0 * router_cpu / wall, "pub_cpu_pct": 100.0 * pub_cpu / wall, "rec_mb": rec_mb,
+        "steal_ms": 1e3 * steal,
     }
 
 
@@ -302,14 +305,14 @@ def main(argv=None) -> int:
           f"({os.cpu_count()} cores), loopback; recording: {ns.record or 'off'}")
     hdr = (f"{'phase':<9} {'rate/s':>8} {'batch':>5} {'K':>4} {'published':>10} {'processed':>10} {'lost':>8} "
            f"{'gapped':>7} {'estimates':>9} {'p50 ms':>9} {'p99 ms':>9} {'1s+ p99':>8} {'max ms':>9} {'cpu %':>6} "
-           f"{'svc/s':>8} {'router%':>7} {'pub%':>5}")
+           f"{'svc/s':>8} {'router%':>7} {'pub%':>5} {'steal ms':>8}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         print(f"{r['phase']:<9} {r['achieved_rate']:8.0f} {r['batch']:5d} {r['every']:4d} {r['published']:10d} "
               f"{r['processed']:10d} {r['lost']:8d} {r['gap_samples']:7d} {r['estimates']:9d} "
               f"{r['lat_p50']:9.2f} {r['lat_p99']:9.2f} {r['lat_p99_late']:8.2f} {r['lat_max']:9.1f} {r['cpu_pct']:6.0f} "
-              f"{r['service_rate']:8.0f} {r['router_cpu_pct']:7.0f} {r['pub_cpu_pct']:5.0f}")
+              f"{r['service_rate']:8.0f} {r['router_cpu_pct']:7.0f} {r['pub_cpu_pct']:5.0f} {r['steal_ms']:8.0f}")
     print()
     print("lost = published - processed after the drain; gapped = samples the service counted as missing "
           "(gap_samples: dropped by its full receive channels, or never received)")
@@ -322,6 +325,9 @@ def main(argv=None) -> int:
         print("recorded: " + ", ".join(f"{r['phase']} {r['rec_mb']:.1f} MB" for r in rows))
     print(f"cpu % / router% / pub% = CPU of the service (or echo), the router and this publishing process, in % of one "
           f"core (the host has {os.cpu_count()})")
+    print("steal ms = CPU time the hypervisor took from the machine's CPUs during the phase (/proc/stat, the CPUs' "
+          "sum: a stop of the whole machine for 100 ms counts 100 ms per CPU), in which every sample in flight waits "
+          "(see host_freezes.py)")
     if ns.baseline:
         print("echo = the same phase against a bare echo process (no identifier; svc/s not reported)")
     ok10 = [r for r in rows if r["phase"] == "10k"]
