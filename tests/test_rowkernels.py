@@ -112,6 +112,20 @@ def test_block_sums_kept_row_by_row_agree_with_the_numpy_reference():
     assert not rows.acc[rows.sums().ZX :].any()
 
 
+def test_block_weights_are_the_c_librarys_powers_in_a_new_array_each_call():
+    """The weights of a block's rows with forgetting are Python's float powers (the C library's
+    ``pow``: the same bits on any x86-64 CPU), not numpy's array power, whose kernel numpy picks
+    by the CPU (its AVX-512 one rounds some powers differently); the cached powers stay unchanged
+    when a caller writes into what it got."""
+    for lam, m in ((0.999, 100), (0.97, 37), (0.5, 1)):
+        decay, w = block_weights(lam, m)
+        assert decay == lam**m and w.dtype == np.float64
+        assert w.tolist() == [lam**k for k in range(m - 1, -1, -1)]
+        w[:] = -1.0
+        assert block_weights(lam, m)[1].tolist() == [lam**k for k in range(m - 1, -1, -1)]
+    assert block_weights(1.0, 50) == (1.0, None)
+
+
 def test_compiled_block_steps_agree_with_the_numpy_reference():
     rng = np.random.default_rng(5)
     m, p = 50, 17

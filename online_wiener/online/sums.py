@@ -297,19 +297,36 @@ def _weights(w: np.ndarray | None) -> np.ndarray:
 
 
 def block_weights(lam: float, m: int) -> tuple[float, np.ndarray | None]:
-    """``(lambda^m, [lambda^(m-1), .., 1])`` for a block of ``m`` rows; ``(1, None)`` without forgetting."""
+    """``(lambda^m, [lambda^(m-1), .., 1])`` for a block of ``m`` rows; ``(1, None)`` without forgetting.
+
+    The powers are the C library's ``pow`` (Python's ``**`` on floats), the same bits on any x86-64
+    CPU: numpy's array power is a SIMD kernel chosen by the CPU, and its AVX-512 one differs from
+    the others in the last bit of some powers (so did the residual variance and the refinement's
+    statistics of a run with forgetting).  Made once per ``(lambda, m)``; a new array each call.
+
+    Examples
+    --------
+    >>> decay, w = block_weights(0.5, 3)
+    >>> decay, w.tolist()
+    (0.125, [0.25, 0.5, 1.0])
+    """
     if lam == 1.0:
         return 1.0, None
-    return lam**m, lam ** np.arange(m - 1, -1, -1, dtype=float)
+    return lam**m, _powers(lam, m).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _powers(lam: float, m: int) -> np.ndarray:
+    return np.array([lam**k for k in range(m - 1, -1, -1)])
 
 
 def add_rows(S: np.ndarray, Z: np.ndarray, V: np.ndarray, lam: float) -> np.ndarray:
     """``lambda^m S + sum_k lambda^(m-1-k) z_k v_k^T`` over the rows of an unfinished block."""
     if lam == 1.0:
         return S + Z.T @ V
-    m = Z.shape[0]
-    w = lam ** np.arange(m - 1, -1, -1, dtype=float)
-    return lam**m * S + (Z * w[:, None]).T @ V
+    decay, w = block_weights(lam, Z.shape[0])
+    assert w is not None
+    return decay * S + (Z * w[:, None]).T @ V
 
 
 def array_from(value: Any, shape: tuple[int, ...]) -> np.ndarray:
