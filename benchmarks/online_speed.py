@@ -19,7 +19,10 @@ with the default options (the exact-likelihood refinement) unless ``--refine non
    and the cost of a call right after 1 ms and 10 ms of that loop, for filterpy and for update +
    read: the state the host's other work takes from a process over time (the first call of each
    interleaved block comes after the other two kinds' blocks).
-3. **update_many** over ``--many`` samples from a fresh identifier, three runs (median).
+3. **update_many** over ``--many`` samples from a fresh identifier, three runs (median), each
+   between two blocks of ``--block`` filterpy updates: the unit of its target row is the median
+   of those updates, timed beside it (the machine's speed can change between the interleaved
+   timing and these runs).
 4. The **1 kHz control loop** of ``examples/adaptive_linearization.py`` (paced at 1 kHz, the
    two-stage options ``iv=True`` so that the default refinement runs inside the loop): the
    histogram of the identifier's time per sample (``update`` plus, on a refresh, the read of
@@ -107,6 +110,18 @@ def after_pause(call, pause_s: float, reps: int = 25) -> float:
         call()
         out.append(clock() - s)
     return float(np.median(_us(out)))
+
+
+def filterpy_block(kf: KalmanFilter, H_rows: list[np.ndarray], z_rows: list[np.ndarray], n: int) -> np.ndarray:
+    """The times (us) of ``n`` filterpy updates on the benchmark's rows (from the first)."""
+    clock = time.perf_counter_ns
+    out = []
+    for j in range(min(n, len(H_rows))):
+        H, z = H_rows[j], z_rows[j]
+        s = clock()
+        kf.update(z, H=H)
+        out.append(clock() - s)
+    return _us(out)
 
 
 def control_loop(samples: int, seed: int) -> np.ndarray:
@@ -215,15 +230,20 @@ def main(argv: list[str] | None = None) -> int:
     for ms, a, b in pauses:
         print(f"  {ms:3d} ms: one filterpy update {a:6.1f} us ({a / kf_med:4.1f}x its median), update + read {b:6.1f} us")
 
-    many = []
+    many, many_kf = [], []
     for _rep in range(3):
+        # each run beside a block of filterpy updates before and after it: the machine's speed
+        # changes from one second to the next, and the ratio is of calls timed together
+        many_kf.extend(filterpy_block(kf, H_rows, z_rows, ns.block))
         fresh = OnlineIdentifier(NA, NB, NR, **opts)
         w0 = time.perf_counter()
         est = fresh.update_many(d.u[: ns.many], d.y[: ns.many])
         many.append((time.perf_counter() - w0) / ns.many * 1e6)
-    many_us = float(np.median(many))
+        many_kf.extend(filterpy_block(kf, H_rows, z_rows, ns.block))
+    many_us, many_unit = float(np.median(many)), float(np.median(many_kf))
     print(f"update_many: {ns.many} samples, median of 3 runs {many_us:.2f} us per sample "
-          f"({1e6 / many_us:,.0f} samples/s), final stage {est.stage}")
+          f"({1e6 / many_us:,.0f} samples/s), final stage {est.stage}; filterpy update beside these runs: "
+          f"median {many_unit:.1f} us")
 
     # the unit: the median filterpy update (its mean on this shared machine includes the
     # preemptions of other processes, which the percentiles of every row include anyway)
@@ -232,15 +252,15 @@ def main(argv: list[str] | None = None) -> int:
         ("update + read est.model, mean / one filterpy KF update", res["update + read"]["mean"] / kf_unit,
          TARGETS["mean"]),
         ("same, p99.9 / one filterpy KF update", res["update + read"]["p99.9"] / kf_unit, TARGETS["p99.9"]),
-        ("update_many, per sample / one filterpy KF update", many_us / kf_unit, TARGETS["many"]),
+        ("update_many, per sample / one filterpy KF update beside it", many_us / many_unit, TARGETS["many"]),
     ]
     loop = None
     if ns.loop_samples > 0:
         print()
         loop = control_loop(ns.loop_samples, ns.seed)
     print()
-    print(f"targets (one filterpy KF update = {kf_unit:.1f} us, its median in this run; mean "
-          f"{res['filterpy']['mean']:.1f} us)")
+    print(f"targets (one filterpy KF update = {kf_unit:.1f} us, its median in the interleaved timing, mean "
+          f"{res['filterpy']['mean']:.1f} us; beside update_many {many_unit:.1f} us)")
     print(f"{'figure':<58} {'measured':>9} {'target':>8}")
     ok = True
     for name, value, target in rows:
