@@ -2,7 +2,7 @@
 """Cost per sample of the online identifier against one filterpy Kalman update (issue 14 targets).
 
     .venv/bin/python benchmarks/online_speed.py [--samples 20000] [--block 500] [--many 100000]
-        [--loop-samples 4000] [--service SECONDS] [--refine ml|none]
+        [--loop-samples 4000] [--service SECONDS] [--refine ml|none] [--repeats 3]
 
 In one run, on the paper system (na = 2, nb = 2, r = 5: 17 Stage I parameters), sigma = 0.025,
 with the default options (the exact-likelihood refinement) unless ``--refine none``:
@@ -18,7 +18,13 @@ with the default options (the exact-likelihood refinement) unless ``--refine non
    loop that only reads the clock sees in 0.5 s (any timed call they land in includes them),
    and the cost of a call right after 1 ms and 10 ms of that loop, for filterpy and for update +
    read: the state the host's other work takes from a process over time (the first call of each
-   interleaved block comes after the other two kinds' blocks).
+   interleaved block comes after the other two kinds' blocks).  The interleaved calls are timed
+   ``--repeats`` times (3 by default) from the same state (identifiers restored from one
+   ``state_dict``, a copy of the filter): the table and the target rows pool every repeat, and
+   a line gives each call's least time over the repeats, the same work each time while the
+   host's interruptions land on one repeat or another, so that the code's own p99.9 is told
+   from the host's; with the number of gaps longer than the target that the update + read
+   calls take at the measured rate, against the calls p99.9 lets be slower.
 3. **update_many** over ``--many`` samples from a fresh identifier, three runs (median), each
    between two blocks of ``--block`` filterpy updates: the unit of its target row is the median
    of those updates, timed beside it (the machine's speed can change between the interleaved
@@ -43,6 +49,7 @@ import os
 import _blas  # noqa: F401  (one BLAS thread per process; before numpy)
 
 import argparse  # noqa: E402
+import copy  # noqa: E402
 import platform  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -124,6 +131,42 @@ def filterpy_block(kf: KalmanFilter, H_rows: list[np.ndarray], z_rows: list[np.n
     return _us(out)
 
 
+def interleaved(ident: OnlineIdentifier, ident_read: OnlineIdentifier, kf: KalmanFilter, u: list[float],
+                y: list[float], H_rows: list[np.ndarray], z_rows: list[np.ndarray], samples: int,
+                block: int) -> tuple[dict[str, list[int]], set[str]]:
+    """The times (ns) of ``samples`` calls of each kind from sample ``WARMUP``, interleaved in
+    blocks of ``block``: ``ident.update``, ``ident_read.update`` then ``est.model.gamma``, and
+    ``kf.update``; and the stages the read estimates were at (one per block)."""
+    lat: dict[str, list[int]] = {"update": [], "update + read": [], "filterpy": []}
+    clock = time.perf_counter_ns
+    stages = set()
+    k = 0
+    while k < samples:
+        kk = min(samples, k + block)
+        rec = lat["update"]
+        for i in range(WARMUP + k, WARMUP + kk):
+            ui, yi = u[i], y[i]
+            s = clock()
+            ident.update(ui, yi)
+            rec.append(clock() - s)
+        rec = lat["update + read"]
+        for i in range(WARMUP + k, WARMUP + kk):
+            ui, yi = u[i], y[i]
+            s = clock()
+            est = ident_read.update(ui, yi)
+            _ = est.model.gamma
+            rec.append(clock() - s)
+        stages.add(est.stage)
+        rec = lat["filterpy"]
+        for j in range(k, kk):
+            H, z = H_rows[j], z_rows[j]
+            s = clock()
+            kf.update(z, H=H)
+            rec.append(clock() - s)
+        k = kk
+    return lat, stages
+
+
 def control_loop(samples: int, seed: int) -> np.ndarray:
     """Per-sample identifier time (us) of the example's loop paced at 1 kHz."""
     import adaptive_linearization as ex
@@ -144,10 +187,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--service", type=float, default=0.0, metavar="SECONDS",
                     help="also run the service phases for this many seconds each (default: skip)")
     ap.add_argument("--refine", choices=["ml", "none"], default="ml", help="identifier refinement (default ml)")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="times the interleaved calls are timed, from the same state (default 3)")
     ap.add_argument("--seed", type=int, default=0, help="data seed (default 0)")
     ns = ap.parse_args(argv)
-    if ns.samples < 1 or ns.block < 1 or ns.many < 1:
-        ap.error("--samples, --block and --many must be >= 1")
+    if ns.samples < 1 or ns.block < 1 or ns.many < 1 or ns.repeats < 1:
+        ap.error("--samples, --block, --many and --repeats must be >= 1")
     opts = {"refine": None if ns.refine == "none" else "ml"}
 
     d = generate(paper_system(), max(WARMUP + 2 * ns.samples, ns.many), 0.025, seed=ns.seed)
@@ -172,36 +217,20 @@ def main(argv: list[str] | None = None) -> int:
         kf.update(np.array([[t[i]]]), H=X[i][None, :])
 
     lat: dict[str, list[int]] = {"update": [], "update + read": [], "filterpy": []}
-    clock = time.perf_counter_ns
-    stages = set()
     print(f"online_speed: refine={opts['refine']}, {ns.samples} timed calls of each kind in blocks of {ns.block}, "
-          f"Python {platform.python_version()}, numpy {np.__version__}, load average {os.getloadavg()[0]:.1f}",
-          flush=True)
-    k = 0
-    while k < ns.samples:
-        kk = min(ns.samples, k + ns.block)
-        rec = lat["update"]
-        for i in range(WARMUP + k, WARMUP + kk):
-            ui, yi = u[i], y[i]
-            s = clock()
-            ident.update(ui, yi)
-            rec.append(clock() - s)
-        rec = lat["update + read"]
-        for i in range(WARMUP + k, WARMUP + kk):
-            ui, yi = u[i], y[i]
-            s = clock()
-            est = ident_read.update(ui, yi)
-            _ = est.model.gamma
-            rec.append(clock() - s)
-        stages.add(est.stage)
-        rec = lat["filterpy"]
-        for j in range(k, kk):
-            H, z = H_rows[j], z_rows[j]
-            s = clock()
-            kf.update(z, H=H)
-            rec.append(clock() - s)
-        k = kk
-
+          f"{ns.repeats} repeat(s), Python {platform.python_version()}, numpy {np.__version__}, load average "
+          f"{os.getloadavg()[0]:.1f}", flush=True)
+    warm, warm_kf = ident.state_dict(), copy.deepcopy(kf)
+    runs, stages = [], set()
+    for rep in range(ns.repeats):
+        if rep:  # the same calls again, from the same state (a restored identifier takes the same steps)
+            ident, ident_read = OnlineIdentifier.from_state_dict(warm), OnlineIdentifier.from_state_dict(warm)
+            kf = copy.deepcopy(warm_kf)
+        run, got = interleaved(ident, ident_read, kf, u, y, H_rows, z_rows, ns.samples, ns.block)
+        runs.append(run)
+        stages |= got
+        for name in lat:
+            lat[name].extend(run[name])
     print()
     print(f"{'per call':>15} {'median us':>10} {'mean us':>8} {'p99 us':>8} {'p99.9 us':>9} {'max us':>8}")
     res = {}
@@ -212,10 +241,24 @@ def main(argv: list[str] | None = None) -> int:
         r = res[name]
         print(f"{name:>15} {r['median']:10.1f} {r['mean']:8.1f} {r['p99']:8.1f} {r['p99.9']:9.1f} {r['max']:8.1f}")
     print(f"(identifier stage during the timing: {', '.join(sorted(stages))})")
+    own = {name: _us(np.min([r[name] for r in runs], axis=0)) for name in lat}
+    own_unit = float(np.median(own["filterpy"]))
+    if ns.repeats > 1:
+        # each call's least time over the repeats: the same work each time, while the host's
+        # interruptions land on one repeat or another
+        print(f"each call's least time of {ns.repeats} repeats (the host's interruptions removed): update + read "
+              f"median {np.median(own['update + read']):.1f} us, p99.9 {np.percentile(own['update + read'], 99.9):.1f}"
+              f" us = {np.percentile(own['update + read'], 99.9) / own_unit:.2f}x filterpy's median "
+              f"{own_unit:.1f} us (whose own p99.9 is {np.percentile(own['filterpy'], 99.9) / own_unit:.2f}x it; "
+              f"in all calls {res['filterpy']['p99.9'] / res['filterpy']['median']:.2f}x)")
     gaps, kf_med = clock_gaps(), res["filterpy"]["median"]
     print(f"machine: {gaps.size / 0.5:.0f} gaps/s of >= 5 us in a loop that only reads the clock (median "
           f"{np.median(gaps) if gaps.size else 0.0:.1f} us), {np.sum(gaps > 2 * kf_med) / 0.5:.0f}/s longer on "
           f"their own than the p99.9 target (2 filterpy medians)")
+    busy = float(np.sum(lat["update + read"])) / 1e9
+    print(f"  at that rate the update + read calls ({busy * 1e3:.0f} ms in all) take about "
+          f"{np.sum(gaps > 2 * kf_med) / 0.5 * busy:.0f} such gaps, against the "
+          f"{len(lat['update + read']) // 1000} calls that p99.9 lets be slower than the target")
 
     nxt = iter(range(WARMUP + ns.samples, WARMUP + 2 * ns.samples))
 
