@@ -687,8 +687,8 @@ def test_snapshots_hold_every_field_of_the_estimate_dataclass(data):
 @pytest.mark.skipif(not rowkernels.available(), reason="the plain samples are the compiled path's")
 @pytest.mark.parametrize("refine, block", [("ml", 50), (None, 50), ("ml", 2)])
 def test_plain_samples_give_the_snapshot_made_in_full(data, refine, block):
-    """On a plain sample (the stage settled, no block step due but the refinement's statistics,
-    phase 1 of the block step, which it runs after its row) ``update`` makes one compiled call
+    """On a plain sample (the stage settled, no block step due but phase 1 of the block step, the
+    Stage II fold and the refinement's statistics, which it runs after its row) ``update`` makes one compiled call
     and the snapshot from the fields kept since the sample before: it gives the bits of
     ``update_many`` on the one sample (which never takes that way), the snapshot made in full
     (every ``to_dict`` field, ``theta``, the stage, the rows it includes, the model), through

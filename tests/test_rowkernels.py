@@ -349,8 +349,9 @@ def _completed_iv_block(ident, u, y):
 def test_a_snapshot_of_the_compiled_path_adds_a_due_block_as_its_block_step_does(paper_data, lam):
     """On the compiled path a snapshot adds the rows not yet folded as their weighted sums, by
     the block steps' own combination: after a block's last sample its IV and Stage II sums are
-    those the block step makes on the next sample, to the bit (and its IV estimate the step's
-    solve); with the next rows (an unfinished block) the same sums as the identifier's own."""
+    those the block steps make on the next two samples (the IV fold, then the Stage II fold), to
+    the bit (and its IV estimate the step's solve); with the next rows (an unfinished block) the
+    same sums as the identifier's own."""
     u, y = paper_data
     ident = OnlineIdentifier(2, 2, 5, refine=None, forgetting=lam)
     n = _completed_iv_block(ident, u[1100:], y[1100:]) + 1100
@@ -358,9 +359,13 @@ def test_a_snapshot_of_the_compiled_path_adds_a_due_block_as_its_block_step_does
     G, h, Szz = est._stage1._with_rows()
     G2, S2 = est._stage2._with_rows()
     twin = copy.deepcopy(ident)
-    twin._run_deferred(once=True)  # the IV and Stage II folds of the next sample
+    twin._run_deferred(once=True)  # the IV fold of the next sample
+    assert twin._deferred is not None and twin._deferred.Z2 is not None
+    mid2 = twin.estimate()._stage2._with_rows()  # between the two: the Stage II fold still added
+    twin._run_deferred(once=True)  # the Stage II fold of the one after
     iv, st2 = twin._stage1.iv, twin._stage2
     assert G2.tobytes() == st2.G2.tobytes() and S2.tobytes() == st2.S2.tobytes()
+    assert mid2[0].tobytes() == G2.tobytes() and mid2[1].tobytes() == S2.tobytes()
     assert Szz.tobytes() == iv.Szz.tobytes()
     assert G.tobytes() == iv.G.tobytes() and h.tobytes() == iv.h.tobytes()
     assert est.theta.tobytes() == iv.theta.tobytes()

@@ -59,8 +59,9 @@ Samples are accumulated in blocks of ``aux_every`` rows.  With the compiled kern
 weighted sums as they are made, so the block step only combines sums; it is split over three
 samples so that none carries it whole: the sample that completes a block combines its LS sums,
 solves LS (O(p^3) once per block) and refreshes the auxiliary model; the next sample taken
-folds the block into the Stage II and IV sums, solves IV and updates the residual variance;
-the one after gives the block to the refinement, whose phases follow one per sample.  The
+folds the block into the IV sums, solves IV and updates the residual variance; the one after
+folds it into the Stage II sums and gives it to the refinement, whose phases follow one per
+sample.  The
 Stage I/II estimates include every sample up to the current one (until a fold has run a
 snapshot adds the completed block's rows to the sums it reads, as it adds the unfinished
 block's); the refined estimate includes the samples up to the last published block
@@ -72,8 +73,9 @@ histogram points); memory O(p^2 + aux_every p + H).  On most samples no block st
 and the stage is settled: on such a *plain* sample :meth:`OnlineIdentifier.update` makes one
 compiled call with four arrays (:func:`~online_wiener.online.rowkernels._take_plain`, by its entry
 point for these argument types, :func:`~online_wiener.online.rowkernels.plain_call`), runs the
-block step's last part (the refinement's statistics, which change no estimate in use) or else
-the refinement's phase if one is pending, and makes the snapshot from the fields the sample
+block step's last part (the Stage II fold, which the block's snapshots already add, and the
+refinement's statistics: no estimate in use changes) or else the refinement's phase if one is
+pending, and makes the snapshot from the fields the sample
 before left (:class:`_Plain`) unless a new model was published; the same bits as the full path.  Without numba the
 numpy reference does the same steps on the same samples, folding each block's rows as matrix
 products.
@@ -138,9 +140,10 @@ _COUNTERS = {"n": int, "nreg": int, "niv": int, "rejected": int, "projections": 
 
 class _Deferred:
     """A completed block whose later block steps (:meth:`OnlineIdentifier._run_deferred`) are
-    due, one per sample: first (``phase`` 0) the Stage II fold of ``Z2``, ``Q2`` (when given),
-    the IV fold of ``Z`` (when given) and the residual variance, then (``phase`` 1, when
-    ``refine``) the refinement's statistics.  The rows are views of buffers no longer written;
+    due, one per sample: first (``phase`` 0) the IV fold of ``Z`` (when given) and the residual
+    variance, then (``phase`` 1) the Stage II fold of ``Z2``, ``Q2`` (when given) and, when
+    ``refine``, the refinement's statistics (the three heaviest samples of a block step cost
+    about the same so).  A phase-1 block's ``Z`` is ``None``.  The rows are views of buffers no longer written;
     ``sums``: the block's weighted sums when the compiled path kept them
     (:meth:`BlockRows.sums`).  Never changed once made (snapshots hold it): the next phase is a
     new object (:meth:`next`)."""
@@ -154,8 +157,10 @@ class _Deferred:
         self.Z2, self.Q2, self.phase = Z2, Q2, phase
 
     def next(self) -> "_Deferred | None":
-        """The step after phase 0: the refinement's, or none."""
-        return _Deferred(self.X, None, self.Y, True, self.sums, phase=1) if self.phase == 0 and self.refine else None
+        """The step after phase 0: the Stage II fold and the refinement's statistics, or none."""
+        if self.phase == 0 and (self.refine or self.Z2 is not None):
+            return _Deferred(self.X, None, self.Y, self.refine, self.sums, self.Z2, self.Q2, phase=1)
+        return None
 
     def state_dict(self) -> dict[str, Any]:
         def rows(a: np.ndarray | None) -> list[list[float]] | None:
@@ -204,8 +209,8 @@ class _Plain:
 
 class _Later:
     """A :class:`_Plain` to be made by the next :meth:`OnlineIdentifier.update` from the snapshot
-    ``est`` (after the sample of the IV and Stage II folds, so that its work stays on the next
-    one, whose block step, the refinement's statistics, costs less); dropped like a
+    ``est`` (after the sample of the IV fold, so that its work stays on the next one, whose
+    block step, the Stage II fold and the refinement's statistics, costs less); dropped like a
     :class:`_Plain` by every other call that changes the identifier."""
 
     __slots__ = ("est", "refined")
@@ -452,8 +457,8 @@ class OnlineIdentifier:
                 self._row_error = err
                 ref = self._refiner
                 if self._deferred is not None:
-                    # the block step's last part (phase 1, the refinement's statistics), due on this
-                    # sample instead of a refinement phase; the rows do not depend on it
+                    # the block step's last part (phase 1: the Stage II fold, the refinement's statistics),
+                    # due on this sample instead of a refinement phase; the rows do not depend on it
                     self._run_deferred(once=True)
                 else:
                     if rows.spare is None:
@@ -491,8 +496,9 @@ class OnlineIdentifier:
         """What the next :meth:`update` needs to take its sample the plain way (one compiled call,
         the snapshot from ``est``'s fields, then the block step's last part or else the
         refinement's phase if one is pending), when no block step that changes the estimates is
-        due on it (at most the refinement's statistics, phase 1 of :class:`_Deferred`: a
-        snapshot's views read nothing of it), the stage is settled (no count threshold ahead)
+        due on it (at most phase 1 of :class:`_Deferred`: the Stage II fold, which a snapshot's
+        views add as they add it before, and the refinement's statistics, which they do not
+        read), the stage is settled (no count threshold ahead)
         and the identifier is not frozen; and the lags hold a complete row (after a rejected
         sample or a restart they refill first), so that a valid sample always makes a row: a
         plain call that falls back has rejected its sample or completed a block, whose step runs
@@ -702,7 +708,7 @@ class OnlineIdentifier:
         """The block step, first part (on the sample that completes the block): fold the block
         into the LS sums, solve LS, refresh the auxiliary model, start the IV phase when due.
         The next parts (:meth:`_run_deferred`) run one per sample on the next samples taken:
-        the Stage II and IV folds, the IV solve and the residual variance, then the
+        the IV fold, the IV solve and the residual variance, then the Stage II fold and the
         refinement's statistics; so no sample carries the whole block step.  Until they run,
         the snapshots add the block's rows to the Stage II and IV sums as they add the
         unfinished block's.  ``error``: the compiled path's prediction error of the block's
@@ -731,23 +737,24 @@ class OnlineIdentifier:
 
     def _run_deferred(self, once: bool = False) -> None:
         """The due parts of the last block step (:meth:`_end_block`): every one, or with ``once``
-        the next one (phase 0: the Stage II and IV folds, the IV solve, the residual variance;
-        phase 1: the refinement's statistics)."""
+        the next one (phase 0: the IV fold, the IV solve, the residual variance; phase 1: the
+        Stage II fold, the refinement's statistics)."""
         while self._deferred is not None:
             dfr = self._deferred
             self._deferred = dfr.next()
             X, Y = dfr.X, dfr.Y
             decay, w = block_weights(self._opts.forgetting, Y.size)
             if dfr.phase == 0:
-                if dfr.Z2 is not None:
-                    assert dfr.Q2 is not None
-                    self._resets += self._stage2.add_block(dfr.Z2, dfr.Q2, decay, w, dfr.sums)
                 if dfr.Z is not None:
                     self._resets += self._stage1.add_iv_block(X, dfr.Z, Y, decay, w, dfr.sums)
                 self._residual.add_block(X, Y, self._theta_cur(), decay, w)
             else:
-                assert self._refiner is not None
-                self._refiner.add_block(X, Y, decay, w, self._refiner_starts, dfr.sums)
+                if dfr.Z2 is not None:
+                    assert dfr.Q2 is not None
+                    self._resets += self._stage2.add_block(dfr.Z2, dfr.Q2, decay, w, dfr.sums)
+                if dfr.refine:
+                    assert self._refiner is not None
+                    self._refiner.add_block(X, Y, decay, w, self._refiner_starts, dfr.sums)
             if once:
                 return
 
@@ -808,8 +815,8 @@ class OnlineIdentifier:
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             stage2 = self._stage2.G2, self._stage2.S2
-        dfr = self._deferred  # a block whose folds are due (phase 0); the refinement's statistics are not read
-        args = (st1.view_of, st1.capture(iv), iv, dfr if dfr is not None and dfr.phase == 0 else None, rows.X, rows.Z,
+        dfr = self._deferred  # a block whose IV or Stage II fold is due (the refinement's statistics are not read)
+        args = (st1.view_of, st1.capture(iv), iv, dfr if dfr is not None and (dfr.phase == 0 or dfr.Z2 is not None) else None, rows.X, rows.Z,
                 rows.Y, rows.Q2, rows.Z2, rows.ck,
                 stage2, self._opts.forgetting, rows.sums_of if self._fast else None, self._iv_on)
         return Estimate._of({
