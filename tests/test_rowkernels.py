@@ -377,6 +377,26 @@ def test_a_snapshot_of_the_compiled_path_adds_a_due_block_as_its_block_step_does
     assert made.acc.tobytes() == acc.acc.tobytes()
 
 
+def test_unrefined_plain_samples_read_without_a_folded_block(paper_data):
+    """``refine=None``: the sample after the IV fold folds the block into the Stage II sums (the
+    snapshots before it add the block's sums to them), and the plain samples after it read the
+    Stage II sums with the unfinished block's rows only, not the folded block again: the same
+    values as an estimate made in full, one combination fewer per read."""
+    u, y = paper_data
+    ident = OnlineIdentifier(2, 2, 5, refine=None)
+    n = _completed_iv_block(ident, u[1100:], y[1100:]) + 1100
+    ident.update(u[n], y[n])  # the IV fold
+    assert ident._deferred is not None and ident._deferred.phase == 1 and ident._deferred.Z2 is not None
+    before = ident.update(u[n + 1], y[n + 1])  # the Stage II fold
+    assert ident._deferred is None
+    assert len(before._stage2.pending) == 1  # the unfinished block's rows only
+    for i in range(n + 2, n + 6):
+        est = ident.update(u[i], y[i])
+        full = ident.estimate()
+        assert len(est._stage2.pending) == 1
+        assert est.to_dict() == full.to_dict()
+
+
 @pytest.mark.parametrize("kernel", ["compiled", "reference"])
 def test_a_snapshots_values_are_those_of_its_model_and_its_message(paper_data, kernel, request):
     """``theta``, ``a``, ``b``, ``gamma``, ``model`` and the message's values of a Stage I/II

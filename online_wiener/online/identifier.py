@@ -456,18 +456,23 @@ class OnlineIdentifier:
                 self._niv += div
                 self._row_error = err
                 ref = self._refiner
+                folded = False
                 if self._deferred is not None:
                     # the block step's last part (phase 1: the Stage II fold, the refinement's statistics),
                     # due on this sample instead of a refinement phase; the rows do not depend on it
+                    folded = self._deferred.Z2 is not None
                     self._run_deferred(once=True)
                 else:
                     if rows.spare is None:
                         rows.prepare()  # the next block's buffers, on a sample without a block step
                     if ref is not None and ref.pending:
                         ref.advance(1)  # the sample's phase of the refinement (the rows do not depend on it)
-                if ref is not None and ref.reported is not plain.reported:  # a new model, maybe a new stage
-                    est = self._snapshot(True)
-                    self._plain = self._plain_after(est, True, plain.args)
+                if (ref is not None and ref.reported is not plain.reported  # a new model, maybe a new stage
+                        or folded and plain.reported is None):  # an unrefined estimate's Stage II sums now
+                    # hold the block its snapshots added: the next ones read without it (the same values)
+                    refined = ref is not None and ref.reported is not None
+                    est = self._snapshot(refined)
+                    self._plain = self._plain_after(est, refined, plain.args)
                     return est
                 return Estimate._of(plain.fields, n, err, m)
             self._plain = None
