@@ -119,16 +119,21 @@ def after_pause(call, pause_s: float, reps: int = 25) -> float:
     return float(np.median(_us(out)))
 
 
-def filterpy_block(kf: KalmanFilter, H_rows: list[np.ndarray], z_rows: list[np.ndarray], n: int) -> np.ndarray:
-    """The times (us) of ``n`` filterpy updates on the benchmark's rows (from the first)."""
+def _filterpy_ns(kf: KalmanFilter, H_rows: list[np.ndarray], z_rows: list[np.ndarray], lo: int, hi: int) -> list[int]:
+    """The times (ns) of filterpy's updates on the benchmark's rows ``lo`` to ``hi``."""
     clock = time.perf_counter_ns
     out = []
-    for j in range(min(n, len(H_rows))):
+    for j in range(lo, hi):
         H, z = H_rows[j], z_rows[j]
         s = clock()
         kf.update(z, H=H)
         out.append(clock() - s)
-    return _us(out)
+    return out
+
+
+def filterpy_block(kf: KalmanFilter, H_rows: list[np.ndarray], z_rows: list[np.ndarray], n: int) -> np.ndarray:
+    """The times (us) of ``n`` filterpy updates on the benchmark's rows (from the first)."""
+    return _us(_filterpy_ns(kf, H_rows, z_rows, 0, min(n, len(H_rows))))
 
 
 def interleaved(ident: OnlineIdentifier, ident_read: OnlineIdentifier, kf: KalmanFilter, u: list[float],
@@ -157,12 +162,7 @@ def interleaved(ident: OnlineIdentifier, ident_read: OnlineIdentifier, kf: Kalma
             _ = est.model.gamma
             rec.append(clock() - s)
         stages.add(est.stage)
-        rec = lat["filterpy"]
-        for j in range(k, kk):
-            H, z = H_rows[j], z_rows[j]
-            s = clock()
-            kf.update(z, H=H)
-            rec.append(clock() - s)
+        lat["filterpy"].extend(_filterpy_ns(kf, H_rows, z_rows, k, kk))
         k = kk
     return lat, stages
 
@@ -241,9 +241,9 @@ def main(argv: list[str] | None = None) -> int:
         r = res[name]
         print(f"{name:>15} {r['median']:10.1f} {r['mean']:8.1f} {r['p99']:8.1f} {r['p99.9']:9.1f} {r['max']:8.1f}")
     print(f"(identifier stage during the timing: {', '.join(sorted(stages))})")
-    own = {name: _us(np.min([r[name] for r in runs], axis=0)) for name in lat}
-    own_unit = float(np.median(own["filterpy"]))
     if ns.repeats > 1:
+        own = {name: _us(np.min([r[name] for r in runs], axis=0)) for name in ("update + read", "filterpy")}
+        own_unit = float(np.median(own["filterpy"]))
         # each call's least time over the repeats: the same work each time, while the host's
         # interruptions land on one repeat or another
         print(f"each call's least time of {ns.repeats} repeats (the host's interruptions removed): update + read "

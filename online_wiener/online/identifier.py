@@ -820,8 +820,8 @@ class OnlineIdentifier:
         stage2 = None
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             stage2 = self._stage2.G2, self._stage2.S2
-        dfr = self._deferred  # a block whose IV or Stage II fold is due (the refinement's statistics are not read)
-        args = (st1.view_of, st1.capture(iv), iv, dfr if dfr is not None and (dfr.phase == 0 or dfr.Z2 is not None) else None, rows.X, rows.Z,
+        dfr = self._deferred  # the views add what of it is still to fold (its Z, Z2); the refinement's statistics are not read
+        args = (st1.view_of, st1.capture(iv), iv, dfr, rows.X, rows.Z,
                 rows.Y, rows.Q2, rows.Z2, rows.ck,
                 stage2, self._opts.forgetting, rows.sums_of if self._fast else None, self._iv_on)
         return Estimate._of({
