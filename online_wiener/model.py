@@ -220,6 +220,18 @@ class WienerModel:
         d["delay"] = delay
         return obj
 
+    @classmethod
+    def _viewing(cls, vec: np.ndarray, na: int, nb: int, delay: int = 1) -> "WienerModel":
+        """:meth:`_trusted` of ``vec = [a, b, gamma]`` that the caller checked (finite values,
+        ``gamma[1] == 1``) and never changes: the model's arrays are read-only views of it."""
+        vec.setflags(write=False)
+        obj = object.__new__(cls)
+        d = obj.__dict__
+        d["a"], d["b"], d["gamma"] = vec[:na], vec[na : na + nb], vec[na + nb :]
+        d["y_range"] = None
+        d["delay"] = delay
+        return obj
+
     def with_delay(self, delay: int) -> "WienerModel":
         """The same model with input delay ``delay``.
 

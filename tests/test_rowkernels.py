@@ -12,7 +12,7 @@ import pytest
 
 from online_wiener.comparison import DEFAULT_RTOL, tolerant_difference
 from online_wiener.contract import encode, estimate_message, estimate_payload
-from online_wiener.online import rowkernels
+from online_wiener.online import readout, rowkernels
 from online_wiener.linalg import STAGE2_MAX_COND
 from online_wiener.online.lags import AuxiliaryModel, BlockRows, LagBuffers
 from online_wiener.online.stage2 import compiled_point
@@ -252,7 +252,8 @@ def _signatures():
 
     disp = {**{f"refinement.{n}": d for n, d in kernels.compiled()._asdict().items()},
             **{f"rows.{i}": d for i, d in enumerate(rowkernels.compiled())},
-            **{f"sums.{n}": d for n, d in _compiled_folds().items()}}
+            **{f"sums.{n}": d for n, d in _compiled_folds().items()},
+            "readout": readout._compiled()}
     return {name: tuple(d.signatures) for name, d in disp.items()}
 
 
@@ -348,33 +349,33 @@ def _completed_iv_block(ident, u, y):
 @pytest.mark.parametrize("lam", [1.0, 0.995])
 def test_a_snapshot_of_the_compiled_path_adds_a_due_block_as_its_block_step_does(paper_data, lam):
     """On the compiled path a snapshot adds the rows not yet folded as their weighted sums, by
-    the block steps' own combination: after a block's last sample its IV and Stage II sums are
-    those the block steps make on the next two samples (the IV fold, then the Stage II fold), to
-    the bit (and its IV estimate the step's solve); with the next rows (an unfinished block) the
-    same sums as the identifier's own."""
+    the block steps' own compiled combination: after a block's last sample its estimate is the one
+    the block steps solve on the next two samples (the IV fold, then the Stage II fold), to the
+    bit: ``theta`` the IV fold's solve, the covariances, Stage II's ``gamma`` and the model."""
     u, y = paper_data
     ident = OnlineIdentifier(2, 2, 5, refine=None, forgetting=lam)
-    n = _completed_iv_block(ident, u[1100:], y[1100:]) + 1100
-    est = ident.estimate()
-    G, h, Szz = est._stage1._with_rows()
-    G2, S2 = est._stage2._with_rows()
-    twin = copy.deepcopy(ident)
-    twin._run_deferred(once=True)  # the IV fold of the next sample
-    assert twin._deferred is not None and twin._deferred.Z2 is not None
-    mid2 = twin.estimate()._stage2._with_rows()  # between the two: the Stage II fold still added
-    twin._run_deferred(once=True)  # the Stage II fold of the one after
-    iv, st2 = twin._stage1.iv, twin._stage2
-    assert G2.tobytes() == st2.G2.tobytes() and S2.tobytes() == st2.S2.tobytes()
-    assert mid2[0].tobytes() == G2.tobytes() and mid2[1].tobytes() == S2.tobytes()
-    assert Szz.tobytes() == iv.Szz.tobytes()
-    assert G.tobytes() == iv.G.tobytes() and h.tobytes() == iv.h.tobytes()
-    assert est.theta.tobytes() == iv.theta.tobytes()
-    # ten rows later (the due block folded): the unfinished block's sums, made again from its rows
-    ident.update_many(u[n : n + 10], y[n : n + 10])
-    later = ident.estimate()
-    acc = ident._rows.sums()
-    made = later._stage2.pending[-1][0]
-    assert made.acc.tobytes() == acc.acc.tobytes()
+    start = 1100
+    for _ in range(20):  # a block whose IV estimate stays in use after its fold (stage "iv" throughout)
+        start += _completed_iv_block(ident, u[start:], y[start:])
+        est = ident.estimate()
+        assert ident._rows.m == 0 and est._reader is not None
+        twin = copy.deepcopy(ident)
+        twin._run_deferred(once=True)  # the IV fold of the next sample
+        assert twin._deferred is not None and twin._deferred.Z2 is not None
+        mid = twin.estimate()  # between the two: the Stage II fold still added
+        twin._run_deferred(once=True)  # the Stage II fold of the one after
+        assert twin._deferred is None
+        after = twin.estimate()
+        if est.stage == mid.stage == after.stage == "iv":
+            break
+    assert after.stage == "iv"
+    assert est.theta.tobytes() == twin._stage1.iv.theta.tobytes()
+    for other in (mid, after):
+        assert est.theta.tobytes() == other.theta.tobytes()
+        assert est._theta_cov[1].tobytes() == other._theta_cov[1].tobytes()  # the covariance over sigma2
+        assert est._read_full.d2.tobytes() == other._read_full.d2.tobytes()
+        for f in ("a", "b", "gamma"):
+            assert getattr(est.model, f).tobytes() == getattr(other.model, f).tobytes()
 
 
 def test_unrefined_plain_samples_read_without_a_folded_block(paper_data):
@@ -389,11 +390,11 @@ def test_unrefined_plain_samples_read_without_a_folded_block(paper_data):
     assert ident._deferred is not None and ident._deferred.phase == 1 and ident._deferred.Z2 is not None
     before = ident.update(u[n + 1], y[n + 1])  # the Stage II fold
     assert ident._deferred is None
-    assert len(before._stage2.pending) == 1  # the unfinished block's rows only
+    assert before._reader[3] is None  # the unfinished block's rows only
     for i in range(n + 2, n + 6):
         est = ident.update(u[i], y[i])
         full = ident.estimate()
-        assert len(est._stage2.pending) == 1
+        assert est._reader[3] is None
         assert est.to_dict() == full.to_dict()
 
 
@@ -544,3 +545,111 @@ def test_block_sums_made_whole_are_the_full_products_summed_row_by_row(lam):
         got = sums.acc[off : off + p * p].reshape(p, p)
         assert np.array_equal(got, got.T)
         assert got.tobytes() == want.tobytes()
+
+
+def _composed(est):
+    """``(theta, d, gamma, d2)`` of a compiled-path snapshot composed in Python from the block steps'
+    compiled kernels, one call each, as the snapshot's views combined them before its one compiled
+    read (readout.read): the sums of the unfinished block's rows made again from their copies, the
+    due block's and then those added to the information sums, the LU solve and its covariance,
+    then Stage II."""
+    k = compiled_folds()
+    sums_at, mirror = rowkernels.compiled()[4], rowkernels.compiled()[6]
+    (G, h, Szz, fallback), G0, iv, dfr, buf, K, lam, iv_rows, stage2 = est._reader
+    na, nb, r = est._orders
+    p, q2 = G.shape[0], r * (na + 1) + na + nb + 1
+    X, Z, Y, Q2, Z2, _, ck = rowkernels.block_views(buf, K, p, q2, r)
+    o = rowkernels.sum_offsets(p, q2, r)
+    pending = []
+    if dfr is not None and dfr.sums is not None:
+        pending.append((dfr.sums.acc, lam ** dfr.Y.size, iv and dfr.Z is not None, dfr.Z2 is not None))
+    if est._m:
+        cur = np.empty(o[8])
+        sums_at(cur, ck, X, Z, Y, Q2, Z2, est._m, lam, iv_rows)
+        mirror(cur, p, q2, r)
+        pending.append((cur, lam**est._m, True, True))
+    sym = Szz is None
+    for acc, decay, one, _ in pending:
+        if one:
+            G, h = k["combine"](G, h, G0, fallback, acc, o[0] if sym else o[3], o[1] if sym else o[4], decay, sym)
+            Szz = Szz if sym else k["decayed"](Szz, acc, o[5], decay)
+    x, ok = k["solve"](G, h)
+    theta, d = (x if ok else fallback), np.full(p, np.inf)
+    if ok:
+        dd, ok_d = k["inverse_diag"](G, np.empty((0, 0)) if sym else Szz)
+        d = dd if ok_d else d
+    gamma = d2 = None
+    if stage2 is not None:
+        G2, S2 = stage2
+        for acc, decay, _, two in pending:
+            if two:
+                G2, S2 = k["decayed"](G2, acc, o[6], decay), k["decayed"](S2, acc, o[7], decay)
+        t2, ok2, dg = compiled_point()(G2, S2, theta, na, nb, r, STAGE2_MAX_COND)
+        if ok2:
+            gamma, d2 = [t2[0], 1.0, *t2[1:].tolist()], dg
+    return theta, d, gamma, d2
+
+
+def _unread(est):
+    """A copy of the snapshot ``est`` with nothing read yet."""
+    return est._of({k: v for k, v in est.__dict__.items() if not k.startswith("_") or k in (
+        "_orders", "_views", "_m", "_refined", "_reader")}, est.n, est.error, est._m)
+
+
+@pytest.mark.parametrize("opts", [{"refine": None}, {"refine": None, "forgetting": 0.995}, {"delay": 3, "refine": None},
+                                  {}, {"aux_every": 37, "refine": None}])
+def test_the_one_compiled_read_is_the_block_steps_kernels_composed(paper_data, opts):
+    """A Stage I/II snapshot of the compiled path is read in one compiled call (readout.read):
+    ``theta``, its covariance, Stage II's ``gamma`` and its covariance are those of the block
+    steps' kernels composed one call at a time (:func:`_composed`), to the bit, on every kind of
+    sample (a block completed, its folds due, an unfinished block, rejected samples, the LS and IV
+    stages); the model, the message, the values and the refinement's starting point are one
+    read's, in either order of reading."""
+    u, y = paper_data
+    ident = OnlineIdentifier(2, 2, 5, **opts)
+    stages, due = set(), 0
+    for i in range(1500):
+        est = ident.update(u[i], y[i])
+        if est._refined is not None or est.stage == "warming":
+            continue
+        assert est._reader is not None and est._views is None
+        if i % 3 and ident._deferred is None:
+            continue
+        due += ident._deferred is not None
+        stages.add(est.stage)
+        theta, d, gamma, d2 = _composed(est)
+        got = _unread(est)._read_full
+        assert got.theta.tobytes() == theta.tobytes() and got.d.tobytes() == d.tobytes()
+        assert got.gamma == gamma and (d2 is None) == (got.d2 is None)
+        assert d2 is None or got.d2.tobytes() == d2.tobytes()
+        point = _unread(est)._read_point
+        assert point.theta.tobytes() == theta.tobytes() and point.gamma == gamma
+        first, second = _unread(est), _unread(est)
+        model, msg = first.model, first.to_dict()  # the values first, then the message
+        msg2, model2 = second.to_dict(), second.model
+        assert msg == msg2 and model.gamma.tobytes() == model2.gamma.tobytes()
+        assert model.a.tolist() == msg["a"] == first.a.tolist() and model.b.tolist() == msg["b"]
+        assert model.gamma.tolist() == msg["gamma"] == first.gamma.tolist()
+        assert first._point().tobytes() == second._point().tobytes()
+        assert first.theta.tobytes() == theta.tobytes()
+        if gamma is not None:
+            assert model.gamma.tolist() == gamma and model.a.tolist() == theta[:2].tolist()
+    assert stages >= {"ls"} and due > 0
+
+
+def test_the_one_compiled_read_without_a_solvable_stage_ii_reads_gamma_off_theta():
+    """No excitation (the input and output are zero): the Stage II system (48) is singular, and
+    ``gamma`` is read off ``theta`` by (20)/(38), as the composed kernels and the views do."""
+    from online_wiener.parametrisation import gamma_direct
+
+    ident = OnlineIdentifier(2, 2, 5, refine=None, iv_start=50, iv_settle=50)
+    n = 0
+    for _ in range(400):
+        est = ident.update(0.0, 0.0)
+        if est.stage != "warming" and est._reader is not None and est._reader[-1] is not None:
+            n += 1
+            theta, d, gamma, _ = _composed(est)
+            assert gamma is None and est._read_point.gamma is None
+            assert est.theta.tobytes() == theta.tobytes() and est._theta_cov[1].tobytes() == d.tobytes()
+            assert est.model.gamma.tolist() == gamma_direct(theta, 2, 2, 5)[0].tolist() == est.to_dict()["gamma"]
+    assert n > 100

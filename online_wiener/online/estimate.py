@@ -4,8 +4,9 @@
 (:class:`~online_wiener.online.stage1.InformationView` or
 :class:`~online_wiener.online.stage1.KalmanView`,
 :class:`~online_wiener.online.stage2.Stage2View`,
-:class:`~online_wiener.online.refiner.RefinedView`); the solves and standard errors are
-computed the first time they are read.
+:class:`~online_wiener.online.refiner.RefinedView`), or on the compiled per-sample path what
+:func:`~online_wiener.online.readout.read` solves in one compiled call; the solves and standard
+errors are computed the first time they are read.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 from ..model import WienerModel
 from ..parametrisation import gamma_direct
+from .readout import Read, read
 from .refiner import RefinedView
 from .stage1 import Stage1View
 from .stage2 import Stage2View, point_gamma, std_errors
@@ -112,11 +114,14 @@ class Estimate:
     _orders: tuple[int, int, int] = field(repr=False)
     #: ``(make, args)``: ``make(_m, *args)`` gives the Stage I and Stage II views, made when first
     #: read from what the identifier captured at the snapshot (references to arrays it
-    #: replaces, never changes)
-    _views: tuple[Any, tuple[Any, ...]] = field(repr=False)
+    #: replaces, never changes); ``None`` on the compiled path, read by :attr:`_reader`
+    _views: tuple[Any, tuple[Any, ...]] | None = field(repr=False)
     #: rows of the unfinished block the snapshot includes
     _m: int = field(repr=False, default=0)
     _refined: RefinedView | None = field(repr=False, default=None)
+    #: what :func:`~online_wiener.online.readout.read` takes after ``se``, the orders and ``_m``
+    #: on the compiled path (what the identifier captured, as for :attr:`_views`), else ``None``
+    _reader: tuple[Any, ...] | None = field(repr=False, default=None)
 
     @classmethod
     def _of(cls, fields: dict[str, Any], n: int, error: float, m: int) -> "Estimate":
@@ -134,6 +139,7 @@ class Estimate:
     @_lazy
     def _made(self) -> tuple[Stage1View, Stage2View | None]:
         """The Stage I and Stage II views (made on the first read)."""
+        assert self._views is not None  # made by the identifier whenever _reader is None
         make, args = self._views
         return make(self._m, *args)
 
@@ -146,9 +152,26 @@ class Estimate:
         return self._made[1]
 
     @_lazy
+    def _read_point(self) -> Read | None:
+        """The Stage I/II estimate without the covariances in one compiled call (the bits of the
+        views), ``None`` without :attr:`_reader`."""
+        return None if self._reader is None else read(False, self._orders, self._m, *self._reader)
+
+    @_lazy
+    def _read_full(self) -> Read | None:
+        """:attr:`_read_point` with the covariances."""
+        return None if self._reader is None else read(True, self._orders, self._m, *self._reader)
+
+    def _read_any(self) -> Read | None:
+        """:attr:`_read_full` when it was made, else :attr:`_read_point`."""
+        got = self.__dict__.get("_read_full")
+        return self._read_point if got is None else got
+
+    @_lazy
     def _theta_cov(self) -> tuple[np.ndarray, np.ndarray]:
         """``(theta, d)``: Stage I parameters and ``diag(cov) / sigma2`` (inf when unsolvable)."""
-        return self._stage1.solve()
+        got = self._read_full
+        return self._stage1.solve() if got is None else (got.theta, got.d)
 
     @_lazy
     def theta(self) -> np.ndarray:
@@ -174,7 +197,8 @@ class Estimate:
     def _theta_point(self) -> np.ndarray:
         """The Stage I parameters without their covariance (:meth:`Stage1View.point`: the bits of
         :attr:`theta`)."""
-        return self._stage1.point()
+        got = self._read_any()
+        return self._stage1.point() if got is None else got.theta
 
     @_lazy
     def _gamma(self) -> list[float]:
@@ -187,7 +211,10 @@ class Estimate:
             return [phi[k], 1.0] + phi[k + 1 :]
         if "_solution" in self.__dict__:
             return self._solution[0]
-        return point_gamma(self._stage2, self._theta_point, na, nb, r)
+        got = self._read_any()
+        if got is None:
+            return point_gamma(self._stage2, self._theta_point, na, nb, r)
+        return gamma_direct(got.theta, na, nb, r)[0].tolist() if got.gamma is None else got.gamma
 
     @_lazy
     def _solution(self) -> tuple[list[float], list[float]]:
@@ -198,7 +225,12 @@ class Estimate:
             se = self._refined_se.tolist()
             return self._gamma, [se[k], 0.0] + se[k + 1 :]
         theta = self._theta_cov[0]
-        if self._stage2 is not None:
+        got = self._read_full
+        if got is not None:
+            if got.gamma is not None and got.d2 is not None:
+                se2 = std_errors(self.sigma2, got.d2)
+                return got.gamma, [se2[0], 0.0] + se2[1:]
+        elif self._stage2 is not None:
             solved = self._stage2.solve(theta, self.sigma2, na, nb, r)
             if solved is not None:
                 return solved
@@ -216,7 +248,8 @@ class Estimate:
         k = self._orders[0] + self._orders[1]
         if self._refined is not None:
             return self._ab_values(), self._refined_se[:k].tolist()
-        return self._ab_values(), self._se1[:k]
+        se = self._se1[:k]  # first: the point is then that of the read with the covariances
+        return self._ab_values(), se
 
     def _ab_values(self) -> list[float]:
         """``[a, b]`` as a list, without the standard errors."""
@@ -277,6 +310,9 @@ class Estimate:
         (in stage ``"ml"`` the one model of the published maximiser, shared by the snapshots)."""
         if self._refined is not None:
             return self._refined.model(self._orders[0], self._orders[1], self.delay)
+        got = self._read_any()
+        if got is not None and got.vec is not None:
+            return WienerModel._viewing(got.vec, self._orders[0], self._orders[1], delay=self.delay)
         na, ab = self._orders[0], self._ab_values()
         return WienerModel._trusted(ab[:na], ab[na:], self._gamma, delay=self.delay)
 

@@ -801,9 +801,11 @@ class OnlineIdentifier:
     def _snapshot(self, refined: bool) -> Estimate:
         """:meth:`estimate`, with or without the refinement (the Stage I/II estimate it starts from).
 
-        What the Stage I/II views need is captured as references (the sums are replaced, never
+        What the Stage I/II estimate needs is captured as references (the sums are replaced, never
         changed in place; rows below ``m`` are written once and a block step starts new
-        buffers); the views are made when the snapshot is first read (:meth:`_make_views`).
+        buffers) and solved when the snapshot is first read: on the compiled path in one compiled
+        call (:func:`~online_wiener.online.readout.read`), else through views
+        (:meth:`_make_views`).
         """
         rows, st1 = self._rows, self._stage1
         m = rows.m
@@ -821,9 +823,15 @@ class OnlineIdentifier:
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             stage2 = self._stage2.G2, self._stage2.S2
         dfr = self._deferred  # the views add what of it is still to fold (its Z, Z2); the refinement's statistics are not read
-        args = (st1.view_of, st1.capture(iv), iv, dfr, rows.X, rows.Z,
-                rows.Y, rows.Q2, rows.Z2, rows.ck,
-                stage2, self._opts.forgetting, rows.sums_of if self._fast else None, self._iv_on)
+        lam = self._opts.forgetting
+        views: tuple[Any, tuple[Any, ...]] | None = None
+        reader: tuple[Any, ...] | None = None
+        if self._fast:  # read in one compiled call (readout.read)
+            assert isinstance(st1, RLSStage1)
+            reader = (st1.capture(iv), st1.G0, iv, dfr, rows.buf, rows.size, lam, self._iv_on, stage2)
+        else:
+            views = (self._make_views, (st1.view_of, st1.capture(iv), iv, dfr, rows.X, rows.Z, rows.Y, rows.Q2,
+                                        rows.Z2, stage2, lam))
         return Estimate._of({
             "stage": stage,
             "sigma2": self._residual.sigma2,
@@ -833,35 +841,19 @@ class OnlineIdentifier:
             "frozen": self._frozen,
             "delay": self.delay,
             "_orders": self._orders,
-            "_views": (self._make_views, args),
+            "_views": views,
+            "_reader": reader,
             "_refined": self._refiner.reported if refined and self._refiner is not None else None,
         }, self._n, error, m)
 
     @staticmethod
     def _make_views(m: int, view_of: Any, cap: Any, iv: bool, dfr: _Deferred | None, Xb: np.ndarray, Zb: np.ndarray,
-                    Yb: np.ndarray, Q2b: np.ndarray, Z2b: np.ndarray, ck: np.ndarray,
-                    stage2: tuple[np.ndarray, np.ndarray] | None,
-                    lam: float, sums_of: Callable[..., BlockSums] | None,
-                    iv_rows: bool) -> tuple[Any, Stage2View | None]:
+                    Yb: np.ndarray, Q2b: np.ndarray, Z2b: np.ndarray, stage2: tuple[np.ndarray, np.ndarray] | None,
+                    lam: float) -> tuple[Any, Stage2View | None]:
         """The Stage I view with the unfinished block's rows (the first ``m`` of the buffers), and for IV
         also those of a block whose IV fold is still due (:meth:`_run_deferred`), and the Stage II
-        view; from what :meth:`_snapshot` captured only.
-
-        On the compiled path (``sums_of``: :meth:`BlockRows.sums_of`) the views get the rows as
-        weighted sums: the unfinished block's made again from its rows (which are not changed;
-        the live sums are), the due block's those it carries."""
-        if sums_of is not None:
-            cur: list[tuple[BlockSums, float]] = []
-            if m:
-                cur.append((sums_of(Xb, Zb, Yb, Q2b, Z2b, m, lam, iv_rows, ck), lam**m))
-            due = dfr.sums if dfr is not None else None
-            decay = lam ** dfr.Y.size if dfr is not None else 1.0
-            p1 = ([(due, decay)] if iv and due is not None and dfr is not None and dfr.Z is not None else []) + cur
-            v2 = None
-            if stage2 is not None:
-                p2 = ([(due, decay)] if due is not None and dfr is not None and dfr.Z2 is not None else []) + cur
-                v2 = Stage2View(stage2[0], stage2[1], None, None, lam, tuple(p2))
-            return view_of(cap, None, None, None, lam, tuple(p1)), v2
+        view; from what :meth:`_snapshot` captured only (the reference path and the Kalman
+        filter's; the compiled path reads its snapshots by :func:`~online_wiener.online.readout.read`)."""
         X = Z = Y = None
         if m:
             X, Z, Y = Xb[:m], Zb[:m], Yb[:m]

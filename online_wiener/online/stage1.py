@@ -15,7 +15,7 @@ from typing import Any, Mapping, Protocol
 
 import numpy as np
 
-from .sums import BlockSums, IVSums, LSSums, Pending, add_rows, array_from, compiled_folds
+from .sums import BlockSums, IVSums, LSSums, add_rows, array_from, compiled_folds
 
 _NO_S = np.empty((0, 0))  # LS: no instrument moment (sums._inverse_diag)
 
@@ -39,9 +39,8 @@ class InformationView:
     ``Szz`` is ``None`` for LS (covariance ``G^-1``), the instrument moment for IV
     (covariance ``G^-1 S_zz G^-T``); ``fallback`` is the estimate of the last block.
 
-    On the compiled path the rows come as their weighted sums, ``pending``, added by the block
-    steps' compiled combination (the same formulas in the same order, no BLAS: a view after a
-    block's last sample holds the IV sums the next sample's block step makes, to the bit), and
+    With the compiled kernels (and the paper's Stage II instruments, which keep the identifier off
+    the compiled per-sample path, whose snapshots :func:`~online_wiener.online.readout.read` reads)
     the parameters are the compiled LU solve's, :meth:`point` and :meth:`solve` alike, and the
     covariance the compiled Gauss-Jordan inverse's (:func:`~online_wiener.online.sums._inverse_diag`;
     the reference: numpy's inverse).  The sums and the solve are made once per view.
@@ -56,7 +55,6 @@ class InformationView:
     Y: np.ndarray | None
     lam: float
     G0: np.ndarray
-    pending: Pending | None = None
     # made on the first read: (G, h, Szz) with the rows, then the compiled solve (or None)
     _made: list[Any] = field(default_factory=list, repr=False, compare=False)
 
@@ -65,16 +63,7 @@ class InformationView:
         if self._made:
             return self._made[0]
         G, h, Szz, fallback = self.G, self.h, self.Szz, self.fallback
-        if self.pending is not None:
-            k = compiled_folds()
-            assert k is not None
-            for s, decay in self.pending:
-                if Szz is None:
-                    G, h = k["combine"](G, h, self.G0, fallback, s.acc, s.XX, s.XY, decay, True)
-                else:
-                    G, h = k["combine"](G, h, self.G0, fallback, s.acc, s.ZX, s.ZY, decay, False)
-                    Szz = k["decayed"](Szz, s.acc, s.ZZ, decay)
-        elif self.X is not None:
+        if self.X is not None:
             X, Z, Y, lam = self.X, self.Z, self.Y, self.lam
             assert Z is not None and Y is not None
             G, h = add_rows(G, Z, X, lam), add_rows(h, Z, Y, lam)
@@ -174,9 +163,8 @@ class Stage1(Protocol):
         """What a snapshot keeps now of the estimate (LS, or IV when ``iv``) for :meth:`view_of`."""
 
     def view_of(self, cap: Any, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
-                lam: float, pending: Pending | None = None) -> Stage1View:
-        """The view of a :meth:`capture` with the rows of the unfinished block (or, on the
-        compiled path, their sums ``pending``)."""
+                lam: float) -> Stage1View:
+        """The view of a :meth:`capture` with the rows of the unfinished block."""
 
     def state_dict(self) -> dict[str, Any]: ...
 
@@ -227,10 +215,9 @@ class RLSStage1:
         return s.G, s.h, self.iv.Szz if iv else None, s.theta
 
     def view_of(self, cap: tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray], X: np.ndarray | None,
-                Z: np.ndarray | None, Y: np.ndarray | None, lam: float,
-                pending: Pending | None = None) -> InformationView:
+                Z: np.ndarray | None, Y: np.ndarray | None, lam: float) -> InformationView:
         G, h, Szz, theta = cap
-        return InformationView(G, h, Szz, theta, X, Z if Szz is not None else X, Y, lam, self.G0, pending)
+        return InformationView(G, h, Szz, theta, X, Z if Szz is not None else X, Y, lam, self.G0)
 
     def state_dict(self) -> dict[str, Any]:
         return {"ls": self.ls.state_dict(), "iv": self.iv.state_dict()}
@@ -308,7 +295,7 @@ class KalmanStage1:
         return KalmanView(self.kf.x[:, 0].copy(), np.diagonal(self.kf.P) / self.noise_var)
 
     def view_of(self, cap: KalmanView, X: np.ndarray | None, Z: np.ndarray | None, Y: np.ndarray | None,
-                lam: float, pending: Pending | None = None) -> KalmanView:
+                lam: float) -> KalmanView:
         return cap
 
     def state_dict(self) -> dict[str, Any]:

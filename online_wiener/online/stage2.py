@@ -21,7 +21,7 @@ import numpy as np
 from .. import kernels
 from ..linalg import STAGE2_MAX_COND, finite
 from ..parametrisation import gamma_direct
-from .sums import BlockSums, Pending, _gauss_jordan, _sandwich_diag, add_rows, array_from, compiled_folds
+from .sums import BlockSums, _gauss_jordan, _sandwich_diag, add_rows, array_from, compiled_folds
 
 __all__ = ["Stage2Sums", "Stage2View", "stage2_row_length", "std_errors", "point_gamma"]
 
@@ -37,11 +37,11 @@ def std_errors(sigma2: float, d: np.ndarray) -> list[float]:
     return [math.sqrt(abs(sigma2 * v)) for v in d.tolist()]
 
 
-def _point(G2: np.ndarray, S2: np.ndarray, theta: np.ndarray, na: int, nb: int, r: int,
-           max_cond: float) -> tuple[np.ndarray, bool, np.ndarray]:
-    """``(theta_2, ok, d)``: ``theta_2`` of (48) as :meth:`Stage2View.solve` gives it: ``M``, the
-    right-hand side, ``M^-1`` by Gauss-Jordan with partial pivoting, the same conditioning test;
-    ``d = diag(M^-1 S2 M^-T)``, its covariance over ``sigma2``, in a fixed order."""
+def _theta2(G2: np.ndarray, theta: np.ndarray, na: int, nb: int, r: int,
+            max_cond: float) -> tuple[np.ndarray, bool, np.ndarray]:
+    """``(theta_2, ok, M^-1)``: ``theta_2`` of (48) as :meth:`Stage2View.solve` gives it: ``M``,
+    the right-hand side, ``M^-1`` by Gauss-Jordan with partial pivoting, the same conditioning
+    test (``G2`` with the rows of the snapshot)."""
     k = r * (na + 1)
     M = np.empty((r, r))
     rhs = np.empty(r)
@@ -58,9 +58,8 @@ def _point(G2: np.ndarray, S2: np.ndarray, theta: np.ndarray, na: int, nb: int, 
     A = M.copy()
     inv = np.eye(r)
     out = np.zeros(r)
-    dg = np.zeros(r)
     if not _gauss_jordan(A, inv):
-        return out, False, dg
+        return out, False, inv
     mmax = 0.0
     imax = 0.0
     for i in range(r):
@@ -68,17 +67,27 @@ def _point(G2: np.ndarray, S2: np.ndarray, theta: np.ndarray, na: int, nb: int, 
             mmax = max(mmax, abs(M[i, j]))
             imax = max(imax, abs(inv[i, j]))
     if not mmax * imax * r < max_cond:
-        return out, False, dg
+        return out, False, inv
     for i in range(r):
         acc = 0.0
         for j in range(r):
             acc += inv[i, j] * rhs[j]
         out[i] = -acc
         if not math.isfinite(out[i]):
-            return out, False, dg
-    for i in range(r):
-        dg[i] = _sandwich_diag(inv, S2, i)
-    return out, True, dg
+            return out, False, inv
+    return out, True, inv
+
+
+def _point(G2: np.ndarray, S2: np.ndarray, theta: np.ndarray, na: int, nb: int, r: int,
+           max_cond: float) -> tuple[np.ndarray, bool, np.ndarray]:
+    """``(theta_2, ok, d)``: :func:`_theta2`, and ``d = diag(M^-1 S2 M^-T)``, its covariance over
+    ``sigma2``, in a fixed order (zeros when not ``ok``)."""
+    out, ok, inv = _theta2(G2, theta, na, nb, r, max_cond)
+    dg = np.zeros(r)
+    if ok:
+        for i in range(r):
+            dg[i] = _sandwich_diag(inv, S2, i)
+    return out, ok, dg
 
 
 def point_gamma(view: "Stage2View | None", theta: np.ndarray, na: int, nb: int, r: int) -> list[float]:
@@ -91,20 +100,19 @@ def point_gamma(view: "Stage2View | None", theta: np.ndarray, na: int, nb: int, 
 @functools.lru_cache(maxsize=1)
 def compiled_point() -> Callable[..., tuple[np.ndarray, bool, np.ndarray]]:
     """:func:`_point`, compiled (numba required)."""
-    return kernels.compile_functions((_gauss_jordan, _sandwich_diag, _point))["_point"]
+    return kernels.compile_functions((_gauss_jordan, _sandwich_diag, _theta2, _point))["_point"]
 
 
 @dataclass(slots=True, eq=False)  # never changed once made; not frozen, which costs 3x to make on every read
 class Stage2View:
-    """The Stage II sums at a snapshot and the rows of the unfinished block (``None``: none), or
-    on the compiled path their sums ``pending`` (as :class:`~online_wiener.online.stage1.InformationView`)."""
+    """The Stage II sums at a snapshot and the rows of the unfinished block (``None``: none), as
+    :class:`~online_wiener.online.stage1.InformationView`."""
 
     G2: np.ndarray
     S2: np.ndarray
     Z2: np.ndarray | None
     Q2: np.ndarray | None
     lam: float
-    pending: Pending | None = None
     # made on the first read: (G2, S2) with the rows
     _made: list[Any] = field(default_factory=list, repr=False, compare=False)
 
@@ -112,12 +120,7 @@ class Stage2View:
         if self._made:
             return self._made[0]
         G2, S2 = self.G2, self.S2
-        if self.pending is not None:
-            k = compiled_folds()
-            assert k is not None
-            for s, decay in self.pending:
-                G2, S2 = k["decayed"](G2, s.acc, s.Z2Q2, decay), k["decayed"](S2, s.acc, s.Z2Z2, decay)
-        elif self.Z2 is not None:
+        if self.Z2 is not None:
             assert self.Q2 is not None
             G2, S2 = add_rows(G2, self.Z2, self.Q2, self.lam), add_rows(S2, self.Z2, self.Z2, self.lam)
         self._made.append((G2, S2))

@@ -26,7 +26,7 @@ from ..linalg import finite, solve_or_none
 from ..model import is_stable
 
 __all__ = ["block_weights", "add_rows", "InformationSums", "LSSums", "IVSums", "ResidualVariance",
-           "array_from", "compiled_folds", "BlockSums", "Pending"]
+           "array_from", "compiled_folds", "BlockSums"]
 
 
 class BlockSums(NamedTuple):
@@ -44,12 +44,6 @@ class BlockSums(NamedTuple):
     ZZ: int
     Z2Q2: int
     Z2Z2: int
-
-
-#: Blocks' weighted sums a snapshot of the compiled path adds to the information sums it holds,
-#: each with its decay ``lambda^m``, in the order the block steps fold them (the block whose
-#: second step is due, then the unfinished block)
-Pending = tuple[tuple[BlockSums, float], ...]
 
 
 # --------------------------------------------------------------------------- compiled twins
