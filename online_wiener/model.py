@@ -211,14 +211,7 @@ class WienerModel:
         # validating path)
         if not math.isfinite(sum(flat)) or flat[na + nb + 1] != 1.0:
             return cls(a=a, b=b, gamma=gamma, delay=delay)  # raises the proper error
-        arr = np.array(flat, dtype=float)
-        arr.setflags(write=False)
-        obj = object.__new__(cls)
-        d = obj.__dict__
-        d["a"], d["b"], d["gamma"] = arr[:na], arr[na : na + nb], arr[na + nb :]
-        d["y_range"] = None
-        d["delay"] = delay
-        return obj
+        return cls._viewing(np.array(flat, dtype=float), na, nb, delay)
 
     @classmethod
     def _viewing(cls, vec: np.ndarray, na: int, nb: int, delay: int = 1) -> "WienerModel":
