@@ -51,7 +51,8 @@ Components (one module each, each owning its state and its ``state_dict``)
     and IV, residual variance), :mod:`~online_wiener.online.stage1` (the Stage I protocol:
     RLS or Kalman), :mod:`~online_wiener.online.stage2` (Stage II sums and solve),
     :mod:`~online_wiener.online.refiner` (the likelihood refinement),
-    :mod:`~online_wiener.online.estimate` (the snapshot).  :class:`OnlineIdentifier`
+    :mod:`~online_wiener.online.estimate` (the snapshot; on the compiled path its Stage I/II
+    estimate is read in one compiled call, :mod:`~online_wiener.online.readout`).  :class:`OnlineIdentifier`
     conducts them; :meth:`OnlineIdentifier._end_block` is the block step.
 
 Samples are accumulated in blocks of ``aux_every`` rows.  With the compiled kernels
