@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable
 
 import numpy as np
 
@@ -35,18 +35,45 @@ _EMPTY2 = np.empty((0, 0))
 _EMPTY1 = np.empty(0)
 
 
-class Read(NamedTuple):
-    """What :func:`read` gives: the Stage I ``theta`` (the estimate of the last block when the
-    sums are not solvable), ``d = diag(cov) / sigma2`` (inf when not solvable or not asked for),
-    and Stage II's ``gamma`` of (48) (``gamma_1 = 1`` in place) with its ``d`` (``None``: no Stage
-    II, or not solvable: then ``gamma`` is read off ``theta``, (20)/(38))."""
+class Read:
+    """What :func:`read` gives, each part taken from the kernel's one array when asked for:
+    :attr:`theta`, :attr:`d`, :attr:`gamma`, :attr:`d2`, :attr:`vec`."""
 
-    theta: np.ndarray
-    d: np.ndarray
-    gamma: list[float] | None
-    d2: np.ndarray | None
-    #: ``[a, b, gamma]`` with Stage II's ``gamma``, all finite (``None``: not so)
-    vec: np.ndarray | None
+    __slots__ = ("_out", "_solved", "_fallback", "_p", "_r")
+
+    def __init__(self, out: np.ndarray, solved: int, fallback: np.ndarray, p: int, r: int) -> None:
+        self._out, self._solved, self._fallback, self._p, self._r = out, solved, fallback, p, r
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The Stage I ``theta`` (the estimate of the last block when the sums are not solvable)."""
+        return self._out[: self._p] if self._solved & 1 else self._fallback
+
+    @property
+    def d(self) -> np.ndarray:
+        """``diag(cov) / sigma2`` of :attr:`theta` (inf when not solvable, or not asked for)."""
+        return self._out[self._p : 2 * self._p]
+
+    @property
+    def gamma(self) -> list[float] | None:
+        """Stage II's ``gamma`` of (48), ``gamma_1 = 1`` in place (``None``: no Stage II, or not
+        solvable: then ``gamma`` is read off :attr:`theta`, (20)/(38))."""
+        if not self._solved & 2:
+            return None
+        o = 2 * self._p
+        t = self._out[o : o + self._r].tolist()
+        return [t[0], 1.0] + t[1:]
+
+    @property
+    def d2(self) -> np.ndarray | None:
+        """``diag(cov) / sigma2`` of Stage II's ``(gamma_0, gamma_2..gamma_r)`` (``None`` as :attr:`gamma`)."""
+        o = 2 * self._p + self._r
+        return self._out[o : o + self._r] if self._solved & 2 else None
+
+    @property
+    def vec(self) -> np.ndarray | None:
+        """``[a, b, gamma]`` with Stage II's ``gamma``, all finite (``None``: not so)."""
+        return self._out[2 * self._p + 2 * self._r :] if self._solved & 4 else None
 
 
 def _read(G: np.ndarray, h: np.ndarray, Szz: np.ndarray, G0: np.ndarray, fallback: np.ndarray, sym: bool,
@@ -168,11 +195,4 @@ def read(se: bool, orders: tuple[int, int, int], m: int,
         _EMPTY1 if sums is None else sums.acc, due_decay, buf, K, m, lam, iv_rows, lam**m, stage2 is not None,
         _EMPTY2 if stage2 is None else stage2[0], _EMPTY2 if stage2 is None else stage2[1], na, nb, r,
         STAGE2_MAX_COND, se)
-    p = G.shape[0]
-    gamma = d2 = None
-    o = 2 * p + 2 * r
-    if solved & 2:
-        t = out[2 * p : 2 * p + r].tolist()
-        gamma = [t[0], 1.0] + t[1:]
-        d2 = out[2 * p + r : o]
-    return Read(out[:p] if solved & 1 else fallback, out[p : 2 * p], gamma, d2, out[o:] if solved & 4 else None)
+    return Read(out, solved, fallback, G.shape[0], r)
