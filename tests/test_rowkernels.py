@@ -653,3 +653,44 @@ def test_the_one_compiled_read_without_a_solvable_stage_ii_reads_gamma_off_theta
             assert est.theta.tobytes() == theta.tobytes() and est._theta_cov[1].tobytes() == d.tobytes()
             assert est.model.gamma.tolist() == gamma_direct(theta, 2, 2, 5)[0].tolist() == est.to_dict()["gamma"]
     assert n > 100
+
+
+def test_a_snapshot_read_late_or_from_another_thread_reads_what_it_held(paper_data):
+    """A snapshot of the compiled path holds the block's buffer, which the identifier goes on
+    writing (the rows after the snapshot's, the copies of the sums of later rows): read only
+    after later samples (across block boundaries and the block steps' folds), or by another
+    thread while samples are taken, it reads what a copy of it read at once reads."""
+    import queue
+    import threading
+
+    u, y = paper_data
+    ident = OnlineIdentifier(2, 2, 5, refine=None)
+    ident.update_many(u[:1100], y[:1100])
+    snaps, want = [], []
+    for i in range(1100, 1400):
+        est = ident.update(u[i], y[i])
+        snaps.append(est)
+        want.append(_unread(est).to_dict())  # read at once
+    assert {s.stage for s in snaps} >= {"iv"} and len({s._reader[4].ctypes.data for s in snaps}) >= 3
+    assert [s.to_dict() for s in snaps] == want  # read 300 samples later
+    todo: queue.Queue = queue.Queue()
+    got: list = []
+
+    def reader():
+        while (est := todo.get()) is not None:
+            got.append((est.n, est.to_dict(), est.model.gamma.tolist()))
+
+    th = threading.Thread(target=reader)
+    th.start()
+    made = {}
+    try:
+        for i in range(1400, 1700):
+            est = ident.update(u[i], y[i])
+            todo.put(est)
+            made[est.n] = _unread(est).to_dict()
+    finally:
+        todo.put(None)
+        th.join(timeout=60)
+    assert not th.is_alive() and len(got) == 300
+    for n, msg, gamma in got:
+        assert msg == made[n] and gamma == msg["gamma"]
