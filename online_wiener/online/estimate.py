@@ -153,8 +153,8 @@ class Estimate:
 
     @_lazy
     def _read_point(self) -> Read | None:
-        """The Stage I/II estimate without the covariances in one compiled call (the bits of the
-        views), ``None`` without :attr:`_reader`."""
+        """The Stage I/II estimate without the covariances in one compiled call (the block steps'
+        kernels in their order, :mod:`~online_wiener.online.readout`), ``None`` without :attr:`_reader`."""
         return None if self._reader is None else read(False, self._orders, self._m, *self._reader)
 
     @_lazy

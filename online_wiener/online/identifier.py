@@ -824,15 +824,14 @@ class OnlineIdentifier:
         if self._iv_on and self._niv >= self._opts.iv_settle and stage != "warming":
             stage2 = self._stage2.G2, self._stage2.S2
         dfr = self._deferred  # the views add what of it is still to fold (its Z, Z2); the refinement's statistics are not read
-        lam = self._opts.forgetting
+        lam, cap = self._opts.forgetting, st1.capture(iv)
         views: tuple[Any, tuple[Any, ...]] | None = None
         reader: tuple[Any, ...] | None = None
         if self._fast:  # read in one compiled call (readout.read)
             assert isinstance(st1, RLSStage1)
-            reader = (st1.capture(iv), st1.G0, iv, dfr, rows.buf, rows.size, lam, self._iv_on, stage2)
+            reader = (cap, st1.G0, iv, dfr, rows.buf, rows.size, lam, self._iv_on, stage2)
         else:
-            views = (self._make_views, (st1.view_of, st1.capture(iv), iv, dfr, rows.X, rows.Z, rows.Y, rows.Q2,
-                                        rows.Z2, stage2, lam))
+            views = (self._make_views, (st1.view_of, cap, iv, dfr, rows.X, rows.Z, rows.Y, rows.Q2, rows.Z2, stage2, lam))
         return Estimate._of({
             "stage": stage,
             "sigma2": self._residual.sigma2,
