@@ -686,8 +686,9 @@ def test_a_snapshot_read_late_or_from_another_thread_reads_what_it_held(paper_da
     try:
         for i in range(1400, 1700):
             est = ident.update(u[i], y[i])
+            made[est.n] = _unread(est)  # a copy of its fields before the other thread reads (and caches) any
             todo.put(est)
-            made[est.n] = _unread(est).to_dict()
+            made[est.n] = made[est.n].to_dict()
     finally:
         todo.put(None)
         th.join(timeout=60)
