@@ -62,10 +62,12 @@ from ..controls import apply_control
 from ..errors import ConfigError, DataError, OnlineWienerError
 from ..foreign import period_ns
 from ..foxglove_live import FoxgloveLive
+from ..model import WienerModel
 from ..recursive import OnlineIdentifier
 from ..replay import new_delay_search
 from ..rmw_zenoh import Ros2Publisher
 from ..ros2_msg import WIENER_ESTIMATE, WIENER_ESTIMATE_HASH, estimate_cdr, estimate_topic
+from ..systems import generate
 from ..transport import BoundedQueue, Inbox, close_session, is_matched, open_session
 from .config import ServiceConfig
 from .plant import Columns, PlantState
@@ -83,6 +85,42 @@ ESTIMATE_QOS = {"encoding": zenoh.Encoding.APPLICATION_JSON, "congestion_control
 _DRAIN_MESSAGES = 16384  # messages taken from the channels at shutdown
 #: Seconds between two publications of the resume states (only while a standby listens).
 RESUME_S = 1.0
+
+
+#: Samples of :func:`warm_up`: past the start of the default options' refinement (about sample 450)
+#: and its first iterations.
+WARM_SAMPLES = 700
+
+
+def warm_up(ident: OnlineIdentifier, search: Any = None) -> None:
+    """Run ``ident`` (and ``search``), new ones of the service's configuration to be dropped after,
+    over :data:`WARM_SAMPLES` samples of a simulated plant of its orders, encoding each sample's
+    estimate as the service publishes it.
+
+    The service calls it before it opens its session, so that the first samples a plant's
+    identifier takes find warm what they run: the compiled kernels, which come into the process
+    at their first call (cold, the refinement's first step stalled the worker for 15-18 ms at
+    10 kHz), the interpreter's specialised code and the caches (cold, the updates of the first
+    450 samples took 50-56 us each in the service, warm 15-22 us; ``benchmarks/README.md``).
+
+    Examples
+    --------
+    >>> ident = OnlineIdentifier(2, 2, 3)
+    >>> warm_up(ident)
+    >>> est = ident.estimate()
+    >>> est.n, est.stage
+    (700, 'ml')
+    """
+    na, nb, r = ident.orders
+    gamma = [0.0, 1.0] + [0.0] * (r - 1)
+    if r >= 2:  # an inverse increasing over the outputs of the plant
+        gamma[3 if r >= 3 else 2] = 0.2 if r >= 3 else 0.05
+    plant = WienerModel(a=np.poly([0.5] * na)[1:], b=[0.5**k for k in range(nb)], gamma=gamma)
+    d = generate(plant, WARM_SAMPLES, 0.01, seed=0)
+    for i, (u, y) in enumerate(zip(d.u.tolist(), d.y.tolist())):
+        estimate_payload(ident.update(u, y), i, i)
+        if search is not None:
+            search.update(u, y)
 
 
 class IdentifierService:
@@ -137,10 +175,9 @@ class IdentifierService:
         """Open the session, declare subscribers and queryables, start the threads."""
         cfg = self.cfg
         # an identifier (and a delay search) of the configuration first: a configuration they
-        # refuse fails here, before anything is opened, and their compiled kernels come into the
-        # process now (each brings them in at its first construction), not on the first sample
-        OnlineIdentifier(*cfg.orders, **cfg.options)
-        self._new_search()
+        # refuse fails here, before anything is opened, and what the samples run is warm before
+        # the first of them arrives
+        warm_up(OnlineIdentifier(*cfg.orders, **cfg.options), self._new_search())
         zcfg = cfg.zenoh_config()
         if cfg.timed:
             assert cfg.u is not None and cfg.y is not None
