@@ -6,10 +6,12 @@ import pytest
 
 from online_wiener.recursive import OnlineIdentifier
 from online_wiener.replay import new_delay_search
+from online_wiener.service import identifier
 from online_wiener.service.identifier import WARM_SAMPLES, warm_up
 
 
-@pytest.mark.parametrize("orders", [(1, 1, 1), (1, 1, 2), (2, 2, 5), (3, 2, 4), (2, 3, 6)])
+@pytest.mark.parametrize("orders", [(1, 1, 1), (1, 1, 2), (2, 2, 5), (3, 2, 4), (2, 3, 6), (4, 3, 2), (6, 6, 2),
+                                    (6, 6, 9), (10, 1, 2), (1, 10, 2), (40, 2, 3)])
 def test_the_warm_up_takes_the_default_identifier_into_its_refinement(orders):
     ident = OnlineIdentifier(*orders)
     warm_up(ident)
@@ -39,3 +41,12 @@ def test_the_warm_up_feeds_the_delay_search_too():
     choice = search.update(0.0, 0.0)
     assert (choice.n, choice.rejected) == (WARM_SAMPLES + 1, 0)
     assert choice.evaluations > 0 and choice.model is not None
+
+
+def test_the_warm_up_stops_at_its_time_budget(monkeypatch):
+    """Orders of hundreds of parameters take seconds over the warm-up's samples: it stops after
+    WARM_SECONDS (here none: after its first sample), whatever samples are left."""
+    monkeypatch.setattr(identifier, "WARM_SECONDS", 0.0)
+    ident = OnlineIdentifier(500, 1, 1)
+    warm_up(ident)
+    assert ident.estimate().n == 1

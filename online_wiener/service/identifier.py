@@ -90,12 +90,16 @@ RESUME_S = 1.0
 #: Samples of :func:`warm_up`: past the start of the default options' refinement (about sample 450)
 #: and its first iterations.
 WARM_SAMPLES = 700
+#: The most time :func:`warm_up` takes (seconds): orders of hundreds of parameters stop there
+#: (700 samples of ``(500, 1, 1)`` took 24 s; ``(12, 12, 12)`` 2.1 s, the paper's orders 0.05 s
+#: after the first 1.3 s of any, in which the compiled kernels come in from numba's cache).
+WARM_SECONDS = 5.0
 
 
 def warm_up(ident: OnlineIdentifier, search: Any = None) -> None:
     """Run ``ident`` (and ``search``), new ones of the service's configuration to be dropped after,
-    over :data:`WARM_SAMPLES` samples of a simulated plant of its orders, encoding each sample's
-    estimate as the service publishes it.
+    over :data:`WARM_SAMPLES` samples of a simulated plant of its orders (or as many as
+    :data:`WARM_SECONDS` allow), encoding each sample's estimate as the service publishes it.
 
     The service calls it before it opens its session, so that the first samples a plant's
     identifier takes find warm what they run: the compiled kernels, which come into the process
@@ -112,15 +116,22 @@ def warm_up(ident: OnlineIdentifier, search: Any = None) -> None:
     (700, 'ml')
     """
     na, nb, r = ident.orders
+    # B/A of unit gain and a positive impulse response (at most three poles, at 0.5), so that
+    # |x| <= max |u| = 1, and the noise through 1/A of std at most 0.01
+    a = np.poly([0.5] * min(na, 3) + [0.0] * max(na - 3, 0))
+    b = 0.5 ** np.arange(nb)
     gamma = [0.0, 1.0] + [0.0] * (r - 1)
-    if r >= 2:  # an inverse increasing over the outputs of the plant
+    if r >= 2:  # and an inverse increasing over x > -5: y + 0.2 y^3, or y + 0.05 y^2
         gamma[3 if r >= 3 else 2] = 0.2 if r >= 3 else 0.05
-    plant = WienerModel(a=np.poly([0.5] * na)[1:], b=[0.5**k for k in range(nb)], gamma=gamma)
-    d = generate(plant, WARM_SAMPLES, 0.01, seed=0)
+    plant = WienerModel(a=a[1:], b=b * (a.sum() / b.sum()), gamma=gamma)
+    d = generate(plant, WARM_SAMPLES, 0.01 * a.sum(), seed=0)
+    end = time.monotonic() + WARM_SECONDS
     for i, (u, y) in enumerate(zip(d.u.tolist(), d.y.tolist())):
         estimate_payload(ident.update(u, y), i, i)
         if search is not None:
             search.update(u, y)
+        if time.monotonic() > end:
+            break
 
 
 class IdentifierService:
