@@ -109,7 +109,7 @@ class Client(ClientSession):
 
 
 @pytest.fixture
-def zenoh_router():
+def router():
     """A Zenoh router on a free loopback port; its endpoint."""
     ep = loopback_endpoint(free_port())
     r = open_router(ep)

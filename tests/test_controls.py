@@ -29,12 +29,12 @@ def _send(pu, py, d, seqs, t0=1_000_000_000):
 
 
 @pytest.mark.integration
-def test_controls_change_the_identifier_and_replay_reproduces_them(zenoh_router, tmp_path, serve_tools):
+def test_controls_change_the_identifier_and_replay_reproduces_them(router, tmp_path, serve_tools):
     data = generate(paper_system(), 3000, 0.025, seed=3)
     recdir = tmp_path / "rec"
-    svc = serve_tools.Service(tmp_path, "--connect", zenoh_router, "--plant", "p1", "--record", str(recdir),
+    svc = serve_tools.Service(tmp_path, "--connect", router, "--plant", "p1", "--record", str(recdir),
                               "--every", "10")
-    cl = serve_tools.Client(zenoh_router)
+    cl = serve_tools.Client(router)
     try:
         cl.subscribe_estimates("p1")
         pu, py = cl.publisher("wiener/p1/u"), cl.publisher("wiener/p1/y")

@@ -34,9 +34,6 @@ from online_wiener.recursive import OnlineIdentifier
 from online_wiener.systems import generate, paper_system
 from online_wiener.transport import (
     batch_payload,
-    free_port,
-    loopback_endpoint,
-    open_router,
     wait_matching,
 )
 
@@ -77,16 +74,6 @@ class Client(ClientSession):
 
     def wait_status(self, plant, cond, what, timeout=DEADLINE):
         return self.wait_for(lambda: (self.query(f"wiener/{plant}/status") or [None])[0], cond, what, timeout)
-
-
-@pytest.fixture
-def router():
-    ep = loopback_endpoint(free_port())
-    r = open_router(ep)
-    try:
-        yield ep
-    finally:
-        r.close()
 
 
 @pytest.fixture(scope="module")

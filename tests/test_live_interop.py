@@ -87,8 +87,7 @@ def _params(model):
 
 
 @pytest.mark.integration
-def test_ros2_streams_in_ros2_and_foxglove_out_replay_equal(zenoh_router, tmp_path, foxglove_client, serve_tools):
-    router = zenoh_router
+def test_ros2_streams_in_ros2_and_foxglove_out_replay_equal(router, tmp_path, foxglove_client, serve_tools):
     Service, Client, wait_until = serve_tools.Service, serve_tools.Client, serve_tools.wait_until
     foxglove_read, strict_json = foxglove_client
     data = generate(paper_system(), N, sigma=0.025, seed=11)
@@ -210,7 +209,7 @@ MEAS_MSG = "std_msgs/Header header\nfloat64[] values\n"
 
 
 @pytest.mark.integration
-def test_json_command_and_custom_ros2_type_from_a_msg_file(zenoh_router, tmp_path, serve_tools):
+def test_json_command_and_custom_ros2_type_from_a_msg_file(router, tmp_path, serve_tools):
     """u: JSON with any field names (stamped); y: a custom ROS 2 type given by --msg-file; bad messages counted."""
     n, period = 3000, 1_000_000
     data = generate(paper_system(), n, sigma=0.025, seed=4)
@@ -222,10 +221,10 @@ def test_json_command_and_custom_ros2_type_from_a_msg_file(zenoh_router, tmp_pat
     Meas, Header, Time = (store.types[k] for k in ("lab_msgs/msg/Meas", "std_msgs/msg/Header",
                                                    "builtin_interfaces/msg/Time"))
     recdir = tmp_path / "rec"
-    svc = serve_tools.Service(tmp_path, "--connect", zenoh_router, "--plant", "rig1", "--u", "lab/rig1/io.cmd.u",
+    svc = serve_tools.Service(tmp_path, "--connect", router, "--plant", "rig1", "--u", "lab/rig1/io.cmd.u",
                               "--y", "ros2:/lab/meas.values[1]", "--msg-file", str(msg_file), "--period", "0.001",
                               "--hold", "inf", "--record", str(recdir), "--every", "100", "--ros-domain", "3")
-    cl = serve_tools.Client(zenoh_router)
+    cl = serve_tools.Client(router)
     try:
         pu = cl.publisher("lab/rig1/io")
         with Ros2Publisher(cl.session, 3, "/lab/meas", "lab_msgs/msg/Meas", "RIHS01_" + "0" * 64,

@@ -30,7 +30,6 @@ from online_wiener.transport import (
     batch_payload,
     free_port,
     loopback_endpoint,
-    open_router,
     wait_matching,
 )
 
@@ -101,16 +100,6 @@ def offline_replay(path, plant):
             ident.restart_lags()
         est = ident.update_many(pd.u[starts[k]:starts[k + 1]], pd.y[starts[k]:starts[k + 1]])
     return rec, pd, encode(estimate_message(est, int(pd.seq[-1]), int(pd.t[-1])))
-
-
-@pytest.fixture
-def router():
-    ep = loopback_endpoint(free_port())
-    r = open_router(ep)
-    try:
-        yield ep
-    finally:
-        r.close()
 
 
 @pytest.fixture

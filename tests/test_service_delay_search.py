@@ -41,13 +41,13 @@ def _replay_compare(path):
 
 
 @pytest.mark.integration
-def test_serve_delay_auto_finds_the_delay_reports_it_and_replays_equal(zenoh_router, tmp_path, serve_tools):
+def test_serve_delay_auto_finds_the_delay_reports_it_and_replays_equal(router, tmp_path, serve_tools):
     d = generate(paper_system(), N, 0.025, seed=11, delay=2)
     recdir = tmp_path / "rec"
     wait_until = serve_tools.wait_until
-    svc = serve_tools.Service(tmp_path, "--connect", zenoh_router, "--plant", "p1", "--orders", "2", "2", "5", "--every", "10",
+    svc = serve_tools.Service(tmp_path, "--connect", router, "--plant", "p1", "--orders", "2", "2", "5", "--every", "10",
                   "--delay", "auto", "0", "4", "--record", str(recdir), "--rotate-s", "1", "--rotate-min-s", "1")
-    cl = serve_tools.Client(zenoh_router)
+    cl = serve_tools.Client(router)
     try:
         cl.subscribe_estimates("p1")
         pu, py = cl.publisher("wiener/p1/u"), cl.publisher("wiener/p1/y")
@@ -129,12 +129,12 @@ def test_delay_search_service_key_and_its_validation(tmp_path):
 
 
 @pytest.mark.integration
-def test_controls_act_on_the_delay_search_and_replay_reproduces_them(zenoh_router, tmp_path, serve_tools):
+def test_controls_act_on_the_delay_search_and_replay_reproduces_them(router, tmp_path, serve_tools):
     d = generate(paper_system(), N, 0.025, seed=5, delay=2)
     recdir = tmp_path / "rec"
-    svc = serve_tools.Service(tmp_path, "--connect", zenoh_router, "--plant", "p2", "--every", "10",
+    svc = serve_tools.Service(tmp_path, "--connect", router, "--plant", "p2", "--every", "10",
                               "--delay", "auto", "1", "3", "--record", str(recdir))
-    cl = serve_tools.Client(zenoh_router)
+    cl = serve_tools.Client(router)
     steps = [(800, {"command": "freeze"}), (1000, {"command": "set", "option": "forgetting", "value": 0.9995}),
              (1000, {"command": "unfreeze"}), (1500, {"command": "reset"})]
     try:
@@ -185,17 +185,17 @@ def test_controls_act_on_the_delay_search_and_replay_reproduces_them(zenoh_route
 
 
 @pytest.mark.integration
-def test_a_standby_resumes_the_delay_search_of_a_sigkilled_primary(zenoh_router, tmp_path, serve_tools):
+def test_a_standby_resumes_the_delay_search_of_a_sigkilled_primary(router, tmp_path, serve_tools):
     from online_wiener.contract import encode, estimate_message
     from online_wiener.recursive import OnlineIdentifier
 
     d = generate(paper_system(), N, 0.025, seed=9, delay=2)
-    args = ["--connect", zenoh_router, "--plant", "p3", "--delay", "auto", "0", "4"]
+    args = ["--connect", router, "--plant", "p3", "--delay", "auto", "0", "4"]
     (tmp_path / "p").mkdir()
     (tmp_path / "s").mkdir()
     primary = serve_tools.Service(tmp_path / "p", *args)
     standby = serve_tools.Service(tmp_path / "s", *args, "--standby")
-    cl = serve_tools.Client(zenoh_router)
+    cl = serve_tools.Client(router)
     states = []
     try:
         cl.ents.append(cl.session.declare_subscriber("wiener/p3/resume", lambda s: states.append(
@@ -229,16 +229,16 @@ def test_a_standby_resumes_the_delay_search_of_a_sigkilled_primary(zenoh_router,
 
 
 @pytest.mark.integration
-def test_delay_search_on_streams_paired_by_time_with_a_gap_replays_equal(zenoh_router, tmp_path, serve_tools):
+def test_delay_search_on_streams_paired_by_time_with_a_gap_replays_equal(router, tmp_path, serve_tools):
     """``--u/--y`` JSON streams (the timed path): the grid's gap restarts the search's lags as the identifier's."""
     d = generate(paper_system(), N, 0.025, seed=13, delay=2)
     period = 1_000_000
     lost = set(range(1200, 1203))  # measurements never sent: a gap on the grid
     recdir = tmp_path / "rec"
-    svc = serve_tools.Service(tmp_path, "--connect", zenoh_router, "--plant", "r2", "--u", "lab/r2/cmd.u",
+    svc = serve_tools.Service(tmp_path, "--connect", router, "--plant", "r2", "--u", "lab/r2/cmd.u",
                               "--y", "lab/r2/meas.y", "--period", "0.001", "--hold", "inf", "--record", str(recdir),
                               "--delay", "auto", "0", "4")
-    cl = serve_tools.Client(zenoh_router)
+    cl = serve_tools.Client(router)
     try:
         pu, py = cl.publisher("lab/r2/cmd"), cl.publisher("lab/r2/meas")
         assert wait_matching([pu, py], serve_tools.DEADLINE), "the service did not subscribe"

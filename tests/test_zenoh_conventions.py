@@ -56,12 +56,12 @@ def test_a_plain_zenoh_file_with_our_section_a_service_file_and_cfg(tmp_path):
 
 
 @pytest.mark.integration
-def test_estimates_are_json_with_the_chosen_qos_and_the_config_file_is_used(zenoh_router, tmp_path, serve_tools):
+def test_estimates_are_json_with_the_chosen_qos_and_the_config_file_is_used(router, tmp_path, serve_tools):
     z = tmp_path / "zenoh.json5"
-    z.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [zenoh_router]},
+    z.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [router]},
                              "online_wiener": {"service": {"plant": "p1", "every": 5}}}))
     svc = serve_tools.Service(tmp_path, "--config", str(z), "--cfg", "scouting/multicast/enabled:false")
-    cl = serve_tools.Client(zenoh_router)
+    cl = serve_tools.Client(router)
     got, lock = [], threading.Lock()
 
     def on(sample):
