@@ -9,7 +9,7 @@ import numpy as np
 from .errors import ModelError
 from .model import WienerModel, check_delay
 
-__all__ = ["paper_system", "selection_systems", "Dataset", "generate", "generate_with_change", "SYSTEMS"]
+__all__ = ["paper_system", "selection_systems", "Dataset", "generate", "generate_with_change", "orders_data", "SYSTEMS"]
 
 
 def paper_system() -> WienerModel:
@@ -165,3 +165,27 @@ def generate_with_change(
         v[i] = acc
     va = np.asarray(v)
     return Dataset(u=u, y=np.asarray(after.f(va)), v=va, eps=eps, sigma=float(sigma), model=after)
+
+
+def orders_data(na: int, nb: int, r: int, n_samples: int, seed: int = 0) -> Dataset:
+    """Data of a plant of any orders ``(na, nb, r)`` that :func:`generate` can always simulate.
+
+    ``B/A`` has unit gain and a positive impulse response (at most three poles, at 0.5; ``b_k``
+    proportional to ``0.5^k``), so that ``|x| <= max |u| = 1`` without the noise; ``eps`` has std
+    ``0.01 A(1)``, at most 0.01 through ``1/A``; ``g = y + 0.2 y^3`` for ``r >= 3``, ``y + 0.05 y^2``
+    for ``r = 2`` (increasing over ``x > -5``), ``y`` for ``r = 1``.  What the service runs its
+    identifier over before its first sample (:func:`online_wiener.service.identifier.warm_up`).
+
+    Examples
+    --------
+    >>> d = orders_data(4, 3, 2, 500)
+    >>> d.model.orders, bool(abs(d.v).max() < 1.1)
+    ((4, 3, 2), True)
+    """
+    a = np.poly([0.5] * min(na, 3) + [0.0] * max(na - 3, 0))
+    b = 0.5 ** np.arange(nb)
+    gamma = [0.0, 1.0] + [0.0] * (r - 1)
+    if r >= 2:
+        gamma[3 if r >= 3 else 2] = 0.2 if r >= 3 else 0.05
+    model = WienerModel(a=a[1:], b=b * (a.sum() / b.sum()), gamma=gamma)
+    return generate(model, n_samples, 0.01 * a.sum(), seed=seed)

@@ -62,12 +62,11 @@ from ..controls import apply_control
 from ..errors import ConfigError, DataError, OnlineWienerError
 from ..foreign import period_ns
 from ..foxglove_live import FoxgloveLive
-from ..model import WienerModel
 from ..recursive import OnlineIdentifier
 from ..replay import new_delay_search
 from ..rmw_zenoh import Ros2Publisher
 from ..ros2_msg import WIENER_ESTIMATE, WIENER_ESTIMATE_HASH, estimate_cdr, estimate_topic
-from ..systems import generate
+from ..systems import orders_data
 from ..transport import BoundedQueue, Inbox, close_session, is_matched, open_session
 from .config import ServiceConfig
 from .plant import Columns, PlantState
@@ -98,7 +97,8 @@ WARM_SECONDS = 5.0
 
 def warm_up(ident: OnlineIdentifier, search: Any = None) -> None:
     """Run ``ident`` (and ``search``), new ones of the service's configuration to be dropped after,
-    over :data:`WARM_SAMPLES` samples of a simulated plant of its orders (or as many as
+    over :data:`WARM_SAMPLES` samples of a simulated plant of its orders
+    (:func:`~online_wiener.systems.orders_data`; or as many as
     :data:`WARM_SECONDS` allow), encoding each sample's estimate as the service publishes it.
 
     The service calls it before it opens its session, so that the first samples a plant's
@@ -115,16 +115,7 @@ def warm_up(ident: OnlineIdentifier, search: Any = None) -> None:
     >>> est.n, est.stage
     (700, 'ml')
     """
-    na, nb, r = ident.orders
-    # B/A of unit gain and a positive impulse response (at most three poles, at 0.5), so that
-    # |x| <= max |u| = 1, and the noise through 1/A of std at most 0.01
-    a = np.poly([0.5] * min(na, 3) + [0.0] * max(na - 3, 0))
-    b = 0.5 ** np.arange(nb)
-    gamma = [0.0, 1.0] + [0.0] * (r - 1)
-    if r >= 2:  # and an inverse increasing over x > -5: y + 0.2 y^3, or y + 0.05 y^2
-        gamma[3 if r >= 3 else 2] = 0.2 if r >= 3 else 0.05
-    plant = WienerModel(a=a[1:], b=b * (a.sum() / b.sum()), gamma=gamma)
-    d = generate(plant, WARM_SAMPLES, 0.01 * a.sum(), seed=0)
+    d = orders_data(*ident.orders, WARM_SAMPLES)
     end = time.monotonic() + WARM_SECONDS
     for i, (u, y) in enumerate(zip(d.u.tolist(), d.y.tolist())):
         estimate_payload(ident.update(u, y), i, i)
